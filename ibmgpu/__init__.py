@@ -1,0 +1,36 @@
+"""ibmgpu: image-based 3D modeling as data-parallel kernels (Warp, Taichi) with float64 NumPy references.
+
+``import ibmgpu`` is cheap: Warp and Taichi start only when a kernel first needs them (see ``ibmgpu.backends``).
+"""
+
+from .backends import available as available_backends
+from .camera import Camera
+from .errors import BackendUnavailableError, MemoryBudgetError, SceneFormatError
+from .grid import Volume, VoxelGrid, common_view_box, silhouette_box
+from .memory import memory_budget, set_memory_budget
+from .mesh import occupancy_to_mesh, save_mesh, save_points, scalar_to_mesh
+from .projection import project_points
+from .scene import Scene, load_scene
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BackendUnavailableError",
+    "Camera",
+    "MemoryBudgetError",
+    "Scene",
+    "SceneFormatError",
+    "Volume",
+    "VoxelGrid",
+    "available_backends",
+    "common_view_box",
+    "load_scene",
+    "memory_budget",
+    "occupancy_to_mesh",
+    "project_points",
+    "save_mesh",
+    "save_points",
+    "scalar_to_mesh",
+    "set_memory_budget",
+    "silhouette_box",
+]

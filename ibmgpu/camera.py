@@ -1,0 +1,219 @@
+"""Pinhole cameras in the OpenCV / Middlebury convention.
+
+``x_cam = R @ X + t``, ``pixel ~ K @ x_cam``, ``P = K [R | t]``; the camera looks along +z of its frame, image y
+points down, and pixel centres sit at integer coordinates (the top-left pixel centre is (0, 0)).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+_ROTATION_TOL = 1e-4  # |R^T R - I|, |det R - 1| allowed: Middlebury files print R to ~1e-6 orthonormality; kept as given
+
+
+def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} contains NaN or infinity: {array.tolist()}")
+    return array
+
+
+def rq_decompose(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Split a 3x3 matrix as ``M = scale * K @ R`` with K upper triangular, positive diagonal, ``K[2, 2] = 1``.
+
+    Args:
+        M: (3, 3) float64, the left block of a projection matrix; any non-zero scale and sign.
+
+    Returns:
+        K (3, 3) with positive focal lengths and ``K[2, 2] = 1``; R (3, 3) a rotation (det +1); the scale
+        (negative when M has a negative determinant: P is defined up to scale, and the sign that makes R proper
+        is the one that puts the scene in front of the camera for a camera of positive focal length).
+    """
+    sign = -1.0 if np.linalg.det(M) < 0 else 1.0
+    K, R = scipy.linalg.rq(sign * M)
+    signs = np.diag(np.sign(np.diag(K)))  # make diag(K) positive: (K S)(S R) with S = S^-1
+    K, R = K @ signs, signs @ R
+    return K / K[2, 2], R, sign * K[2, 2]
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A calibrated pinhole camera.
+
+    Attributes:
+        K: (3, 3) float64 intrinsics, upper triangular, positive focal lengths, ``K[2, 2] = 1``.
+        R: (3, 3) float64 world-to-camera rotation, det +1.
+        t: (3,) float64 world-to-camera translation (world units).
+        width, height: image size in pixels, or None when unknown (needed by :meth:`frustum_planes`).
+    """
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    width: int | None = None
+    height: int | None = None
+    _P: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self):
+        K = _as_matrix("K", self.K, (3, 3))
+        R = _as_matrix("R", self.R, (3, 3))
+        t = _as_matrix("t", np.ravel(self.t) if np.ndim(self.t) == 2 else self.t, (3,))
+        if np.any(np.abs(np.tril(K, -1)) > 1e-12 * max(1.0, np.abs(K).max())):
+            raise ValueError(f"K must be upper triangular (OpenCV convention), got {K.tolist()}")
+        if K[2, 2] == 0 or K[0, 0] / K[2, 2] <= 0 or K[1, 1] / K[2, 2] <= 0:
+            raise ValueError(f"K must have positive focal lengths and K[2, 2] != 0, got {K.tolist()}")
+        K = K / K[2, 2]
+        orthogonality = np.abs(R.T @ R - np.eye(3)).max()
+        if orthogonality > _ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > _ROTATION_TOL:
+            raise ValueError(
+                f"R is not a rotation (|R^T R - I| = {orthogonality:.2e}, det R = {np.linalg.det(R):.6f}); "
+                "pass an orthonormal matrix with det +1, or build the camera with Camera.from_P"
+            )
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if value is not None and (int(value) != value or value <= 0):
+                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+        for name, value in (("K", K), ("R", R), ("t", t)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        P = K @ np.hstack([R, t[:, None]])
+        P.setflags(write=False)
+        object.__setattr__(self, "_P", P)
+
+    @classmethod
+    def from_P(cls, P, *, width: int | None = None, height: int | None = None) -> Camera:
+        """Build a camera from a (3, 4) projection matrix known up to scale (RQ decomposition).
+
+        Raises:
+            ValueError: P is not finite or its left 3x3 block is singular (rank < 3).
+        """
+        P = _as_matrix("P", P, (3, 4))
+        M = P[:, :3]
+        if np.linalg.matrix_rank(M, tol=1e-12 * np.abs(M).max()) < 3:
+            raise ValueError(f"P must have a rank-3 left 3x3 block to be a finite camera, got {P.tolist()}")
+        K, R, scale = rq_decompose(M)
+        t = np.linalg.solve(scale * K, P[:, 3])  # P = scale K [R | t]
+        return cls(K, R, t, width=width, height=height)
+
+    @property
+    def P(self) -> np.ndarray:
+        """(3, 4) float64 ``K [R | t]``, scaled so that the third row gives the depth along the optical axis."""
+        return self._P
+
+    @property
+    def center(self) -> np.ndarray:
+        """(3,) float64 optical centre in world coordinates, ``-R^T t``."""
+        return -self.R.T @ self.t
+
+    @property
+    def viewing_direction(self) -> np.ndarray:
+        """(3,) float64 unit optical axis (camera +z) in world coordinates."""
+        return self.R[2].copy()
+
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        """(width, height) in pixels, or None when unknown."""
+        return None if self.width is None or self.height is None else (int(self.width), int(self.height))
+
+    def with_image_size(self, width: int, height: int) -> Camera:
+        """The same camera with a known image size."""
+        return Camera(self.K, self.R, self.t, width=width, height=height)
+
+    def project(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """Project world points.
+
+        Args:
+            X: (N, 3) float64 world points (or (3,) for one point).
+
+        Returns:
+            pixels (N, 2) float64 ``(u, v)`` with pixel centres at integers; depth (N,) float64, the z of each point
+            in the camera frame (negative behind the camera; pixels there are meaningless).
+        """
+        X = np.asarray(X, dtype=np.float64)
+        single = X.ndim == 1
+        X = np.atleast_2d(X)
+        if X.shape[-1] != 3:
+            raise ValueError(f"X must have shape (N, 3), got {X.shape}")
+        homogeneous = X @ self._P[:, :3].T + self._P[:, 3]
+        depth = homogeneous[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pixels = homogeneous[:, :2] / depth[:, None]
+        return (pixels[0], depth[0]) if single else (pixels, depth)
+
+    def backproject(self, pixels, depth) -> np.ndarray:
+        """World points at the given pixels (N, 2) and depths (N,): the inverse of :meth:`project`. Returns (N, 3)."""
+        pixels = np.atleast_2d(np.asarray(pixels, dtype=np.float64))
+        depth = np.asarray(depth, dtype=np.float64).reshape(-1)
+        rays = np.linalg.solve(self.K, np.hstack([pixels, np.ones((len(pixels), 1))]).T).T  # z = 1 in camera frame
+        return (rays * depth[:, None] - self.t) @ self.R
+
+    def frustum_planes(self, near: float | None = None) -> np.ndarray:
+        """Half-spaces bounding what the camera sees: the four image-border planes (and a near plane).
+
+        The borders are the outer edges of the border pixels, ``u = -0.5`` and ``u = width - 0.5`` (likewise v).
+
+        Returns:
+            (4 or 5, 4) float64 rows ``(a, b, c, d)``; a world point X is inside when ``a X + d >= 0`` for every row.
+        """
+        if self.image_size is None:
+            raise ValueError("frustum_planes needs the image size: build the camera with width= and height=")
+        width, height = self.image_size
+        return image_rectangle_planes(self, -0.5, -0.5, width - 0.5, height - 0.5, near=near)
+
+    def frustum_corners(self, near: float, far: float) -> np.ndarray:
+        """(8, 3) world corners of the view frustum between depths near and far (near corners first)."""
+        if self.image_size is None:
+            raise ValueError("frustum_corners needs the image size: build the camera with width= and height=")
+        width, height = self.image_size
+        corners = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
+        return np.vstack([self.backproject(corners, np.full(4, d)) for d in (near, far)])
+
+    def __repr__(self) -> str:
+        fx, fy = self.K[0, 0], self.K[1, 1]
+        c = self.center
+        return f"Camera(f=({fx:.1f}, {fy:.1f}), centre=({c[0]:.4g}, {c[1]:.4g}, {c[2]:.4g}), size={self.image_size})"
+
+
+def image_rectangle_planes(
+    camera: Camera, u0: float, v0: float, u1: float, v1: float, *, near: float | None = None
+) -> np.ndarray:
+    """Half-spaces of the cone through the image rectangle ``[u0, u1] x [v0, v1]`` (see :meth:`Camera.frustum_planes`).
+
+    A row ``(a, b, c, d)`` keeps X with ``a X + d >= 0``. Derivation: with ``p = P @ [X, 1]``, ``u >= u0`` and
+    depth > 0 is ``p0 - u0 p2 >= 0``, and so on for the other three sides.
+    """
+    P = camera.P
+    rows = [P[0] - u0 * P[2], u1 * P[2] - P[0], P[1] - v0 * P[2], v1 * P[2] - P[1]]
+    if near is not None:
+        rows.append(P[2] - np.array([0.0, 0.0, 0.0, near]))  # depth - near >= 0 (the third row of P is the depth)
+    return np.array(rows)
+
+
+def stack_projections(cameras) -> np.ndarray:
+    """(V, 3, 4) float64 projection matrices of a camera list."""
+    return np.stack([camera.P for camera in cameras]) if len(cameras) else np.zeros((0, 3, 4))
+
+
+def look_at(center, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera (R, t) for a camera at ``center`` looking at ``target``; image up ≈ world ``up``.
+
+    Returns:
+        R (3, 3) rotation and t (3,) so that ``x_cam = R X + t`` has +z toward the target and +y down in the image.
+    """
+    center, target, up = (np.asarray(a, dtype=np.float64) for a in (center, target, up))
+    z = target - center
+    if np.linalg.norm(z) == 0:
+        raise ValueError("look_at: centre and target coincide")
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        raise ValueError("look_at: the viewing direction is parallel to up; choose another up vector")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ center

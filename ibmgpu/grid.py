@@ -1,0 +1,265 @@
+"""Voxel grids, volumes on them (occupancy, colours, scores) and automatic bounding boxes.
+
+Convention (fixed): ``origin`` is the low corner of the box, voxels are cubes of side ``voxel_size``, arrays are
+C-ordered ``[i, j, k]``, and voxel (i, j, k) has centre ``origin + (np.array([i, j, k]) + 0.5) * voxel_size``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera, image_rectangle_planes
+from .memory import check_allocation
+
+
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A regular grid of cubic voxels.
+
+    Attributes:
+        origin: (3,) float64 low corner of the box, world units.
+        voxel_size: edge length of a voxel, world units.
+        shape: (nx, ny, nz) voxel counts.
+    """
+
+    origin: np.ndarray
+    voxel_size: float
+    shape: tuple[int, int, int]
+
+    def __post_init__(self):
+        origin = np.asarray(self.origin, dtype=np.float64).reshape(-1)
+        if origin.shape != (3,) or not np.all(np.isfinite(origin)):
+            raise ValueError(f"origin must be 3 finite numbers, got {self.origin!r}")
+        voxel_size = float(self.voxel_size)
+        if not np.isfinite(voxel_size) or voxel_size <= 0:
+            raise ValueError(f"voxel_size must be a positive finite number, got {self.voxel_size!r}")
+        shape = tuple(int(n) for n in self.shape)
+        if len(shape) != 3 or any(n <= 0 for n in shape) or any(n != m for n, m in zip(shape, self.shape, strict=True)):
+            raise ValueError(f"shape must be 3 positive integers, got {self.shape!r}")
+        origin.setflags(write=False)
+        object.__setattr__(self, "origin", origin)
+        object.__setattr__(self, "voxel_size", voxel_size)
+        object.__setattr__(self, "shape", shape)
+
+    @classmethod
+    def from_bbox(cls, lo, hi, resolution: int) -> VoxelGrid:
+        """A grid over the box ``[lo, hi]`` with ``resolution`` voxels along its longest side.
+
+        The grid starts at ``lo``; along shorter sides it takes ``ceil(extent / voxel_size)`` voxels, so it covers
+        the box (overshooting ``hi`` by less than one voxel).
+        """
+        lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError(f"bbox corners must be 3 finite numbers each, got {lo!r}, {hi!r}")
+        if np.any(hi <= lo):
+            raise ValueError(f"bbox must have hi > lo on every axis, got lo={lo.tolist()} hi={hi.tolist()}")
+        if int(resolution) != resolution or resolution < 1:
+            raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
+        extent = hi - lo
+        voxel_size = float(extent.max() / resolution)
+        shape = np.maximum(1, np.ceil(extent / voxel_size - 1e-9)).astype(int)
+        return cls(lo, voxel_size, tuple(shape))
+
+    @property
+    def n_voxels(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def bbox(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi): the box the grid covers, world units."""
+        return self.origin.copy(), self.origin + np.array(self.shape) * self.voxel_size
+
+    def centers(self) -> np.ndarray:
+        """(nx, ny, nz, 3) float64 voxel centres (checked against the memory budget)."""
+        check_allocation(self.n_voxels * 3 * 8, f"voxel centres of a {self.shape} grid")
+        axes = [self.origin[a] + (np.arange(n) + 0.5) * self.voxel_size for a, n in enumerate(self.shape)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+    def index_to_world(self, ijk) -> np.ndarray:
+        """(N, 3) world centres of (N, 3) voxel indices (fractional indices allowed)."""
+        return self.origin + (np.asarray(ijk, dtype=np.float64) + 0.5) * self.voxel_size
+
+    def world_to_index(self, X) -> np.ndarray:
+        """(N, 3) int64 index of the voxel holding each world point (may lie outside the grid)."""
+        return np.floor((np.asarray(X, dtype=np.float64) - self.origin) / self.voxel_size).astype(np.int64)
+
+    def __eq__(self, other) -> bool:
+        return (
+            isinstance(other, VoxelGrid)
+            and self.shape == other.shape
+            and self.voxel_size == other.voxel_size
+            and np.array_equal(self.origin, other.origin)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.shape, self.voxel_size, tuple(self.origin)))
+
+
+@dataclass
+class Volume:
+    """A result on a voxel grid.
+
+    Attributes:
+        grid: the :class:`VoxelGrid`.
+        occupancy: (nx, ny, nz) bool, True = solid.
+        colors: (nx, ny, nz, 3) uint8 RGB, or None.
+        score: (nx, ny, nz) float32 per-voxel score (e.g. photo-consistency), or None.
+    """
+
+    grid: VoxelGrid
+    occupancy: np.ndarray
+    colors: np.ndarray | None = None
+    score: np.ndarray | None = None
+
+    def __post_init__(self):
+        shape = self.grid.shape
+        self.occupancy = np.asarray(self.occupancy)
+        if self.occupancy.shape != shape or self.occupancy.dtype != bool:
+            raise ValueError(f"occupancy must be bool of shape {shape}, got {self.occupancy.dtype} {self.occupancy.shape}")
+        if self.colors is not None:
+            self.colors = np.asarray(self.colors)
+            if self.colors.shape != (*shape, 3) or self.colors.dtype != np.uint8:
+                raise ValueError(f"colors must be uint8 of shape {(*shape, 3)}, got {self.colors.dtype} {self.colors.shape}")
+        if self.score is not None:
+            self.score = np.asarray(self.score, dtype=np.float32)
+            if self.score.shape != shape:
+                raise ValueError(f"score must have shape {shape}, got {self.score.shape}")
+
+    @property
+    def n_occupied(self) -> int:
+        return int(self.occupancy.sum())
+
+    def occupied_bbox(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi) world box of the occupied voxels (their outer faces), or None when empty."""
+        indices = np.argwhere(self.occupancy)
+        if len(indices) == 0:
+            return None
+        lo = self.grid.origin + indices.min(axis=0) * self.grid.voxel_size
+        hi = self.grid.origin + (indices.max(axis=0) + 1) * self.grid.voxel_size
+        return lo, hi
+
+    def save(self, path: str | Path) -> None:
+        """Write the ``.npz`` of DESIGN.md (``occupancy``, ``origin``, ``voxel_size``, optional ``colors``,
+        ``score``), via a temporary file and a rename."""
+        path = Path(path)
+        arrays = {
+            "occupancy": self.occupancy,
+            "origin": self.grid.origin.astype(np.float64),
+            "voxel_size": np.float64(self.grid.voxel_size),
+        }
+        if self.colors is not None:
+            arrays["colors"] = self.colors
+        if self.score is not None:
+            arrays["score"] = self.score.astype(np.float32)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(descriptor, "wb") as f:
+                np.savez_compressed(f, **arrays)
+            os.replace(temporary, path)
+        except BaseException:
+            Path(temporary).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path) -> Volume:
+        """Read a grid ``.npz``; raises ValueError naming the file when a key is missing or malformed."""
+        path = Path(path)
+        with np.load(path) as data:
+            missing = [key for key in ("occupancy", "origin", "voxel_size") if key not in data]
+            if missing:
+                raise ValueError(f"{path}: not an ibmgpu grid file, missing keys {missing}")
+            occupancy = data["occupancy"]
+            if occupancy.ndim != 3:
+                raise ValueError(f"{path}: occupancy must be 3-D, got shape {occupancy.shape}")
+            try:
+                grid = VoxelGrid(data["origin"], float(data["voxel_size"]), occupancy.shape)
+                return cls(
+                    grid,
+                    occupancy.astype(bool),
+                    data["colors"] if "colors" in data else None,
+                    data["score"] if "score" in data else None,
+                )
+            except ValueError as error:
+                raise ValueError(f"{path}: {error}") from None
+
+    def to_mesh(self, **options):
+        """Marching-cubes surface of the occupancy (see :func:`ibmgpu.mesh.occupancy_to_mesh`)."""
+        from .mesh import occupancy_to_mesh
+
+        return occupancy_to_mesh(self, **options)
+
+
+def _box_of_halfspaces(planes: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Exact axis-aligned box of the polyhedron ``{X : a X + d >= 0}`` by six linear programs."""
+    from scipy.optimize import linprog
+
+    normals = planes[:, :3]
+    scale = np.linalg.norm(normals, axis=1, keepdims=True)
+    A_ub, b_ub = -normals / scale, planes[:, 3] / scale[:, 0]
+    lo, hi = np.empty(3), np.empty(3)
+    for axis in range(3):
+        for sign, out in ((1.0, lo), (-1.0, hi)):
+            cost = np.zeros(3)
+            cost[axis] = sign
+            result = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 3, method="highs")
+            if result.status == 3:
+                raise ValueError(f"{what} is unbounded along axis {'xyz'[axis]}; pass an explicit bbox (--bbox)")
+            if result.status != 0:
+                raise ValueError(f"{what} is empty (the views share no common volume); pass an explicit bbox (--bbox)")
+            out[axis] = result.x[axis]
+    return lo, hi
+
+
+def common_view_box(cameras: Sequence[Camera], *, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Box of the volume every camera sees (the intersection of the view frusta), grown by ``margin`` of its size.
+
+    Raises:
+        ValueError: a camera lacks an image size, or the intersection is empty or unbounded.
+    """
+    if not cameras:
+        raise ValueError("common_view_box needs at least one camera")
+    planes = np.vstack([camera.frustum_planes() for camera in cameras])
+    lo, hi = _box_of_halfspaces(planes, "the intersection of the camera frusta")
+    pad = margin * (hi - lo)
+    return lo - pad, hi + pad
+
+
+def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Box of the intersection of the cones through each silhouette's bounding rectangle.
+
+    The result contains the visual hull. A silhouette touching an image border may continue beyond it, so that side
+    of the rectangle imposes nothing (objects partly out of view stay whole).
+
+    Args:
+        cameras: V cameras with image sizes.
+        masks: V masks, each (H, W) bool (a list or a lazy sequence).
+        margin: fraction of the box size added on each side.
+
+    Raises:
+        ValueError: a mask is empty or of the wrong size, or the cones leave the box unbounded.
+    """
+    if len(cameras) != len(masks) or not cameras:
+        raise ValueError(f"silhouette_box: {len(cameras)} cameras but {len(masks)} masks")
+    planes = []
+    for view, camera in enumerate(cameras):
+        mask = np.asarray(masks[view], dtype=bool)
+        if mask.shape != (camera.height, camera.width):
+            raise ValueError(f"mask {view} has shape {mask.shape}, its camera is {camera.height}x{camera.width}")
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        if len(rows) == 0:
+            raise ValueError(f"mask {view} is empty: the object is not seen in that view; drop it (--views)")
+        u0, u1, v0, v1 = cols[0] - 0.5, cols[-1] + 0.5, rows[0] - 0.5, rows[-1] + 0.5
+        sides = image_rectangle_planes(camera, u0, v0, u1, v1)
+        touches = [cols[0] == 0, cols[-1] == camera.width - 1, rows[0] == 0, rows[-1] == camera.height - 1]
+        planes.extend(plane for plane, touching in zip(sides, touches, strict=True) if not touching)
+        planes.append(camera.P[2])  # in front of the camera
+    lo, hi = _box_of_halfspaces(np.array(planes), "the intersection of the silhouette cones")
+    pad = margin * (hi - lo)
+    return lo - pad, hi + pad

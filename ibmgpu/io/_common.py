@@ -1,0 +1,115 @@
+"""What every scene reader returns, and helpers shared by the readers and writers."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import SceneFormatError
+
+
+@dataclass
+class SceneRecord:
+    """Cameras and image files of a scene, as read from its camera file (images not decoded).
+
+    Attributes:
+        names: image file names (relative to ``image_dir``), one per view.
+        cameras: one :class:`Camera` per view (pinhole; distortion, if any, is undone by ``image_transforms``).
+        image_paths: one file per view.
+        image_transforms: per-view callables applied to decoded images (undistortion), or None.
+        mask_transforms: the same for masks (nearest-neighbour), or None.
+    """
+
+    names: list[str]
+    cameras: list[Camera]
+    image_paths: list[Path]
+    image_transforms: list[Callable | None] = field(default_factory=list)
+    mask_transforms: list[Callable | None] = field(default_factory=list)
+
+
+def parse_floats(tokens: list[str], path: Path, line: int, what: str) -> np.ndarray:
+    """Tokens to a finite float64 array, or a SceneFormatError naming the file, the line and the token."""
+    try:
+        values = np.array([float(token) for token in tokens], dtype=np.float64)
+    except ValueError as error:
+        raise SceneFormatError(f"{what}: not a number ({error})", path, line) from None
+    if not np.all(np.isfinite(values)):
+        raise SceneFormatError(f"{what}: NaN or infinity in {tokens}", path, line)
+    return values
+
+
+def make_camera(K, R, t, width: int, height: int, path: Path, line: int | None) -> Camera:
+    """A Camera, with any validation failure re-raised as a SceneFormatError naming the file and line."""
+    try:
+        return Camera(K, R, t, width=width, height=height)
+    except ValueError as error:
+        raise SceneFormatError(str(error), path, line) from None
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    """Write a text file via a temporary name in the same folder and a rename: never half-written."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(descriptor, "w") as f:
+            f.write(text)
+        os.replace(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def fmt(value: float) -> str:
+    """Shortest text that reads back to the same float64."""
+    return repr(float(value))
+
+
+class Undistorter:
+    """Undo lens distortion (OpenCV model ``k1 k2 p1 p2``) so the view becomes the pinhole camera ``K``.
+
+    The undistorted image keeps the size and intrinsics K; its maps are built on first use and kept.
+    ``image(rgb)`` resamples bilinearly, ``mask(mask)`` by nearest neighbour (masks stay binary).
+    """
+
+    def __init__(self, K: np.ndarray, coefficients, width: int, height: int):
+        self.K = np.asarray(K, dtype=np.float64)
+        self.coefficients = np.asarray(coefficients, dtype=np.float64)
+        self.size = (int(width), int(height))
+        self._maps = None
+
+    @property
+    def is_identity(self) -> bool:
+        return not np.any(self.coefficients)
+
+    def _get_maps(self):
+        import cv2
+
+        if self._maps is None:
+            self._maps = cv2.initUndistortRectifyMap(self.K, self.coefficients, None, self.K, self.size, cv2.CV_32FC1)
+        return self._maps
+
+    def image(self, image: np.ndarray) -> np.ndarray:
+        import cv2
+
+        return cv2.remap(image, *self._get_maps(), interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    def mask(self, mask: np.ndarray) -> np.ndarray:
+        import cv2
+
+        resampled = cv2.remap(mask.astype(np.uint8), *self._get_maps(), interpolation=cv2.INTER_NEAREST)
+        return resampled.astype(bool)
+
+
+def undistortion_transforms(K, coefficients, width, height) -> tuple[Callable | None, Callable | None]:
+    """(image transform, mask transform) for a view, or (None, None) when there is no distortion."""
+    undistorter = Undistorter(K, coefficients, width, height)
+    if undistorter.is_identity:
+        return None, None
+    return undistorter.image, undistorter.mask

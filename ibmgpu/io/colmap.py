@@ -1,0 +1,204 @@
+"""COLMAP text models: ``cameras.txt``, ``images.txt`` (and ``points3D.txt``), images in ``images/``.
+
+Conventions converted on the way in and out:
+- COLMAP puts the top-left pixel *centre* at (0.5, 0.5); ibmgpu at (0, 0): ``cx_ours = cx_colmap - 0.5``.
+- ``images.txt`` stores world-to-camera ``QW QX QY QZ TX TY TZ`` (Hamilton quaternion), the same R, t as ours.
+- Distortion (SIMPLE_RADIAL, RADIAL, OPENCV) is undone when images and masks are decoded: the scene's cameras are
+  pinhole with the same K, so every kernel sees ideal perspective images of the original size.
+  Supported models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV; others raise with the list.
+The writer writes PINHOLE cameras (our cameras are pinhole; undistorted images go with them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import SceneFormatError
+from ._common import SceneRecord, atomic_write_text, fmt, make_camera, parse_floats, undistortion_transforms
+from .images import image_size
+
+PIXEL_CENTRE_OFFSET = 0.5  # COLMAP pixel coordinate of the top-left pixel centre
+
+# model -> (parameter count, function params -> (fx, fy, cx, cy, [k1, k2, p1, p2]))
+CAMERA_MODELS = {
+    "SIMPLE_PINHOLE": (3, lambda p: (p[0], p[0], p[1], p[2], [0, 0, 0, 0])),
+    "PINHOLE": (4, lambda p: (p[0], p[1], p[2], p[3], [0, 0, 0, 0])),
+    "SIMPLE_RADIAL": (4, lambda p: (p[0], p[0], p[1], p[2], [p[3], 0, 0, 0])),
+    "RADIAL": (5, lambda p: (p[0], p[0], p[1], p[2], [p[3], p[4], 0, 0])),
+    "OPENCV": (8, lambda p: (p[0], p[1], p[2], p[3], list(p[4:8]))),
+}
+
+
+def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of a unit Hamilton quaternion (w, x, y, z); the input is normalised first."""
+    norm = np.linalg.norm(q)
+    if norm == 0:
+        raise ValueError("zero quaternion")
+    w, x, y, z = q / norm
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (Shepperd's method, stable for all angles)."""
+    trace = np.trace(R)
+    candidates = np.array([trace, R[0, 0], R[1, 1], R[2, 2]])
+    i = int(np.argmax(candidates))
+    if i == 0:
+        s = 2.0 * np.sqrt(1.0 + trace)
+        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s])
+    else:
+        j, k = (i % 3) + 1, ((i + 1) % 3) + 1
+        a, b, c = i - 1, j - 1, k - 1
+        s = 2.0 * np.sqrt(1.0 + R[a, a] - R[b, b] - R[c, c])
+        q = np.empty(4)
+        q[0] = (R[c, b] - R[b, c]) / s
+        q[i] = 0.25 * s
+        q[j] = (R[a, b] + R[b, a]) / s
+        q[k] = (R[a, c] + R[c, a]) / s
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
+
+
+def _content_lines(path: Path):
+    for number, text in enumerate(path.read_text().splitlines(), 1):
+        if text.strip() and not text.lstrip().startswith("#"):
+            yield number, text
+
+
+def find_colmap_model(folder: Path) -> Path | None:
+    """The folder holding ``cameras.txt`` and ``images.txt``: the scene folder, ``sparse/0`` or ``sparse``."""
+    for candidate in (folder, folder / "sparse" / "0", folder / "sparse"):
+        if (candidate / "cameras.txt").is_file() and (candidate / "images.txt").is_file():
+            return candidate
+    return None
+
+
+def _read_cameras(path: Path) -> dict[int, tuple]:
+    intrinsics = {}
+    for number, text in _content_lines(path):
+        tokens = text.split()
+        if len(tokens) < 4:
+            raise SceneFormatError("expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS...", path, number)
+        model = tokens[1]
+        if model not in CAMERA_MODELS:
+            raise SceneFormatError(
+                f"camera model {model!r} is not supported; supported: {', '.join(CAMERA_MODELS)}", path, number
+            )
+        expected, unpack = CAMERA_MODELS[model]
+        if len(tokens) - 4 != expected:
+            raise SceneFormatError(f"{model} takes {expected} parameters, got {len(tokens) - 4}", path, number)
+        try:
+            camera_id, width, height = int(tokens[0]), int(tokens[2]), int(tokens[3])
+        except ValueError:
+            raise SceneFormatError("CAMERA_ID, WIDTH and HEIGHT must be integers", path, number) from None
+        if width <= 0 or height <= 0:
+            raise SceneFormatError(f"image size must be positive, got {width}x{height}", path, number)
+        if camera_id in intrinsics:
+            raise SceneFormatError(f"camera id {camera_id} appears twice", path, number)
+        fx, fy, cx, cy, distortion = unpack(parse_floats(tokens[4:], path, number, f"{model} parameters"))
+        K = np.array([[fx, 0, cx - PIXEL_CENTRE_OFFSET], [0, fy, cy - PIXEL_CENTRE_OFFSET], [0, 0, 1]])
+        intrinsics[camera_id] = (K, np.array(distortion, dtype=np.float64), width, height, number)
+    if not intrinsics:
+        raise SceneFormatError("no cameras in file", path)
+    return intrinsics
+
+
+def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> SceneRecord:
+    """Read a COLMAP text model; images from ``image_dir`` (default: ``images/`` beside ``sparse/`` or the model).
+
+    Raises:
+        SceneFormatError: malformed lines, unknown camera ids or models, missing images (file and line named).
+    """
+    model_dir = Path(model_dir)
+    if image_dir is None:
+        scene_root = model_dir.parent.parent if model_dir.parent.name == "sparse" else (
+            model_dir.parent if model_dir.name == "sparse" else model_dir
+        )
+        image_dir = scene_root / "images"
+    image_dir = Path(image_dir)
+    cameras_file, images_file = model_dir / "cameras.txt", model_dir / "images.txt"
+    intrinsics = _read_cameras(cameras_file)
+    # As COLMAP reads it: a non-empty, non-comment line is a pose; the line right after it holds its 2D points
+    # (possibly empty) and is skipped.
+    raw = images_file.read_text().splitlines()
+    entries, number = [], 0
+    while number < len(raw):
+        text = raw[number]
+        number += 1
+        if not text.strip() or text.lstrip().startswith("#"):
+            continue
+        tokens = text.split()
+        if len(tokens) < 10:
+            raise SceneFormatError(
+                f"expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {len(tokens)} fields", images_file, number
+            )
+        try:
+            int(tokens[0]), int(tokens[8])
+        except ValueError:
+            raise SceneFormatError("IMAGE_ID and CAMERA_ID must be integers", images_file, number) from None
+        entries.append((number, tokens))
+        number += 1  # the POINTS2D line
+    if not entries:
+        raise SceneFormatError("no images in file", images_file)
+    entries.sort(key=lambda entry: int(entry[1][0]))
+    names, cameras, paths, image_transforms, mask_transforms = [], [], [], [], []
+    for number, tokens in entries:
+        pose = parse_floats(tokens[1:8], images_file, number, "pose")
+        camera_id = int(tokens[8])
+        if camera_id not in intrinsics:
+            raise SceneFormatError(f"camera id {camera_id} is not in {cameras_file.name}", images_file, number)
+        K, distortion, width, height, _ = intrinsics[camera_id]
+        name = " ".join(tokens[9:])
+        try:
+            R = quaternion_to_rotation(pose[:4])
+        except ValueError as error:
+            raise SceneFormatError(str(error), images_file, number) from None
+        path = image_dir / name
+        try:
+            size = image_size(path)
+        except SceneFormatError as error:
+            raise SceneFormatError(f"{error} (named on this line)", images_file, number) from None
+        if size != (width, height):
+            raise SceneFormatError(
+                f"image {path} is {size[0]}x{size[1]} but camera {camera_id} says {width}x{height}", images_file, number
+            )
+        cameras.append(make_camera(K, R, pose[4:], width, height, images_file, number))
+        names.append(name)
+        paths.append(path)
+        image_transform, mask_transform = undistortion_transforms(K, distortion, width, height)
+        image_transforms.append(image_transform)
+        mask_transforms.append(mask_transform)
+    return SceneRecord(names, cameras, paths, image_transforms, mask_transforms)
+
+
+def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
+    """Write ``cameras.txt`` (one PINHOLE camera per view), ``images.txt`` and an empty ``points3D.txt``."""
+    if len(cameras) != len(names):
+        raise ValueError(f"write_colmap: {len(cameras)} cameras but {len(names)} names")
+    model_dir = Path(model_dir)
+    camera_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+    image_lines = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
+    for index, (camera, name) in enumerate(zip(cameras, names, strict=True), 1):
+        if camera.image_size is None:
+            raise ValueError(f"write_colmap: camera {index} ({name}) has no image size")
+        K = camera.K
+        if abs(K[0, 1]) > 1e-12 * K[0, 0]:
+            raise ValueError(f"write_colmap: camera {index} ({name}) has skew, which COLMAP's PINHOLE cannot hold")
+        params = [K[0, 0], K[1, 1], K[0, 2] + PIXEL_CENTRE_OFFSET, K[1, 2] + PIXEL_CENTRE_OFFSET]
+        camera_lines.append(" ".join([str(index), "PINHOLE", str(camera.width), str(camera.height), *map(fmt, params)]))
+        pose = [*rotation_to_quaternion(camera.R), *camera.t]
+        image_lines.append(" ".join([str(index), *map(fmt, pose), str(index), name]))
+        image_lines.append("")
+    atomic_write_text(model_dir / "cameras.txt", "\n".join(camera_lines) + "\n")
+    atomic_write_text(model_dir / "images.txt", "\n".join(image_lines) + "\n")
+    atomic_write_text(model_dir / "points3D.txt", "# 3D point list (empty: written by ibmgpu)\n")

@@ -1,0 +1,146 @@
+"""NeRF / instant-ngp / nerfstudio ``transforms.json``.
+
+Conventions converted on the way in and out:
+- ``transform_matrix`` is camera-to-world with OpenGL camera axes (x right, y up, looking along -z). OpenCV axes
+  are (x right, y down, looking along +z): ``c2w_cv = c2w_gl @ diag(1, -1, -1, 1)``, then ``R = c2w_cv[:3, :3]^T``,
+  ``t = -R c``.
+- Pixel coordinates put the top-left pixel *centre* at (0.5, 0.5): ``cx_ours = cx - 0.5``; when cx / cy are
+  absent the principal point is the image centre ``w / 2``.
+- Intrinsics (``fl_x fl_y cx cy w h`` or ``camera_angle_x [camera_angle_y]``, distortion ``k1 k2 p1 p2``) are read
+  from the top level and may be overridden per frame. Distortion is undone when images are decoded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import SceneFormatError
+from ._common import SceneRecord, atomic_write_text, make_camera, undistortion_transforms
+from .images import IMAGE_SUFFIXES, image_size
+
+PIXEL_CENTRE_OFFSET = 0.5
+OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y", "k1", "k2", "p1", "p2")
+
+
+def _resolve_image(folder: Path, file_path: str) -> Path:
+    path = folder / file_path
+    if path.suffix.lower() in IMAGE_SUFFIXES or path.is_file():
+        return path
+    for suffix in (".png", ".jpg", ".jpeg"):  # the Blender synthetic sets omit the extension
+        if path.with_suffix(path.suffix + suffix).is_file():
+            return path.with_suffix(path.suffix + suffix)
+    return path
+
+
+def _number(value, key: str, path: Path, frame: int | None) -> float:
+    where = f"frame {frame}: " if frame is not None else ""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise SceneFormatError(f"{where}{key} must be a finite number, got {value!r}", path)
+    return float(value)
+
+
+def read_nerf(json_file: str | Path) -> SceneRecord:
+    """Read a ``transforms.json``; ``file_path`` entries are relative to its folder.
+
+    Raises:
+        SceneFormatError: invalid JSON, a missing key, a non-rigid transform, a fisheye model, a missing image.
+    """
+    json_file = Path(json_file)
+    try:
+        data = json.loads(json_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise SceneFormatError(f"not valid JSON ({error})", json_file) from None
+    if not isinstance(data, dict) or not isinstance(data.get("frames"), list) or not data["frames"]:
+        raise SceneFormatError("expected an object with a non-empty list 'frames'", json_file)
+    model = data.get("camera_model", "OPENCV")
+    if model not in ("OPENCV", "PINHOLE"):
+        raise SceneFormatError(f"camera_model {model!r} is not supported (OPENCV, PINHOLE)", json_file)
+    shared = {key: data[key] for key in INTRINSIC_KEYS if key in data}
+    names, cameras, paths, image_transforms, mask_transforms = [], [], [], [], []
+    for index, frame in enumerate(data["frames"]):
+        if not isinstance(frame, dict) or "file_path" not in frame or "transform_matrix" not in frame:
+            raise SceneFormatError(f"frame {index} needs 'file_path' and 'transform_matrix'", json_file)
+        intrinsics = {**shared, **{key: frame[key] for key in INTRINSIC_KEYS if key in frame}}
+        path = _resolve_image(json_file.parent, str(frame["file_path"]))
+        try:
+            actual_size = image_size(path)
+        except SceneFormatError as error:
+            raise SceneFormatError(f"frame {index}: {error}", json_file) from None
+        width = int(_number(intrinsics.get("w", actual_size[0]), "w", json_file, index))
+        height = int(_number(intrinsics.get("h", actual_size[1]), "h", json_file, index))
+        if (width, height) != actual_size:
+            raise SceneFormatError(
+                f"frame {index}: {path.name} is {actual_size[0]}x{actual_size[1]} but w, h say {width}x{height}",
+                json_file,
+            )
+        if "fl_x" in intrinsics:
+            fx = _number(intrinsics["fl_x"], "fl_x", json_file, index)
+        elif "camera_angle_x" in intrinsics:
+            fx = 0.5 * width / math.tan(0.5 * _number(intrinsics["camera_angle_x"], "camera_angle_x", json_file, index))
+        else:
+            raise SceneFormatError(f"frame {index}: no focal length (fl_x or camera_angle_x)", json_file)
+        if "fl_y" in intrinsics:
+            fy = _number(intrinsics["fl_y"], "fl_y", json_file, index)
+        elif "camera_angle_y" in intrinsics:
+            fy = 0.5 * height / math.tan(0.5 * _number(intrinsics["camera_angle_y"], "camera_angle_y", json_file, index))
+        else:
+            fy = fx
+        cx = _number(intrinsics.get("cx", width / 2), "cx", json_file, index) - PIXEL_CENTRE_OFFSET
+        cy = _number(intrinsics.get("cy", height / 2), "cy", json_file, index) - PIXEL_CENTRE_OFFSET
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        c2w = np.asarray(frame["transform_matrix"], dtype=object)
+        if c2w.shape not in ((4, 4), (3, 4)):
+            raise SceneFormatError(f"frame {index}: transform_matrix must be 4x4 or 3x4, got {c2w.shape}", json_file)
+        c2w_gl = np.eye(4)
+        c2w_gl[:3] = [[_number(v, "transform_matrix", json_file, index) for v in row] for row in c2w[:3]]
+        c2w_cv = c2w_gl @ OPENGL_TO_OPENCV
+        R = c2w_cv[:3, :3].T
+        t = -R @ c2w_cv[:3, 3]
+        try:
+            camera = make_camera(K, R, t, width, height, json_file, None)
+        except SceneFormatError as error:
+            raise SceneFormatError(f"frame {index}: {error}") from None
+        distortion = [_number(intrinsics.get(key, 0.0), key, json_file, index) for key in ("k1", "k2", "p1", "p2")]
+        image_transform, mask_transform = undistortion_transforms(K, distortion, width, height)
+        names.append(path.relative_to(json_file.parent).as_posix())
+        cameras.append(camera)
+        paths.append(path)
+        image_transforms.append(image_transform)
+        mask_transforms.append(mask_transform)
+    return SceneRecord(names, cameras, paths, image_transforms, mask_transforms)
+
+
+def write_nerf(json_file: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
+    """Write a ``transforms.json`` with per-frame pinhole intrinsics; ``names`` are paths relative to its folder."""
+    if len(cameras) != len(names):
+        raise ValueError(f"write_nerf: {len(cameras)} cameras but {len(names)} names")
+    frames = []
+    for camera, name in zip(cameras, names, strict=True):
+        if camera.image_size is None:
+            raise ValueError(f"write_nerf: camera for {name} has no image size")
+        if abs(camera.K[0, 1]) > 1e-12 * camera.K[0, 0]:
+            raise ValueError(f"write_nerf: camera for {name} has skew, which transforms.json cannot hold")
+        c2w_cv = np.eye(4)
+        c2w_cv[:3, :3] = camera.R.T
+        c2w_cv[:3, 3] = camera.center
+        c2w_gl = c2w_cv @ OPENGL_TO_OPENCV  # the axis flip is its own inverse
+        frames.append(
+            {
+                "file_path": name,
+                "fl_x": float(camera.K[0, 0]),
+                "fl_y": float(camera.K[1, 1]),
+                "cx": float(camera.K[0, 2] + PIXEL_CENTRE_OFFSET),
+                "cy": float(camera.K[1, 2] + PIXEL_CENTRE_OFFSET),
+                "w": int(camera.width),
+                "h": int(camera.height),
+                "transform_matrix": c2w_gl.tolist(),
+            }
+        )
+    atomic_write_text(json_file, json.dumps({"camera_model": "OPENCV", "frames": frames}, indent=2) + "\n")

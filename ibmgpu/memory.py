@@ -1,0 +1,51 @@
+"""Memory budget: estimate a large allocation first and refuse it, with the estimate, when over budget."""
+
+from __future__ import annotations
+
+import os
+
+from .errors import MemoryBudgetError
+
+DEFAULT_FRACTION = 0.5  # of the memory available now
+_budget_override: int | None = None
+
+
+def available_memory() -> int:
+    """Bytes of memory available to this process now (MemAvailable on Linux, else physical memory)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def memory_budget() -> int:
+    """The budget in bytes: ``set_memory_budget``'s value, else env ``IBMGPU_MEMORY_BUDGET`` (bytes), else half of
+    the memory available now."""
+    if _budget_override is not None:
+        return _budget_override
+    if "IBMGPU_MEMORY_BUDGET" in os.environ:
+        return int(float(os.environ["IBMGPU_MEMORY_BUDGET"]))
+    return int(DEFAULT_FRACTION * available_memory())
+
+
+def set_memory_budget(nbytes: int | None) -> None:
+    """Set the budget in bytes for this process (None: back to the default)."""
+    global _budget_override
+    if nbytes is not None and nbytes <= 0:
+        raise ValueError(f"memory budget must be positive, got {nbytes}")
+    _budget_override = None if nbytes is None else int(nbytes)
+
+
+def check_allocation(nbytes: int, what: str, budget: int | None = None) -> None:
+    """Raise MemoryBudgetError when ``nbytes`` (an estimate for ``what``) exceeds the budget."""
+    budget = memory_budget() if budget is None else budget
+    if nbytes > budget:
+        raise MemoryBudgetError(
+            f"{what} needs about {nbytes / 2**30:.2f} GiB, over the memory budget of {budget / 2**30:.2f} GiB; "
+            "lower the resolution, shrink the box, use fewer views, or raise the budget "
+            "(ibmgpu.set_memory_budget or IBMGPU_MEMORY_BUDGET)"
+        )

@@ -1,0 +1,150 @@
+"""Scenes: cameras + images (+ masks), and ``load_scene`` which detects the folder's format by its content."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from .camera import Camera
+from .errors import SceneFormatError
+from .io._common import SceneRecord
+from .io.colmap import find_colmap_model, read_colmap
+from .io.images import LazyImages, image_size, read_mask, read_rgb
+from .io.middlebury import read_middlebury
+from .io.nerf import read_nerf
+from .io.oxford import read_projection_mat, read_viff_xml
+
+MASK_FOLDER = "masks"
+
+
+@dataclass
+class Scene:
+    """A calibrated multi-view scene.
+
+    Attributes:
+        cameras: V cameras (pinhole, OpenCV convention, image size set).
+        images: V images, each (H, W, 3) uint8 RGB, decoded lazily (see :class:`LazyImages`).
+        masks: V masks, each (H, W) bool (True = object), or None when the scene has none.
+        names: V image names (relative to the image folder).
+        root: the scene folder.
+        format: "middlebury", "oxford-xml", "oxford-mat", "colmap" or "nerf".
+    """
+
+    cameras: list[Camera]
+    images: LazyImages
+    masks: LazyImages | None
+    names: list[str]
+    root: Path
+    format: str
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    def subset(self, views: Sequence[int]) -> Scene:
+        """The scene restricted to the given view indices (order kept as given)."""
+        views = list(views)
+        for view in views:
+            if not -len(self) <= view < len(self):
+                raise ValueError(f"view {view} does not exist: the scene has views 0..{len(self) - 1}")
+        return Scene(
+            [self.cameras[v] for v in views],
+            self.images.subset(views),
+            None if self.masks is None else self.masks.subset(views),
+            [self.names[v] for v in views],
+            self.root,
+            self.format,
+        )
+
+    def __repr__(self) -> str:
+        size = self.cameras[0].image_size if self.cameras else None
+        masks = "with masks" if self.masks is not None else "no masks"
+        return f"Scene({self.format}, {len(self)} views, {size}, {masks}, root={self.root})"
+
+
+def _detect(folder: Path, camera_file: str | None) -> tuple[str, SceneRecord]:
+    if camera_file is not None:
+        path = folder / camera_file
+        if not path.is_file():
+            raise SceneFormatError("camera file not found", path)
+        readers = {"_par.txt": ("middlebury", read_middlebury), ".xml": ("oxford-xml", read_viff_xml),
+                   ".mat": ("oxford-mat", read_projection_mat), ".json": ("nerf", read_nerf)}
+        for suffix, (name, reader) in readers.items():
+            if path.name.endswith(suffix):
+                return name, reader(path)
+        raise SceneFormatError("unknown camera file type (expected *_par.txt, viff.xml, *.mat, transforms.json)", path)
+    par_files = sorted(folder.glob("*_par.txt"))
+    if len(par_files) > 1:
+        raise SceneFormatError(
+            f"several Middlebury camera files ({', '.join(p.name for p in par_files)}); pass camera_file=", folder
+        )
+    if par_files:
+        return "middlebury", read_middlebury(par_files[0])
+    model = find_colmap_model(folder)
+    if model is not None:
+        return "colmap", read_colmap(model)
+    if (folder / "transforms.json").is_file():
+        return "nerf", read_nerf(folder / "transforms.json")
+    mats = sorted(folder.glob("*.mat"))
+    if len(mats) == 1:  # preferred over viff.xml: the .mat holds float64, the xml 5 significant digits
+        return "oxford-mat", read_projection_mat(mats[0])
+    if (folder / "viff.xml").is_file():
+        return "oxford-xml", read_viff_xml(folder / "viff.xml")
+    raise SceneFormatError(
+        "unknown scene layout: expected a Middlebury *_par.txt, a COLMAP text model (cameras.txt + images.txt, "
+        "also under sparse/0), a NeRF transforms.json, or Oxford VGG cameras (viff.xml or a .mat with a cell 'P')",
+        folder,
+    )
+
+
+def _mask_paths(folder: Path, record: SceneRecord, image_root: Path) -> list[Path] | None:
+    mask_dir = folder / MASK_FOLDER
+    if not mask_dir.is_dir():
+        return None
+    paths = []
+    for name, image_path, camera in zip(record.names, record.image_paths, record.cameras, strict=True):
+        relative = image_path.relative_to(image_root) if image_path.is_relative_to(image_root) else Path(name)
+        candidates = [mask_dir / relative, (mask_dir / relative).with_suffix(".png")]
+        path = next((c for c in candidates if c.is_file()), None)
+        if path is None:
+            raise SceneFormatError(
+                f"no mask for image {name}: every image needs one in {MASK_FOLDER}/ (same name, or the same stem "
+                f"with .png); remove the folder to use silhouettes from a method instead",
+                candidates[0],
+            )
+        if image_size(path) != camera.image_size:
+            width, height = image_size(path)
+            raise SceneFormatError(
+                f"mask is {width}x{height} but its image {name} is {camera.width}x{camera.height}", path
+            )
+        paths.append(path)
+    return paths
+
+
+def load_scene(path: str | Path, *, camera_file: str | None = None) -> Scene:
+    """Load a calibrated scene folder, detecting its format by content.
+
+    Args:
+        path: the scene folder (or a camera file inside it).
+        camera_file: pick one camera file in the folder when several formats are present (e.g. ``"viff.xml"``
+            next to ``dino_Ps.mat``); by default a ``.mat`` wins over ``viff.xml`` for its precision.
+
+    Returns:
+        A :class:`Scene`; images (and masks from an optional ``masks/`` folder: same names, non-zero = object)
+        load lazily; every file's existence and size is checked now.
+
+    Raises:
+        SceneFormatError: an unknown layout or any malformed or missing file, naming it (and the line).
+    """
+    folder = Path(path)
+    if folder.is_file():
+        folder, camera_file = folder.parent, folder.name
+    if not folder.is_dir():
+        raise SceneFormatError("scene folder not found", folder)
+    format_name, record = _detect(folder, camera_file)
+    image_root = folder / "images" if format_name == "colmap" else folder
+    masks = _mask_paths(folder, record, image_root)
+    transforms = record.image_transforms or None
+    images = LazyImages(record.image_paths, read_rgb, transforms)
+    mask_images = None if masks is None else LazyImages(masks, read_mask, record.mask_transforms or None)
+    return Scene(record.cameras, images, mask_images, record.names, folder, format_name)

@@ -1,0 +1,1 @@
+"""Float64 NumPy reference implementations: clear, vectorised, the truth for tests."""

@@ -1,0 +1,1 @@
+"""Warp kernels (CPU and CUDA). Started by ibmgpu.backends; shared device functions in _common.py."""

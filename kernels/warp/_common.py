@@ -1,0 +1,28 @@
+"""Device functions shared by the Warp kernels (projection, ...), and NumPy <-> Warp conversion."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+
+@wp.func
+def project(P: wp.array3d(dtype=wp.float32), view: int, X: wp.vec3) -> wp.vec3:
+    """(u, v, depth) of world point X in camera ``view`` of P (V, 3, 4); u, v are NaN when the depth is 0."""
+    x = P[view, 0, 0] * X[0] + P[view, 0, 1] * X[1] + P[view, 0, 2] * X[2] + P[view, 0, 3]
+    y = P[view, 1, 0] * X[0] + P[view, 1, 1] * X[1] + P[view, 1, 2] * X[2] + P[view, 1, 3]
+    z = P[view, 2, 0] * X[0] + P[view, 2, 1] * X[1] + P[view, 2, 2] * X[2] + P[view, 2, 3]
+    if z == 0.0:
+        return wp.vec3(wp.nan, wp.nan, z)
+    return wp.vec3(x / z, y / z, z)
+
+
+_NUMPY_DTYPES = {wp.float32: np.float32, wp.float64: np.float64, wp.int32: np.int32, wp.uint8: np.uint8,
+                 wp.vec3: np.float32}
+
+
+def to_device(array: np.ndarray, dtype, device: str):
+    """A Warp array of ``dtype`` holding ``array`` (a copy on CUDA; shared memory on the CPU when the NumPy dtype
+    already matches). ``wp.vec3`` takes an (N, 3) array."""
+    host = np.ascontiguousarray(array, dtype=_NUMPY_DTYPES[dtype])
+    return wp.array(host, dtype=dtype, device=device, copy=str(device) != "cpu")
