@@ -83,7 +83,7 @@ def _warp():
         import warp as wp
     except ImportError as error:
         raise BackendUnavailableError(f"backend 'warp' is not installed ({error}); pip install warp-lang") from None
-    wp.config.log_level = wp.LOG_WARNING  # no start-up banner (warp 1.19 has no config.quiet)
+    wp.config.log_level = wp.LOG_ERROR  # no banner, no "no CUDA driver" notice (warp 1.19 has no config.quiet)
     wp.init()
     return wp
 

@@ -2,10 +2,16 @@
 
 ``x_cam = R @ X + t``, ``pixel ~ K @ x_cam``, ``P = K [R | t]``; the camera looks along +z of its frame, image y
 points down, and pixel centres sit at integer coordinates (the top-left pixel centre is (0, 0)).
+
+Cheirality: a camera known only as a 3x4 matrix from a projective reconstruction may see a *mirror image* of the
+world (Hartley & Zisserman 6.2.3: no K with positive focal lengths and proper R puts the scene in front). Such a
+camera keeps a proper K, R, t and ``cheirality = -1``: its :attr:`Camera.P` is ``-K [R | t]``, whose third row is
+positive for the points it sees, so every kernel's "in front" test (third row > 0) holds for both kinds.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -50,6 +56,8 @@ class Camera:
         R: (3, 3) float64 world-to-camera rotation, det +1.
         t: (3,) float64 world-to-camera translation (world units).
         width, height: image size in pixels, or None when unknown (needed by :meth:`frustum_planes`).
+        cheirality: +1 (a real camera: the scene is at positive camera-frame z) or -1 (a mirror-image calibration:
+            the scene is at negative z; see the module docstring).
     """
 
     K: np.ndarray
@@ -57,6 +65,7 @@ class Camera:
     t: np.ndarray
     width: int | None = None
     height: int | None = None
+    cheirality: int = 1
     _P: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
@@ -78,16 +87,23 @@ class Camera:
             value = getattr(self, name)
             if value is not None and (int(value) != value or value <= 0):
                 raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+        if self.cheirality not in (1, -1):
+            raise ValueError(f"cheirality must be +1 or -1, got {self.cheirality!r}")
         for name, value in (("K", K), ("R", R), ("t", t)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
-        P = K @ np.hstack([R, t[:, None]])
+        P = self.cheirality * (K @ np.hstack([R, t[:, None]]))
         P.setflags(write=False)
         object.__setattr__(self, "_P", P)
 
     @classmethod
     def from_P(cls, P, *, width: int | None = None, height: int | None = None) -> Camera:
-        """Build a camera from a (3, 4) projection matrix known up to scale (RQ decomposition).
+        """Build a camera from a (3, 4) projection matrix known up to a *positive* scale (RQ decomposition).
+
+        The sign of ``P`` is taken as given: points with ``P[2] @ [X, 1] > 0`` are in front. When that makes the
+        camera a mirror image (det of the left 3x3 block < 0), the result has ``cheirality = -1``; its ``P`` is the
+        input divided by a positive scale either way. Loaders of bare matrices orient the sign first
+        (:func:`orient_projections`).
 
         Raises:
             ValueError: P is not finite or its left 3x3 block is singular (rank < 3).
@@ -98,11 +114,12 @@ class Camera:
             raise ValueError(f"P must have a rank-3 left 3x3 block to be a finite camera, got {P.tolist()}")
         K, R, scale = rq_decompose(M)
         t = np.linalg.solve(scale * K, P[:, 3])  # P = scale K [R | t]
-        return cls(K, R, t, width=width, height=height)
+        return cls(K, R, t, width=width, height=height, cheirality=1 if scale > 0 else -1)
 
     @property
     def P(self) -> np.ndarray:
-        """(3, 4) float64 ``K [R | t]``, scaled so that the third row gives the depth along the optical axis."""
+        """(3, 4) float64 ``cheirality * K [R | t]`` (``K [R | t]`` for a real camera): the third row gives the depth
+        along the viewing direction, positive in front."""
         return self._P
 
     @property
@@ -112,8 +129,8 @@ class Camera:
 
     @property
     def viewing_direction(self) -> np.ndarray:
-        """(3,) float64 unit optical axis (camera +z) in world coordinates."""
-        return self.R[2].copy()
+        """(3,) float64 unit optical axis toward the scene (camera +z, or -z when ``cheirality = -1``), world frame."""
+        return self.cheirality * self.R[2]
 
     @property
     def image_size(self) -> tuple[int, int] | None:
@@ -122,7 +139,7 @@ class Camera:
 
     def with_image_size(self, width: int, height: int) -> Camera:
         """The same camera with a known image size."""
-        return Camera(self.K, self.R, self.t, width=width, height=height)
+        return Camera(self.K, self.R, self.t, width=width, height=height, cheirality=self.cheirality)
 
     def project(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Project world points.
@@ -131,8 +148,8 @@ class Camera:
             X: (N, 3) float64 world points (or (3,) for one point).
 
         Returns:
-            pixels (N, 2) float64 ``(u, v)`` with pixel centres at integers; depth (N,) float64, the z of each point
-            in the camera frame (negative behind the camera; pixels there are meaningless).
+            pixels (N, 2) float64 ``(u, v)`` with pixel centres at integers; depth (N,) float64 along the viewing
+            direction (the camera-frame z times ``cheirality``; negative behind the camera, pixels there meaningless).
         """
         X = np.asarray(X, dtype=np.float64)
         single = X.ndim == 1
@@ -150,7 +167,7 @@ class Camera:
         pixels = np.atleast_2d(np.asarray(pixels, dtype=np.float64))
         depth = np.asarray(depth, dtype=np.float64).reshape(-1)
         rays = np.linalg.solve(self.K, np.hstack([pixels, np.ones((len(pixels), 1))]).T).T  # z = 1 in camera frame
-        return (rays * depth[:, None] - self.t) @ self.R
+        return (rays * (self.cheirality * depth)[:, None] - self.t) @ self.R
 
     def frustum_planes(self, near: float | None = None) -> np.ndarray:
         """Half-spaces bounding what the camera sees: the four image-border planes (and a near plane).
@@ -192,6 +209,35 @@ def image_rectangle_planes(
     if near is not None:
         rows.append(P[2] - np.array([0.0, 0.0, 0.0, near]))  # depth - near >= 0 (the third row of P is the depth)
     return np.array(rows)
+
+
+def orient_projections(matrices: Sequence[np.ndarray], image_sizes: Sequence[tuple[int, int]]) -> list[np.ndarray]:
+    """Give each bare projection matrix the sign that puts the observed scene in front (positive third row).
+
+    A matrix from a file is known up to scale *and sign*. The scene is taken as the point nearest (least squares) to
+    the rays through the image centres, which a set of cameras looking at one object nearly share; each matrix is
+    negated where that point has a negative third coordinate. With fewer than two views, or rays too close to
+    parallel to meet, the signs are kept as given.
+
+    Args:
+        matrices: V (3, 4) float64; image_sizes: V (width, height).
+    """
+    matrices = [np.asarray(P, dtype=np.float64) for P in matrices]
+    if len(matrices) < 2:
+        return matrices
+    normal_matrix, right_side = np.zeros((3, 3)), np.zeros(3)
+    for P, (width, height) in zip(matrices, image_sizes, strict=True):
+        M, p4 = P[:, :3], P[:, 3]
+        centre = -np.linalg.solve(M, p4)
+        direction = np.linalg.solve(M, [(width - 1) / 2, (height - 1) / 2, 1.0])
+        direction /= np.linalg.norm(direction)
+        projector = np.eye(3) - np.outer(direction, direction)  # distance to the line = |projector (X - centre)|
+        normal_matrix += projector
+        right_side += projector @ centre
+    if np.linalg.cond(normal_matrix) > 1e8:
+        return matrices
+    scene_point = np.append(np.linalg.solve(normal_matrix, right_side), 1.0)
+    return [P if P[2] @ scene_point >= 0 else -P for P in matrices]
 
 
 def stack_projections(cameras) -> np.ndarray:

@@ -33,6 +33,18 @@ class SceneRecord:
     mask_transforms: list[Callable | None] = field(default_factory=list)
 
 
+def read_text(path: Path) -> str:
+    """The text of a camera file, or a SceneFormatError for a missing, unreadable or non-text file."""
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SceneFormatError("file not found", path) from None
+    except UnicodeDecodeError as error:
+        raise SceneFormatError(f"not a text file ({error.reason} at byte {error.start})", path) from None
+    except OSError as error:
+        raise SceneFormatError(f"cannot read file ({error.strerror})", path) from None
+
+
 def parse_floats(tokens: list[str], path: Path, line: int, what: str) -> np.ndarray:
     """Tokens to a finite float64 array, or a SceneFormatError naming the file, the line and the token."""
     try:

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, fmt, make_camera, parse_floats, undistortion_transforms
+from ._common import SceneRecord, atomic_write_text, fmt, make_camera, parse_floats, read_text, undistortion_transforms
 from .images import image_size
 
 PIXEL_CENTRE_OFFSET = 0.5  # COLMAP pixel coordinate of the top-left pixel centre
@@ -70,7 +70,7 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 
 
 def _content_lines(path: Path):
-    for number, text in enumerate(path.read_text().splitlines(), 1):
+    for number, text in enumerate(read_text(path).splitlines(), 1):
         if text.strip() and not text.lstrip().startswith("#"):
             yield number, text
 
@@ -130,7 +130,7 @@ def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> S
     intrinsics = _read_cameras(cameras_file)
     # As COLMAP reads it: a non-empty, non-comment line is a pose; the line right after it holds its 2D points
     # (possibly empty) and is skipped.
-    raw = images_file.read_text().splitlines()
+    raw = read_text(images_file).splitlines()
     entries, number = [], 0
     while number < len(raw):
         text = raw[number]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..camera import Camera
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, fmt, make_camera, parse_floats
+from ._common import SceneRecord, atomic_write_text, fmt, make_camera, parse_floats, read_text
 from .images import image_size
 
 FIELDS_PER_LINE = 22  # name + 9 K + 9 R + 3 t
@@ -24,7 +24,7 @@ def read_middlebury(par_file: str | Path) -> SceneRecord:
             image, naming the file and the 1-based line.
     """
     par_file = Path(par_file)
-    lines = [(number, text) for number, text in enumerate(par_file.read_text().splitlines(), 1) if text.strip()]
+    lines = [(number, text) for number, text in enumerate(read_text(par_file).splitlines(), 1) if text.strip()]
     if not lines:
         raise SceneFormatError("empty camera file (expected a count on line 1)", par_file, 1)
     first_number, first = lines[0]

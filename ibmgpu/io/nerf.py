@@ -21,7 +21,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, make_camera, undistortion_transforms
+from ._common import SceneRecord, atomic_write_text, make_camera, read_text, undistortion_transforms
 from .images import IMAGE_SUFFIXES, image_size
 
 PIXEL_CENTRE_OFFSET = 0.5
@@ -54,7 +54,7 @@ def read_nerf(json_file: str | Path) -> SceneRecord:
     """
     json_file = Path(json_file)
     try:
-        data = json.loads(json_file.read_text())
+        data = json.loads(read_text(json_file))
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise SceneFormatError(f"not valid JSON ({error})", json_file) from None
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list) or not data["frames"]:

@@ -1,7 +1,9 @@
 """Oxford VGG multi-view sets: projection matrices only, from ``viff.xml`` (OpenCV FileStorage, keys
 ``viffNNN_matrix``) or a MATLAB ``.mat`` holding a cell array ``P`` (one 3x4 per image, in image order).
 
-Matrices are known up to scale (and sign); :meth:`Camera.from_P` recovers K, R, t by RQ decomposition.
+Matrices are known up to scale and sign: :func:`orient_projections` picks the sign that puts the scene in front,
+then :meth:`Camera.from_P` recovers K, R, t by RQ decomposition. The dinosaur turntable is a mirror-image
+calibration (det < 0 once oriented), so its cameras come out with ``cheirality = -1``.
 Images are matched by number: ``viffNNN_matrix`` <-> ``viff.NNN.*``; for a ``.mat``, the folder's images sorted.
 """
 
@@ -12,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
+from ..camera import Camera, orient_projections
 from ..errors import SceneFormatError
 from ._common import SceneRecord
 from .images import IMAGE_SUFFIXES, image_size
@@ -26,9 +28,16 @@ def folder_images(folder: Path) -> list[Path]:
 
 
 def _cameras_from_matrices(matrices: list[np.ndarray], paths: list[Path], source: Path) -> SceneRecord:
+    sizes = [image_size(path) for path in paths]
+    for index, P in enumerate(matrices):
+        if not np.all(np.isfinite(P)):
+            raise SceneFormatError(f"matrix {index} ({paths[index].name}) contains NaN or infinity", source)
+    try:
+        matrices = orient_projections(matrices, sizes)
+    except np.linalg.LinAlgError:
+        raise SceneFormatError("a matrix has a singular left 3x3 block (not a finite camera)", source) from None
     cameras = []
-    for index, (P, path) in enumerate(zip(matrices, paths, strict=True)):
-        width, height = image_size(path)
+    for index, (P, path, (width, height)) in enumerate(zip(matrices, paths, sizes, strict=True)):
         try:
             cameras.append(Camera.from_P(P, width=width, height=height))
         except ValueError as error:

@@ -1,6 +1,5 @@
 """ti.func math shared by the Taichi kernels (projection, ...)."""
 
-from __future__ import annotations
 
 import taichi as ti
 

@@ -1,6 +1,5 @@
 """Batched projection of world points through cameras (Taichi, float32)."""
 
-from __future__ import annotations
 
 import numpy as np
 import taichi as ti
