@@ -48,7 +48,7 @@ class Device:
 
 
 def parse_device(device: str | Device) -> Device:
-    """"cpu", "cuda" (= "cuda:0") or "cuda:N" -> :class:`Device`; anything else raises ValueError."""
+    """ "cpu", "cuda" (= "cuda:0") or "cuda:N" -> :class:`Device`; anything else raises ValueError."""
     if isinstance(device, Device):
         return device
     text = str(device).strip().lower()

@@ -17,7 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-_ROTATION_TOL = 1e-4  # |R^T R - I|, |det R - 1| allowed: Middlebury files print R to ~1e-6 orthonormality; kept as given
+_ROTATION_TOL = (
+    1e-4  # |R^T R - I|, |det R - 1| allowed: Middlebury files print R to ~1e-6 orthonormality; kept as given
+)
 
 
 def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:

@@ -121,11 +121,15 @@ class Volume:
         shape = self.grid.shape
         self.occupancy = np.asarray(self.occupancy)
         if self.occupancy.shape != shape or self.occupancy.dtype != bool:
-            raise ValueError(f"occupancy must be bool of shape {shape}, got {self.occupancy.dtype} {self.occupancy.shape}")
+            raise ValueError(
+                f"occupancy must be bool of shape {shape}, got {self.occupancy.dtype} {self.occupancy.shape}"
+            )
         if self.colors is not None:
             self.colors = np.asarray(self.colors)
             if self.colors.shape != (*shape, 3) or self.colors.dtype != np.uint8:
-                raise ValueError(f"colors must be uint8 of shape {(*shape, 3)}, got {self.colors.dtype} {self.colors.shape}")
+                raise ValueError(
+                    f"colors must be uint8 of shape {(*shape, 3)}, got {self.colors.dtype} {self.colors.shape}"
+                )
         if self.score is not None:
             self.score = np.asarray(self.score, dtype=np.float32)
             if self.score.shape != shape:

@@ -40,12 +40,21 @@ def set_memory_budget(nbytes: int | None) -> None:
     _budget_override = None if nbytes is None else int(nbytes)
 
 
+def format_bytes(nbytes: float) -> str:
+    """``1536`` -> ``"1.5 KiB"``."""
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if abs(nbytes) < 1024 or unit == "GiB":
+            return f"{nbytes:.0f} {unit}" if unit == "B" else f"{nbytes:.2f} {unit}"
+        nbytes /= 1024
+    raise AssertionError("unreachable")
+
+
 def check_allocation(nbytes: int, what: str, budget: int | None = None) -> None:
     """Raise MemoryBudgetError when ``nbytes`` (an estimate for ``what``) exceeds the budget."""
     budget = memory_budget() if budget is None else budget
     if nbytes > budget:
         raise MemoryBudgetError(
-            f"{what} needs about {nbytes / 2**30:.2f} GiB, over the memory budget of {budget / 2**30:.2f} GiB; "
+            f"{what} needs about {format_bytes(nbytes)}, over the memory budget of {format_bytes(budget)}; "
             "lower the resolution, shrink the box, use fewer views, or raise the budget "
             "(ibmgpu.set_memory_budget or IBMGPU_MEMORY_BUDGET)"
         )

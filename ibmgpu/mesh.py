@@ -45,7 +45,7 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
     padded = np.pad(field, 1, constant_values=outside)
     if not (padded.max() > level):
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-    vertices, faces, normals, _ = marching_cubes(padded, level=level, gradient_direction="descent")
+    vertices, faces, normals, _ = marching_cubes(padded, level=level, gradient_direction="ascent")
     vertices = grid.origin + (vertices - 1.0 + 0.5) * grid.voxel_size  # padded index -> voxel centre -> world
     return trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False)
 

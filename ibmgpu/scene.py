@@ -67,8 +67,12 @@ def _detect(folder: Path, camera_file: str | None) -> tuple[str, SceneRecord]:
         path = folder / camera_file
         if not path.is_file():
             raise SceneFormatError("camera file not found", path)
-        readers = {"_par.txt": ("middlebury", read_middlebury), ".xml": ("oxford-xml", read_viff_xml),
-                   ".mat": ("oxford-mat", read_projection_mat), ".json": ("nerf", read_nerf)}
+        readers = {
+            "_par.txt": ("middlebury", read_middlebury),
+            ".xml": ("oxford-xml", read_viff_xml),
+            ".mat": ("oxford-mat", read_projection_mat),
+            ".json": ("nerf", read_nerf),
+        }
         for suffix, (name, reader) in readers.items():
             if path.name.endswith(suffix):
                 return name, reader(path)

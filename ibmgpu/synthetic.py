@@ -112,12 +112,15 @@ class DentedBox(Solid):
         return Box(self.center, self.half_size).bbox()
 
 
+SOLIDS = ("sphere", "box", "torus", "dented_box")
+
+
 def solid_by_name(name: str) -> Solid:
-    """One of the standard test solids: "sphere", "box", "torus", "dented_box"."""
-    solids = {"sphere": Sphere(), "box": Box(), "torus": Torus(), "dented_box": DentedBox()}
+    """One of the standard test solids (:data:`SOLIDS`), in its default size and place."""
+    solids = {"sphere": Sphere, "box": Box, "torus": Torus, "dented_box": DentedBox}
     if name not in solids:
-        raise ValueError(f"unknown solid {name!r}; choose from {', '.join(solids)}")
-    return solids[name]
+        raise ValueError(f"unknown solid {name!r}; choose from {', '.join(SOLIDS)}")
+    return solids[name]()
 
 
 def texture(X: np.ndarray, frequency: float = 9.0) -> np.ndarray:
@@ -212,8 +215,15 @@ def sphere_trace(solid: Solid, origin: np.ndarray, directions: np.ndarray, *, ma
     return lengths
 
 
-def render(solid: Solid, cameras: Sequence[Camera], *, background=(0, 0, 0), shading: bool = True,
-           noise: float = 0.0, seed: int = 0) -> SyntheticViews:
+def render(
+    solid: Solid,
+    cameras: Sequence[Camera],
+    *,
+    background=(0, 0, 0),
+    shading: bool = True,
+    noise: float = 0.0,
+    seed: int = 0,
+) -> SyntheticViews:
     """Render ``solid`` from each camera (which needs an image size).
 
     Colour = texture albedo times Lambertian shading under a fixed light (view-independent, so a matte surface
@@ -285,12 +295,21 @@ class SyntheticScene:
         return folder
 
 
-def make_scene(solid: Solid | str = "sphere", n_views: int = 12, *, width: int = 96, height: int = 72,
-               radius: float = 3.0, elevation_deg: float = 25.0, **render_options) -> SyntheticScene:
+def make_scene(
+    solid: Solid | str = "sphere",
+    n_views: int = 12,
+    *,
+    width: int = 96,
+    height: int = 72,
+    radius: float = 3.0,
+    elevation_deg: float = 25.0,
+    **render_options,
+) -> SyntheticScene:
     """A ring of ``n_views`` cameras around ``solid`` (a :class:`Solid` or a name for :func:`solid_by_name`),
     rendered. Sized for CI by default (96x72)."""
     solid = solid_by_name(solid) if isinstance(solid, str) else solid
     lo, hi = solid.bbox()
-    cameras = ring_cameras(n_views, radius=radius, elevation_deg=elevation_deg, target=(lo + hi) / 2,
-                           width=width, height=height)
+    cameras = ring_cameras(
+        n_views, radius=radius, elevation_deg=elevation_deg, target=(lo + hi) / 2, width=width, height=height
+    )
     return SyntheticScene(solid, cameras, render(solid, cameras, **render_options))

@@ -9,8 +9,13 @@ from ibmgpu.camera import look_at, orient_projections, rq_decompose
 
 
 def random_camera(rng, width=640, height=480) -> Camera:
-    K = np.array([[rng.uniform(300, 3000), rng.uniform(-5, 5), rng.uniform(200, 400)],
-                  [0.0, rng.uniform(300, 3000), rng.uniform(150, 300)], [0.0, 0.0, 1.0]])
+    K = np.array(
+        [
+            [rng.uniform(300, 3000), rng.uniform(-5, 5), rng.uniform(200, 400)],
+            [0.0, rng.uniform(300, 3000), rng.uniform(150, 300)],
+            [0.0, 0.0, 1.0],
+        ]
+    )
     R = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
     return Camera(K, R, rng.normal(size=3), width=width, height=height)
 

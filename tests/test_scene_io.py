@@ -97,8 +97,9 @@ def test_nerf_round_trip_and_conventions(tmp_path):
     # by hand: an OpenGL camera at (0, 0, 5) with identity rotation looks down -z, y up
     data = {
         "camera_angle_x": 2 * np.arctan(0.5),  # fx = w / 2 / tan(angle / 2) = w
-        "frames": [{"file_path": "./train/r_0", "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 5],
-                                                                      [0, 0, 0, 1]]}],
+        "frames": [
+            {"file_path": "./train/r_0", "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 5], [0, 0, 0, 1]]}
+        ],
     }
     (tmp_path / "transforms.json").write_text(json.dumps(data))
     camera = ibmgpu.load_scene(tmp_path).cameras[0]
@@ -115,8 +116,13 @@ def test_nerf_per_frame_intrinsics_override_shared(tmp_path):
     cameras = make_cameras(2)
     write_blank_images(tmp_path, ["a.png", "b.png"], cameras)
     eye = np.eye(4).tolist()
-    data = {"fl_x": 30.0, "frames": [{"file_path": "a.png", "transform_matrix": eye},
-                                     {"file_path": "b.png", "transform_matrix": eye, "fl_x": 60.0, "fl_y": 61.0}]}
+    data = {
+        "fl_x": 30.0,
+        "frames": [
+            {"file_path": "a.png", "transform_matrix": eye},
+            {"file_path": "b.png", "transform_matrix": eye, "fl_x": 60.0, "fl_y": 61.0},
+        ],
+    }
     (tmp_path / "transforms.json").write_text(json.dumps(data))
     first, second = ibmgpu.load_scene(tmp_path).cameras
     assert (first.K[0, 0], first.K[1, 1]) == (30.0, 30.0)
@@ -169,14 +175,26 @@ def _edit_par(folder, edit):
         (lambda lines: [*lines[:2], lines[2].rsplit(" ", 1)[0], *lines[3:]], r"s_par\.txt:3: expected 22 fields"),
         (lambda lines: [*lines[:2], lines[2].replace(lines[2].split()[5], "nan", 1), *lines[3:]], r":3: .*NaN"),
         (lambda lines: [*lines[:2], lines[2].replace(lines[2].split()[5], "x1", 1), *lines[3:]], r":3: .*not a number"),
-        (lambda lines: [*lines[:2], " ".join(lines[2].split()[:10] + ["2"] + lines[2].split()[11:]), *lines[3:]],
-         r"s_par\.txt:3: R is not a rotation"),
+        (
+            lambda lines: [*lines[:2], " ".join(lines[2].split()[:10] + ["2"] + lines[2].split()[11:]), *lines[3:]],
+            r"s_par\.txt:3: R is not a rotation",
+        ),
         (lambda lines: [*lines[:3], lines[3].replace("c.png", "missing.png")], r"missing\.png: image file not found"),
         (lambda lines: ["three", *lines[1:]], r"s_par\.txt:1: line 1 must hold the number"),
         (lambda lines: [], r"s_par\.txt:1: empty camera file"),
     ],
-    ids=["truncated", "count-too-high", "count-too-low", "short-line", "nan", "not-a-number", "non-rotation",
-         "missing-image", "bad-count", "empty"],
+    ids=[
+        "truncated",
+        "count-too-high",
+        "count-too-low",
+        "short-line",
+        "nan",
+        "not-a-number",
+        "non-rotation",
+        "missing-image",
+        "bad-count",
+        "empty",
+    ],
 )
 def test_bad_par_files_name_file_and_line(par_folder, edit, match):
     _edit_par(par_folder, edit)

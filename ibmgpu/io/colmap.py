@@ -121,8 +121,10 @@ def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> S
     """
     model_dir = Path(model_dir)
     if image_dir is None:
-        scene_root = model_dir.parent.parent if model_dir.parent.name == "sparse" else (
-            model_dir.parent if model_dir.name == "sparse" else model_dir
+        scene_root = (
+            model_dir.parent.parent
+            if model_dir.parent.name == "sparse"
+            else (model_dir.parent if model_dir.name == "sparse" else model_dir)
         )
         image_dir = scene_root / "images"
     image_dir = Path(image_dir)
@@ -187,7 +189,10 @@ def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequen
         raise ValueError(f"write_colmap: {len(cameras)} cameras but {len(names)} names")
     model_dir = Path(model_dir)
     camera_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
-    image_lines = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME"]
+    image_lines = [
+        "# Image list with two lines of data per image:",
+        "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+    ]
     for index, (camera, name) in enumerate(zip(cameras, names, strict=True), 1):
         if camera.image_size is None:
             raise ValueError(f"write_colmap: camera {index} ({name}) has no image size")

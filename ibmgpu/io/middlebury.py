@@ -31,7 +31,9 @@ def read_middlebury(par_file: str | Path) -> SceneRecord:
     try:
         count = int(first.split()[0])
     except ValueError:
-        raise SceneFormatError(f"line 1 must hold the number of cameras, got {first!r}", par_file, first_number) from None
+        raise SceneFormatError(
+            f"line 1 must hold the number of cameras, got {first!r}", par_file, first_number
+        ) from None
     if count <= 0 or len(first.split()) != 1:
         raise SceneFormatError(f"line 1 must hold a positive camera count alone, got {first!r}", par_file, first_number)
     records = lines[1:]
@@ -57,7 +59,9 @@ def read_middlebury(par_file: str | Path) -> SceneRecord:
         except SceneFormatError as error:
             raise SceneFormatError(f"{error} (named on this line)", par_file, number) from None
         cameras.append(
-            make_camera(values[:9].reshape(3, 3), values[9:18].reshape(3, 3), values[18:], width, height, par_file, number)
+            make_camera(
+                values[:9].reshape(3, 3), values[9:18].reshape(3, 3), values[18:], width, height, par_file, number
+            )
         )
         names.append(tokens[0])
         paths.append(image_path)

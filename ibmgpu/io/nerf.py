@@ -89,7 +89,9 @@ def read_nerf(json_file: str | Path) -> SceneRecord:
         if "fl_y" in intrinsics:
             fy = _number(intrinsics["fl_y"], "fl_y", json_file, index)
         elif "camera_angle_y" in intrinsics:
-            fy = 0.5 * height / math.tan(0.5 * _number(intrinsics["camera_angle_y"], "camera_angle_y", json_file, index))
+            fy = (
+                0.5 * height / math.tan(0.5 * _number(intrinsics["camera_angle_y"], "camera_angle_y", json_file, index))
+            )
         else:
             fy = fx
         cx = _number(intrinsics.get("cx", width / 2), "cx", json_file, index) - PIXEL_CENTRE_OFFSET

@@ -53,8 +53,14 @@ def read_viff_xml(xml_file: str | Path) -> SceneRecord:
     keys = sorted({(int(number), key) for key, number in _VIFF_KEY.findall(xml_file.read_text(errors="replace"))})
     if not keys:
         raise SceneFormatError("no viffNNN_matrix entries (expected an OpenCV FileStorage of 3x4 matrices)", xml_file)
-    storage = cv2.FileStorage(str(xml_file), cv2.FILE_STORAGE_READ)
-    if not storage.isOpened():
+    try:
+        storage = cv2.FileStorage(str(xml_file), cv2.FILE_STORAGE_READ)
+        opened = storage.isOpened()
+    except (cv2.error, SystemError) as error:  # OpenCV's parser raises through a SystemError on malformed XML
+        raise SceneFormatError(
+            f"OpenCV cannot parse this FileStorage file ({str(error).strip()[:200]})", xml_file
+        ) from None
+    if not opened:
         raise SceneFormatError("OpenCV cannot parse this FileStorage file", xml_file)
     images = {}
     for path in folder_images(xml_file.parent):
@@ -63,7 +69,10 @@ def read_viff_xml(xml_file: str | Path) -> SceneRecord:
             images[int(match.group(1))] = path
     matrices, paths = [], []
     for number, key in keys:
-        matrix = storage.getNode(key).mat()
+        try:
+            matrix = storage.getNode(key).mat()
+        except (cv2.error, SystemError):
+            matrix = None
         if matrix is None or matrix.shape != (3, 4):
             raise SceneFormatError(f"{key} is not a 3x4 matrix", xml_file)
         if number not in images:

@@ -1,6 +1,5 @@
 """ti.func math shared by the Taichi kernels (projection, ...)."""
 
-
 import taichi as ti
 
 

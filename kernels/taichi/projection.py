@@ -1,6 +1,5 @@
 """Batched projection of world points through cameras (Taichi, float32)."""
 
-
 import numpy as np
 import taichi as ti
 

@@ -17,8 +17,13 @@ def project(P: wp.array3d(dtype=wp.float32), view: int, X: wp.vec3) -> wp.vec3:
     return wp.vec3(x / z, y / z, z)
 
 
-_NUMPY_DTYPES = {wp.float32: np.float32, wp.float64: np.float64, wp.int32: np.int32, wp.uint8: np.uint8,
-                 wp.vec3: np.float32}
+_NUMPY_DTYPES = {
+    wp.float32: np.float32,
+    wp.float64: np.float64,
+    wp.int32: np.int32,
+    wp.uint8: np.uint8,
+    wp.vec3: np.float32,
+}
 
 
 def to_device(array: np.ndarray, dtype, device: str):

@@ -29,6 +29,7 @@ def project_points(P: np.ndarray, X: np.ndarray, *, device: str = "cpu") -> tupl
     X_device = to_device(X, wp.vec3, device)
     pixels = wp.empty((views, points, 2), dtype=wp.float32, device=device)
     depth = wp.empty((views, points), dtype=wp.float32, device=device)
-    wp.launch(project_points_kernel, dim=(views, points), inputs=[P_device, X_device], outputs=[pixels, depth],
-              device=device)
+    wp.launch(
+        project_points_kernel, dim=(views, points), inputs=[P_device, X_device], outputs=[pixels, depth], device=device
+    )
     return pixels.numpy(), depth.numpy()

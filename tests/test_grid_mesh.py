@@ -1,0 +1,119 @@
+"""Voxel grids, the .npz file, automatic boxes, marching cubes and mesh / point files."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import ibmgpu
+from ibmgpu import Volume, VoxelGrid
+from ibmgpu.mesh import scalar_to_mesh
+from ibmgpu.synthetic import Box, Sphere, make_scene, ring_cameras
+
+
+def test_voxel_centres_follow_the_convention():
+    grid = VoxelGrid((1.0, 2.0, 3.0), 0.5, (2, 3, 4))
+    centres = grid.centers()
+    assert centres.shape == (2, 3, 4, 3)
+    np.testing.assert_allclose(centres[1, 2, 3], [1.0 + 1.5 * 0.5, 2.0 + 2.5 * 0.5, 3.0 + 3.5 * 0.5])
+    np.testing.assert_array_equal(grid.world_to_index(centres[1, 2, 3]), [1, 2, 3])
+
+
+def test_from_bbox_resolution_is_along_the_longest_side():
+    grid = VoxelGrid.from_bbox((0, 0, 0), (2.0, 1.0, 0.55), 20)
+    assert grid.shape == (20, 10, 6) and grid.voxel_size == pytest.approx(0.1)
+    lo, hi = grid.bbox
+    assert np.all(hi >= np.array([2.0, 1.0, 0.55]) - 1e-12)
+    for bad in [((0, 0, 0), (1, 1, 0), 10), ((0, 0, 0), (1, 1, 1), 0), ((0, 0, np.nan), (1, 1, 1), 4)]:
+        with pytest.raises(ValueError):
+            VoxelGrid.from_bbox(*bad)
+
+
+def test_npz_round_trip_and_keys(tmp_path, rng):
+    grid = VoxelGrid((-1.0, 0.5, 2.0), 0.25, (4, 5, 6))
+    volume = Volume(
+        grid,
+        rng.random(grid.shape) > 0.5,
+        rng.integers(0, 256, (*grid.shape, 3), dtype=np.uint8),
+        rng.random(grid.shape).astype(np.float32),
+    )
+    volume.save(tmp_path / "v.npz")
+    with np.load(tmp_path / "v.npz") as data:
+        assert set(data.files) == {"occupancy", "origin", "voxel_size", "colors", "score"}
+        assert data["occupancy"].dtype == bool and data["origin"].dtype == np.float64
+        assert data["voxel_size"].dtype == np.float64 and data["voxel_size"].shape == ()
+    loaded = Volume.load(tmp_path / "v.npz")
+    assert loaded.grid == grid
+    for name in ("occupancy", "colors", "score"):
+        np.testing.assert_array_equal(getattr(loaded, name), getattr(volume, name))
+    assert [p.name for p in tmp_path.iterdir()] == ["v.npz"]  # no temporary left behind
+    np.savez(tmp_path / "bad.npz", occupancy=np.zeros((2, 2, 2), bool))
+    with pytest.raises(ValueError, match=r"bad\.npz.*missing keys"):
+        Volume.load(tmp_path / "bad.npz")
+    with pytest.raises(ValueError, match="occupancy must be bool"):
+        Volume(grid, np.zeros(grid.shape, np.uint8))
+
+
+def test_common_view_box_contains_what_all_cameras_see():
+    cameras = ring_cameras(8, radius=3.0, width=64, height=48)
+    lo, hi = ibmgpu.common_view_box(cameras)
+    # the origin (the ring's target) is seen by all; the box's corners bound the frusta's intersection
+    assert np.all(lo < 0) and np.all(hi > 0)
+    samples = np.random.default_rng(0).uniform(lo - 0.5, hi + 0.5, (20000, 3))
+    seen_by_all = np.ones(len(samples), bool)
+    for camera in cameras:
+        planes = camera.frustum_planes()
+        seen_by_all &= np.all(samples @ planes[:, :3].T + planes[:, 3] >= 0, axis=1)
+    assert seen_by_all.any()
+    inside = np.all((samples >= lo - 1e-9) & (samples <= hi + 1e-9), axis=1)
+    assert np.all(inside[seen_by_all])
+
+
+def test_silhouette_box_contains_the_solid_and_is_tight():
+    solid = Box(center=(0.1, -0.2, 0.05), half_size=(0.5, 0.3, 0.4))
+    scene = make_scene(solid, 8)
+    lo, hi = ibmgpu.silhouette_box(scene.cameras, list(scene.masks))
+    true_lo, true_hi = solid.bbox()
+    assert np.all(lo <= true_lo + 1e-9) and np.all(hi >= true_hi - 1e-9)
+    assert np.all(hi - lo < 2.0 * (true_hi - true_lo))
+    empty = [np.zeros_like(m) for m in scene.masks]
+    with pytest.raises(ValueError, match="mask 0 is empty"):
+        ibmgpu.silhouette_box(scene.cameras, empty)
+
+
+def test_sphere_mesh_is_closed_outward_and_has_the_right_volume():
+    grid = VoxelGrid.from_bbox((-1.2, -1.2, -1.2), (1.2, 1.2, 1.2), 48)
+    sphere = Sphere(radius=1.0)
+    mesh = scalar_to_mesh(sphere.sdf(grid.centers()), grid, 0.0, inside="below")
+    assert mesh.is_watertight and mesh.is_winding_consistent
+    true_volume = 4 / 3 * np.pi
+    assert 0.98 * true_volume < mesh.volume < 1.02 * true_volume  # positive volume = outward normals
+    np.testing.assert_allclose(np.linalg.norm(mesh.vertices, axis=1), 1.0, atol=0.01)
+    occupancy_mesh = Volume(grid, sphere.occupancy(grid)).to_mesh(smooth_iterations=10)
+    assert occupancy_mesh.is_watertight and 0.9 * true_volume < occupancy_mesh.volume < 1.1 * true_volume
+
+
+def test_mesh_touching_the_grid_border_still_closes():
+    grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (3, 3, 3))
+    mesh = Volume(grid, np.ones(grid.shape, bool)).to_mesh()
+    assert mesh.is_watertight and mesh.volume > 0
+    assert len(Volume(grid, np.zeros(grid.shape, bool)).to_mesh().faces) == 0
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".glb"])
+def test_mesh_files_round_trip(tmp_path, suffix):
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    ibmgpu.save_mesh(mesh, tmp_path / f"m{suffix}")
+    loaded = trimesh.load(tmp_path / f"m{suffix}", force="mesh")
+    assert len(loaded.faces) == len(mesh.faces)
+    assert loaded.volume == pytest.approx(mesh.volume, rel=1e-5)
+    with pytest.raises(ValueError, match="unknown format"):
+        ibmgpu.save_mesh(mesh, tmp_path / "m.stl")
+
+
+def test_coloured_points_ply(tmp_path, rng):
+    points = rng.normal(size=(50, 3))
+    colors = rng.integers(0, 256, (50, 3), dtype=np.uint8)
+    ibmgpu.save_points(points, tmp_path / "p.ply", colors)
+    cloud = trimesh.load(tmp_path / "p.ply")
+    np.testing.assert_allclose(cloud.vertices, points, rtol=1e-6)
+    np.testing.assert_array_equal(cloud.colors[:, :3], colors)
