@@ -95,6 +95,8 @@ class Camera:
             value.setflags(write=False)
             object.__setattr__(self, name, value)
         P = self.cheirality * (K @ np.hstack([R, t[:, None]]))
+        if not np.all(np.isfinite(P)):
+            raise ValueError(f"K [R | t] overflows float64 (t = {t.tolist()}): rescale the scene")
         P.setflags(write=False)
         object.__setattr__(self, "_P", P)
 

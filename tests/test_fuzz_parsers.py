@@ -57,6 +57,8 @@ def mutate(text: str, data) -> str:
         return text[: data.draw(st.integers(0, len(text)))]
     else:
         lines = text.splitlines()
+        if not lines:
+            return text
         j, k = data.draw(st.integers(0, len(lines) - 1)), data.draw(st.integers(0, len(lines) - 1))
         lines[j], lines[k] = lines[k], lines[j]
         return "\n".join(lines)

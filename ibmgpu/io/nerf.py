@@ -22,20 +22,24 @@ import numpy as np
 from ..camera import Camera
 from ..errors import SceneFormatError
 from ._common import SceneRecord, atomic_write_text, make_camera, read_text, undistortion_transforms
-from .images import IMAGE_SUFFIXES, image_size
+from .images import image_size
 
 PIXEL_CENTRE_OFFSET = 0.5
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y", "k1", "k2", "p1", "p2")
 
 
-def _resolve_image(folder: Path, file_path: str) -> Path:
+def _resolve_image(folder: Path, file_path, json_file: Path, frame: int) -> Path:
+    """The image a frame's ``file_path`` names (the Blender sets omit the extension)."""
+    if not isinstance(file_path, str) or not file_path.strip():
+        raise SceneFormatError(f"frame {frame}: file_path must be a non-empty string, got {file_path!r}", json_file)
     path = folder / file_path
-    if path.suffix.lower() in IMAGE_SUFFIXES or path.is_file():
+    if path.is_file():
         return path
-    for suffix in (".png", ".jpg", ".jpeg"):  # the Blender synthetic sets omit the extension
-        if path.with_suffix(path.suffix + suffix).is_file():
-            return path.with_suffix(path.suffix + suffix)
+    for suffix in (".png", ".jpg", ".jpeg"):
+        candidate = path.parent / (path.name + suffix)
+        if path.name and candidate.is_file():
+            return candidate
     return path
 
 
@@ -68,7 +72,7 @@ def read_nerf(json_file: str | Path) -> SceneRecord:
         if not isinstance(frame, dict) or "file_path" not in frame or "transform_matrix" not in frame:
             raise SceneFormatError(f"frame {index} needs 'file_path' and 'transform_matrix'", json_file)
         intrinsics = {**shared, **{key: frame[key] for key in INTRINSIC_KEYS if key in frame}}
-        path = _resolve_image(json_file.parent, str(frame["file_path"]))
+        path = _resolve_image(json_file.parent, frame["file_path"], json_file, index)
         try:
             actual_size = image_size(path)
         except SceneFormatError as error:
