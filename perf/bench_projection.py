@@ -1,0 +1,80 @@
+"""Batched projection of N points through V cameras: ibmgpu backends vs the peers a user would pick.
+
+Peers: NumPy as a user writes it (homogeneous matmul per camera, float64) and OpenCV ``cv2.projectPoints`` per
+camera. Work = points x views. Usage: ``python perf/bench_projection.py [--device cpu|cuda] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import Timing, synchronize, time_call, write_results  # noqa: E402
+
+import ibmgpu  # noqa: E402
+from ibmgpu import backends  # noqa: E402
+from ibmgpu.synthetic import ring_cameras  # noqa: E402
+
+
+def numpy_by_hand(P: np.ndarray, X: np.ndarray):
+    homogeneous = np.hstack([X, np.ones((len(X), 1))])
+    out = [homogeneous @ Pv.T for Pv in P]
+    return [(h[:, :2] / h[:, 2:3], h[:, 2]) for h in out]
+
+
+def opencv_peer(cameras, X: np.ndarray):
+    import cv2
+
+    results = []
+    for camera in cameras:
+        rvec, _ = cv2.Rodrigues(camera.R)
+        pixels, _ = cv2.projectPoints(X, rvec, camera.t, camera.K, None)
+        results.append(pixels)
+    return results
+
+
+def run(device: str, quick: bool) -> list[Timing]:
+    sizes = [(36, 100_000)] if quick else [(36, 100_000), (36, 1_000_000)]
+    timings = []
+    for views, points in sizes:
+        cameras = ring_cameras(views, width=640, height=480)
+        P = np.stack([c.P for c in cameras])
+        X = np.random.default_rng(0).uniform(-1, 1, (points, 3))
+        case = f"{views} views x {points} points"
+        work = views * points
+        implementations = {}
+        if device == "cpu":
+            implementations["numpy-by-hand"] = (lambda: numpy_by_hand(P, X), "numpy")
+            if points <= 100_000:  # OpenCV takes ~15 s per call at 1e6 points x 36 views
+                implementations["opencv"] = (lambda: opencv_peer(cameras, X), "numpy")
+            implementations["ibmgpu-numpy"] = (lambda: ibmgpu.project_points(P, X, backend="numpy"), "numpy")
+        for backend in backends.ACCELERATED_BACKENDS:
+            try:
+                backends.start_backend(backend, device)
+            except backends.BackendUnavailableError as error:
+                print(f"skip {backend} on {device}: {error}")
+                continue
+            implementations[f"ibmgpu-{backend}"] = (
+                lambda b=backend: ibmgpu.project_points(P, X, backend=b, device=device), backend)
+        for name, (fn, backend) in implementations.items():
+            stats = time_call(fn, repeats=3 if quick else 7, sync=lambda b=backend: synchronize(b, device))
+            timings.append(Timing("projection", case, name, device, work, "point·view", **stats))
+    return timings
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--quick", action="store_true", help="small sizes, few repeats")
+    args = parser.parse_args(argv)
+    baseline = "numpy-by-hand" if args.device == "cpu" else "ibmgpu-warp"
+    write_results("projection", run(args.device, args.quick), baseline, args.device.replace(":", ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
