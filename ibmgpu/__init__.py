@@ -11,6 +11,7 @@ from .memory import memory_budget, set_memory_budget
 from .mesh import occupancy_to_mesh, save_mesh, save_points, scalar_to_mesh
 from .projection import project_points
 from .scene import Scene, load_scene
+from .visual_hull import HullOptions, OctreeHull, visual_hull, visual_hull_octree
 
 __version__ = "0.1.0"
 
@@ -33,4 +34,8 @@ __all__ = [
     "scalar_to_mesh",
     "set_memory_budget",
     "silhouette_box",
+    "HullOptions",
+    "OctreeHull",
+    "visual_hull",
+    "visual_hull_octree",
 ]

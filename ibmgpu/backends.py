@@ -25,6 +25,10 @@ ACCELERATED_BACKENDS = ("warp", "taichi")
 # operation -> module name inside each backend's kernel package (the same module and function names in all three)
 OPERATIONS: dict[str, str] = {
     "project_points": "projection",
+    "upload_hull_views": "visual_hull",
+    "hull_dense": "visual_hull",
+    "hull_voxels": "visual_hull",
+    "classify_cells": "visual_hull",
 }
 
 # "auto" takes the first available backend of this order for the device. Measured, not guessed:

@@ -13,3 +13,9 @@ def project(P: ti.template(), view: ti.i32, X: ti.math.vec3) -> ti.math.vec3:
     if z != 0.0:
         result = ti.math.vec3(x / z, y / z, z)
     return result
+
+
+@ti.func
+def rect_count(counts: ti.template(), view: ti.i32, r0: ti.i32, c0: ti.i32, r1: ti.i32, c1: ti.i32) -> ti.i32:
+    """Object pixels in the inclusive rectangle rows r0..r1, columns c0..c1 of a summed-area table (V, H+1, W+1)."""
+    return counts[view, r1 + 1, c1 + 1] - counts[view, r0, c1 + 1] - counts[view, r1 + 1, c0] + counts[view, r0, c0]

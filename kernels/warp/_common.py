@@ -31,3 +31,9 @@ def to_device(array: np.ndarray, dtype, device: str):
     already matches). ``wp.vec3`` takes an (N, 3) array."""
     host = np.ascontiguousarray(array, dtype=_NUMPY_DTYPES[dtype])
     return wp.array(host, dtype=dtype, device=device, copy=str(device) != "cpu")
+
+
+@wp.func
+def rect_count(counts: wp.array3d(dtype=wp.int32), view: int, r0: int, c0: int, r1: int, c1: int) -> int:
+    """Object pixels in the inclusive rectangle rows r0..r1, columns c0..c1 of a summed-area table (V, H+1, W+1)."""
+    return counts[view, r1 + 1, c1 + 1] - counts[view, r0, c1 + 1] - counts[view, r1 + 1, c0] + counts[view, r0, c0]

@@ -1,0 +1,283 @@
+"""Visual hull by volume intersection: dense voxel backprojection and the octree of Szeliski (1993).
+
+A voxel belongs to the hull when its centre projects inside the silhouette in every view that sees it (the point
+rule) or, in conservative mode, when its whole projected footprint meets the silhouette in every view (so the hull
+provably contains the object, given silhouettes that cover it). The octree classifies cubes of voxels by their
+footprints with summed-area tables — wholly object in every view: inside; wholly background in any view: carved;
+else subdivided — down to single voxels, and gives the dense result exactly. Kernel rules:
+:mod:`ibmgpu.kernels.numpy.visual_hull`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from . import backends
+from .camera import Camera, stack_projections
+from .grid import Volume, VoxelGrid
+from .memory import check_allocation
+
+Outside = Literal["keep", "carve"]
+CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class HullOptions:
+    """How silhouettes are intersected.
+
+    Attributes:
+        conservative: test each voxel's whole projected footprint (the hull contains the object) instead of its
+            centre.
+        outside: what a view does with a voxel that projects outside its image (or lies behind it): "keep" (the
+            view says nothing) or "carve".
+        min_views: keep only voxels seen (centre inside the image) by at least this many views.
+    """
+
+    conservative: bool = False
+    outside: Outside = "keep"
+    min_views: int = 1
+
+    def validate(self, n_views: int) -> None:
+        if self.outside not in ("keep", "carve"):
+            raise ValueError(f"outside must be 'keep' or 'carve', got {self.outside!r}")
+        if isinstance(self.min_views, bool) or not isinstance(self.min_views, int | np.integer):
+            raise ValueError(f"min_views must be an integer, got {self.min_views!r}")
+        if not 1 <= self.min_views <= n_views:
+            raise ValueError(f"min_views must be between 1 and the number of views ({n_views}), got {self.min_views}")
+
+    def kernel_arguments(self) -> dict:
+        return {"carve_outside": self.outside == "carve", "min_views": int(self.min_views)}
+
+
+def index_projections(cameras: Sequence[Camera], grid: VoxelGrid) -> np.ndarray:
+    """(V, 3, 4) float64 ``Q = P @ T``: projection of voxel *index* coordinates (voxel (i, j, k) has its centre at
+    index point (i + 0.5, j + 0.5, k + 0.5)); the third row stays the depth."""
+    T = np.eye(4)
+    T[:3, :3] *= grid.voxel_size
+    T[:3, 3] = grid.origin
+    return stack_projections(cameras) @ T
+
+
+def summed_area_tables(silhouettes: np.ndarray) -> np.ndarray:
+    """(V, H + 1, W + 1) int32: ``table[v, r, c]`` = object pixels of view v in rows < r and columns < c."""
+    views, height, width = silhouettes.shape
+    check_allocation(views * (height + 1) * (width + 1) * 4, "summed-area tables of the silhouettes")
+    tables = np.zeros((views, height + 1, width + 1), np.int32)
+    np.cumsum(np.cumsum(silhouettes, axis=1, dtype=np.int32), axis=2, dtype=np.int32, out=tables[:, 1:, 1:])
+    return tables
+
+
+def stack_silhouettes(cameras: Sequence[Camera], masks) -> np.ndarray:
+    """Validate masks against their cameras and stack them as (V, H, W) uint8 (1 = object).
+
+    Raises:
+        ValueError: counts differ, a mask has the wrong size, is empty or is all object, or the views differ in size.
+    """
+    if len(cameras) == 0:
+        raise ValueError("the visual hull needs at least one view")
+    if len(masks) != len(cameras):
+        raise ValueError(f"{len(cameras)} cameras but {len(masks)} masks")
+    sizes = {camera.image_size for camera in cameras}
+    if None in sizes:
+        raise ValueError("every camera needs its image size (width, height)")
+    if len(sizes) > 1:
+        raise ValueError(f"all views must have one image size for the hull kernels, got {sorted(sizes)}")
+    width, height = sizes.pop()
+    check_allocation(len(cameras) * height * width, "silhouette stack")
+    stack = np.empty((len(cameras), height, width), np.uint8)
+    for view in range(len(cameras)):
+        mask = np.asarray(masks[view])
+        if mask.shape != (height, width):
+            raise ValueError(f"mask {view} has shape {mask.shape}, but its camera's image is {height}x{width}")
+        stack[view] = mask != 0
+        area = int(stack[view].sum())
+        if area == 0:
+            raise ValueError(f"mask {view} is empty: the object is not seen there; fix the silhouettes or drop the "
+                             "view (--views)")
+        if area == mask.size:
+            raise ValueError(f"mask {view} is all object: it constrains nothing, which usually means a wrong "
+                             "silhouette threshold; fix the silhouettes or drop the view (--views)")
+    return stack
+
+
+def check_box_is_seen(cameras: Sequence[Camera], grid: VoxelGrid) -> None:
+    """Raise ValueError when no camera's view frustum meets the grid's box."""
+    lo, hi = grid.bbox
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    for camera in cameras:
+        planes = camera.frustum_planes()
+        if not np.any(np.all(corners @ planes[:, :3].T + planes[:, 3] < 0, axis=0)):
+            return  # no frustum plane separates the box from this camera's view
+    raise ValueError(f"no camera sees the box {lo.tolist()} - {hi.tolist()}: check --bbox and the cameras")
+
+
+def discriminating_order(silhouettes: np.ndarray) -> np.ndarray:
+    """View order for early exit: the smallest silhouettes (which carve the most voxels) first."""
+    return np.argsort(silhouettes.reshape(len(silhouettes), -1).mean(axis=1), kind="stable")
+
+
+def _prepare(cameras, masks, grid, options, backend, device):
+    options.validate(len(cameras))
+    silhouettes = stack_silhouettes(cameras, masks)
+    check_box_is_seen(cameras, grid)
+    order = discriminating_order(silhouettes)
+    silhouettes = np.ascontiguousarray(silhouettes[order])
+    Q = index_projections([cameras[v] for v in order], grid)
+    name = backends.choose_backend(backend, device, "visual_hull")
+    upload = backends.resolve("upload_hull_views", name, device)
+    return name, upload(Q, silhouettes, summed_area_tables(silhouettes))
+
+
+def _require_nonempty(occupancy_count: int, grid: VoxelGrid, options: HullOptions) -> None:
+    if occupancy_count == 0:
+        hint = " or outside='keep'" if options.outside == "carve" else ""
+        raise ValueError(
+            f"the visual hull is empty in the box {grid.bbox[0].tolist()} - {grid.bbox[1].tolist()}: the silhouettes "
+            f"share no common volume there; check the cameras, the box, the masks, min_views={options.min_views}{hint}"
+        )
+
+
+def visual_hull(
+    cameras: Sequence[Camera],
+    masks,
+    grid: VoxelGrid,
+    *,
+    backend: str = "auto",
+    device: str = "cpu",
+    octree: bool = False,
+    conservative: bool = False,
+    outside: Outside = "keep",
+    min_views: int = 1,
+) -> Volume:
+    """The visual hull of silhouettes on a voxel grid.
+
+    Args:
+        cameras: V cameras (one image size). masks: V (H, W) arrays, non-zero = object.
+        grid: the voxel grid. backend, device: see :mod:`ibmgpu.backends`.
+        octree: classify cubes of voxels coarse to fine (same result, far less work on large grids).
+        conservative, outside, min_views: see :class:`HullOptions`.
+
+    Returns:
+        A :class:`Volume` whose occupancy is the hull (C-ordered [i, j, k]).
+
+    Raises:
+        ValueError: bad masks, options or box; an empty hull. MemoryBudgetError: the grid does not fit the budget.
+    """
+    if octree:
+        return visual_hull_octree(cameras, masks, grid, backend=backend, device=device, conservative=conservative,
+                                  outside=outside, min_views=min_views).to_volume()
+    options = HullOptions(conservative, outside, min_views)
+    check_allocation(grid.n_voxels * 2, f"dense hull of {grid.shape} voxels")
+    name, views = _prepare(cameras, masks, grid, options, backend, device)
+    dense = backends.resolve("hull_dense", name, device)
+    occupancy = dense(views, grid.shape, conservative=conservative, **options.kernel_arguments()).astype(bool)
+    _require_nonempty(int(occupancy.sum()), grid, options)
+    return Volume(grid, occupancy)
+
+
+@dataclass
+class OctreeHull:
+    """A hull as an octree: cubes found wholly inside at each level, plus the single voxels kept at the finest.
+
+    Attributes:
+        grid: the voxel grid. inside: ``{cell_size: (N, 3) int32 low corners}`` of cubes wholly in the hull (cubes may
+            reach past the grid; only voxels inside it count). voxels: (M, 3) int32 single voxels kept.
+        cells_tested: cells classified at each level (the work done), coarse to fine.
+    """
+
+    grid: VoxelGrid
+    inside: dict[int, np.ndarray]
+    voxels: np.ndarray
+    cells_tested: list[int] = field(default_factory=list)
+
+    def to_dense(self) -> np.ndarray:
+        """(nx, ny, nz) bool occupancy."""
+        check_allocation(self.grid.n_voxels, f"dense occupancy of {self.grid.shape} voxels")
+        top = max(self.inside, default=1)
+        padded_shape = tuple(-(-n // top) * top for n in self.grid.shape)
+        occupancy = np.zeros(padded_shape, bool)
+        for size, cells in self.inside.items():
+            if len(cells):
+                blocks = occupancy.reshape(padded_shape[0] // size, size, padded_shape[1] // size, size,
+                                           padded_shape[2] // size, size)
+                blocks[cells[:, 0] // size, :, cells[:, 1] // size, :, cells[:, 2] // size, :] = True
+        occupancy[tuple(self.voxels.T)] = True
+        nx, ny, nz = self.grid.shape
+        return occupancy[:nx, :ny, :nz].copy()
+
+    def to_volume(self) -> Volume:
+        return Volume(self.grid, self.to_dense())
+
+    @property
+    def n_occupied(self) -> int:
+        nx, ny, nz = self.grid.shape
+        total = len(self.voxels)
+        for size, cells in self.inside.items():
+            extent = np.minimum(cells + size, [nx, ny, nz]) - cells
+            total += int(np.prod(extent, axis=1).sum())
+        return total
+
+
+_CHILD_OFFSETS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=np.int32)
+
+
+def top_cell_size(shape: tuple[int, int, int], top_cells: int = 4) -> int:
+    """The power of two such that about ``top_cells`` cells span the longest side (at least 1)."""
+    size = 1
+    while size * 2 * top_cells <= max(shape):
+        size *= 2
+    return size
+
+
+def visual_hull_octree(
+    cameras: Sequence[Camera],
+    masks,
+    grid: VoxelGrid,
+    *,
+    backend: str = "auto",
+    device: str = "cpu",
+    conservative: bool = False,
+    outside: Outside = "keep",
+    min_views: int = 1,
+    progress=None,
+) -> OctreeHull:
+    """The visual hull by octree subdivision (Szeliski 1993); the result equals :func:`visual_hull`'s dense one.
+
+    Args:
+        progress: optional callable ``progress(level_cell_size, n_cells)`` called before each level.
+
+    Returns:
+        An :class:`OctreeHull` (sparse; ``.to_volume()`` for a dense :class:`Volume`).
+    """
+    options = HullOptions(conservative, outside, min_views)
+    name, views = _prepare(cameras, masks, grid, options, backend, device)
+    classify = backends.resolve("classify_cells", name, device)
+    finest = backends.resolve("hull_voxels", name, device)
+    shape = np.array(grid.shape)
+    size = top_cell_size(grid.shape)
+    axes = [np.arange(0, n, size, dtype=np.int32) for n in grid.shape]
+    cells = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    inside: dict[int, np.ndarray] = {}
+    tested = []
+    while size > 1:
+        if progress is not None:
+            progress(size, len(cells))
+        check_allocation(len(cells) * 8 * 12 * 2, f"octree level of {len(cells)} cells")
+        tested.append(len(cells))
+        status = classify(views, cells, size, **options.kernel_arguments())
+        inside[size] = cells[status == INSIDE]
+        split = cells[status == AMBIGUOUS]
+        size //= 2
+        children = (split[:, None, :] + _CHILD_OFFSETS[None] * size).reshape(-1, 3)
+        cells = children[np.all(children < shape, axis=1)]
+    if progress is not None:
+        progress(1, len(cells))
+    tested.append(len(cells))
+    kept = finest(views, cells, conservative=conservative, **options.kernel_arguments()).astype(bool)
+    hull = OctreeHull(grid, inside, cells[kept], tested)
+    _require_nonempty(hull.n_occupied, grid, options)
+    return hull

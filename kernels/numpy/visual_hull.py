@@ -1,0 +1,158 @@
+"""Visual hull (volume intersection) reference, float64, vectorised over voxels.
+
+All three backends share this contract (module ``visual_hull``, same names and arguments):
+
+- Geometry is in *voxel index space*: ``Q`` (V, 3, 4) is ``P @ T`` with ``T`` mapping index coordinates to world,
+  so voxel (i, j, k) has centre (i + 0.5, j + 0.5, k + 0.5) and corners at integer coordinates; the third row of
+  ``Q`` is the depth (> 0 in front). Along a column the homogeneous projection is affine in k.
+- ``silhouettes`` (V, H, W) uint8 (1 = object); ``counts`` (V, H + 1, W + 1) int32 summed-area tables,
+  ``counts[v, r, c]`` = object pixels in rows < r and columns < c.
+- Point rule, per view: the centre in front and inside the image (``-0.5 <= u < W - 0.5``, likewise v) reads pixel
+  ``(floor(v + 0.5), floor(u + 0.5))``: the view *sees* the voxel, and carves it on background. Otherwise the view
+  carves only when ``carve_outside``.
+- Conservative rule, per view: the bounding rectangle of the eight projected corners (pixels whose centres it
+  covers after rounding) is carved when it holds no object pixel — if it lies inside the image, or if
+  ``carve_outside`` (then clipped to the image). A voxel with corners on both sides of the camera plane is never
+  carved by that view; one wholly behind is carved only when ``carve_outside``. Seeing is the point rule's.
+- A voxel is occupied when no view carves it and at least ``min_views`` views see it.
+- Octree cells (cubes of ``cell_size`` voxels from integer corner ``(i0, j0, k0)``) are classified with the
+  footprint rule (a rectangle covers the pixels ``floor(min + 0.5) .. floor(max + 0.5)``): CARVED if a view carves the whole cell, INSIDE if every view either holds the rectangle wholly
+  inside the image and wholly object (a *full* view) or cannot see any of its voxels, with at least ``min_views``
+  full views; else AMBIGUOUS (subdivide). Either verdict then holds for every voxel inside, under both rules.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
+_CHUNK = 1 << 18  # voxels per vectorised batch (bounds the reference's memory)
+
+
+class HullViews(NamedTuple):
+    """The views of one hull computation, as the backend keeps them (on the device for Warp / Taichi)."""
+
+    Q: np.ndarray
+    silhouettes: np.ndarray
+    counts: np.ndarray
+
+
+def upload_hull_views(Q, silhouettes, counts, *, device="cpu") -> HullViews:
+    """Keep ``Q`` (V, 3, 4) float64, ``silhouettes`` (V, H, W) uint8, ``counts`` (V, H + 1, W + 1) int32."""
+    return HullViews(np.asarray(Q, np.float64), silhouettes, counts)
+
+
+def rect_count(counts: np.ndarray, r0, c0, r1, c1) -> np.ndarray:
+    """Object pixels in the inclusive rectangle rows r0..r1, columns c0..c1 of one view's summed-area table."""
+    return counts[r1 + 1, c1 + 1] - counts[r0, c1 + 1] - counts[r1 + 1, c0] + counts[r0, c0]
+
+
+def _project(Q: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    h = X @ Q[:, :3].T + Q[:, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h[..., 0] / h[..., 2], h[..., 1] / h[..., 2], h[..., 2]
+
+
+def _point_views(Q, silhouette, centres, height, width):
+    """(sees, carves by background) of one view for centres (N, 3)."""
+    u, v, w = _project(Q, centres)
+    inside = (w > 0) & (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+    r = np.floor(np.where(inside, v, 0.0) + 0.5).astype(np.int64)
+    c = np.floor(np.where(inside, u, 0.0) + 0.5).astype(np.int64)
+    background = inside & (silhouette[r, c] == 0)
+    return inside, background
+
+
+def _footprints(Q, corners_low, size, height, width):
+    """Rounded bounding rectangles of cubes [low, low + size]^3 in one view.
+
+    Returns:
+        r0, c0, r1, c1 (N,) int64 pixel rectangle (unclipped, clamped to [-1, H] / [-1, W]); in_front (N,) all
+        corners at positive depth; behind (N,) all corners at depth <= 0.
+    """
+    offsets = np.array([[a, b, c] for a in (0, size) for b in (0, size) for c in (0, size)], dtype=np.float64)
+    u, v, w = _project(Q, corners_low[:, None, :] + offsets[None])  # (N, 8)
+    in_front, behind = np.all(w > 0, axis=1), np.all(w <= 0, axis=1)
+    u, v = np.where(in_front[:, None], u, 0.0), np.where(in_front[:, None], v, 0.0)
+    c0 = np.floor(np.clip(u.min(1), -1.0, width) + 0.5).astype(np.int64)
+    c1 = np.floor(np.clip(u.max(1), -1.0, width) + 0.5).astype(np.int64)
+    r0 = np.floor(np.clip(v.min(1), -1.0, height) + 0.5).astype(np.int64)
+    r1 = np.floor(np.clip(v.max(1), -1.0, height) + 0.5).astype(np.int64)
+    return r0, c0, r1, c1, in_front, behind
+
+
+def _footprint_verdicts(Q, counts, corners_low, size, carve_outside):
+    """(carves, full, neutral) of one view for cubes of ``size`` voxels at ``corners_low`` (N, 3)."""
+    height, width = counts.shape[0] - 1, counts.shape[1] - 1
+    r0, c0, r1, c1, in_front, behind = _footprints(Q, corners_low, size, height, width)
+    within = in_front & (r0 >= 0) & (c0 >= 0) & (r1 < height) & (c1 < width) & (r0 <= r1) & (c0 <= c1)
+    off_image = in_front & ((r1 < 0) | (c1 < 0) | (r0 >= height) | (c0 >= width) | (r0 > r1) | (c0 > c1))
+    cr0, cc0 = np.clip(r0, 0, height - 1), np.clip(c0, 0, width - 1)
+    cr1, cc1 = np.clip(r1, 0, height - 1), np.clip(c1, 0, width - 1)
+    clipped = np.where(off_image, 0, rect_count(counts, cr0, cc0, cr1, cc1))
+    area = (cr1 - cr0 + 1) * (cc1 - cc0 + 1)
+    carves = np.where(within, clipped == 0, carve_outside & ((in_front & (clipped == 0)) | behind))
+    full = within & (clipped == area)
+    neutral = (behind | off_image) & (not carve_outside)
+    return carves, full, neutral
+
+
+def _voxel_status(Q, silhouettes, counts, voxels, conservative, carve_outside, min_views):
+    """(N,) bool occupancy of integer voxels (N, 3) under the point or conservative rule."""
+    centres = voxels + 0.5
+    seen = np.zeros(len(voxels), np.int64)
+    carved = np.zeros(len(voxels), bool)
+    height, width = silhouettes.shape[1:]
+    for view in range(len(Q)):
+        sees, background = _point_views(Q[view], silhouettes[view], centres, height, width)
+        seen += sees
+        if conservative:
+            carves, _, _ = _footprint_verdicts(Q[view], counts[view], voxels, 1.0, carve_outside)
+        else:
+            carves = background | (~sees & carve_outside)
+        carved |= carves
+    return ~carved & (seen >= min_views)
+
+
+def hull_dense(views, shape, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
+    """Occupancy (nx, ny, nz) uint8 (1 = in the hull) of every voxel of a grid of ``shape``."""
+    Q, silhouettes, counts = views
+    nx, ny, nz = shape
+    occupancy = np.zeros(nx * ny * nz, np.uint8)
+    for start in range(0, occupancy.size, _CHUNK):
+        flat = np.arange(start, min(start + _CHUNK, occupancy.size))
+        voxels = np.stack(np.unravel_index(flat, shape), axis=1).astype(np.float64)
+        occupancy[flat] = _voxel_status(Q, silhouettes, counts, voxels, conservative, carve_outside, min_views)
+    return occupancy.reshape(shape)
+
+
+def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
+    """Occupancy (N,) uint8 of the listed voxels (N, 3) int32 (the octree's finest level)."""
+    Q, silhouettes, counts = views
+    out = np.zeros(len(voxels), np.uint8)
+    for start in range(0, len(voxels), _CHUNK):
+        batch = np.asarray(voxels[start : start + _CHUNK], dtype=np.float64)
+        out[start : start + len(batch)] = _voxel_status(
+            Q, silhouettes, counts, batch, conservative, carve_outside, min_views
+        )
+    return out
+
+
+def classify_cells(views, cells, cell_size, *, carve_outside=False, min_views=1, device="cpu"):
+    """Status (N,) uint8 CARVED / INSIDE / AMBIGUOUS of cubic cells of ``cell_size`` voxels at ``cells`` (N, 3)."""
+    Q, _, counts = views
+    status = np.zeros(len(cells), np.uint8)
+    for start in range(0, len(cells), _CHUNK):
+        low = np.asarray(cells[start : start + _CHUNK], dtype=np.float64)
+        carved = np.zeros(len(low), bool)
+        settled = np.ones(len(low), bool)  # every view so far is full or neutral
+        n_full = np.zeros(len(low), np.int64)
+        for view in range(len(Q)):
+            carves, full, neutral = _footprint_verdicts(Q[view], counts[view], low, float(cell_size), carve_outside)
+            carved |= carves
+            settled &= full | neutral
+            n_full += full
+        status[start : start + len(low)] = np.where(
+            carved, CARVED, np.where(settled & (n_full >= min_views), INSIDE, AMBIGUOUS)
+        )
+    return status

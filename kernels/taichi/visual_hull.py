@@ -1,0 +1,178 @@
+"""Visual hull kernels (Taichi, float32): dense grid, voxel list, octree cell classification.
+
+Contract and rules: ``ibmgpu.kernels.numpy.visual_hull``. Verdicts are bit flags so one ti.func serves the dense,
+list and octree kernels. Only the outermost loop of a kernel runs in parallel; the view loops are serial per voxel.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from ._common import project, rect_count
+
+CARVES, FULL, NEUTRAL, SEES = 1, 2, 4, 8
+CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
+
+
+@ti.func
+def point_verdict(Q: ti.template(), silhouettes: ti.template(), view: ti.i32, X: ti.math.vec3,
+                  carve_outside: ti.i32) -> ti.i32:
+    """SEES and/or CARVES for the point X in index space (a voxel centre)."""
+    p = project(Q, view, X)
+    height = ti.cast(silhouettes.shape[1], ti.f32)
+    width = ti.cast(silhouettes.shape[2], ti.f32)
+    verdict = 0
+    if p[2] > 0.0 and p[0] >= -0.5 and p[0] < width - 0.5 and p[1] >= -0.5 and p[1] < height - 0.5:
+        verdict = SEES
+        r = ti.cast(ti.floor(p[1] + 0.5), ti.i32)
+        c = ti.cast(ti.floor(p[0] + 0.5), ti.i32)
+        if silhouettes[view, r, c] == 0:
+            verdict |= CARVES
+    elif carve_outside != 0:
+        verdict = CARVES
+    return verdict
+
+
+@ti.func
+def footprint_verdict(Q: ti.template(), counts: ti.template(), view: ti.i32, low: ti.math.vec3, size: ti.f32,
+                      carve_outside: ti.i32) -> ti.i32:
+    """CARVES / FULL / NEUTRAL for the cube [low, low + size] in index space, from its projected rectangle."""
+    height = counts.shape[1] - 1
+    width = counts.shape[2] - 1
+    umin, umax, vmin, vmax = 1.0e30, -1.0e30, 1.0e30, -1.0e30
+    n_front = 0
+    for corner in range(8):
+        offset = ti.math.vec3(corner // 4, (corner // 2) % 2, corner % 2) * size
+        p = project(Q, view, low + offset)
+        if p[2] > 0.0:
+            n_front += 1
+            umin, umax = ti.min(umin, p[0]), ti.max(umax, p[0])
+            vmin, vmax = ti.min(vmin, p[1]), ti.max(vmax, p[1])
+    verdict = 0
+    if n_front == 0:
+        verdict = CARVES if carve_outside != 0 else NEUTRAL
+    elif n_front == 8:
+        c0 = ti.cast(ti.floor(ti.math.clamp(umin, -1.0, width) + 0.5), ti.i32)
+        c1 = ti.cast(ti.floor(ti.math.clamp(umax, -1.0, width) + 0.5), ti.i32)
+        r0 = ti.cast(ti.floor(ti.math.clamp(vmin, -1.0, height) + 0.5), ti.i32)
+        r1 = ti.cast(ti.floor(ti.math.clamp(vmax, -1.0, height) + 0.5), ti.i32)
+        if r1 < 0 or c1 < 0 or r0 >= height or c0 >= width:  # wholly off the image
+            verdict = CARVES if carve_outside != 0 else NEUTRAL
+        else:
+            within = r0 >= 0 and c0 >= 0 and r1 < height and c1 < width
+            if within or carve_outside != 0:
+                r0, c0 = ti.max(r0, 0), ti.max(c0, 0)
+                r1, c1 = ti.min(r1, height - 1), ti.min(c1, width - 1)
+                count = rect_count(counts, view, r0, c0, r1, c1)
+                if count == 0:
+                    verdict = CARVES
+                elif within and count == (r1 - r0 + 1) * (c1 - c0 + 1):
+                    verdict = FULL
+    return verdict
+
+
+@ti.func
+def voxel_occupied(Q: ti.template(), silhouettes: ti.template(), counts: ti.template(), i: ti.i32, j: ti.i32,
+                   k: ti.i32, conservative: ti.i32, carve_outside: ti.i32, min_views: ti.i32) -> ti.u8:
+    """1 if voxel (i, j, k) survives every view (early exit on the first carving view)."""
+    seen = 0
+    carved = 0
+    for view in range(Q.shape[0]):
+        verdict = point_verdict(Q, silhouettes, view, ti.math.vec3(i + 0.5, j + 0.5, k + 0.5), carve_outside)
+        if verdict & SEES:
+            seen += 1
+        if conservative != 0:
+            verdict = footprint_verdict(Q, counts, view, ti.math.vec3(i, j, k), 1.0, carve_outside)
+        if verdict & CARVES:
+            carved = 1
+            break
+    return ti.cast(carved == 0 and seen >= min_views, ti.u8)
+
+
+@ti.kernel
+def hull_dense_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
+                      counts: ti.types.ndarray(dtype=ti.i32, ndim=3), conservative: ti.i32, carve_outside: ti.i32,
+                      min_views: ti.i32, occupancy: ti.types.ndarray(dtype=ti.u8, ndim=3)):
+    for i, j, k in ti.ndrange(occupancy.shape[0], occupancy.shape[1], occupancy.shape[2]):
+        occupancy[i, j, k] = voxel_occupied(Q, silhouettes, counts, i, j, k, conservative, carve_outside, min_views)
+
+
+@ti.kernel
+def hull_voxels_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
+                       counts: ti.types.ndarray(dtype=ti.i32, ndim=3), voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                       conservative: ti.i32, carve_outside: ti.i32, min_views: ti.i32,
+                       occupancy: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+    for n in range(voxels.shape[0]):
+        occupancy[n] = voxel_occupied(Q, silhouettes, counts, voxels[n, 0], voxels[n, 1], voxels[n, 2], conservative,
+                                      carve_outside, min_views)
+
+
+@ti.kernel
+def classify_cells_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
+                          cells: ti.types.ndarray(dtype=ti.i32, ndim=2), cell_size: ti.f32, carve_outside: ti.i32,
+                          min_views: ti.i32, status: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+    for n in range(cells.shape[0]):
+        settled, n_full, carved = 1, 0, 0
+        low = ti.math.vec3(cells[n, 0], cells[n, 1], cells[n, 2])
+        for view in range(Q.shape[0]):
+            verdict = footprint_verdict(Q, counts, view, low, cell_size, carve_outside)
+            if verdict & CARVES:
+                carved = 1
+                break
+            if verdict & FULL:
+                n_full += 1
+            elif not (verdict & NEUTRAL):
+                settled = 0
+        result = AMBIGUOUS
+        if carved:
+            result = CARVED
+        elif settled and n_full >= min_views:
+            result = INSIDE
+        status[n] = ti.cast(result, ti.u8)
+
+
+def _device_array(array: np.ndarray, dtype):
+    field = ti.ndarray(dtype, array.shape)
+    field.from_numpy(np.ascontiguousarray(array))
+    return field
+
+
+@dataclass
+class HullViews:
+    """The views of one hull computation (Taichi ndarrays: resident on the GPU under CUDA)."""
+
+    Q: object
+    silhouettes: object
+    counts: object
+
+
+def upload_hull_views(Q, silhouettes, counts, *, device="cpu") -> HullViews:
+    """Copy ``Q`` (V, 3, 4), ``silhouettes`` (V, H, W) uint8 and ``counts`` (V, H + 1, W + 1) int32 to the device."""
+    if device == "cpu":  # NumPy arrays are used in place on the CPU: no copy
+        return HullViews(np.ascontiguousarray(Q, np.float32), silhouettes, counts)
+    return HullViews(_device_array(np.asarray(Q, np.float32), ti.f32), _device_array(silhouettes, ti.u8),
+                     _device_array(counts, ti.i32))
+
+
+def hull_dense(views, shape, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
+    occupancy = np.empty(tuple(shape), np.uint8)
+    hull_dense_kernel(views.Q, views.silhouettes, views.counts, int(conservative), int(carve_outside), int(min_views),
+                      occupancy)
+    return occupancy
+
+
+def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
+    occupancy = np.zeros(len(voxels), np.uint8)
+    if len(voxels):
+        hull_voxels_kernel(views.Q, views.silhouettes, views.counts, np.ascontiguousarray(voxels, np.int32),
+                           int(conservative), int(carve_outside), int(min_views), occupancy)
+    return occupancy
+
+
+def classify_cells(views, cells, cell_size, *, carve_outside=False, min_views=1, device="cpu"):
+    status = np.zeros(len(cells), np.uint8)
+    if len(cells):
+        classify_cells_kernel(views.Q, views.counts, np.ascontiguousarray(cells, np.int32), float(cell_size),
+                              int(carve_outside), int(min_views), status)
+    return status
