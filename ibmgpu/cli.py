@@ -1,7 +1,8 @@
 """Command line: ``ibmgpu VERB SCENE [options] --out FILE`` (DESIGN.md).
 
-Verbs: ``info`` (versions, backends, devices), ``demo`` (the bundled scene), ``bench`` (the perf runner); the
-reconstruction verbs are added as their pipelines land. Errors in the input print one clear line and exit 2.
+Verbs: ``hull`` (visual hull), ``demo`` (the bundled scene, reconstructed), ``info`` (versions, backends,
+devices), ``bench`` (the perf runner); further reconstruction verbs land with their pipelines. The output's
+extension picks the format. Errors in the input print one clear line and exit 2; outputs are never half-written.
 """
 
 from __future__ import annotations
@@ -13,10 +14,13 @@ import platform
 import sys
 from pathlib import Path
 
+import time
+
 import numpy as np
 
 from . import backends
 from .errors import BackendUnavailableError, MemoryBudgetError, SceneFormatError
+from .mesh import MESH_SUFFIXES
 
 DEMO_SCENE = "dinoSparseRing"
 # The published tight bounding box of the bundled dino (its README.txt).
@@ -61,26 +65,155 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+def parse_views(text: str | None, n_views: int) -> list[int] | None:
+    """``"0,3,5"`` or ``"0-7,9"`` -> view indices (checked against the scene)."""
+    if not text:
+        return None
+    views = []
+    for part in text.split(","):
+        try:
+            if "-" in part:
+                first, last = (int(x) for x in part.split("-"))
+                views.extend(range(first, last + 1))
+            else:
+                views.append(int(part))
+        except ValueError:
+            raise ValueError(f"--views must be a list like 0,3,5 or 0-7, got {text!r}") from None
+    bad = [v for v in views if not 0 <= v < n_views]
+    if bad:
+        raise ValueError(f"--views {bad} do not exist: the scene has views 0..{n_views - 1}")
+    return views
+
+
+def scene_silhouettes(scene, method: str | None, background: str | None, progress: bool) -> list[np.ndarray]:
+    """The scene's masks, or silhouettes by ``method`` (default: the masks when present, else threshold)."""
+    from .io.images import folder_images, read_rgb
+    from .silhouettes import BackgroundModel, compute_silhouettes
+
+    if method is None and scene.masks is not None:
+        return [np.asarray(scene.masks[v]) for v in range(len(scene))]
+    method = method or "threshold"
+    images = _progress(scene.images, progress, f"silhouettes ({method})")
+    if method == "background":
+        if background is None:
+            raise ValueError("--silhouettes background needs --background FOLDER (frames of the empty scene)")
+        frames = folder_images(background)
+        if len(frames) < 2:
+            raise ValueError(f"--background {background}: needs at least 2 images of the empty scene")
+        model = BackgroundModel.fit([read_rgb(path) for path in frames])
+        return compute_silhouettes(images, method, background=model)
+    return compute_silhouettes(images, method)
+
+
+def _progress(items, enabled: bool, description: str):
+    if not enabled:
+        return items
+    from tqdm import tqdm
+
+    return tqdm(items, desc=description, unit="view", leave=False)
+
+
+def scene_box(args, cameras, masks) -> tuple[np.ndarray, np.ndarray]:
+    from .grid import silhouette_box
+
+    if args.bbox is not None:
+        lo, hi = np.array(args.bbox[:3], dtype=float), np.array(args.bbox[3:], dtype=float)
+        if np.any(hi <= lo):
+            raise ValueError(f"--bbox needs X0 Y0 Z0 X1 Y1 Z1 with X1 > X0 etc., got {args.bbox}")
+        return lo, hi
+    return silhouette_box(cameras, masks, margin=0.05)
+
+
+def write_volume_output(volume, path: Path, *, cameras=None, images=None, smooth: int = 0) -> str:
+    """Write ``volume`` as ``.npz`` or as a mesh (vertex colours from the views when images are given)."""
+    from .mesh import save_mesh, vertex_colors_from_views
+
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        volume.save(path)
+        return f"{volume.n_occupied} voxels"
+    mesh = volume.to_mesh(smooth_iterations=smooth)
+    if images is not None:
+        colors = vertex_colors_from_views(mesh, volume, cameras, images)
+        mesh.visual.vertex_colors = np.hstack([colors, np.full((len(colors), 1), 255, np.uint8)])
+    save_mesh(mesh, path)
+    return f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}"
+
+
+def _check_output(path: Path, allowed: tuple[str, ...]) -> None:
+    if path.suffix.lower() not in allowed:
+        raise ValueError(f"--out {path}: unknown extension, expected one of {', '.join(allowed)}")
+    if not path.parent.exists():
+        raise ValueError(f"--out {path}: folder {path.parent} does not exist")
+
+
+def run_hull(scene, args, outputs: list[Path]) -> None:
+    """Silhouettes -> box -> grid -> hull -> outputs, reporting each step."""
+    from .grid import VoxelGrid
+    from .visual_hull import visual_hull, visual_hull_octree
+
+    views = parse_views(args.views, len(scene))
+    if views is not None:
+        scene = scene.subset(views)
+    started = time.perf_counter()
+    masks = scene_silhouettes(scene, args.silhouettes, args.background, not args.quiet)
+    lo, hi = scene_box(args, scene.cameras, masks)
+    grid = VoxelGrid.from_bbox(lo, hi, args.resolution)
+    print(f"{len(scene)} views, box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}, grid {grid.shape}")
+    options = dict(backend=args.backend, device=args.device, conservative=args.conservative, outside=args.outside,
+                   min_views=args.min_views)
+    hull_started = time.perf_counter()
+    if args.octree:
+        bar = None
+        if not args.quiet:
+            from tqdm import tqdm
+
+            bar = tqdm(desc="octree levels", unit="level", leave=False)
+
+        def progress(size, n_cells):
+            if bar is not None:
+                bar.set_postfix(cell=size, cells=n_cells)
+                bar.update(1)
+
+        octree = visual_hull_octree(scene.cameras, masks, grid, progress=progress, **options)
+        if bar is not None:
+            bar.close()
+        volume = octree.to_volume()
+        print(f"octree: cells tested per level {octree.cells_tested}")
+    else:
+        volume = visual_hull(scene.cameras, masks, grid, **options)
+    hull_seconds = time.perf_counter() - hull_started
+    vlo, vhi = volume.occupied_bbox()
+    print(f"hull: {volume.n_occupied} voxels in {hull_seconds:.3f} s ({backends.choose_backend(args.backend, args.device)}"
+          f" on {args.device}); occupied box {np.round(vlo, 5).tolist()} - {np.round(vhi, 5).tolist()}")
+    for path in outputs:
+        colour = path.suffix.lower() in MESH_SUFFIXES and not args.no_color
+        summary = write_volume_output(volume, path, cameras=scene.cameras, images=scene.images if colour else None,
+                                      smooth=args.smooth)
+        print(f"wrote {path} ({summary})")
+    print(f"total {time.perf_counter() - started:.2f} s")
+
+
+def cmd_hull(args: argparse.Namespace) -> int:
+    from .scene import load_scene
+
+    out = Path(args.out)
+    _check_output(out, (".npz", *MESH_SUFFIXES))
+    run_hull(load_scene(args.scene), args, [out])
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    """Load the bundled dinoSparseRing, validate its cameras and report how its bounding box projects."""
-    from .projection import project_points
+    """Reconstruct the bundled dinoSparseRing (threshold silhouettes, the Middlebury recipe) into a mesh and a grid."""
     from .scene import load_scene
 
     scene = load_scene(args.scene or bundled_scene_path())
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
     print(scene)
-    lo, hi = np.array(DEMO_BBOX[0]), np.array(DEMO_BBOX[1])
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    pixels, depth = project_points(scene.cameras, corners, backend=args.backend, device=args.device)
-    for view, camera in enumerate(scene.cameras):
-        u, v = pixels[view, :, 0], pixels[view, :, 1]
-        inside = (u >= -0.5) & (u < camera.width - 0.5) & (v >= -0.5) & (v < camera.height - 0.5) & (depth[view] > 0)
-        f = camera.K[0, 0]
-        print(
-            f"  {scene.names[view]:16s} f={f:8.2f} centre=({', '.join(f'{c:+.3f}' for c in camera.center)}) "
-            f"bbox corners in image: {int(inside.sum())}/8  u {u.min():6.1f}..{u.max():6.1f} "
-            f"v {v.min():6.1f}..{v.max():6.1f}"
-        )
-    print(f"{len(scene)} cameras loaded from {scene.root} ({scene.format}); projection backend {args.backend}")
+    run_hull(scene, args, [out_dir / "dino_hull.ply", out_dir / "dino_hull.npz"])
+    if args.scene is None:
+        print(f"published tight box of the dino: {list(DEMO_BBOX[0])} - {list(DEMO_BBOX[1])}")
     return 0
 
 
@@ -103,14 +236,41 @@ def build_parser() -> argparse.ArgumentParser:
     def common(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("--backend", default="auto", choices=[*backends.BACKENDS, "auto"])
         sub.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+        sub.add_argument("--resolution", type=int, default=128, help="voxels along the longest side of the box")
+        sub.add_argument("--bbox", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                         help="reconstruction box (default: from the silhouettes)")
+        sub.add_argument("--views", help="views to use, e.g. 0,3,5 or 0-7")
+        sub.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    def hull_options(sub: argparse.ArgumentParser) -> None:
+        sub.add_argument("--octree", action="store_true", help="octree (Szeliski 93) instead of the dense grid")
+        sub.add_argument("--conservative", action="store_true", help="test whole voxel footprints (hull contains "
+                         "the object)")
+        sub.add_argument("--outside", choices=["keep", "carve"], default="keep",
+                         help="a voxel outside an image: that view says nothing (keep) or carves it")
+        sub.add_argument("--min-views", type=int, default=1, help="keep voxels seen by at least K views")
+        sub.add_argument("--silhouettes", choices=["threshold", "chroma", "background"],
+                         help="silhouette method (default: the scene's masks/, else threshold)")
+        sub.add_argument("--background", help="folder of empty-scene frames for --silhouettes background")
+        sub.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the mesh")
+        sub.add_argument("--no-color", action="store_true", help="mesh without vertex colours")
+
+    hull = verbs.add_parser("hull", help="visual hull of a scene")
+    hull.add_argument("scene", help="scene folder (Middlebury, Oxford, COLMAP, NeRF)")
+    common(hull)
+    hull_options(hull)
+    hull.add_argument("--out", required=True, help="output: .npz grid, or .ply / .obj / .glb mesh")
+    hull.set_defaults(run=cmd_hull)
+
+    demo = verbs.add_parser("demo", help="reconstruct the bundled dinoSparseRing scene")
+    demo.add_argument("scene", nargs="?", default=None, help="another scene folder instead of the bundled one")
+    common(demo)
+    hull_options(demo)
+    demo.add_argument("--out", default="out/demo", help="output folder (dino_hull.ply, dino_hull.npz)")
+    demo.set_defaults(run=cmd_demo)
 
     info = verbs.add_parser("info", help="versions, backends and devices found")
     info.set_defaults(run=cmd_info)
-
-    demo = verbs.add_parser("demo", help="run on the bundled dinoSparseRing scene")
-    demo.add_argument("scene", nargs="?", default=None, help="another scene folder instead of the bundled one")
-    common(demo)
-    demo.set_defaults(run=cmd_demo)
 
     bench = verbs.add_parser("bench", help="run perf/ benchmarks (arguments go to perf/run.py)")
     bench.add_argument("bench_args", nargs=argparse.REMAINDER)

@@ -45,7 +45,7 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
     padded = np.pad(field, 1, constant_values=outside)
     if not (padded.max() > level):
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-    vertices, faces, normals, _ = marching_cubes(padded, level=level, gradient_direction="ascent")
+    vertices, faces, normals, _ = marching_cubes(padded, level=level, gradient_direction="ascent", allow_degenerate=False)
     vertices = grid.origin + (vertices - 1.0 + 0.5) * grid.voxel_size  # padded index -> voxel centre -> world
     return trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False)
 
@@ -59,7 +59,9 @@ def occupancy_to_mesh(volume: Volume, *, smooth_iterations: int = 0):
     """
     import trimesh
 
-    mesh = scalar_to_mesh(volume.occupancy.astype(np.float32), volume.grid, 0.5)
+    # just below 0.5: ambiguous faces (diagonal voxels) resolve as connected instead of tying, which would leave
+    # edges shared by four faces; vertices move by 1e-3 voxel
+    mesh = scalar_to_mesh(volume.occupancy.astype(np.float32), volume.grid, 0.5 - 1e-3)
     if smooth_iterations and len(mesh.faces):
         trimesh.smoothing.filter_taubin(mesh, iterations=int(smooth_iterations))
     return mesh
@@ -108,3 +110,86 @@ def save_points(points, path: str | Path, colors=None) -> None:
         colors = np.hstack([colors, np.full((len(colors), 1), 255, np.uint8)])
     cloud = trimesh.PointCloud(points, colors=colors)
     _atomic_export(lambda name: cloud.export(name, file_type="ply"), path)
+
+
+def render_mask(mesh, camera) -> np.ndarray:
+    """(H, W) bool: the pixels whose centres the mesh covers in ``camera``'s image (its silhouette).
+
+    Triangles are filled one by one (1/16-pixel precision), so overlapping faces never cancel; faces with a vertex
+    behind the camera are skipped.
+    """
+    import cv2
+
+    if camera.image_size is None:
+        raise ValueError("render_mask needs a camera with an image size")
+    width, height = camera.image_size
+    image = np.zeros((height, width), np.uint8)
+    if len(mesh.faces) == 0:
+        return image.astype(bool)
+    pixels, depth = camera.project(np.asarray(mesh.vertices))
+    in_front = np.all(depth[mesh.faces] > 0, axis=1)
+    limit = 4 * max(width, height)  # keeps fixed-point coordinates in range; such faces are off-image anyway
+    triangles = np.clip(pixels[mesh.faces[in_front]], -limit, limit)
+    for triangle in np.round(triangles * 16).astype(np.int32):
+        cv2.fillConvexPoly(image, triangle, 1, lineType=cv2.LINE_8, shift=4)
+    return image.astype(bool)
+
+
+def vertex_colors_from_views(mesh, volume: Volume, cameras, images, *, candidates: int = 3) -> np.ndarray:
+    """(N, 3) uint8 colour of each vertex from the best-facing view that sees it.
+
+    For each vertex the views are ranked by the cosine between its normal and the direction to the camera; the
+    first of the ``candidates`` best whose line of sight leaves the volume without crossing an occupied voxel gives
+    the colour (bilinear sample). Vertices no candidate sees take the best-facing view's colour anyway.
+
+    Args:
+        mesh: the surface of ``volume`` (outward normals). cameras, images: V views, images (H, W, 3) uint8.
+    """
+    import cv2
+
+    vertices = np.asarray(mesh.vertices, dtype=np.float64)
+    normals = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    if len(vertices) == 0:
+        return np.zeros((0, 3), np.uint8)
+    centres = np.stack([camera.center for camera in cameras])  # (V, 3)
+    to_camera = centres[None] - vertices[:, None]  # (N, V, 3)
+    facing = np.einsum("nvk,nk->nv", to_camera, normals) / np.linalg.norm(to_camera, axis=2)
+    projected = [camera.project(vertices) for camera in cameras]
+    for view, (pixels, depth) in enumerate(projected):
+        width, height = cameras[view].image_size
+        inside = (depth > 0) & np.all(pixels >= -0.5, axis=1) & (pixels[:, 0] < width - 0.5) & (pixels[:, 1] < height - 0.5)
+        facing[~inside, view] = -np.inf
+    ranked = np.argsort(-facing, axis=1)[:, :candidates]
+    chosen = ranked[:, 0].copy()
+    decided = np.zeros(len(vertices), bool)
+    grid = volume.grid
+    step = 0.5 * grid.voxel_size
+    n_steps = int(np.ceil(np.linalg.norm(np.array(grid.shape)) * grid.voxel_size / step)) + 1
+    for rank in range(ranked.shape[1]):
+        todo = np.flatnonzero(~decided)
+        if len(todo) == 0:
+            break
+        views = ranked[todo, rank]
+        direction = centres[views] - vertices[todo]
+        direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+        blocked = np.zeros(len(todo), bool)
+        for s in range(3, n_steps):  # start 1.5 voxels out: clear of the vertex's own voxels
+            points = vertices[todo] + direction * (s * step)
+            index = np.floor((points - grid.origin) / grid.voxel_size).astype(np.int64)
+            valid = np.all((index >= 0) & (index < np.array(grid.shape)), axis=1)
+            if not valid.any():
+                break
+            hit = np.zeros(len(todo), bool)
+            hit[valid] = volume.occupancy[tuple(index[valid].T)]
+            blocked |= hit
+        visible = ~blocked & np.isfinite(facing[todo, views])
+        chosen[todo[visible]] = views[visible]
+        decided[todo[visible]] = True
+    colors = np.zeros((len(vertices), 3), np.uint8)
+    for view in np.unique(chosen):
+        members = np.flatnonzero(chosen == view)
+        pixels = projected[view][0][members].astype(np.float32)
+        sampled = cv2.remap(np.asarray(images[view]), pixels[:, 0:1], pixels[:, 1:2], interpolation=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_REPLICATE)
+        colors[members] = sampled.reshape(-1, 3)
+    return colors

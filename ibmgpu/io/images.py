@@ -48,6 +48,14 @@ def _jpeg_size(path: Path) -> tuple[int, int] | None:
             f.seek(length - 2, 1)
 
 
+def folder_images(folder: str | Path) -> list[Path]:
+    """Image files directly in ``folder``, sorted by name (empty when there are none)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise SceneFormatError("folder not found", folder)
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+
+
 def image_size(path: str | Path) -> tuple[int, int]:
     """(width, height) of an image file, from its header where the format allows (PNG, JPEG), else by decoding.
 

@@ -17,14 +17,9 @@ import numpy as np
 from ..camera import Camera, orient_projections
 from ..errors import SceneFormatError
 from ._common import SceneRecord
-from .images import IMAGE_SUFFIXES, image_size
+from .images import folder_images, image_size
 
 _VIFF_KEY = re.compile(r"<(viff(\d+)_matrix)\b")
-
-
-def folder_images(folder: Path) -> list[Path]:
-    """Image files directly in ``folder``, sorted by name."""
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
 def _cameras_from_matrices(matrices: list[np.ndarray], paths: list[Path], source: Path) -> SceneRecord:

@@ -1,0 +1,202 @@
+"""Silhouettes from images: threshold + morphology, chroma key, and statistical background subtraction.
+
+Each method maps an (H, W, 3) uint8 RGB image to an (H, W) bool mask (True = object). Holes of a silhouette carve
+tunnels into a hull while extra object pixels only loosen it, so every method errs towards the object: the
+Middlebury recipe dilates more than it erodes, and chroma key fills holes enclosed by the object.
+
+- :func:`threshold_silhouette`: brightness above a threshold, then dilation and erosion (the Middlebury recipe:
+  0.19, dilate 10 px, erode 7 px).
+- :func:`chroma_key`: the pixel's chromaticity far from the key colour's (e.g. a blue turntable); too-dark pixels
+  are background.
+- :class:`BackgroundModel`: per-pixel mean and spread from frames of the empty scene; a pixel is object when its
+  colour departs from the background's in chromaticity, or is much darker or brighter than any shading of it
+  (Horprasert, Harwood & Davis 1999: brightness and chromaticity distortion). Thresholds come from a target
+  detection rate on the background frames themselves.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+
+Method = Literal["threshold", "chroma", "background"]
+METHODS = ("threshold", "chroma", "background")
+
+
+def _check_image(image: np.ndarray, what: str = "image") -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"{what} must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
+    return image
+
+
+def _disk(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """The mask with every background region not connected to the image border turned to object."""
+    padded = np.pad(mask.astype(np.uint8), 1)
+    flood = padded.copy()
+    cv2.floodFill(flood, None, (0, 0), 2)
+    return ((flood != 2) | (padded == 1))[1:-1, 1:-1]
+
+
+def threshold_silhouette(image: np.ndarray, *, threshold: float = 0.19, dilate: int = 10, erode: int = 7,
+                         channel: Literal["max", "gray"] = "max") -> np.ndarray:
+    """Object where brightness > ``threshold`` (0..1), then dilation by ``dilate`` px and erosion by ``erode`` px.
+
+    ``channel="max"`` takes the brightest channel (a coloured object on black counts fully); "gray" the luma.
+    """
+    image = _check_image(image)
+    if not 0 <= threshold < 1:
+        raise ValueError(f"threshold must be in [0, 1), got {threshold}")
+    if dilate < 0 or erode < 0:
+        raise ValueError(f"dilate and erode must be >= 0 pixels, got {dilate}, {erode}")
+    if channel == "max":
+        brightness = image.max(axis=2)
+    elif channel == "gray":
+        brightness = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    else:
+        raise ValueError(f"channel must be 'max' or 'gray', got {channel!r}")
+    mask = (brightness > threshold * 255).astype(np.uint8)
+    if dilate:
+        mask = cv2.dilate(mask, _disk(dilate))
+    if erode:
+        mask = cv2.erode(mask, _disk(erode), borderType=cv2.BORDER_REPLICATE)
+    return mask.astype(bool)
+
+
+def chromaticity(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) float32 ``rgb / (r + g + b)`` (zero for black pixels)."""
+    rgb = image.astype(np.float32)
+    total = rgb.sum(axis=2, keepdims=True)
+    return np.divide(rgb, total, out=np.zeros_like(rgb), where=total > 0)
+
+
+def estimate_key_color(image: np.ndarray, *, border: int = 8, min_brightness: float = 0.15) -> np.ndarray:
+    """The median colour of the image's border strips, skipping pixels darker than ``min_brightness`` (frames)."""
+    image = _check_image(image)
+    strips = np.concatenate([image[:border].reshape(-1, 3), image[-border:].reshape(-1, 3),
+                             image[:, :border].reshape(-1, 3), image[:, -border:].reshape(-1, 3)])
+    bright = strips[strips.max(axis=1) > min_brightness * 255]
+    if len(bright) == 0:
+        raise ValueError("cannot estimate the key colour: the image border is dark; pass key=(r, g, b)")
+    return np.median(bright, axis=0)
+
+
+def chroma_key(image: np.ndarray, *, key=None, threshold: float = 0.12, min_brightness: float = 0.15,
+               open_radius: int = 2, fill: bool = True, min_area: float = 0.002) -> np.ndarray:
+    """Object where the pixel's chromaticity is farther than ``threshold`` from the key colour's.
+
+    Args:
+        image: (H, W, 3) uint8 RGB. key: the background colour (r, g, b) 0..255; default: estimated from the border
+            (:func:`estimate_key_color`).
+        threshold: Euclidean distance in chromaticity ``rgb / (r + g + b)`` (0..~1.2).
+        min_brightness: pixels whose brightest channel is below this (0..1) are background (black frames).
+        open_radius: opening (px) that removes speckle; fill: fill holes enclosed by the object.
+        min_area: drop connected components smaller than this fraction of the image.
+    """
+    image = _check_image(image)
+    key = estimate_key_color(image) if key is None else np.asarray(key, dtype=np.float64)
+    if key.shape != (3,) or key.sum() <= 0:
+        raise ValueError(f"key must be an (r, g, b) colour, got {key!r}")
+    key_chroma = (key / key.sum()).astype(np.float32)
+    distance = np.linalg.norm(chromaticity(image) - key_chroma, axis=2)
+    mask = (distance > threshold) & (image.max(axis=2) >= min_brightness * 255)
+    mask = mask.astype(np.uint8)
+    if open_radius:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(open_radius))
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_area * mask.size)
+    keep = keep[keep != 0]
+    mask = np.isin(labels, keep)
+    return fill_holes(mask) if fill else mask
+
+
+@dataclass(frozen=True)
+class BackgroundModel:
+    """Per-pixel background statistics (Horprasert et al. 1999).
+
+    Attributes:
+        mean: (H, W, 3) float32 expected colour E. spread: (H, W, 3) float32 per-channel standard deviation s.
+        brightness_spread: (H, W) float32 RMS of the brightness distortion alpha - 1 over the frames (a).
+        chroma_spread: (H, W) float32 RMS of the chromaticity distortion (b).
+        thresholds: (tau_cd, tau_low, tau_high): normalised chromaticity distortion above tau_cd, or normalised
+            brightness distortion below tau_low / above tau_high, is object.
+    """
+
+    mean: np.ndarray
+    spread: np.ndarray
+    brightness_spread: np.ndarray
+    chroma_spread: np.ndarray
+    thresholds: tuple[float, float, float]
+
+    @staticmethod
+    def _distortions(frames: np.ndarray, mean: np.ndarray, spread: np.ndarray):
+        """Brightness distortion alpha and chromaticity distortion CD of (N, H, W, 3) frames."""
+        x = frames.astype(np.float32) / spread
+        e = mean / spread
+        alpha = (x * e).sum(-1) / np.maximum((e * e).sum(-1), 1e-12)
+        cd = np.linalg.norm(x - alpha[..., None] * e, axis=-1)
+        return alpha, cd
+
+    @classmethod
+    def fit(cls, frames: Sequence[np.ndarray], *, detection_rate: float = 0.999, min_spread: float = 2.0,
+            shadow_ratio: float = 0.5) -> BackgroundModel:
+        """Learn the model from N >= 2 frames of the empty scene.
+
+        Args:
+            detection_rate: fraction of background-frame pixels that the thresholds must classify as background.
+            min_spread: floor on the per-channel standard deviation (grey levels): noise-free frames stay stable.
+            shadow_ratio: pixels down to this fraction of the background brightness count as shaded background
+                (the lower brightness threshold is the lower of the detection-rate quantile and this).
+        """
+        stack = np.stack([_check_image(f, "background frame") for f in frames]).astype(np.float32)
+        if len(stack) < 2:
+            raise ValueError("BackgroundModel.fit needs at least 2 background frames")
+        if not 0.5 < detection_rate < 1:
+            raise ValueError(f"detection_rate must be in (0.5, 1), got {detection_rate}")
+        mean = stack.mean(axis=0)
+        spread = np.maximum(stack.std(axis=0), min_spread)
+        alpha, cd = cls._distortions(stack, mean, spread)
+        brightness_spread = np.maximum(np.sqrt(((alpha - 1) ** 2).mean(0)), 1e-3)
+        chroma_spread = np.maximum(np.sqrt((cd**2).mean(0)), 1e-3)
+        normalised_alpha = (alpha - 1) / brightness_spread
+        normalised_cd = cd / chroma_spread
+        tau_cd = float(np.quantile(normalised_cd, detection_rate))
+        tail = (1 - detection_rate) / 2
+        tau_low = float(np.quantile(normalised_alpha, tail))
+        tau_high = float(np.quantile(normalised_alpha, 1 - tail))
+        shadow = float(((shadow_ratio - 1) / brightness_spread).min())  # alpha = shadow_ratio, normalised
+        return cls(mean, spread, brightness_spread, chroma_spread, (tau_cd, min(tau_low, shadow), tau_high))
+
+    def classify(self, image: np.ndarray) -> np.ndarray:
+        """(H, W) bool object mask of an image of the same scene."""
+        image = _check_image(image)
+        if image.shape != self.mean.shape:
+            raise ValueError(f"image is {image.shape}, the background model {self.mean.shape}")
+        alpha, cd = self._distortions(image[None], self.mean, self.spread)
+        normalised_alpha = (alpha[0] - 1) / self.brightness_spread
+        normalised_cd = cd[0] / self.chroma_spread
+        tau_cd, tau_low, tau_high = self.thresholds
+        return (normalised_cd > tau_cd) | (normalised_alpha < tau_low) | (normalised_alpha > tau_high)
+
+
+def compute_silhouettes(images: Sequence[np.ndarray], method: Method, *, background=None, **options) -> list:
+    """Masks for every image by ``method``: "threshold", "chroma" or "background" (needs ``background`` frames
+    or a fitted :class:`BackgroundModel`). ``options`` go to the method."""
+    if method == "threshold":
+        return [threshold_silhouette(image, **options) for image in images]
+    if method == "chroma":
+        return [chroma_key(image, **options) for image in images]
+    if method == "background":
+        if background is None:
+            raise ValueError("method 'background' needs background frames (background=[...]) or a BackgroundModel")
+        model = background if isinstance(background, BackgroundModel) else BackgroundModel.fit(background, **options)
+        return [model.classify(image) for image in images]
+    raise ValueError(f"unknown silhouette method {method!r}; choose from {', '.join(METHODS)}")
