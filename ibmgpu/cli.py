@@ -12,9 +12,8 @@ import importlib.metadata
 import importlib.resources
 import platform
 import sys
-from pathlib import Path
-
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -160,8 +159,13 @@ def run_hull(scene, args, outputs: list[Path]) -> None:
     lo, hi = scene_box(args, scene.cameras, masks)
     grid = VoxelGrid.from_bbox(lo, hi, args.resolution)
     print(f"{len(scene)} views, box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}, grid {grid.shape}")
-    options = dict(backend=args.backend, device=args.device, conservative=args.conservative, outside=args.outside,
-                   min_views=args.min_views)
+    options = dict(
+        backend=args.backend,
+        device=args.device,
+        conservative=args.conservative,
+        outside=args.outside,
+        min_views=args.min_views,
+    )
     hull_started = time.perf_counter()
     if args.octree:
         bar = None
@@ -184,12 +188,16 @@ def run_hull(scene, args, outputs: list[Path]) -> None:
         volume = visual_hull(scene.cameras, masks, grid, **options)
     hull_seconds = time.perf_counter() - hull_started
     vlo, vhi = volume.occupied_bbox()
-    print(f"hull: {volume.n_occupied} voxels in {hull_seconds:.3f} s ({backends.choose_backend(args.backend, args.device)}"
-          f" on {args.device}); occupied box {np.round(vlo, 5).tolist()} - {np.round(vhi, 5).tolist()}")
+    backend = backends.choose_backend(args.backend, args.device)
+    print(
+        f"hull: {volume.n_occupied} voxels in {hull_seconds:.3f} s ({backend} on {args.device}); "
+        f"occupied box {np.round(vlo, 5).tolist()} - {np.round(vhi, 5).tolist()}"
+    )
     for path in outputs:
         colour = path.suffix.lower() in MESH_SUFFIXES and not args.no_color
-        summary = write_volume_output(volume, path, cameras=scene.cameras, images=scene.images if colour else None,
-                                      smooth=args.smooth)
+        summary = write_volume_output(
+            volume, path, cameras=scene.cameras, images=scene.images if colour else None, smooth=args.smooth
+        )
         print(f"wrote {path} ({summary})")
     print(f"total {time.perf_counter() - started:.2f} s")
 
@@ -237,20 +245,33 @@ def build_parser() -> argparse.ArgumentParser:
         sub.add_argument("--backend", default="auto", choices=[*backends.BACKENDS, "auto"])
         sub.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
         sub.add_argument("--resolution", type=int, default=128, help="voxels along the longest side of the box")
-        sub.add_argument("--bbox", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
-                         help="reconstruction box (default: from the silhouettes)")
+        sub.add_argument(
+            "--bbox",
+            type=float,
+            nargs=6,
+            metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+            help="reconstruction box (default: from the silhouettes)",
+        )
         sub.add_argument("--views", help="views to use, e.g. 0,3,5 or 0-7")
         sub.add_argument("--quiet", action="store_true", help="no progress bars")
 
     def hull_options(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("--octree", action="store_true", help="octree (Szeliski 93) instead of the dense grid")
-        sub.add_argument("--conservative", action="store_true", help="test whole voxel footprints (hull contains "
-                         "the object)")
-        sub.add_argument("--outside", choices=["keep", "carve"], default="keep",
-                         help="a voxel outside an image: that view says nothing (keep) or carves it")
+        sub.add_argument(
+            "--conservative", action="store_true", help="test whole voxel footprints (hull contains the object)"
+        )
+        sub.add_argument(
+            "--outside",
+            choices=["keep", "carve"],
+            default="keep",
+            help="a voxel outside an image: that view says nothing (keep) or carves it",
+        )
         sub.add_argument("--min-views", type=int, default=1, help="keep voxels seen by at least K views")
-        sub.add_argument("--silhouettes", choices=["threshold", "chroma", "background"],
-                         help="silhouette method (default: the scene's masks/, else threshold)")
+        sub.add_argument(
+            "--silhouettes",
+            choices=["threshold", "chroma", "background"],
+            help="silhouette method (default: the scene's masks/, else threshold)",
+        )
         sub.add_argument("--background", help="folder of empty-scene frames for --silhouettes background")
         sub.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the mesh")
         sub.add_argument("--no-color", action="store_true", help="mesh without vertex colours")

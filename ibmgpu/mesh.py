@@ -45,7 +45,9 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
     padded = np.pad(field, 1, constant_values=outside)
     if not (padded.max() > level):
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int64))
-    vertices, faces, normals, _ = marching_cubes(padded, level=level, gradient_direction="ascent", allow_degenerate=False)
+    vertices, faces, normals, _ = marching_cubes(
+        padded, level=level, gradient_direction="ascent", allow_degenerate=False
+    )
     vertices = grid.origin + (vertices - 1.0 + 0.5) * grid.voxel_size  # padded index -> voxel centre -> world
     return trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False)
 
@@ -157,7 +159,9 @@ def vertex_colors_from_views(mesh, volume: Volume, cameras, images, *, candidate
     projected = [camera.project(vertices) for camera in cameras]
     for view, (pixels, depth) in enumerate(projected):
         width, height = cameras[view].image_size
-        inside = (depth > 0) & np.all(pixels >= -0.5, axis=1) & (pixels[:, 0] < width - 0.5) & (pixels[:, 1] < height - 0.5)
+        inside = (
+            (depth > 0) & np.all(pixels >= -0.5, axis=1) & (pixels[:, 0] < width - 0.5) & (pixels[:, 1] < height - 0.5)
+        )
         facing[~inside, view] = -np.inf
     ranked = np.argsort(-facing, axis=1)[:, :candidates]
     chosen = ranked[:, 0].copy()
@@ -189,7 +193,12 @@ def vertex_colors_from_views(mesh, volume: Volume, cameras, images, *, candidate
     for view in np.unique(chosen):
         members = np.flatnonzero(chosen == view)
         pixels = projected[view][0][members].astype(np.float32)
-        sampled = cv2.remap(np.asarray(images[view]), pixels[:, 0:1], pixels[:, 1:2], interpolation=cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_REPLICATE)
+        sampled = cv2.remap(
+            np.asarray(images[view]),
+            pixels[:, 0:1],
+            pixels[:, 1:2],
+            interpolation=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         colors[members] = sampled.reshape(-1, 3)
     return colors

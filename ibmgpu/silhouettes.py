@@ -46,8 +46,14 @@ def fill_holes(mask: np.ndarray) -> np.ndarray:
     return ((flood != 2) | (padded == 1))[1:-1, 1:-1]
 
 
-def threshold_silhouette(image: np.ndarray, *, threshold: float = 0.19, dilate: int = 10, erode: int = 7,
-                         channel: Literal["max", "gray"] = "max") -> np.ndarray:
+def threshold_silhouette(
+    image: np.ndarray,
+    *,
+    threshold: float = 0.19,
+    dilate: int = 10,
+    erode: int = 7,
+    channel: Literal["max", "gray"] = "max",
+) -> np.ndarray:
     """Object where brightness > ``threshold`` (0..1), then dilation by ``dilate`` px and erosion by ``erode`` px.
 
     ``channel="max"`` takes the brightest channel (a coloured object on black counts fully); "gray" the luma.
@@ -81,16 +87,30 @@ def chromaticity(image: np.ndarray) -> np.ndarray:
 def estimate_key_color(image: np.ndarray, *, border: int = 8, min_brightness: float = 0.15) -> np.ndarray:
     """The median colour of the image's border strips, skipping pixels darker than ``min_brightness`` (frames)."""
     image = _check_image(image)
-    strips = np.concatenate([image[:border].reshape(-1, 3), image[-border:].reshape(-1, 3),
-                             image[:, :border].reshape(-1, 3), image[:, -border:].reshape(-1, 3)])
+    strips = np.concatenate(
+        [
+            image[:border].reshape(-1, 3),
+            image[-border:].reshape(-1, 3),
+            image[:, :border].reshape(-1, 3),
+            image[:, -border:].reshape(-1, 3),
+        ]
+    )
     bright = strips[strips.max(axis=1) > min_brightness * 255]
     if len(bright) == 0:
         raise ValueError("cannot estimate the key colour: the image border is dark; pass key=(r, g, b)")
     return np.median(bright, axis=0)
 
 
-def chroma_key(image: np.ndarray, *, key=None, threshold: float = 0.12, min_brightness: float = 0.15,
-               open_radius: int = 2, fill: bool = True, min_area: float = 0.002) -> np.ndarray:
+def chroma_key(
+    image: np.ndarray,
+    *,
+    key=None,
+    threshold: float = 0.12,
+    min_brightness: float = 0.15,
+    open_radius: int = 2,
+    fill: bool = True,
+    min_area: float = 0.002,
+) -> np.ndarray:
     """Object where the pixel's chromaticity is farther than ``threshold`` from the key colour's.
 
     Args:
@@ -146,12 +166,19 @@ class BackgroundModel:
         return alpha, cd
 
     @classmethod
-    def fit(cls, frames: Sequence[np.ndarray], *, detection_rate: float = 0.999, min_spread: float = 2.0,
-            shadow_ratio: float = 0.5) -> BackgroundModel:
+    def fit(
+        cls,
+        frames: Sequence[np.ndarray],
+        *,
+        detection_rate: float = 0.999,
+        min_spread: float = 2.0,
+        shadow_ratio: float = 0.5,
+    ) -> BackgroundModel:
         """Learn the model from N >= 2 frames of the empty scene.
 
         Args:
-            detection_rate: fraction of background-frame pixels that the thresholds must classify as background.
+            detection_rate: fraction of held-out background-frame pixels the thresholds must call background
+                (with 4 or more frames, statistics come from the even frames and the thresholds from the odd).
             min_spread: floor on the per-channel standard deviation (grey levels): noise-free frames stay stable.
             shadow_ratio: pixels down to this fraction of the background brightness count as shaded background
                 (the lower brightness threshold is the lower of the detection-rate quantile and this).
@@ -161,28 +188,42 @@ class BackgroundModel:
             raise ValueError("BackgroundModel.fit needs at least 2 background frames")
         if not 0.5 < detection_rate < 1:
             raise ValueError(f"detection_rate must be in (0.5, 1), got {detection_rate}")
+        statistics = cls._statistics(stack, min_spread)
+        # thresholds from frames the statistics did not see (even frames fit, odd frames test): in-sample
+        # distortions are smaller than those of new images, which would flag too much background
+        held_out = stack[1::2] if len(stack) >= 4 else stack
+        fitted = cls._statistics(stack[::2], min_spread) if len(stack) >= 4 else statistics
+        normalised_alpha, normalised_cd = cls._normalised(held_out, *fitted)
+        tau_cd = float(np.quantile(normalised_cd, detection_rate))
+        tail = (1 - detection_rate) / 2
+        tau_low = float(np.quantile(normalised_alpha, tail))
+        tau_high = float(np.quantile(normalised_alpha, 1 - tail))
+        shadow = float(((shadow_ratio - 1) / statistics[2]).min())  # alpha = shadow_ratio, normalised
+        return cls(*statistics, (tau_cd, min(tau_low, shadow), tau_high))
+
+    @classmethod
+    def _statistics(cls, stack: np.ndarray, min_spread: float):
         mean = stack.mean(axis=0)
         spread = np.maximum(stack.std(axis=0), min_spread)
         alpha, cd = cls._distortions(stack, mean, spread)
         brightness_spread = np.maximum(np.sqrt(((alpha - 1) ** 2).mean(0)), 1e-3)
         chroma_spread = np.maximum(np.sqrt((cd**2).mean(0)), 1e-3)
-        normalised_alpha = (alpha - 1) / brightness_spread
-        normalised_cd = cd / chroma_spread
-        tau_cd = float(np.quantile(normalised_cd, detection_rate))
-        tail = (1 - detection_rate) / 2
-        tau_low = float(np.quantile(normalised_alpha, tail))
-        tau_high = float(np.quantile(normalised_alpha, 1 - tail))
-        shadow = float(((shadow_ratio - 1) / brightness_spread).min())  # alpha = shadow_ratio, normalised
-        return cls(mean, spread, brightness_spread, chroma_spread, (tau_cd, min(tau_low, shadow), tau_high))
+        return mean, spread, brightness_spread, chroma_spread
+
+    @classmethod
+    def _normalised(cls, frames, mean, spread, brightness_spread, chroma_spread):
+        alpha, cd = cls._distortions(frames, mean, spread)
+        return (alpha - 1) / brightness_spread, cd / chroma_spread
 
     def classify(self, image: np.ndarray) -> np.ndarray:
         """(H, W) bool object mask of an image of the same scene."""
         image = _check_image(image)
         if image.shape != self.mean.shape:
             raise ValueError(f"image is {image.shape}, the background model {self.mean.shape}")
-        alpha, cd = self._distortions(image[None], self.mean, self.spread)
-        normalised_alpha = (alpha[0] - 1) / self.brightness_spread
-        normalised_cd = cd[0] / self.chroma_spread
+        normalised_alpha, normalised_cd = self._normalised(
+            image[None], self.mean, self.spread, self.brightness_spread, self.chroma_spread
+        )
+        normalised_alpha, normalised_cd = normalised_alpha[0], normalised_cd[0]
         tau_cd, tau_low, tau_high = self.thresholds
         return (normalised_cd > tau_cd) | (normalised_alpha < tau_low) | (normalised_alpha > tau_high)
 

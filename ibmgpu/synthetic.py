@@ -111,6 +111,11 @@ class DentedBox(Solid):
     def bbox(self):
         return Box(self.center, self.half_size).bbox()
 
+    def dent_occupancy(self, grid: VoxelGrid) -> np.ndarray:
+        """(nx, ny, nz) bool: voxel centres in the dent (inside the box, outside the solid)."""
+        X = grid.centers()
+        return (Box(self.center, self.half_size).sdf(X) <= 0) & ~self.contains(X)
+
 
 SOLIDS = ("sphere", "box", "torus", "dented_box")
 

@@ -96,11 +96,14 @@ def stack_silhouettes(cameras: Sequence[Camera], masks) -> np.ndarray:
         stack[view] = mask != 0
         area = int(stack[view].sum())
         if area == 0:
-            raise ValueError(f"mask {view} is empty: the object is not seen there; fix the silhouettes or drop the "
-                             "view (--views)")
+            raise ValueError(
+                f"mask {view} is empty: the object is not seen there; fix the silhouettes or drop the view (--views)"
+            )
         if area == mask.size:
-            raise ValueError(f"mask {view} is all object: it constrains nothing, which usually means a wrong "
-                             "silhouette threshold; fix the silhouettes or drop the view (--views)")
+            raise ValueError(
+                f"mask {view} is all object: it constrains nothing, which usually means a wrong "
+                "silhouette threshold; fix the silhouettes or drop the view (--views)"
+            )
     return stack
 
 
@@ -168,8 +171,16 @@ def visual_hull(
         ValueError: bad masks, options or box; an empty hull. MemoryBudgetError: the grid does not fit the budget.
     """
     if octree:
-        return visual_hull_octree(cameras, masks, grid, backend=backend, device=device, conservative=conservative,
-                                  outside=outside, min_views=min_views).to_volume()
+        return visual_hull_octree(
+            cameras,
+            masks,
+            grid,
+            backend=backend,
+            device=device,
+            conservative=conservative,
+            outside=outside,
+            min_views=min_views,
+        ).to_volume()
     options = HullOptions(conservative, outside, min_views)
     check_allocation(grid.n_voxels * 2, f"dense hull of {grid.shape} voxels")
     name, views = _prepare(cameras, masks, grid, options, backend, device)
@@ -202,8 +213,9 @@ class OctreeHull:
         occupancy = np.zeros(padded_shape, bool)
         for size, cells in self.inside.items():
             if len(cells):
-                blocks = occupancy.reshape(padded_shape[0] // size, size, padded_shape[1] // size, size,
-                                           padded_shape[2] // size, size)
+                blocks = occupancy.reshape(
+                    padded_shape[0] // size, size, padded_shape[1] // size, size, padded_shape[2] // size, size
+                )
                 blocks[cells[:, 0] // size, :, cells[:, 1] // size, :, cells[:, 2] // size, :] = True
         occupancy[tuple(self.voxels.T)] = True
         nx, ny, nz = self.grid.shape

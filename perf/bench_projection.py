@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,24 @@ def opencv_peer(cameras, X: np.ndarray):
     return results
 
 
+def implementations(device: str, cameras, P: np.ndarray, X: np.ndarray, with_opencv: bool) -> dict:
+    """name -> (zero-argument call, backend to synchronise)."""
+    calls = {}
+    if device == "cpu":
+        calls["numpy-by-hand"] = (partial(numpy_by_hand, P, X), "numpy")
+        if with_opencv:  # OpenCV takes ~15 s per call at 1e6 points x 36 views
+            calls["opencv"] = (partial(opencv_peer, cameras, X), "numpy")
+        calls["ibmgpu-numpy"] = (partial(ibmgpu.project_points, P, X, backend="numpy"), "numpy")
+    for backend in backends.ACCELERATED_BACKENDS:
+        try:
+            backends.start_backend(backend, device)
+        except backends.BackendUnavailableError as error:
+            print(f"skip {backend} on {device}: {error}")
+            continue
+        calls[f"ibmgpu-{backend}"] = (partial(ibmgpu.project_points, P, X, backend=backend, device=device), backend)
+    return calls
+
+
 def run(device: str, quick: bool) -> list[Timing]:
     sizes = [(36, 100_000)] if quick else [(36, 100_000), (36, 1_000_000)]
     timings = []
@@ -45,24 +64,9 @@ def run(device: str, quick: bool) -> list[Timing]:
         P = np.stack([c.P for c in cameras])
         X = np.random.default_rng(0).uniform(-1, 1, (points, 3))
         case = f"{views} views x {points} points"
-        work = views * points
-        implementations = {}
-        if device == "cpu":
-            implementations["numpy-by-hand"] = (lambda: numpy_by_hand(P, X), "numpy")
-            if points <= 100_000:  # OpenCV takes ~15 s per call at 1e6 points x 36 views
-                implementations["opencv"] = (lambda: opencv_peer(cameras, X), "numpy")
-            implementations["ibmgpu-numpy"] = (lambda: ibmgpu.project_points(P, X, backend="numpy"), "numpy")
-        for backend in backends.ACCELERATED_BACKENDS:
-            try:
-                backends.start_backend(backend, device)
-            except backends.BackendUnavailableError as error:
-                print(f"skip {backend} on {device}: {error}")
-                continue
-            implementations[f"ibmgpu-{backend}"] = (
-                lambda b=backend: ibmgpu.project_points(P, X, backend=b, device=device), backend)
-        for name, (fn, backend) in implementations.items():
-            stats = time_call(fn, repeats=3 if quick else 7, sync=lambda b=backend: synchronize(b, device))
-            timings.append(Timing("projection", case, name, device, work, "point·view", **stats))
+        for name, (call, backend) in implementations(device, cameras, P, X, points <= 100_000).items():
+            stats = time_call(call, repeats=3 if quick else 7, sync=partial(synchronize, backend, device))
+            timings.append(Timing("projection", case, name, device, views * points, "point·view", **stats))
     return timings
 
 

@@ -64,14 +64,23 @@ def time_call(fn: Callable[[], object], *, repeats: int = 7, sync: Callable[[], 
         fn()
         sync()
         samples.append(time.perf_counter() - start)
-    return {"first_call_s": first, "median_s": statistics.median(samples), "min_s": min(samples),
-            "max_s": max(samples), "repeats": repeats}
+    return {
+        "first_call_s": first,
+        "median_s": statistics.median(samples),
+        "min_s": min(samples),
+        "max_s": max(samples),
+        "repeats": repeats,
+    }
 
 
 def gpu_name() -> str | None:
     try:
-        output = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total", "--format=csv,noheader"],
-                                capture_output=True, text=True, timeout=10)
+        output = subprocess.run(
+            ["nvidia-smi", "--query-gpu=name,memory.total", "--format=csv,noheader"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except (OSError, subprocess.TimeoutExpired):
         return None
     return output.stdout.strip().splitlines()[0] if output.returncode == 0 and output.stdout.strip() else None
@@ -90,8 +99,15 @@ def cpu_name() -> str:
 def machine() -> dict:
     import numpy as np
 
-    info = {"host": platform.node(), "cpu": cpu_name(), "cores": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "gpu": gpu_name(), "time": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
+    info = {
+        "host": platform.node(),
+        "cpu": cpu_name(),
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "gpu": gpu_name(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
     for package in ("warp", "taichi"):
         try:
             module = __import__(package)
@@ -105,8 +121,10 @@ def markdown_table(timings: list[Timing], baseline: str) -> str:
     """One row per timing; ``vs <baseline>`` is the speed-up over the baseline implementation of the same case."""
     reference = {(t.case, t.device): t.median_s for t in timings if t.implementation == baseline}
     reference.update({(t.case, None): t.median_s for t in timings if t.implementation == baseline})
-    rows = [f"| case | implementation | device | first call (s) | median (s) | spread (s) | throughput | vs {baseline} |",
-            "|---|---|---|---:|---:|---:|---:|---:|"]
+    rows = [
+        f"| case | implementation | device | first call (s) | median (s) | spread (s) | throughput | vs {baseline} |",
+        "|---|---|---|---:|---:|---:|---:|---:|",
+    ]
     for t in timings:
         base = reference.get((t.case, None))
         ratio = f"{base / t.median_s:.1f}x" if base else "-"
@@ -122,8 +140,7 @@ def write_results(family: str, timings: list[Timing], baseline: str, device_tag:
     RESULTS.mkdir(parents=True, exist_ok=True)
     meta = machine()
     stem = f"{family}-{meta['host']}-{device_tag}"
-    record = {"family": family, "machine": meta,
-              "timings": [asdict(t) | {"throughput": t.throughput} for t in timings]}
+    record = {"family": family, "machine": meta, "timings": [asdict(t) | {"throughput": t.throughput} for t in timings]}
     path = RESULTS / f"{stem}.json"
     path.write_text(json.dumps(record, indent=2) + "\n")
     table = markdown_table(timings, baseline)

@@ -1,6 +1,12 @@
 """Command line smoke tests (run in-process through ``ibmgpu.cli.main``)."""
 
+import cv2
+import numpy as np
+import trimesh
+
+import ibmgpu
 from ibmgpu.cli import bundled_scene_path, main
+from ibmgpu.synthetic import make_scene
 
 
 def test_info_lists_backends(capsys):
@@ -10,11 +16,57 @@ def test_info_lists_backends(capsys):
         assert any(row.split()[:2] == [line, "cpu"] for row in out.splitlines() if row.startswith("  ")), line
 
 
-def test_demo_reports_the_bundled_scene(capsys):
+def test_demo_reconstructs_the_bundled_scene(tmp_path, capsys):
     assert (bundled_scene_path() / "dinoSR_par.txt").is_file()
     assert (bundled_scene_path() / "SOURCE.txt").is_file() and (bundled_scene_path() / "README.txt").is_file()
-    assert main(["demo", "--backend", "numpy"]) == 0
-    assert "16 cameras loaded" in capsys.readouterr().out
+    assert main(["demo", "--resolution", "48", "--out", str(tmp_path), "--quiet", "--octree"]) == 0
+    out = capsys.readouterr().out
+    assert "16 views" in out and "octree: cells tested" in out
+    mesh = trimesh.load(tmp_path / "dino_hull.ply")
+    assert mesh.is_watertight and len(mesh.visual.vertex_colors) == len(mesh.vertices)
+    volume = ibmgpu.Volume.load(tmp_path / "dino_hull.npz")
+    assert volume.n_occupied > 1000
+
+
+def test_hull_verb_on_a_scene_folder(tmp_path, capsys):
+    folder = make_scene("torus", 6, width=48, height=36).write(tmp_path / "torus")
+    out = tmp_path / "torus.npz"
+    assert (
+        main(
+            [
+                "hull",
+                str(folder),
+                "--resolution",
+                "24",
+                "--out",
+                str(out),
+                "--quiet",
+                "--views",
+                "0-4",
+                "--conservative",
+                "--outside",
+                "carve",
+                "--backend",
+                "warp",
+            ]
+        )
+        == 0
+    )
+    assert "5 views" in capsys.readouterr().out
+    assert ibmgpu.Volume.load(out).grid.shape[0] == 24 or max(ibmgpu.Volume.load(out).grid.shape) == 24
+
+
+def test_failed_hull_writes_nothing(tmp_path, capsys):
+    folder = make_scene("sphere", 3, width=32, height=24).write(tmp_path / "s")
+    cv2.imwrite(str(folder / "masks" / "view001.png"), np.zeros((24, 32), np.uint8))  # empty silhouette
+    out = tmp_path / "hull.ply"
+    assert main(["hull", str(folder), "--resolution", "16", "--out", str(out), "--quiet"]) == 2
+    assert "mask 1 is empty" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]
+    assert main(["hull", str(folder), "--out", str(tmp_path / "hull.stl")]) == 2
+    assert "unknown extension" in capsys.readouterr().err
+    assert main(["hull", str(folder), "--views", "7", "--out", str(out)]) == 2
+    assert "--views [7] do not exist" in capsys.readouterr().err
 
 
 def test_bad_scene_is_a_clear_error(tmp_path, capsys):

@@ -117,3 +117,25 @@ def test_coloured_points_ply(tmp_path, rng):
     cloud = trimesh.load(tmp_path / "p.ply")
     np.testing.assert_allclose(cloud.vertices, points, rtol=1e-6)
     np.testing.assert_array_equal(cloud.colors[:, :3], colors)
+
+
+def test_occupancy_meshes_are_manifold_even_with_diagonal_voxels(rng):
+    grid = VoxelGrid((0.0, 0.0, 0.0), 1.0, (12, 12, 12))
+    occupancy = rng.random(grid.shape) > 0.6  # many voxels touching only along edges or corners
+    mesh = Volume(grid, occupancy).to_mesh()
+    assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
+
+
+def test_vertex_colours_come_from_the_views():
+    from ibmgpu.mesh import vertex_colors_from_views
+    from ibmgpu.synthetic import texture
+
+    scene = make_scene("sphere", 10, width=96, height=72, shading=False)
+    grid = scene.grid(40)
+    volume = ibmgpu.visual_hull(scene.cameras, scene.masks, grid)
+    mesh = volume.to_mesh(smooth_iterations=10)
+    colors = vertex_colors_from_views(mesh, volume, scene.cameras, scene.images)
+    # compare with the texture at the nearest point of the true sphere
+    truth = texture(mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True) * 0.5) * 255
+    error = np.abs(colors.astype(float) - truth).mean(axis=1)
+    assert np.median(error) < 25

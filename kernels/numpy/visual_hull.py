@@ -16,9 +16,10 @@ All three backends share this contract (module ``visual_hull``, same names and a
   carved by that view; one wholly behind is carved only when ``carve_outside``. Seeing is the point rule's.
 - A voxel is occupied when no view carves it and at least ``min_views`` views see it.
 - Octree cells (cubes of ``cell_size`` voxels from integer corner ``(i0, j0, k0)``) are classified with the
-  footprint rule (a rectangle covers the pixels ``floor(min + 0.5) .. floor(max + 0.5)``): CARVED if a view carves the whole cell, INSIDE if every view either holds the rectangle wholly
-  inside the image and wholly object (a *full* view) or cannot see any of its voxels, with at least ``min_views``
-  full views; else AMBIGUOUS (subdivide). Either verdict then holds for every voxel inside, under both rules.
+  footprint rule (a rectangle covers the pixels ``floor(min + 0.5) .. floor(max + 0.5)``): CARVED if a view carves
+  the whole cell, INSIDE if every view either holds the rectangle wholly inside the image and wholly object (a
+  *full* view) or cannot see any of its voxels, with at least ``min_views`` full views; else AMBIGUOUS
+  (subdivide). Either verdict then holds for every voxel inside, under both rules.
 """
 
 from typing import NamedTuple

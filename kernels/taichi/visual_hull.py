@@ -16,8 +16,9 @@ CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
 
 
 @ti.func
-def point_verdict(Q: ti.template(), silhouettes: ti.template(), view: ti.i32, X: ti.math.vec3,
-                  carve_outside: ti.i32) -> ti.i32:
+def point_verdict(
+    Q: ti.template(), silhouettes: ti.template(), view: ti.i32, X: ti.math.vec3, carve_outside: ti.i32
+) -> ti.i32:
     """SEES and/or CARVES for the point X in index space (a voxel centre)."""
     p = project(Q, view, X)
     height = ti.cast(silhouettes.shape[1], ti.f32)
@@ -35,8 +36,9 @@ def point_verdict(Q: ti.template(), silhouettes: ti.template(), view: ti.i32, X:
 
 
 @ti.func
-def footprint_verdict(Q: ti.template(), counts: ti.template(), view: ti.i32, low: ti.math.vec3, size: ti.f32,
-                      carve_outside: ti.i32) -> ti.i32:
+def footprint_verdict(
+    Q: ti.template(), counts: ti.template(), view: ti.i32, low: ti.math.vec3, size: ti.f32, carve_outside: ti.i32
+) -> ti.i32:
     """CARVES / FULL / NEUTRAL for the cube [low, low + size] in index space, from its projected rectangle."""
     height = counts.shape[1] - 1
     width = counts.shape[2] - 1
@@ -73,8 +75,17 @@ def footprint_verdict(Q: ti.template(), counts: ti.template(), view: ti.i32, low
 
 
 @ti.func
-def voxel_occupied(Q: ti.template(), silhouettes: ti.template(), counts: ti.template(), i: ti.i32, j: ti.i32,
-                   k: ti.i32, conservative: ti.i32, carve_outside: ti.i32, min_views: ti.i32) -> ti.u8:
+def voxel_occupied(
+    Q: ti.template(),
+    silhouettes: ti.template(),
+    counts: ti.template(),
+    i: ti.i32,
+    j: ti.i32,
+    k: ti.i32,
+    conservative: ti.i32,
+    carve_outside: ti.i32,
+    min_views: ti.i32,
+) -> ti.u8:
     """1 if voxel (i, j, k) survives every view (early exit on the first carving view)."""
     seen = 0
     carved = 0
@@ -91,27 +102,46 @@ def voxel_occupied(Q: ti.template(), silhouettes: ti.template(), counts: ti.temp
 
 
 @ti.kernel
-def hull_dense_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
-                      counts: ti.types.ndarray(dtype=ti.i32, ndim=3), conservative: ti.i32, carve_outside: ti.i32,
-                      min_views: ti.i32, occupancy: ti.types.ndarray(dtype=ti.u8, ndim=3)):
+def hull_dense_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    conservative: ti.i32,
+    carve_outside: ti.i32,
+    min_views: ti.i32,
+    occupancy: ti.types.ndarray(dtype=ti.u8, ndim=3),
+):
     for i, j, k in ti.ndrange(occupancy.shape[0], occupancy.shape[1], occupancy.shape[2]):
         occupancy[i, j, k] = voxel_occupied(Q, silhouettes, counts, i, j, k, conservative, carve_outside, min_views)
 
 
 @ti.kernel
-def hull_voxels_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
-                       counts: ti.types.ndarray(dtype=ti.i32, ndim=3), voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                       conservative: ti.i32, carve_outside: ti.i32, min_views: ti.i32,
-                       occupancy: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+def hull_voxels_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    conservative: ti.i32,
+    carve_outside: ti.i32,
+    min_views: ti.i32,
+    occupancy: ti.types.ndarray(dtype=ti.u8, ndim=1),
+):
     for n in range(voxels.shape[0]):
-        occupancy[n] = voxel_occupied(Q, silhouettes, counts, voxels[n, 0], voxels[n, 1], voxels[n, 2], conservative,
-                                      carve_outside, min_views)
+        occupancy[n] = voxel_occupied(
+            Q, silhouettes, counts, voxels[n, 0], voxels[n, 1], voxels[n, 2], conservative, carve_outside, min_views
+        )
 
 
 @ti.kernel
-def classify_cells_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
-                          cells: ti.types.ndarray(dtype=ti.i32, ndim=2), cell_size: ti.f32, carve_outside: ti.i32,
-                          min_views: ti.i32, status: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+def classify_cells_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    cells: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    cell_size: ti.f32,
+    carve_outside: ti.i32,
+    min_views: ti.i32,
+    status: ti.types.ndarray(dtype=ti.u8, ndim=1),
+):
     for n in range(cells.shape[0]):
         settled, n_full, carved = 1, 0, 0
         low = ti.math.vec3(cells[n, 0], cells[n, 1], cells[n, 2])
@@ -151,28 +181,47 @@ def upload_hull_views(Q, silhouettes, counts, *, device="cpu") -> HullViews:
     """Copy ``Q`` (V, 3, 4), ``silhouettes`` (V, H, W) uint8 and ``counts`` (V, H + 1, W + 1) int32 to the device."""
     if device == "cpu":  # NumPy arrays are used in place on the CPU: no copy
         return HullViews(np.ascontiguousarray(Q, np.float32), silhouettes, counts)
-    return HullViews(_device_array(np.asarray(Q, np.float32), ti.f32), _device_array(silhouettes, ti.u8),
-                     _device_array(counts, ti.i32))
+    return HullViews(
+        _device_array(np.asarray(Q, np.float32), ti.f32),
+        _device_array(silhouettes, ti.u8),
+        _device_array(counts, ti.i32),
+    )
 
 
 def hull_dense(views, shape, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
     occupancy = np.empty(tuple(shape), np.uint8)
-    hull_dense_kernel(views.Q, views.silhouettes, views.counts, int(conservative), int(carve_outside), int(min_views),
-                      occupancy)
+    hull_dense_kernel(
+        views.Q, views.silhouettes, views.counts, int(conservative), int(carve_outside), int(min_views), occupancy
+    )
     return occupancy
 
 
 def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
     occupancy = np.zeros(len(voxels), np.uint8)
     if len(voxels):
-        hull_voxels_kernel(views.Q, views.silhouettes, views.counts, np.ascontiguousarray(voxels, np.int32),
-                           int(conservative), int(carve_outside), int(min_views), occupancy)
+        hull_voxels_kernel(
+            views.Q,
+            views.silhouettes,
+            views.counts,
+            np.ascontiguousarray(voxels, np.int32),
+            int(conservative),
+            int(carve_outside),
+            int(min_views),
+            occupancy,
+        )
     return occupancy
 
 
 def classify_cells(views, cells, cell_size, *, carve_outside=False, min_views=1, device="cpu"):
     status = np.zeros(len(cells), np.uint8)
     if len(cells):
-        classify_cells_kernel(views.Q, views.counts, np.ascontiguousarray(cells, np.int32), float(cell_size),
-                              int(carve_outside), int(min_views), status)
+        classify_cells_kernel(
+            views.Q,
+            views.counts,
+            np.ascontiguousarray(cells, np.int32),
+            float(cell_size),
+            int(carve_outside),
+            int(min_views),
+            status,
+        )
     return status

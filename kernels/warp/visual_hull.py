@@ -19,8 +19,15 @@ CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
 
 
 @wp.func
-def point_verdict(Q: wp.array3d(dtype=wp.float32), silhouettes: wp.array3d(dtype=wp.uint8), view: int,
-                  x: float, y: float, z: float, carve_outside: int) -> int:
+def point_verdict(
+    Q: wp.array3d(dtype=wp.float32),
+    silhouettes: wp.array3d(dtype=wp.uint8),
+    view: int,
+    x: float,
+    y: float,
+    z: float,
+    carve_outside: int,
+) -> int:
     """SEES and/or CARVES for the point (x, y, z) in index space (a voxel centre)."""
     p = project(Q, view, wp.vec3(x, y, z))
     height = float(silhouettes.shape[1])
@@ -37,8 +44,16 @@ def point_verdict(Q: wp.array3d(dtype=wp.float32), silhouettes: wp.array3d(dtype
 
 
 @wp.func
-def footprint_verdict(Q: wp.array3d(dtype=wp.float32), counts: wp.array3d(dtype=wp.int32), view: int,
-                      x0: float, y0: float, z0: float, size: float, carve_outside: int) -> int:
+def footprint_verdict(
+    Q: wp.array3d(dtype=wp.float32),
+    counts: wp.array3d(dtype=wp.int32),
+    view: int,
+    x0: float,
+    y0: float,
+    z0: float,
+    size: float,
+    carve_outside: int,
+) -> int:
     """CARVES / FULL / NEUTRAL for the cube [x0, x0 + size] x ... in index space, from its projected rectangle."""
     height = counts.shape[1] - 1
     width = counts.shape[2] - 1
@@ -86,9 +101,17 @@ def footprint_verdict(Q: wp.array3d(dtype=wp.float32), counts: wp.array3d(dtype=
 
 
 @wp.func
-def voxel_occupied(Q: wp.array3d(dtype=wp.float32), silhouettes: wp.array3d(dtype=wp.uint8),
-                   counts: wp.array3d(dtype=wp.int32), i: int, j: int, k: int, conservative: int,
-                   carve_outside: int, min_views: int) -> wp.uint8:
+def voxel_occupied(
+    Q: wp.array3d(dtype=wp.float32),
+    silhouettes: wp.array3d(dtype=wp.uint8),
+    counts: wp.array3d(dtype=wp.int32),
+    i: int,
+    j: int,
+    k: int,
+    conservative: int,
+    carve_outside: int,
+    min_views: int,
+) -> wp.uint8:
     """1 if voxel (i, j, k) survives every view (early exit on the first carving view)."""
     seen = int(0)
     for view in range(Q.shape[0]):
@@ -105,32 +128,53 @@ def voxel_occupied(Q: wp.array3d(dtype=wp.float32), silhouettes: wp.array3d(dtyp
 
 
 @wp.kernel
-def hull_dense_kernel(Q: wp.array3d(dtype=wp.float32), silhouettes: wp.array3d(dtype=wp.uint8),
-                      counts: wp.array3d(dtype=wp.int32), conservative: int, carve_outside: int, min_views: int,
-                      occupancy: wp.array3d(dtype=wp.uint8)):
+def hull_dense_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    silhouettes: wp.array3d(dtype=wp.uint8),
+    counts: wp.array3d(dtype=wp.int32),
+    conservative: int,
+    carve_outside: int,
+    min_views: int,
+    occupancy: wp.array3d(dtype=wp.uint8),
+):
     i, j, k = wp.tid()
     occupancy[i, j, k] = voxel_occupied(Q, silhouettes, counts, i, j, k, conservative, carve_outside, min_views)
 
 
 @wp.kernel
-def hull_voxels_kernel(Q: wp.array3d(dtype=wp.float32), silhouettes: wp.array3d(dtype=wp.uint8),
-                       counts: wp.array3d(dtype=wp.int32), voxels: wp.array2d(dtype=wp.int32), conservative: int,
-                       carve_outside: int, min_views: int, occupancy: wp.array(dtype=wp.uint8)):
+def hull_voxels_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    silhouettes: wp.array3d(dtype=wp.uint8),
+    counts: wp.array3d(dtype=wp.int32),
+    voxels: wp.array2d(dtype=wp.int32),
+    conservative: int,
+    carve_outside: int,
+    min_views: int,
+    occupancy: wp.array(dtype=wp.uint8),
+):
     n = wp.tid()
-    occupancy[n] = voxel_occupied(Q, silhouettes, counts, voxels[n, 0], voxels[n, 1], voxels[n, 2], conservative,
-                                  carve_outside, min_views)
+    occupancy[n] = voxel_occupied(
+        Q, silhouettes, counts, voxels[n, 0], voxels[n, 1], voxels[n, 2], conservative, carve_outside, min_views
+    )
 
 
 @wp.kernel
-def classify_cells_kernel(Q: wp.array3d(dtype=wp.float32), counts: wp.array3d(dtype=wp.int32),
-                          cells: wp.array2d(dtype=wp.int32), cell_size: float, carve_outside: int, min_views: int,
-                          status: wp.array(dtype=wp.uint8)):
+def classify_cells_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    counts: wp.array3d(dtype=wp.int32),
+    cells: wp.array2d(dtype=wp.int32),
+    cell_size: float,
+    carve_outside: int,
+    min_views: int,
+    status: wp.array(dtype=wp.uint8),
+):
     n = wp.tid()
     settled = int(1)
     n_full = int(0)
     for view in range(Q.shape[0]):
-        verdict = footprint_verdict(Q, counts, view, float(cells[n, 0]), float(cells[n, 1]), float(cells[n, 2]),
-                                    cell_size, carve_outside)
+        verdict = footprint_verdict(
+            Q, counts, view, float(cells[n, 0]), float(cells[n, 1]), float(cells[n, 2]), cell_size, carve_outside
+        )
         if verdict & CARVES:
             status[n] = wp.uint8(CARVED)
             return
@@ -155,15 +199,20 @@ class HullViews:
 
 def upload_hull_views(Q, silhouettes, counts, *, device="cpu") -> HullViews:
     """Copy ``Q`` (V, 3, 4), ``silhouettes`` (V, H, W) uint8 and ``counts`` (V, H + 1, W + 1) int32 to the device."""
-    return HullViews(to_device(Q, wp.float32, device), to_device(silhouettes, wp.uint8, device),
-                     to_device(counts, wp.int32, device))
+    return HullViews(
+        to_device(Q, wp.float32, device), to_device(silhouettes, wp.uint8, device), to_device(counts, wp.int32, device)
+    )
 
 
 def hull_dense(views, shape, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
     occupancy = wp.empty(tuple(shape), dtype=wp.uint8, device=device)
-    wp.launch(hull_dense_kernel, dim=tuple(shape),
-              inputs=[views.Q, views.silhouettes, views.counts, int(conservative), int(carve_outside), int(min_views)],
-              outputs=[occupancy], device=device)
+    wp.launch(
+        hull_dense_kernel,
+        dim=tuple(shape),
+        inputs=[views.Q, views.silhouettes, views.counts, int(conservative), int(carve_outside), int(min_views)],
+        outputs=[occupancy],
+        device=device,
+    )
     return occupancy.numpy()
 
 
@@ -172,9 +221,21 @@ def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_v
         return np.zeros(0, np.uint8)
     voxels_device = to_device(voxels, wp.int32, device)
     occupancy = wp.empty(len(voxels), dtype=wp.uint8, device=device)
-    wp.launch(hull_voxels_kernel, dim=len(voxels),
-              inputs=[views.Q, views.silhouettes, views.counts, voxels_device, int(conservative), int(carve_outside),
-                      int(min_views)], outputs=[occupancy], device=device)
+    wp.launch(
+        hull_voxels_kernel,
+        dim=len(voxels),
+        inputs=[
+            views.Q,
+            views.silhouettes,
+            views.counts,
+            voxels_device,
+            int(conservative),
+            int(carve_outside),
+            int(min_views),
+        ],
+        outputs=[occupancy],
+        device=device,
+    )
     return occupancy.numpy()
 
 
@@ -183,7 +244,11 @@ def classify_cells(views, cells, cell_size, *, carve_outside=False, min_views=1,
         return np.zeros(0, np.uint8)
     cells_device = to_device(cells, wp.int32, device)
     status = wp.empty(len(cells), dtype=wp.uint8, device=device)
-    wp.launch(classify_cells_kernel, dim=len(cells),
-              inputs=[views.Q, views.counts, cells_device, float(cell_size), int(carve_outside), int(min_views)],
-              outputs=[status], device=device)
+    wp.launch(
+        classify_cells_kernel,
+        dim=len(cells),
+        inputs=[views.Q, views.counts, cells_device, float(cell_size), int(carve_outside), int(min_views)],
+        outputs=[status],
+        device=device,
+    )
     return status.numpy()
