@@ -64,10 +64,13 @@ def index_projections(cameras: Sequence[Camera], grid: VoxelGrid) -> np.ndarray:
 
 def summed_area_tables(silhouettes: np.ndarray) -> np.ndarray:
     """(V, H + 1, W + 1) int32: ``table[v, r, c]`` = object pixels of view v in rows < r and columns < c."""
+    import cv2
+
     views, height, width = silhouettes.shape
     check_allocation(views * (height + 1) * (width + 1) * 4, "summed-area tables of the silhouettes")
-    tables = np.zeros((views, height + 1, width + 1), np.int32)
-    np.cumsum(np.cumsum(silhouettes, axis=1, dtype=np.int32), axis=2, dtype=np.int32, out=tables[:, 1:, 1:])
+    tables = np.empty((views, height + 1, width + 1), np.int32)
+    for view in range(views):
+        tables[view] = cv2.integral(silhouettes[view], sdepth=cv2.CV_32S)
     return tables
 
 
@@ -123,7 +126,9 @@ def discriminating_order(silhouettes: np.ndarray) -> np.ndarray:
     return np.argsort(silhouettes.reshape(len(silhouettes), -1).mean(axis=1), kind="stable")
 
 
-def _prepare(cameras, masks, grid, options, backend, device):
+def _prepare(cameras, masks, grid, options, backend, device, *, footprints: bool):
+    """Validated, reordered views uploaded to the backend; summed-area tables only when ``footprints`` are tested
+    (conservative mode, octree), else an empty placeholder."""
     options.validate(len(cameras))
     silhouettes = stack_silhouettes(cameras, masks)
     check_box_is_seen(cameras, grid)
@@ -132,7 +137,8 @@ def _prepare(cameras, masks, grid, options, backend, device):
     Q = index_projections([cameras[v] for v in order], grid)
     name = backends.choose_backend(backend, device, "visual_hull")
     upload = backends.resolve("upload_hull_views", name, device)
-    return name, upload(Q, silhouettes, summed_area_tables(silhouettes))
+    counts = summed_area_tables(silhouettes) if footprints else np.zeros((1, 1, 1), np.int32)
+    return name, upload(Q, silhouettes, counts)
 
 
 def _require_nonempty(occupancy_count: int, grid: VoxelGrid, options: HullOptions) -> None:
@@ -183,7 +189,7 @@ def visual_hull(
         ).to_volume()
     options = HullOptions(conservative, outside, min_views)
     check_allocation(grid.n_voxels * 2, f"dense hull of {grid.shape} voxels")
-    name, views = _prepare(cameras, masks, grid, options, backend, device)
+    name, views = _prepare(cameras, masks, grid, options, backend, device, footprints=conservative)
     dense = backends.resolve("hull_dense", name, device)
     occupancy = dense(views, grid.shape, conservative=conservative, **options.kernel_arguments()).astype(bool)
     _require_nonempty(int(occupancy.sum()), grid, options)
@@ -266,7 +272,7 @@ def visual_hull_octree(
         An :class:`OctreeHull` (sparse; ``.to_volume()`` for a dense :class:`Volume`).
     """
     options = HullOptions(conservative, outside, min_views)
-    name, views = _prepare(cameras, masks, grid, options, backend, device)
+    name, views = _prepare(cameras, masks, grid, options, backend, device, footprints=True)
     classify = backends.resolve("classify_cells", name, device)
     finest = backends.resolve("hull_voxels", name, device)
     shape = np.array(grid.shape)
