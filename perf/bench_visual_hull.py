@@ -73,6 +73,31 @@ def open3d_carve(cameras, masks, grid):
     return voxels
 
 
+def kernel_only(backend: str, cameras, masks, grid, device: str):
+    """A zero-argument call launching just the dense kernel on views already on the device, output left there
+    (what the GPU targets measure: no host preparation, no transfers)."""
+    import importlib
+
+    visual_hull_module = importlib.import_module("ibmgpu.visual_hull")
+    module = importlib.import_module(f"ibmgpu.kernels.{backend}.visual_hull")
+    silhouettes = visual_hull_module.stack_silhouettes(cameras, masks)
+    order = visual_hull_module.discriminating_order(silhouettes)
+    Q = visual_hull_module.index_projections([cameras[v] for v in order], grid)
+    views = module.upload_hull_views(Q, np.ascontiguousarray(silhouettes[order]), np.zeros((1, 1, 1), np.int32),
+                                     device=device)
+    if backend == "warp":
+        import warp as wp
+
+        out = wp.empty(grid.shape, dtype=wp.uint8, device=device)
+        inputs = [views.Q, views.silhouettes, views.counts, 0, 0, 1]
+        return partial(wp.launch, module.hull_dense_kernel, dim=grid.shape, inputs=inputs, outputs=[out],
+                       device=device)
+    import taichi as ti
+
+    out = ti.ndarray(ti.u8, grid.shape)
+    return partial(module.hull_dense_kernel, views.Q, views.silhouettes, views.counts, 0, 0, 1, out)
+
+
 def have_open3d() -> bool:
     try:
         import open3d  # noqa: F401
@@ -111,11 +136,14 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
                 else:
                     call = partial(ibmgpu.visual_hull_octree, cameras, masks, grid, backend=backend, device=device)
                 calls[f"ibmgpu-{backend}"] = (call, backend)
+                if kind == "dense" and device != "cpu":
+                    calls[f"ibmgpu-{backend}-kernel-only"] = (kernel_only(backend, cameras, masks, grid, device),
+                                                              backend)
             for name, (call, backend) in calls.items():
                 slow = name in ("ibmgpu-numpy", "open3d", "numpy-by-hand")
                 stats = time_call(call, repeats=1 if slow else repeats, sync=partial(synchronize, backend, device))
                 extra = {}
-                if name.startswith("ibmgpu") and kind == "octree":
+                if name.startswith("ibmgpu") and kind == "octree" and "kernel" not in name:
                     extra["cells_tested"] = call().cells_tested
                 timings.append(Timing("visual_hull", case, name, device, grid.n_voxels * views, "voxel·view",
                                       **stats, extra=extra))

@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# The GPU check: CUDA parity tests and the benchmarks, on a machine whose Python can import warp and taichi
+# (e.g. PYTHONPATH from ../shared/device's install.sh). Run from the repository root; logs and results go to
+# ${OUT:-perf/results}. Usage: bash perf/gpu_run.sh [pytest -k expression]
+set -uo pipefail
+out=${OUT:-perf/results}
+mkdir -p "$out"
+# without an install, make the kernels/ folder importable as ibmgpu.kernels (what pyproject's package-dir does)
+[ -e ibmgpu/kernels ] || python3 -c "import ibmgpu.kernels" 2>/dev/null || ln -s ../kernels ibmgpu/kernels
+nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
+python3 -m pytest -q -p no:cacheprovider --device cuda tests/test_projection.py tests/test_visual_hull.py \
+    -k "${1:-parity}" 2>&1 | tail -40 | tee "$out/pytest-cuda.txt"
+python3 perf/bench_projection.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -8
+python3 perf/bench_visual_hull.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
+cp perf/results/*cuda* "$out/" 2>/dev/null || true
