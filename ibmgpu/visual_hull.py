@@ -279,23 +279,31 @@ def visual_hull_octree(
     size = top_cell_size(grid.shape)
     axes = [np.arange(0, n, size, dtype=np.int32) for n in grid.shape]
     cells = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    active = np.zeros((len(cells), (len(cameras) + 31) // 32), np.uint32)  # views still to test, one bit each
+    for view in range(len(cameras)):
+        active[:, view // 32] |= np.uint32(1) << np.uint32(view % 32)
+    seen = np.zeros(len(cells), np.int32)  # views that see every voxel of the cell (full there)
     inside: dict[int, np.ndarray] = {}
     tested = []
     while size > 1:
         if progress is not None:
             progress(size, len(cells))
-        check_allocation(len(cells) * 8 * 12 * 2, f"octree level of {len(cells)} cells")
+        check_allocation(len(cells) * (12 + 4 * active.shape[1] + 5) * 9, f"octree level of {len(cells)} cells")
         tested.append(len(cells))
-        status = classify(views, cells, size, **options.kernel_arguments())
+        status, active, seen = classify(views, cells, size, active, seen, **options.kernel_arguments())
         inside[size] = cells[status == INSIDE]
-        split = cells[status == AMBIGUOUS]
+        split = status == AMBIGUOUS
         size //= 2
-        children = (split[:, None, :] + _CHILD_OFFSETS[None] * size).reshape(-1, 3)
-        cells = children[np.all(children < shape, axis=1)]
+        cells = (cells[split][:, None, :] + _CHILD_OFFSETS[None] * size).reshape(-1, 3)
+        active = np.repeat(active[split], 8, axis=0)
+        seen = np.repeat(seen[split], 8)
+        if np.any(cells.max(axis=0) >= shape):  # children past the grid's end (grids not a multiple of the cell)
+            keep = np.all(cells < shape, axis=1)
+            cells, active, seen = cells[keep], active[keep], seen[keep]
     if progress is not None:
         progress(1, len(cells))
     tested.append(len(cells))
-    kept = finest(views, cells, conservative=conservative, **options.kernel_arguments()).astype(bool)
+    kept = finest(views, cells, active, seen, conservative=conservative, **options.kernel_arguments()).astype(bool)
     hull = OctreeHull(grid, inside, cells[kept], tested)
     _require_nonempty(hull.n_occupied, grid, options)
     return hull

@@ -63,8 +63,9 @@ def open3d_carve(cameras, masks, grid):
     for camera, mask in zip(cameras, masks, strict=True):
         parameters = o3d.camera.PinholeCameraParameters()
         K = camera.K
-        parameters.intrinsic = o3d.camera.PinholeCameraIntrinsic(camera.width, camera.height, K[0, 0], K[1, 1],
-                                                                 K[0, 2], K[1, 2])
+        parameters.intrinsic = o3d.camera.PinholeCameraIntrinsic(
+            camera.width, camera.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        )
         extrinsic = np.eye(4)
         extrinsic[:3, :3], extrinsic[:3, 3] = camera.R, camera.t
         parameters.extrinsic = extrinsic
@@ -83,15 +84,15 @@ def kernel_only(backend: str, cameras, masks, grid, device: str):
     silhouettes = visual_hull_module.stack_silhouettes(cameras, masks)
     order = visual_hull_module.discriminating_order(silhouettes)
     Q = visual_hull_module.index_projections([cameras[v] for v in order], grid)
-    views = module.upload_hull_views(Q, np.ascontiguousarray(silhouettes[order]), np.zeros((1, 1, 1), np.int32),
-                                     device=device)
+    views = module.upload_hull_views(
+        Q, np.ascontiguousarray(silhouettes[order]), np.zeros((1, 1, 1), np.int32), device=device
+    )
     if backend == "warp":
         import warp as wp
 
         out = wp.empty(grid.shape, dtype=wp.uint8, device=device)
         inputs = [views.Q, views.silhouettes, views.counts, 0, 0, 1]
-        return partial(wp.launch, module.hull_dense_kernel, dim=grid.shape, inputs=inputs, outputs=[out],
-                       device=device)
+        return partial(wp.launch, module.hull_dense_kernel, dim=grid.shape, inputs=inputs, outputs=[out], device=device)
     import taichi as ti
 
     out = ti.ndarray(ti.u8, grid.shape)
@@ -126,8 +127,10 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
                 if resolution <= 256:
                     calls["numpy-by-hand"] = (partial(numpy_by_hand, cameras, masks, grid), "numpy")
                 if resolution <= 128:
-                    calls["ibmgpu-numpy"] = (partial(ibmgpu.visual_hull, cameras, masks, grid, backend="numpy"),
-                                             "numpy")
+                    calls["ibmgpu-numpy"] = (
+                        partial(ibmgpu.visual_hull, cameras, masks, grid, backend="numpy"),
+                        "numpy",
+                    )
                     if have_open3d():
                         calls["open3d"] = (partial(open3d_carve, cameras, masks, grid), "numpy")
             for backend in accelerated:
@@ -137,16 +140,19 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
                     call = partial(ibmgpu.visual_hull_octree, cameras, masks, grid, backend=backend, device=device)
                 calls[f"ibmgpu-{backend}"] = (call, backend)
                 if kind == "dense" and device != "cpu":
-                    calls[f"ibmgpu-{backend}-kernel-only"] = (kernel_only(backend, cameras, masks, grid, device),
-                                                              backend)
+                    calls[f"ibmgpu-{backend}-kernel-only"] = (
+                        kernel_only(backend, cameras, masks, grid, device),
+                        backend,
+                    )
             for name, (call, backend) in calls.items():
                 slow = name in ("ibmgpu-numpy", "open3d", "numpy-by-hand")
                 stats = time_call(call, repeats=1 if slow else repeats, sync=partial(synchronize, backend, device))
                 extra = {}
                 if name.startswith("ibmgpu") and kind == "octree" and "kernel" not in name:
                     extra["cells_tested"] = call().cells_tested
-                timings.append(Timing("visual_hull", case, name, device, grid.n_voxels * views, "voxel·view",
-                                      **stats, extra=extra))
+                timings.append(
+                    Timing("visual_hull", case, name, device, grid.n_voxels * views, "voxel·view", **stats, extra=extra)
+                )
                 print(f"{case:40s} {name:16s} {stats['median_s']:.4f} s", flush=True)
     return timings
 
@@ -162,10 +168,19 @@ def main(argv=None) -> int:
     gpu = args.device != "cpu"
     dense = args.dense or ("64" if args.quick else ("128,256,512,1024" if gpu else "128,256"))
     octree = args.octree or ("64" if args.quick else ("256,512,1024" if gpu else "128,256,512"))
-    timings = run(args.device, args.scene, [int(n) for n in dense.split(",")], [int(n) for n in octree.split(",")],
-                  repeats=3 if args.quick else 5)
-    write_results(f"visual_hull-{args.scene}", timings, "numpy-by-hand" if not gpu else "ibmgpu-warp",
-                  args.device.replace(":", ""))
+    timings = run(
+        args.device,
+        args.scene,
+        [int(n) for n in dense.split(",")],
+        [int(n) for n in octree.split(",")],
+        repeats=3 if args.quick else 5,
+    )
+    write_results(
+        f"visual_hull-{args.scene}",
+        timings,
+        "numpy-by-hand" if not gpu else "ibmgpu-warp",
+        args.device.replace(":", ""),
+    )
     return 0
 
 

@@ -20,6 +20,10 @@ All three backends share this contract (module ``visual_hull``, same names and a
   the whole cell, INSIDE if every view either holds the rectangle wholly inside the image and wholly object (a
   *full* view) or cannot see any of its voxels, with at least ``min_views`` full views; else AMBIGUOUS
   (subdivide). Either verdict then holds for every voxel inside, under both rules.
+- Octree state: a view that is full or neutral for a cell is so for every voxel inside, so only the views still
+  *active* for a cell are tested again in its children. ``active`` (N, W) uint32 holds one bit per view (view v in
+  word v // 32, bit v % 32) and ``seen`` (N,) int32 counts the views already full for the cell (each sees all of
+  its voxels); ``classify_cells`` returns the children's state, ``hull_voxels`` starts from it.
 """
 
 from typing import NamedTuple
@@ -98,20 +102,35 @@ def _footprint_verdicts(Q, counts, corners_low, size, carve_outside):
     return carves, full, neutral
 
 
-def _voxel_status(Q, silhouettes, counts, voxels, conservative, carve_outside, min_views):
-    """(N,) bool occupancy of integer voxels (N, 3) under the point or conservative rule."""
+def view_bits(active: np.ndarray, view: int) -> np.ndarray:
+    """(N,) bool: is ``view`` active in each row of ``active`` (N, W) uint32."""
+    return ((active[:, view // 32] >> np.uint32(view % 32)) & np.uint32(1)).astype(bool)
+
+
+def all_views_active(n: int, n_views: int) -> np.ndarray:
+    """(n, W) uint32 with the bits of views 0..n_views-1 set."""
+    words = np.zeros((n, (n_views + 31) // 32), np.uint32)
+    for view in range(n_views):
+        words[:, view // 32] |= np.uint32(1) << np.uint32(view % 32)
+    return words
+
+
+def _voxel_status(Q, silhouettes, counts, voxels, active, seen, conservative, carve_outside, min_views):
+    """(N,) bool occupancy of integer voxels (N, 3) under the point or conservative rule, testing the views active
+    for each voxel (``active`` (N, W) uint32) on top of ``seen`` (N,) views known to see it."""
     centres = voxels + 0.5
-    seen = np.zeros(len(voxels), np.int64)
+    seen = seen.astype(np.int64).copy()
     carved = np.zeros(len(voxels), bool)
     height, width = silhouettes.shape[1:]
     for view in range(len(Q)):
+        tested = view_bits(active, view)
         sees, background = _point_views(Q[view], silhouettes[view], centres, height, width)
-        seen += sees
+        seen += sees & tested
         if conservative:
             carves, _, _ = _footprint_verdicts(Q[view], counts[view], voxels, 1.0, carve_outside)
         else:
             carves = background | (~sees & carve_outside)
-        carved |= carves
+        carved |= carves & tested
     return ~carved & (seen >= min_views)
 
 
@@ -123,37 +142,55 @@ def hull_dense(views, shape, *, conservative=False, carve_outside=False, min_vie
     for start in range(0, occupancy.size, _CHUNK):
         flat = np.arange(start, min(start + _CHUNK, occupancy.size))
         voxels = np.stack(np.unravel_index(flat, shape), axis=1).astype(np.float64)
-        occupancy[flat] = _voxel_status(Q, silhouettes, counts, voxels, conservative, carve_outside, min_views)
+        active, seen = all_views_active(len(flat), len(Q)), np.zeros(len(flat), np.int32)
+        occupancy[flat] = _voxel_status(
+            Q, silhouettes, counts, voxels, active, seen, conservative, carve_outside, min_views
+        )
     return occupancy.reshape(shape)
 
 
-def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
-    """Occupancy (N,) uint8 of the listed voxels (N, 3) int32 (the octree's finest level)."""
+def hull_voxels(views, voxels, active, seen, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
+    """Occupancy (N,) uint8 of the listed voxels (N, 3) int32 with their octree state (``active``, ``seen``)."""
     Q, silhouettes, counts = views
     out = np.zeros(len(voxels), np.uint8)
     for start in range(0, len(voxels), _CHUNK):
-        batch = np.asarray(voxels[start : start + _CHUNK], dtype=np.float64)
-        out[start : start + len(batch)] = _voxel_status(
-            Q, silhouettes, counts, batch, conservative, carve_outside, min_views
+        part = slice(start, start + _CHUNK)
+        out[part] = _voxel_status(
+            Q,
+            silhouettes,
+            counts,
+            np.asarray(voxels[part], dtype=np.float64),
+            active[part],
+            seen[part],
+            conservative,
+            carve_outside,
+            min_views,
         )
     return out
 
 
-def classify_cells(views, cells, cell_size, *, carve_outside=False, min_views=1, device="cpu"):
-    """Status (N,) uint8 CARVED / INSIDE / AMBIGUOUS of cubic cells of ``cell_size`` voxels at ``cells`` (N, 3)."""
+def classify_cells(views, cells, cell_size, active, seen, *, carve_outside=False, min_views=1, device="cpu"):
+    """Classify cubic cells of ``cell_size`` voxels at ``cells`` (N, 3) int32 with their state.
+
+    Returns:
+        status (N,) uint8 CARVED / INSIDE / AMBIGUOUS; the state for the cells' children: active (N, W) uint32
+        (the views neither full nor neutral here) and seen (N,) int32.
+    """
     Q, _, counts = views
     status = np.zeros(len(cells), np.uint8)
+    active_out = active.copy()
+    seen_out = seen.astype(np.int32).copy()
     for start in range(0, len(cells), _CHUNK):
-        low = np.asarray(cells[start : start + _CHUNK], dtype=np.float64)
+        part = slice(start, start + _CHUNK)
+        low = np.asarray(cells[part], dtype=np.float64)
         carved = np.zeros(len(low), bool)
-        settled = np.ones(len(low), bool)  # every view so far is full or neutral
-        n_full = np.zeros(len(low), np.int64)
         for view in range(len(Q)):
+            tested = view_bits(active[part], view)
             carves, full, neutral = _footprint_verdicts(Q[view], counts[view], low, float(cell_size), carve_outside)
-            carved |= carves
-            settled &= full | neutral
-            n_full += full
-        status[start : start + len(low)] = np.where(
-            carved, CARVED, np.where(settled & (n_full >= min_views), INSIDE, AMBIGUOUS)
-        )
-    return status
+            carved |= carves & tested
+            settled = tested & (full | neutral)
+            active_out[part, view // 32] &= ~(settled.astype(np.uint32) << np.uint32(view % 32))
+            seen_out[part] += tested & full
+        undecided = np.any(active_out[part] != 0, axis=1)
+        status[part] = np.where(carved, CARVED, np.where(~undecided & (seen_out[part] >= min_views), INSIDE, AMBIGUOUS))
+    return status, active_out, seen_out

@@ -75,6 +75,15 @@ def footprint_verdict(
 
 
 @ti.func
+def is_active(active: ti.template(), row: ti.i32, view: ti.i32) -> ti.i32:
+    """Bit ``view`` of row ``row`` of a view mask (N, W); every view is active when ``row`` < 0."""
+    result = 1
+    if row >= 0:
+        result = ti.cast((active[row, view // 32] >> ti.cast(view % 32, ti.u32)) & ti.u32(1), ti.i32)
+    return result
+
+
+@ti.func
 def voxel_occupied(
     Q: ti.template(),
     silhouettes: ti.template(),
@@ -82,22 +91,26 @@ def voxel_occupied(
     i: ti.i32,
     j: ti.i32,
     k: ti.i32,
+    active: ti.template(),
+    row: ti.i32,
+    seen_before: ti.i32,
     conservative: ti.i32,
     carve_outside: ti.i32,
     min_views: ti.i32,
 ) -> ti.u8:
-    """1 if voxel (i, j, k) survives every view (early exit on the first carving view)."""
-    seen = 0
+    """1 if voxel (i, j, k) survives every view active for it (all when ``row`` < 0); early exit on a carve."""
+    seen = seen_before
     carved = 0
     for view in range(Q.shape[0]):
-        verdict = point_verdict(Q, silhouettes, view, ti.math.vec3(i + 0.5, j + 0.5, k + 0.5), carve_outside)
-        if verdict & SEES:
-            seen += 1
-        if conservative != 0:
-            verdict = footprint_verdict(Q, counts, view, ti.math.vec3(i, j, k), 1.0, carve_outside)
-        if verdict & CARVES:
-            carved = 1
-            break
+        if is_active(active, row, view):
+            verdict = point_verdict(Q, silhouettes, view, ti.math.vec3(i + 0.5, j + 0.5, k + 0.5), carve_outside)
+            if verdict & SEES:
+                seen += 1
+            if conservative != 0:
+                verdict = footprint_verdict(Q, counts, view, ti.math.vec3(i, j, k), 1.0, carve_outside)
+            if verdict & CARVES:
+                carved = 1
+                break
     return ti.cast(carved == 0 and seen >= min_views, ti.u8)
 
 
@@ -106,13 +119,16 @@ def hull_dense_kernel(
     Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
     silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
     counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    no_mask: ti.types.ndarray(dtype=ti.u32, ndim=2),
     conservative: ti.i32,
     carve_outside: ti.i32,
     min_views: ti.i32,
     occupancy: ti.types.ndarray(dtype=ti.u8, ndim=3),
 ):
     for i, j, k in ti.ndrange(occupancy.shape[0], occupancy.shape[1], occupancy.shape[2]):
-        occupancy[i, j, k] = voxel_occupied(Q, silhouettes, counts, i, j, k, conservative, carve_outside, min_views)
+        occupancy[i, j, k] = voxel_occupied(
+            Q, silhouettes, counts, i, j, k, no_mask, -1, 0, conservative, carve_outside, min_views
+        )
 
 
 @ti.kernel
@@ -121,6 +137,8 @@ def hull_voxels_kernel(
     silhouettes: ti.types.ndarray(dtype=ti.u8, ndim=3),
     counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
     voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    active: ti.types.ndarray(dtype=ti.u32, ndim=2),
+    seen: ti.types.ndarray(dtype=ti.i32, ndim=1),
     conservative: ti.i32,
     carve_outside: ti.i32,
     min_views: ti.i32,
@@ -128,7 +146,18 @@ def hull_voxels_kernel(
 ):
     for n in range(voxels.shape[0]):
         occupancy[n] = voxel_occupied(
-            Q, silhouettes, counts, voxels[n, 0], voxels[n, 1], voxels[n, 2], conservative, carve_outside, min_views
+            Q,
+            silhouettes,
+            counts,
+            voxels[n, 0],
+            voxels[n, 1],
+            voxels[n, 2],
+            active,
+            n,
+            seen[n],
+            conservative,
+            carve_outside,
+            min_views,
         )
 
 
@@ -138,26 +167,38 @@ def classify_cells_kernel(
     counts: ti.types.ndarray(dtype=ti.i32, ndim=3),
     cells: ti.types.ndarray(dtype=ti.i32, ndim=2),
     cell_size: ti.f32,
+    active: ti.types.ndarray(dtype=ti.u32, ndim=2),
+    seen: ti.types.ndarray(dtype=ti.i32, ndim=1),
     carve_outside: ti.i32,
     min_views: ti.i32,
     status: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    active_out: ti.types.ndarray(dtype=ti.u32, ndim=2),
+    seen_out: ti.types.ndarray(dtype=ti.i32, ndim=1),
 ):
     for n in range(cells.shape[0]):
-        settled, n_full, carved = 1, 0, 0
+        n_seen, undecided, carved = seen[n], 0, 0
         low = ti.math.vec3(cells[n, 0], cells[n, 1], cells[n, 2])
-        for view in range(Q.shape[0]):
-            verdict = footprint_verdict(Q, counts, view, low, cell_size, carve_outside)
-            if verdict & CARVES:
-                carved = 1
-                break
-            if verdict & FULL:
-                n_full += 1
-            elif not (verdict & NEUTRAL):
-                settled = 0
+        for word in range(active.shape[1]):
+            bits = active[n, word]
+            remaining = ti.u32(0)
+            for bit in range(32):
+                view = word * 32 + bit
+                if view < Q.shape[0] and ((bits >> ti.cast(bit, ti.u32)) & ti.u32(1)) != 0 and carved == 0:
+                    verdict = footprint_verdict(Q, counts, view, low, cell_size, carve_outside)
+                    if verdict & CARVES:
+                        carved = 1
+                    elif verdict & FULL:
+                        n_seen += 1
+                    elif not (verdict & NEUTRAL):
+                        remaining |= ti.u32(1) << ti.cast(bit, ti.u32)
+            active_out[n, word] = remaining
+            if remaining != 0:
+                undecided = 1
+        seen_out[n] = n_seen
         result = AMBIGUOUS
         if carved:
             result = CARVED
-        elif settled and n_full >= min_views:
+        elif undecided == 0 and n_seen >= min_views:
             result = INSIDE
         status[n] = ti.cast(result, ti.u8)
 
@@ -191,12 +232,19 @@ def upload_hull_views(Q, silhouettes, counts, *, device="cpu") -> HullViews:
 def hull_dense(views, shape, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
     occupancy = np.empty(tuple(shape), np.uint8)
     hull_dense_kernel(
-        views.Q, views.silhouettes, views.counts, int(conservative), int(carve_outside), int(min_views), occupancy
+        views.Q,
+        views.silhouettes,
+        views.counts,
+        np.zeros((1, 1), np.uint32),
+        int(conservative),
+        int(carve_outside),
+        int(min_views),
+        occupancy,
     )
     return occupancy
 
 
-def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
+def hull_voxels(views, voxels, active, seen, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
     occupancy = np.zeros(len(voxels), np.uint8)
     if len(voxels):
         hull_voxels_kernel(
@@ -204,6 +252,8 @@ def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_v
             views.silhouettes,
             views.counts,
             np.ascontiguousarray(voxels, np.int32),
+            np.ascontiguousarray(active, np.uint32),
+            np.ascontiguousarray(seen, np.int32),
             int(conservative),
             int(carve_outside),
             int(min_views),
@@ -212,16 +262,22 @@ def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_v
     return occupancy
 
 
-def classify_cells(views, cells, cell_size, *, carve_outside=False, min_views=1, device="cpu"):
+def classify_cells(views, cells, cell_size, active, seen, *, carve_outside=False, min_views=1, device="cpu"):
     status = np.zeros(len(cells), np.uint8)
+    active_out = np.zeros_like(active, dtype=np.uint32)
+    seen_out = np.zeros(len(cells), np.int32)
     if len(cells):
         classify_cells_kernel(
             views.Q,
             views.counts,
             np.ascontiguousarray(cells, np.int32),
             float(cell_size),
+            np.ascontiguousarray(active, np.uint32),
+            np.ascontiguousarray(seen, np.int32),
             int(carve_outside),
             int(min_views),
             status,
+            active_out,
+            seen_out,
         )
-    return status
+    return status, active_out, seen_out

@@ -21,6 +21,7 @@ _NUMPY_DTYPES = {
     wp.float32: np.float32,
     wp.float64: np.float64,
     wp.int32: np.int32,
+    wp.uint32: np.uint32,
     wp.uint8: np.uint8,
     wp.vec3: np.float32,
 }

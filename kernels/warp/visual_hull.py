@@ -101,6 +101,12 @@ def footprint_verdict(
 
 
 @wp.func
+def is_active(active: wp.array2d(dtype=wp.uint32), row: int, view: int) -> bool:
+    """Bit ``view`` of row ``row`` of a view mask (N, W)."""
+    return ((active[row, view // 32] >> wp.uint32(view % 32)) & wp.uint32(1)) != wp.uint32(0)
+
+
+@wp.func
 def voxel_occupied(
     Q: wp.array3d(dtype=wp.float32),
     silhouettes: wp.array3d(dtype=wp.uint8),
@@ -108,13 +114,19 @@ def voxel_occupied(
     i: int,
     j: int,
     k: int,
+    active: wp.array2d(dtype=wp.uint32),
+    row: int,
+    seen_before: int,
     conservative: int,
     carve_outside: int,
     min_views: int,
 ) -> wp.uint8:
-    """1 if voxel (i, j, k) survives every view (early exit on the first carving view)."""
-    seen = int(0)
+    """1 if voxel (i, j, k) survives every view active for it (all when ``row`` < 0); early exit on a carve."""
+    seen = int(seen_before)
     for view in range(Q.shape[0]):
+        if row >= 0:
+            if not is_active(active, row, view):
+                continue
         verdict = point_verdict(Q, silhouettes, view, float(i) + 0.5, float(j) + 0.5, float(k) + 0.5, carve_outside)
         if verdict & SEES:
             seen += 1
@@ -132,13 +144,16 @@ def hull_dense_kernel(
     Q: wp.array3d(dtype=wp.float32),
     silhouettes: wp.array3d(dtype=wp.uint8),
     counts: wp.array3d(dtype=wp.int32),
+    no_mask: wp.array2d(dtype=wp.uint32),
     conservative: int,
     carve_outside: int,
     min_views: int,
     occupancy: wp.array3d(dtype=wp.uint8),
 ):
     i, j, k = wp.tid()
-    occupancy[i, j, k] = voxel_occupied(Q, silhouettes, counts, i, j, k, conservative, carve_outside, min_views)
+    occupancy[i, j, k] = voxel_occupied(
+        Q, silhouettes, counts, i, j, k, no_mask, -1, 0, conservative, carve_outside, min_views
+    )
 
 
 @wp.kernel
@@ -147,6 +162,8 @@ def hull_voxels_kernel(
     silhouettes: wp.array3d(dtype=wp.uint8),
     counts: wp.array3d(dtype=wp.int32),
     voxels: wp.array2d(dtype=wp.int32),
+    active: wp.array2d(dtype=wp.uint32),
+    seen: wp.array(dtype=wp.int32),
     conservative: int,
     carve_outside: int,
     min_views: int,
@@ -154,7 +171,18 @@ def hull_voxels_kernel(
 ):
     n = wp.tid()
     occupancy[n] = voxel_occupied(
-        Q, silhouettes, counts, voxels[n, 0], voxels[n, 1], voxels[n, 2], conservative, carve_outside, min_views
+        Q,
+        silhouettes,
+        counts,
+        voxels[n, 0],
+        voxels[n, 1],
+        voxels[n, 2],
+        active,
+        n,
+        seen[n],
+        conservative,
+        carve_outside,
+        min_views,
     )
 
 
@@ -164,25 +192,45 @@ def classify_cells_kernel(
     counts: wp.array3d(dtype=wp.int32),
     cells: wp.array2d(dtype=wp.int32),
     cell_size: float,
+    active: wp.array2d(dtype=wp.uint32),
+    seen: wp.array(dtype=wp.int32),
     carve_outside: int,
     min_views: int,
     status: wp.array(dtype=wp.uint8),
+    active_out: wp.array2d(dtype=wp.uint32),
+    seen_out: wp.array(dtype=wp.int32),
 ):
     n = wp.tid()
-    settled = int(1)
-    n_full = int(0)
-    for view in range(Q.shape[0]):
-        verdict = footprint_verdict(
-            Q, counts, view, float(cells[n, 0]), float(cells[n, 1]), float(cells[n, 2]), cell_size, carve_outside
-        )
-        if verdict & CARVES:
-            status[n] = wp.uint8(CARVED)
-            return
-        if verdict & FULL:
-            n_full += 1
-        elif not (verdict & NEUTRAL):
-            settled = 0
-    if settled != 0 and n_full >= min_views:
+    n_seen = int(seen[n])
+    undecided = int(0)
+    for word in range(active.shape[1]):
+        bits = active[n, word]
+        remaining = wp.uint32(0)
+        for bit in range(32):
+            view = word * 32 + bit
+            if view < Q.shape[0] and ((bits >> wp.uint32(bit)) & wp.uint32(1)) != wp.uint32(0):
+                verdict = footprint_verdict(
+                    Q,
+                    counts,
+                    view,
+                    float(cells[n, 0]),
+                    float(cells[n, 1]),
+                    float(cells[n, 2]),
+                    cell_size,
+                    carve_outside,
+                )
+                if verdict & CARVES:
+                    status[n] = wp.uint8(CARVED)
+                    return
+                if verdict & FULL:
+                    n_seen += 1
+                elif not (verdict & NEUTRAL):
+                    remaining = remaining | (wp.uint32(1) << wp.uint32(bit))
+        active_out[n, word] = remaining
+        if remaining != wp.uint32(0):
+            undecided = 1
+    seen_out[n] = n_seen
+    if undecided == 0 and n_seen >= min_views:
         status[n] = wp.uint8(INSIDE)
     else:
         status[n] = wp.uint8(AMBIGUOUS)
@@ -206,29 +254,15 @@ def upload_hull_views(Q, silhouettes, counts, *, device="cpu") -> HullViews:
 
 def hull_dense(views, shape, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
     occupancy = wp.empty(tuple(shape), dtype=wp.uint8, device=device)
+    no_mask = wp.zeros((1, 1), dtype=wp.uint32, device=device)
     wp.launch(
         hull_dense_kernel,
         dim=tuple(shape),
-        inputs=[views.Q, views.silhouettes, views.counts, int(conservative), int(carve_outside), int(min_views)],
-        outputs=[occupancy],
-        device=device,
-    )
-    return occupancy.numpy()
-
-
-def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
-    if len(voxels) == 0:
-        return np.zeros(0, np.uint8)
-    voxels_device = to_device(voxels, wp.int32, device)
-    occupancy = wp.empty(len(voxels), dtype=wp.uint8, device=device)
-    wp.launch(
-        hull_voxels_kernel,
-        dim=len(voxels),
         inputs=[
             views.Q,
             views.silhouettes,
             views.counts,
-            voxels_device,
+            no_mask,
             int(conservative),
             int(carve_outside),
             int(min_views),
@@ -239,16 +273,42 @@ def hull_voxels(views, voxels, *, conservative=False, carve_outside=False, min_v
     return occupancy.numpy()
 
 
-def classify_cells(views, cells, cell_size, *, carve_outside=False, min_views=1, device="cpu"):
-    if len(cells) == 0:
+def hull_voxels(views, voxels, active, seen, *, conservative=False, carve_outside=False, min_views=1, device="cpu"):
+    if len(voxels) == 0:
         return np.zeros(0, np.uint8)
-    cells_device = to_device(cells, wp.int32, device)
+    occupancy = wp.empty(len(voxels), dtype=wp.uint8, device=device)
+    inputs = [
+        views.Q,
+        views.silhouettes,
+        views.counts,
+        to_device(voxels, wp.int32, device),
+        to_device(active, wp.uint32, device),
+        to_device(seen, wp.int32, device),
+        int(conservative),
+        int(carve_outside),
+        int(min_views),
+    ]
+    wp.launch(hull_voxels_kernel, dim=len(voxels), inputs=inputs, outputs=[occupancy], device=device)
+    return occupancy.numpy()
+
+
+def classify_cells(views, cells, cell_size, active, seen, *, carve_outside=False, min_views=1, device="cpu"):
+    if len(cells) == 0:
+        return np.zeros(0, np.uint8), active.copy(), seen.copy()
     status = wp.empty(len(cells), dtype=wp.uint8, device=device)
+    active_out = wp.empty(active.shape, dtype=wp.uint32, device=device)
+    seen_out = wp.empty(len(cells), dtype=wp.int32, device=device)
+    inputs = [
+        views.Q,
+        views.counts,
+        to_device(cells, wp.int32, device),
+        float(cell_size),
+        to_device(active, wp.uint32, device),
+        to_device(seen, wp.int32, device),
+        int(carve_outside),
+        int(min_views),
+    ]
     wp.launch(
-        classify_cells_kernel,
-        dim=len(cells),
-        inputs=[views.Q, views.counts, cells_device, float(cell_size), int(carve_outside), int(min_views)],
-        outputs=[status],
-        device=device,
+        classify_cells_kernel, dim=len(cells), inputs=inputs, outputs=[status, active_out, seen_out], device=device
     )
-    return status.numpy()
+    return status.numpy(), active_out.numpy(), seen_out.numpy()
