@@ -69,7 +69,7 @@ def open3d_carve(cameras, masks, grid):
         extrinsic = np.eye(4)
         extrinsic[:3, :3], extrinsic[:3, 3] = camera.R, camera.t
         parameters.extrinsic = extrinsic
-        image = o3d.geometry.Image((mask.astype(np.float32)))
+        image = o3d.geometry.Image(mask.astype(np.float32))
         voxels.carve_silhouette(image, parameters, keep_voxels_outside_image=True)
     return voxels
 
