@@ -238,3 +238,24 @@ def test_bad_colmap_and_nerf_files(tmp_path):
     (nerf / "transforms.json").write_text(json.dumps({"frames": [{"file_path": "x.png", "transform_matrix": 1}]}))
     with pytest.raises(SceneFormatError, match=r"frame 0: .*x\.png: image file not found"):
         ibmgpu.load_scene(nerf)
+
+
+def test_writers_refuse_what_the_formats_cannot_hold(tmp_path):
+    camera = make_cameras(1)[0]
+    mirrored = ibmgpu.Camera(camera.K, camera.R, camera.t, width=40, height=30, cheirality=-1)
+    skewed = ibmgpu.Camera(
+        camera.K + np.array([[0, 2.0, 0], [0, 0, 0], [0, 0, 0]]), camera.R, camera.t, width=40, height=30
+    )
+    for writer, path in (
+        (write_middlebury, tmp_path / "a_par.txt"),
+        (write_colmap, tmp_path / "c"),
+        (write_nerf, tmp_path / "t.json"),
+    ):
+        with pytest.raises(ValueError, match="mirror-image calibration"):
+            writer(path, [mirrored], ["a.png"])
+        with pytest.raises(ValueError, match="1 cameras but 2 names"):
+            writer(path, [camera], ["a.png", "b.png"])
+    for writer, path in ((write_colmap, tmp_path / "c"), (write_nerf, tmp_path / "t.json")):
+        with pytest.raises(ValueError, match="has skew"):
+            writer(path, [skewed], ["a.png"])
+    assert list(tmp_path.iterdir()) == []

@@ -18,7 +18,16 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, fmt, make_camera, parse_floats, read_text, undistortion_transforms
+from ._common import (
+    SceneRecord,
+    atomic_write_text,
+    check_writable,
+    fmt,
+    make_camera,
+    parse_floats,
+    read_text,
+    undistortion_transforms,
+)
 from .images import image_size
 
 PIXEL_CENTRE_OFFSET = 0.5  # COLMAP pixel coordinate of the top-left pixel centre
@@ -185,8 +194,7 @@ def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> S
 
 def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
     """Write ``cameras.txt`` (one PINHOLE camera per view), ``images.txt`` and an empty ``points3D.txt``."""
-    if len(cameras) != len(names):
-        raise ValueError(f"write_colmap: {len(cameras)} cameras but {len(names)} names")
+    check_writable(cameras, names, "write_colmap", skew=False)
     model_dir = Path(model_dir)
     camera_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
     image_lines = [
@@ -194,11 +202,7 @@ def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequen
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
     ]
     for index, (camera, name) in enumerate(zip(cameras, names, strict=True), 1):
-        if camera.image_size is None:
-            raise ValueError(f"write_colmap: camera {index} ({name}) has no image size")
         K = camera.K
-        if abs(K[0, 1]) > 1e-12 * K[0, 0]:
-            raise ValueError(f"write_colmap: camera {index} ({name}) has skew, which COLMAP's PINHOLE cannot hold")
         params = [K[0, 0], K[1, 1], K[0, 2] + PIXEL_CENTRE_OFFSET, K[1, 2] + PIXEL_CENTRE_OFFSET]
         camera_lines.append(" ".join([str(index), "PINHOLE", str(camera.width), str(camera.height), *map(fmt, params)]))
         pose = [*rotation_to_quaternion(camera.R), *camera.t]

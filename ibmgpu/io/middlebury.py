@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..camera import Camera
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, fmt, make_camera, parse_floats, read_text
+from ._common import SceneRecord, atomic_write_text, check_writable, fmt, make_camera, parse_floats, read_text
 from .images import image_size
 
 FIELDS_PER_LINE = 22  # name + 9 K + 9 R + 3 t
@@ -70,8 +70,7 @@ def read_middlebury(par_file: str | Path) -> SceneRecord:
 
 def write_middlebury(par_file: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
     """Write cameras as a ``*_par.txt`` (full float64 precision), atomically."""
-    if len(cameras) != len(names):
-        raise ValueError(f"write_middlebury: {len(cameras)} cameras but {len(names)} names")
+    check_writable(cameras, names, "write_middlebury")
     lines = [str(len(cameras))]
     for name, camera in zip(names, cameras, strict=True):
         if any(c.isspace() for c in name):

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, make_camera, read_text, undistortion_transforms
+from ._common import SceneRecord, atomic_write_text, check_writable, make_camera, read_text, undistortion_transforms
 from .images import image_size
 
 PIXEL_CENTRE_OFFSET = 0.5
@@ -125,14 +125,9 @@ def read_nerf(json_file: str | Path) -> SceneRecord:
 
 def write_nerf(json_file: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
     """Write a ``transforms.json`` with per-frame pinhole intrinsics; ``names`` are paths relative to its folder."""
-    if len(cameras) != len(names):
-        raise ValueError(f"write_nerf: {len(cameras)} cameras but {len(names)} names")
+    check_writable(cameras, names, "write_nerf", skew=False)
     frames = []
     for camera, name in zip(cameras, names, strict=True):
-        if camera.image_size is None:
-            raise ValueError(f"write_nerf: camera for {name} has no image size")
-        if abs(camera.K[0, 1]) > 1e-12 * camera.K[0, 0]:
-            raise ValueError(f"write_nerf: camera for {name} has skew, which transforms.json cannot hold")
         c2w_cv = np.eye(4)
         c2w_cv[:3, :3] = camera.R.T
         c2w_cv[:3, 3] = camera.center
