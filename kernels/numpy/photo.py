@@ -1,0 +1,115 @@
+"""Photo-consistency reference, float64: voxel footprints, occlusion bitmaps and colour statistics per layer.
+
+All three backends share this contract (module ``photo``, same names and arguments):
+
+- ``Q`` (V, 3, 4) projects voxel *index* coordinates (as in ``visual_hull``); ``images`` (V, H, W, 3) uint8 RGB;
+  ``occlusion`` (V, H, W) uint8, 1 = the pixel is already explained by a voxel nearer to that camera.
+- A voxel's footprint in a view is the rounded bounding rectangle of its eight projected corners (the pixels
+  ``floor(min + 0.5) .. floor(max + 0.5)``) clipped to the image; a view with a corner at depth <= 0 is skipped.
+- ``layer_consistency`` gathers, for each listed voxel, the unoccluded footprint pixels of the views whose
+  ``active_views`` flag is set, and returns their mean colour, their spread (the RMS over channels of the
+  per-channel standard deviation, 0..255 levels) and how many pixels and views contributed. Voxels of one layer
+  do not occlude each other: occlusion is read here and written only by ``mark_occlusion``.
+- ``mark_occlusion`` sets the footprint pixels of the listed voxels in the active views.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+_CORNERS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=np.float64)
+
+
+class PhotoViews(NamedTuple):
+    """The views of one colouring / carving run; ``occlusion`` is state the passes update."""
+
+    Q: np.ndarray
+    images: np.ndarray
+    occlusion: np.ndarray
+
+
+def upload_photo_views(Q, images, *, device="cpu") -> PhotoViews:
+    """Keep ``Q`` (V, 3, 4) float64 and ``images`` (V, H, W, 3) uint8, with a cleared occlusion map (V, H, W)."""
+    return PhotoViews(np.asarray(Q, np.float64), images, np.zeros(images.shape[:3], np.uint8))
+
+
+def reset_occlusion(views, *, device="cpu") -> None:
+    """Clear every view's occlusion bitmap (the start of a sweep)."""
+    views.occlusion[...] = 0
+
+
+def footprints(Q: np.ndarray, voxels: np.ndarray, height: int, width: int):
+    """Clipped footprint rectangles of voxels (N, 3) in one view.
+
+    Returns:
+        r0, c0, r1, c1 (N,) int64 inclusive bounds, and valid (N,) bool (all corners in front and a non-empty
+        rectangle inside the image).
+    """
+    X = voxels[:, None, :].astype(np.float64) + _CORNERS[None]
+    h = X @ Q[:, :3].T + Q[:, 3]
+    w = h[..., 2]
+    in_front = np.all(w > 0, axis=1)
+    safe_w = np.where(w > 0, w, 1.0)
+    u, v = h[..., 0] / safe_w, h[..., 1] / safe_w
+    c0 = np.floor(np.clip(u.min(1), -1.0, width) + 0.5).astype(np.int64)
+    c1 = np.floor(np.clip(u.max(1), -1.0, width) + 0.5).astype(np.int64)
+    r0 = np.floor(np.clip(v.min(1), -1.0, height) + 0.5).astype(np.int64)
+    r1 = np.floor(np.clip(v.max(1), -1.0, height) + 0.5).astype(np.int64)
+    r0, c0 = np.maximum(r0, 0), np.maximum(c0, 0)
+    r1, c1 = np.minimum(r1, height - 1), np.minimum(c1, width - 1)
+    valid = in_front & (r0 <= r1) & (c0 <= c1)
+    return r0, c0, r1, c1, valid
+
+
+def _footprint_pixels(r0, c0, r1, c1, valid):
+    """(voxel index, row, column) of every pixel of every valid footprint."""
+    heights, widths = np.where(valid, r1 - r0 + 1, 0), np.where(valid, c1 - c0 + 1, 0)
+    sizes = heights * widths
+    owner = np.repeat(np.arange(len(sizes)), sizes)
+    offset = np.arange(sizes.sum()) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    rows = r0[owner] + offset // np.maximum(widths[owner], 1)
+    cols = c0[owner] + offset % np.maximum(widths[owner], 1)
+    return owner, rows, cols
+
+
+def layer_consistency(views, voxels, active_views, *, device="cpu"):
+    """Colour statistics of the unoccluded footprint pixels of each voxel.
+
+    Args:
+        voxels: (N, 3) int32 voxel indices of one layer. active_views: (V,) uint8, 1 = use the view.
+
+    Returns:
+        mean (N, 3) float32 colour, spread (N,) float32, n_pixels (N,) int32, n_views (N,) int32 (views with at
+        least one unoccluded footprint pixel).
+    """
+    Q, images, occlusion = views
+    n = len(voxels)
+    height, width = images.shape[1:3]
+    total = np.zeros((n, 3))
+    total_sq = np.zeros((n, 3))
+    n_pixels = np.zeros(n, np.int64)
+    n_views = np.zeros(n, np.int64)
+    for view in np.flatnonzero(active_views):
+        owner, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
+        free = occlusion[view, rows, cols] == 0
+        owner, rows, cols = owner[free], rows[free], cols[free]
+        colours = images[view, rows, cols].astype(np.float64)
+        np.add.at(total, owner, colours)
+        np.add.at(total_sq, owner, colours * colours)
+        counts = np.bincount(owner, minlength=n)
+        n_pixels += counts
+        n_views += counts > 0
+    safe = np.maximum(n_pixels, 1)[:, None]
+    mean = total / safe
+    variance = np.maximum(total_sq / safe - mean * mean, 0.0)
+    spread = np.sqrt(variance.mean(axis=1))
+    return mean.astype(np.float32), spread.astype(np.float32), n_pixels.astype(np.int32), n_views.astype(np.int32)
+
+
+def mark_occlusion(views, voxels, active_views, *, device="cpu") -> None:
+    """Set the footprint pixels of ``voxels`` (M, 3) int32 in every active view's occlusion bitmap."""
+    Q, images, occlusion = views
+    height, width = images.shape[1:3]
+    for view in np.flatnonzero(active_views):
+        _, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
+        occlusion[view, rows, cols] = 1
