@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from ._common import project, rect_count
+from ._common import pixel_index, project, projected_bounds, rect_count
 
 CARVES, FULL, NEUTRAL, SEES = 1, 2, 4, 8
 CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
@@ -42,23 +42,14 @@ def footprint_verdict(
     """CARVES / FULL / NEUTRAL for the cube [low, low + size] in index space, from its projected rectangle."""
     height = counts.shape[1] - 1
     width = counts.shape[2] - 1
-    umin, umax, vmin, vmax = 1.0e30, -1.0e30, 1.0e30, -1.0e30
-    n_front = 0
-    for corner in range(8):
-        offset = ti.math.vec3(corner // 4, (corner // 2) % 2, corner % 2) * size
-        p = project(Q, view, low + offset)
-        if p[2] > 0.0:
-            n_front += 1
-            umin, umax = ti.min(umin, p[0]), ti.max(umax, p[0])
-            vmin, vmax = ti.min(vmin, p[1]), ti.max(vmax, p[1])
+    bounds = projected_bounds(Q, view, low, size)
+    n_front = ti.cast(bounds[0], ti.i32)
     verdict = 0
     if n_front == 0:
         verdict = CARVES if carve_outside != 0 else NEUTRAL
     elif n_front == 8:
-        c0 = ti.cast(ti.floor(ti.math.clamp(umin, -1.0, width) + 0.5), ti.i32)
-        c1 = ti.cast(ti.floor(ti.math.clamp(umax, -1.0, width) + 0.5), ti.i32)
-        r0 = ti.cast(ti.floor(ti.math.clamp(vmin, -1.0, height) + 0.5), ti.i32)
-        r1 = ti.cast(ti.floor(ti.math.clamp(vmax, -1.0, height) + 0.5), ti.i32)
+        c0, c1 = pixel_index(bounds[1], width), pixel_index(bounds[2], width)
+        r0, r1 = pixel_index(bounds[3], height), pixel_index(bounds[4], height)
         if r1 < 0 or c1 < 0 or r0 >= height or c0 >= width:  # wholly off the image
             verdict = CARVES if carve_outside != 0 else NEUTRAL
         else:

@@ -38,3 +38,37 @@ def to_device(array: np.ndarray, dtype, device: str):
 def rect_count(counts: wp.array3d(dtype=wp.int32), view: int, r0: int, c0: int, r1: int, c1: int) -> int:
     """Object pixels in the inclusive rectangle rows r0..r1, columns c0..c1 of a summed-area table (V, H+1, W+1)."""
     return counts[view, r1 + 1, c1 + 1] - counts[view, r0, c1 + 1] - counts[view, r1 + 1, c0] + counts[view, r0, c0]
+
+
+@wp.func
+def projected_bounds(Q: wp.array3d(dtype=wp.float32), view: int, x0: float, y0: float, z0: float, size: float):
+    """Projection of the cube [x0, x0 + size] x [y0, ...] x [z0, ...] (index space) in one view.
+
+    Returns:
+        (n_front, umin, umax, vmin, vmax): how many of the 8 corners are in front (depth > 0) and the bounds of
+        those corners' pixels.
+    """
+    umin = float(1.0e30)
+    umax = float(-1.0e30)
+    vmin = float(1.0e30)
+    vmax = float(-1.0e30)
+    n_front = int(0)
+    for corner in range(8):
+        X = wp.vec3(x0 + size * float(corner // 4), y0 + size * float((corner // 2) % 2), z0 + size * float(corner % 2))
+        p = project(Q, view, X)
+        if p[2] > 0.0:
+            n_front += 1
+            umin = wp.min(umin, p[0])
+            umax = wp.max(umax, p[0])
+            vmin = wp.min(vmin, p[1])
+            vmax = wp.max(vmax, p[1])
+    return n_front, umin, umax, vmin, vmax
+
+
+@wp.func
+def pixel_span(low: float, high: float, size: int):
+    """Pixels whose centres the interval [low, high] reaches, ``floor(x + 0.5)``, before clipping to 0..size-1
+    (clamped to [-1, size] first so huge values stay integers)."""
+    first = int(wp.floor(wp.clamp(low, -1.0, float(size)) + 0.5))
+    last = int(wp.floor(wp.clamp(high, -1.0, float(size)) + 0.5))
+    return first, last

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ._common import project, rect_count, to_device
+from ._common import pixel_span, project, projected_bounds, rect_count, to_device
 
 CARVES = wp.constant(1)
 FULL = wp.constant(2)
@@ -57,30 +57,15 @@ def footprint_verdict(
     """CARVES / FULL / NEUTRAL for the cube [x0, x0 + size] x ... in index space, from its projected rectangle."""
     height = counts.shape[1] - 1
     width = counts.shape[2] - 1
-    umin = float(1.0e30)
-    umax = float(-1.0e30)
-    vmin = float(1.0e30)
-    vmax = float(-1.0e30)
-    n_front = int(0)
-    for corner in range(8):
-        X = wp.vec3(x0 + size * float(corner // 4), y0 + size * float((corner // 2) % 2), z0 + size * float(corner % 2))
-        p = project(Q, view, X)
-        if p[2] > 0.0:
-            n_front += 1
-            umin = wp.min(umin, p[0])
-            umax = wp.max(umax, p[0])
-            vmin = wp.min(vmin, p[1])
-            vmax = wp.max(vmax, p[1])
+    n_front, umin, umax, vmin, vmax = projected_bounds(Q, view, x0, y0, z0, size)
     if n_front == 0:
         if carve_outside != 0:
             return CARVES
         return NEUTRAL
     if n_front < 8:
         return 0
-    c0 = int(wp.floor(wp.clamp(umin, -1.0, float(width)) + 0.5))
-    c1 = int(wp.floor(wp.clamp(umax, -1.0, float(width)) + 0.5))
-    r0 = int(wp.floor(wp.clamp(vmin, -1.0, float(height)) + 0.5))
-    r1 = int(wp.floor(wp.clamp(vmax, -1.0, float(height)) + 0.5))
+    c0, c1 = pixel_span(umin, umax, width)
+    r0, r1 = pixel_span(vmin, vmax, height)
     if r1 < 0 or c1 < 0 or r0 >= height or c0 >= width:  # wholly off the image
         if carve_outside != 0:
             return CARVES
