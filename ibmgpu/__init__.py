@@ -9,6 +9,7 @@ from .errors import BackendUnavailableError, MemoryBudgetError, SceneFormatError
 from .grid import Volume, VoxelGrid, common_view_box, silhouette_box
 from .memory import memory_budget, set_memory_budget
 from .mesh import occupancy_to_mesh, save_mesh, save_points, scalar_to_mesh
+from .photo import CarvingReport, ConsistencyOptions, space_carving, voxel_coloring
 from .projection import project_points
 from .scene import Scene, load_scene
 from .visual_hull import HullOptions, OctreeHull, visual_hull, visual_hull_octree
@@ -38,4 +39,8 @@ __all__ = [
     "OctreeHull",
     "visual_hull",
     "visual_hull_octree",
+    "CarvingReport",
+    "ConsistencyOptions",
+    "space_carving",
+    "voxel_coloring",
 ]

@@ -29,6 +29,10 @@ OPERATIONS: dict[str, str] = {
     "hull_dense": "visual_hull",
     "hull_voxels": "visual_hull",
     "classify_cells": "visual_hull",
+    "upload_photo_views": "photo",
+    "reset_occlusion": "photo",
+    "layer_consistency": "photo",
+    "mark_occlusion": "photo",
 }
 
 # "auto" takes the first available backend of this order for the device. Measured, not guessed:

@@ -6,10 +6,12 @@ All three backends share this contract (module ``photo``, same names and argumen
   ``occlusion`` (V, H, W) uint8, 1 = the pixel is already explained by a voxel nearer to that camera.
 - A voxel's footprint in a view is the rounded bounding rectangle of its eight projected corners (the pixels
   ``floor(min + 0.5) .. floor(max + 0.5)``) clipped to the image; a view with a corner at depth <= 0 is skipped.
-- ``layer_consistency`` gathers, for each listed voxel, the unoccluded footprint pixels of the views whose
-  ``active_views`` flag is set, and returns their mean colour, their spread (the RMS over channels of the
-  per-channel standard deviation, 0..255 levels) and how many pixels and views contributed. Voxels of one layer
-  do not occlude each other: occlusion is read here and written only by ``mark_occlusion``.
+- ``layer_consistency`` gathers, for each listed voxel and each view whose ``active_views`` flag is set, the mean
+  colour of its unoccluded footprint pixels (the voxel as that view sees it); across the views that saw any pixel
+  it returns the mean of those colours, their spread (the RMS over channels of the per-channel standard deviation
+  across views, 0..255 levels) and how many pixels and views contributed. Texture inside one footprint is not an
+  inconsistency; disagreement between views is. Voxels of one layer do not occlude each other: occlusion is read
+  here and written only by ``mark_occlusion``.
 - ``mark_occlusion`` sets the footprint pixels of the listed voxels in the active views.
 """
 
@@ -85,7 +87,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
     Q, images, occlusion = views
     n = len(voxels)
     height, width = images.shape[1:3]
-    total = np.zeros((n, 3))
+    total = np.zeros((n, 3))  # sums over views of the per-view mean colours
     total_sq = np.zeros((n, 3))
     n_pixels = np.zeros(n, np.int64)
     n_views = np.zeros(n, np.int64)
@@ -93,13 +95,16 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
         owner, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
         free = occlusion[view, rows, cols] == 0
         owner, rows, cols = owner[free], rows[free], cols[free]
-        colours = images[view, rows, cols].astype(np.float64)
-        np.add.at(total, owner, colours)
-        np.add.at(total_sq, owner, colours * colours)
+        sums = np.zeros((n, 3))
+        np.add.at(sums, owner, images[view, rows, cols].astype(np.float64))
         counts = np.bincount(owner, minlength=n)
+        seen = counts > 0
+        view_mean = sums[seen] / counts[seen, None]
+        total[seen] += view_mean
+        total_sq[seen] += view_mean * view_mean
         n_pixels += counts
-        n_views += counts > 0
-    safe = np.maximum(n_pixels, 1)[:, None]
+        n_views += seen
+    safe = np.maximum(n_views, 1)[:, None]
     mean = total / safe
     variance = np.maximum(total_sq / safe - mean * mean, 0.0)
     spread = np.sqrt(variance.mean(axis=1))

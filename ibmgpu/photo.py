@@ -1,0 +1,340 @@
+"""Photo-consistency reconstruction: voxel colouring (Seitz & Dyer 1997) and space carving (Kutulakos & Seitz 2000).
+
+Both sweep the volume in layers ordered away from the cameras that use them. A layer's voxels gather the pixels of
+their footprints that no nearer voxel has explained (per-view occlusion bitmaps), are judged by the spread of those
+colours, and the kept ones then mark their footprints as explained. Voxel colouring makes one sweep, away from a
+plane that separates all cameras from the volume (the ordering constraint). Space carving sweeps along +x, -x, +y,
+-y, +z, -z, each plane using only the cameras behind it, carves inconsistent surface voxels, and repeats the six
+passes until one round carves nothing: the photo hull. Kernel contract: :mod:`ibmgpu.kernels.numpy.photo`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from . import backends
+from .camera import Camera
+from .grid import Volume, VoxelGrid
+from .memory import check_allocation
+from .visual_hull import check_box_is_seen, index_projections
+
+ConsistencyTest = Literal["spread", "noise"]
+
+
+@dataclass(frozen=True)
+class ConsistencyOptions:
+    """When a voxel's pixels agree.
+
+    Attributes:
+        test: "spread": the colour spread (RMS of the per-channel standard deviations of its unoccluded footprint
+            pixels, 0..255 levels) is at most ``threshold``; "noise": at most
+            ``sqrt(threshold**2 + noise**2 * (1 + 1 / n_views))`` — the image noise of every pixel, plus the
+            uncertainty of a mean over few views, is allowed on top of the texture tolerance.
+        threshold: levels (0..255). Default 18: on the synthetic textured scenes (noise 0-4 levels, shading on)
+            true-surface voxels spread 5-15 levels and voxels off the surface 30-60 (tests/test_photo.py).
+        noise: per-pixel image noise, levels (test "noise").
+        min_views: a voxel is judged only when at least this many views see part of it; fewer keep it (one view
+            cannot contradict itself).
+    """
+
+    test: ConsistencyTest = "spread"
+    threshold: float = 18.0
+    noise: float = 3.0
+    min_views: int = 2
+
+    def validate(self) -> None:
+        if self.test not in ("spread", "noise"):
+            raise ValueError(f"test must be 'spread' or 'noise', got {self.test!r}")
+        if not 0 < self.threshold <= 255:
+            raise ValueError(f"threshold must be in (0, 255] levels, got {self.threshold}")
+        if not 0 <= self.noise <= 255:
+            raise ValueError(f"noise must be in [0, 255] levels, got {self.noise}")
+        if isinstance(self.min_views, bool) or not isinstance(self.min_views, int | np.integer) or self.min_views < 1:
+            raise ValueError(f"min_views must be an integer >= 1, got {self.min_views!r}")
+
+    def consistent(self, spread: np.ndarray, n_views: np.ndarray) -> np.ndarray:
+        """(N,) bool: voxels whose spread passes (those seen by fewer than ``min_views`` views always pass)."""
+        if self.test == "spread":
+            limit = np.full(spread.shape, self.threshold)
+        else:
+            limit = np.sqrt(self.threshold**2 + self.noise**2 * (1 + 1 / np.maximum(n_views, 1)))
+        return (spread <= limit) | (n_views < self.min_views)
+
+
+@dataclass
+class CarvingReport:
+    """What a sweep did: one entry per pass, in order.
+
+    Attributes:
+        passes: (round, direction such as "+x", voxels tested, voxels carved) per pass.
+    """
+
+    passes: list[tuple[int, str, int, int]] = field(default_factory=list)
+
+    @property
+    def rounds(self) -> int:
+        return max((entry[0] for entry in self.passes), default=0)
+
+    @property
+    def carved(self) -> int:
+        return sum(entry[3] for entry in self.passes)
+
+    @property
+    def tested(self) -> int:
+        return sum(entry[2] for entry in self.passes)
+
+
+def stack_images(cameras: Sequence[Camera], images) -> np.ndarray:
+    """(V, H, W, 3) uint8 images checked against their cameras (one size for all views)."""
+    if len(cameras) == 0:
+        raise ValueError("photo-consistency needs at least one view")
+    if len(images) != len(cameras):
+        raise ValueError(f"{len(cameras)} cameras but {len(images)} images")
+    sizes = {camera.image_size for camera in cameras}
+    if None in sizes:
+        raise ValueError("every camera needs its image size (width, height)")
+    if len(sizes) > 1:
+        raise ValueError(f"images of different sizes are not supported: the views have sizes {sorted(sizes)}")
+    width, height = sizes.pop()
+    check_allocation(len(cameras) * height * width * 4, "image stack and occlusion maps")
+    stack = np.empty((len(cameras), height, width, 3), np.uint8)
+    for view in range(len(cameras)):
+        image = np.asarray(images[view])
+        if image.shape != (height, width, 3) or image.dtype != np.uint8:
+            raise ValueError(f"image {view} is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) "
+                             "uint8 RGB")
+        stack[view] = image
+    return stack
+
+
+class _Sweeper:
+    """The kernels of one backend bound to one run's views, and the layer step both algorithms share."""
+
+    def __init__(self, cameras, images, grid, options: ConsistencyOptions, backend: str, device: str):
+        options.validate()
+        check_box_is_seen(cameras, grid)
+        self.options = options
+        name = backends.choose_backend(backend, device, "photo-consistency")
+        resolve = lambda operation: backends.resolve(operation, name, device)  # noqa: E731
+        self.views = resolve("upload_photo_views")(index_projections(cameras, grid), stack_images(cameras, images))
+        self._reset, self._consistency, self._mark = (resolve(op) for op in
+                                                     ("reset_occlusion", "layer_consistency", "mark_occlusion"))
+        self.centres = np.stack([camera.center for camera in cameras])
+
+    def reset(self) -> None:
+        self._reset(self.views)
+
+    def layer(self, voxels: np.ndarray, active_views: np.ndarray):
+        """Judge one layer's voxels (N, 3) with the active views.
+
+        Returns:
+            consistent (N,) bool, colours (N, 3) uint8 (mean of the unoccluded pixels), n_views (N,) int32.
+        """
+        mean, spread, _, n_views = self._consistency(self.views, voxels, active_views)
+        colours = np.clip(np.round(mean), 0, 255).astype(np.uint8)
+        return self.options.consistent(spread, n_views), colours, n_views
+
+    def occlude(self, voxels: np.ndarray, active_views: np.ndarray) -> None:
+        self._mark(self.views, voxels, active_views)
+
+
+def separating_direction(cameras: Sequence[Camera], grid: VoxelGrid) -> np.ndarray:
+    """A unit direction d with every camera centre below (d . c) every point of the grid's box: the ordering
+    constraint of voxel colouring (no scene point inside the cameras' convex hull), found by a linear program.
+
+    Raises:
+        ValueError: no such plane exists (cameras surround the volume): use space carving or a subset of views.
+    """
+    from scipy.optimize import linprog
+
+    lo, hi = grid.bbox
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    centres = np.stack([camera.center for camera in cameras])
+    # maximise the margin m: d.corner - b >= m, b - d.centre >= m, |d_i| <= 1
+    n_rows = len(corners) + len(centres)
+    A = np.zeros((n_rows, 5))
+    A[: len(corners), :3], A[: len(corners), 3], A[: len(corners), 4] = -corners, 1.0, 1.0
+    A[len(corners) :, :3], A[len(corners) :, 3], A[len(corners) :, 4] = centres, -1.0, 1.0
+    result = linprog([0, 0, 0, 0, -1], A_ub=A, b_ub=np.zeros(n_rows),
+                     bounds=[(-1, 1)] * 3 + [(None, None), (None, 1)], method="highs")
+    if result.status != 0 or result.x[4] <= 1e-9 * np.abs(corners).max():
+        raise ValueError(
+            "the cameras violate the ordering constraint of voxel colouring: no plane separates all camera centres "
+            "from the box (cameras surround the volume); use space carving, or a subset of views on one side "
+            "(--views)"
+        )
+    direction = result.x[:3]
+    return direction / np.linalg.norm(direction)
+
+
+def voxel_coloring(
+    cameras: Sequence[Camera],
+    images,
+    grid: VoxelGrid,
+    *,
+    masks=None,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+    **consistency,
+) -> Volume:
+    """Voxel colouring (Seitz & Dyer 1997): one sweep in layers of increasing distance from the cameras.
+
+    Args:
+        cameras, images: V views (one image size; cameras must satisfy the ordering constraint).
+        grid: the volume. masks: optional silhouettes; voxels outside their visual hull are never coloured
+            (a black background is photo-consistent too).
+        progress: optional ``progress(layer, n_layers)``.
+        consistency: fields of :class:`ConsistencyOptions` (test, threshold, noise, min_views).
+
+    Returns:
+        A :class:`Volume` of the coloured voxels (occupancy) and their colours.
+    """
+    options = ConsistencyOptions(**consistency)
+    direction = separating_direction(cameras, grid)
+    candidates = _initial_occupancy(cameras, masks, grid, backend, device)
+    sweeper = _Sweeper(cameras, images, grid, options, backend, device)
+    sweeper.reset()
+    voxels = np.argwhere(candidates).astype(np.int32)
+    distance = (grid.origin + (voxels + 0.5) * grid.voxel_size) @ direction
+    layer_index = np.floor((distance - distance.min()) / grid.voxel_size).astype(np.int64)
+    order = np.argsort(layer_index, kind="stable")
+    voxels, layer_index = voxels[order], layer_index[order]
+    bounds = np.flatnonzero(np.diff(layer_index)) + 1
+    occupancy = np.zeros(grid.shape, bool)
+    colors = np.zeros((*grid.shape, 3), np.uint8)
+    all_views = np.ones(len(cameras), np.uint8)
+    layers = np.split(voxels, bounds)
+    for index, layer in enumerate(layers):
+        if progress is not None:
+            progress(index, len(layers))
+        consistent, layer_colors, n_views = sweeper.layer(layer, all_views)
+        coloured = consistent & (n_views >= 1)  # a voxel no view sees stays empty (it is hidden, not coloured)
+        kept = layer[coloured]
+        occupancy[tuple(kept.T)] = True
+        colors[tuple(kept.T)] = layer_colors[coloured]
+        sweeper.occlude(kept, all_views)
+    return Volume(grid, occupancy, colors)
+
+
+SWEEPS = ("+x", "-x", "+y", "-y", "+z", "-z")
+
+
+def _initial_occupancy(cameras, masks, grid, backend, device) -> np.ndarray:
+    if masks is None:
+        check_allocation(grid.n_voxels, f"occupancy of {grid.shape} voxels")
+        return np.ones(grid.shape, bool)
+    from .visual_hull import visual_hull
+
+    return visual_hull(cameras, masks, grid, backend=backend, device=device, octree=True).occupancy
+
+
+def surface_of(occupancy_slab: np.ndarray, axis: int, index: int) -> np.ndarray:
+    """(N, 3) int32 voxels of slice ``index`` along ``axis`` that are occupied and have an empty 6-neighbour (or lie
+    on the grid's border)."""
+    padded = np.pad(occupancy_slab, 1, constant_values=False)
+    core = padded[1:-1, 1:-1, 1:-1]
+    exposed = np.zeros_like(core)
+    for shift_axis in range(3):
+        for step in (-1, 1):
+            exposed |= ~np.roll(padded, step, axis=shift_axis)[1:-1, 1:-1, 1:-1]
+    surface = core & exposed
+    middle = [slice(None)] * 3
+    middle[axis] = 1
+    cells = np.argwhere(surface[tuple(middle)])
+    voxels = np.insert(cells, axis, index, axis=1) if len(cells) else np.zeros((0, 3), np.int64)
+    return voxels.astype(np.int32)
+
+
+def space_carving(
+    cameras: Sequence[Camera],
+    images,
+    grid: VoxelGrid,
+    *,
+    masks=None,
+    initial: Volume | np.ndarray | None = None,
+    backend: str = "auto",
+    device: str = "cpu",
+    max_rounds: int = 20,
+    progress: Callable[[int, str, int, int], None] | None = None,
+    **consistency,
+) -> tuple[Volume, CarvingReport]:
+    """Space carving (Kutulakos & Seitz 2000) by multi-pass plane sweeps, to the photo hull.
+
+    Args:
+        cameras, images: V views (one image size). grid: the volume.
+        masks: silhouettes; when given (and ``initial`` is not), carving starts from their visual hull.
+        initial: a starting :class:`Volume` or (nx, ny, nz) bool occupancy (default: the hull, else the full box).
+        max_rounds: stop after this many rounds of six passes even if the last one still carved.
+        progress: optional ``progress(round, direction, tested, carved)`` after each pass.
+        consistency: fields of :class:`ConsistencyOptions`.
+
+    Returns:
+        (photo hull :class:`Volume` with colours, :class:`CarvingReport`).
+    """
+    options = ConsistencyOptions(**consistency)
+    if initial is None:
+        occupancy = _initial_occupancy(cameras, masks, grid, backend, device)
+    else:
+        occupancy = np.array(initial.occupancy if isinstance(initial, Volume) else initial, dtype=bool)
+        if occupancy.shape != grid.shape:
+            raise ValueError(f"initial occupancy has shape {occupancy.shape}, the grid {grid.shape}")
+    if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
+        raise ValueError(f"max_rounds must be a positive integer, got {max_rounds!r}")
+    sweeper = _Sweeper(cameras, images, grid, options, backend, device)
+    colors = np.zeros((*grid.shape, 3), np.uint8)
+    report = CarvingReport()
+    for round_index in range(1, max_rounds + 1):
+        carved_this_round = 0
+        for direction in SWEEPS:
+            tested, carved = _carving_pass(sweeper, occupancy, colors, grid, direction)
+            report.passes.append((round_index, direction, tested, carved))
+            carved_this_round += carved
+            if progress is not None:
+                progress(round_index, direction, tested, carved)
+        if carved_this_round == 0:
+            break
+    if not occupancy.any():
+        raise ValueError("space carving removed every voxel: the threshold is too strict for these images (raise "
+                         "threshold) or the cameras do not agree with the images")
+    return Volume(grid, occupancy, colors), report
+
+
+def _carving_pass(sweeper: _Sweeper, occupancy: np.ndarray, colors: np.ndarray, grid: VoxelGrid,
+                  direction: str) -> tuple[int, int]:
+    """One plane sweep; updates ``occupancy`` and ``colors`` in place; returns (voxels tested, voxels carved)."""
+    axis = "xyz".index(direction[1])
+    forward = direction[0] == "+"
+    n = grid.shape[axis]
+    indices = range(n) if forward else range(n - 1, -1, -1)
+    sweeper.reset()
+    tested = carved = 0
+    for index in indices:
+        # cameras behind the sweep plane: below this slice's near face when sweeping forward, above its far face
+        near_face = grid.origin[axis] + (index if forward else index + 1) * grid.voxel_size
+        behind = sweeper.centres[:, axis] < near_face if forward else sweeper.centres[:, axis] > near_face
+        active = behind.astype(np.uint8)
+        lo, hi = max(index - 1, 0), min(index + 2, n)
+        slab = np.take(occupancy, range(lo, hi), axis=axis)
+        if index == 0 or index == n - 1:  # pad the slab so the slice sits in its middle
+            pad = [(0, 0)] * 3
+            pad[axis] = (1 if index == 0 else 0, 1 if index == n - 1 else 0)
+            slab = np.pad(slab, pad, constant_values=False)
+        surface = surface_of(slab, axis, index)
+        if len(surface) and active.any():
+            consistent, layer_colors, _ = sweeper.layer(surface, active)
+            tested += len(surface)
+            bad = surface[~consistent]
+            carved += len(bad)
+            occupancy[tuple(bad.T)] = False
+            good = surface[consistent]
+            colors[tuple(good.T)] = layer_colors[consistent]
+        remaining = np.argwhere(np.take(occupancy, [index], axis=axis))
+        if len(remaining) and active.any():
+            remaining[:, axis] = index
+            sweeper.occlude(remaining.astype(np.int32), active)
+    return tested, carved

@@ -1,0 +1,123 @@
+"""Photo-consistency kernels (Taichi): colour statistics of unoccluded voxel footprints, occlusion marking.
+
+Contract: ``ibmgpu.kernels.numpy.photo``. Per-view colour sums are integers (exact); the statistics across views
+are float32.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from ._common import pixel_index, projected_bounds
+
+rect4 = ti.types.vector(4, ti.i32)
+
+
+@ti.func
+def clipped_footprint(Q: ti.template(), view: ti.i32, voxel: ti.math.vec3, height: ti.i32, width: ti.i32) -> rect4:
+    """(r0, c0, r1, c1): the voxel's footprint clipped to the image; r0 > r1 when behind or off the image."""
+    bounds = projected_bounds(Q, view, voxel, 1.0)
+    r0 = ti.max(pixel_index(bounds[3], height), 0)
+    r1 = ti.min(pixel_index(bounds[4], height), height - 1)
+    c0 = ti.max(pixel_index(bounds[1], width), 0)
+    c1 = ti.min(pixel_index(bounds[2], width), width - 1)
+    if bounds[0] < 8 or c0 > c1:
+        r0, r1 = 1, 0
+    return rect4(r0, c0, r1, c1)
+
+
+@ti.kernel
+def layer_consistency_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), images: ti.types.ndarray(dtype=ti.u8, ndim=4),
+                             occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+                             voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                             active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
+                             mean: ti.types.ndarray(dtype=ti.f32, ndim=2), spread: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                             n_pixels: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                             n_views: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+    height, width = images.shape[1], images.shape[2]
+    for n in range(voxels.shape[0]):
+        total = ti.math.vec3(0.0)  # sums over views of the per-view mean colours
+        total_sq = ti.math.vec3(0.0)
+        count, views_used = 0, 0
+        voxel = ti.math.vec3(voxels[n, 0], voxels[n, 1], voxels[n, 2])
+        for view in range(Q.shape[0]):
+            if active_views[view] != 0:
+                rect = clipped_footprint(Q, view, voxel, height, width)
+                view_sum = ti.math.ivec3(0)
+                view_count = 0
+                for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
+                    if occlusion[view, r, c] == 0:
+                        view_sum += ti.math.ivec3(images[view, r, c, 0], images[view, r, c, 1], images[view, r, c, 2])
+                        view_count += 1
+                if view_count > 0:
+                    view_mean = ti.cast(view_sum, ti.f32) / view_count
+                    total += view_mean
+                    total_sq += view_mean * view_mean
+                    count += view_count
+                    views_used += 1
+        safe = ti.cast(ti.max(views_used, 1), ti.f32)
+        m = total / safe
+        variance = ti.max(total_sq / safe - m * m, 0.0)
+        for channel in ti.static(range(3)):
+            mean[n, channel] = m[channel]
+        spread[n] = ti.sqrt((variance[0] + variance[1] + variance[2]) / 3.0)
+        n_pixels[n] = count
+        n_views[n] = views_used
+
+
+@ti.kernel
+def mark_occlusion_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+                          voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                          active_views: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+    height, width = occlusion.shape[1], occlusion.shape[2]
+    for n, view in ti.ndrange(voxels.shape[0], Q.shape[0]):
+        if active_views[view] != 0:
+            rect = clipped_footprint(Q, view, ti.math.vec3(voxels[n, 0], voxels[n, 1], voxels[n, 2]), height, width)
+            for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
+                occlusion[view, r, c] = ti.u8(1)
+
+
+def _device_array(array: np.ndarray, dtype):
+    field = ti.ndarray(dtype, array.shape)
+    field.from_numpy(np.ascontiguousarray(array))
+    return field
+
+
+@dataclass
+class PhotoViews:
+    """The views of one colouring / carving run (Taichi ndarrays on CUDA); ``occlusion`` is updated in place."""
+
+    Q: object
+    images: object
+    occlusion: object
+
+
+def upload_photo_views(Q, images, *, device="cpu") -> PhotoViews:
+    Q32 = np.ascontiguousarray(Q, np.float32)
+    occlusion = np.zeros(images.shape[:3], np.uint8)
+    if device == "cpu":  # NumPy arrays are used in place on the CPU
+        return PhotoViews(Q32, np.ascontiguousarray(images), occlusion)
+    return PhotoViews(_device_array(Q32, ti.f32), _device_array(images, ti.u8), _device_array(occlusion, ti.u8))
+
+
+def reset_occlusion(views, *, device="cpu") -> None:
+    views.occlusion.fill(0)
+
+
+def layer_consistency(views, voxels, active_views, *, device="cpu"):
+    n = len(voxels)
+    mean = np.zeros((n, 3), np.float32)
+    spread = np.zeros(n, np.float32)
+    n_pixels = np.zeros(n, np.int32)
+    n_views = np.zeros(n, np.int32)
+    if n:
+        layer_consistency_kernel(views.Q, views.images, views.occlusion, np.ascontiguousarray(voxels, np.int32),
+                                 np.ascontiguousarray(active_views, np.uint8), mean, spread, n_pixels, n_views)
+    return mean, spread, n_pixels, n_views
+
+
+def mark_occlusion(views, voxels, active_views, *, device="cpu") -> None:
+    if len(voxels):
+        mark_occlusion_kernel(views.Q, views.occlusion, np.ascontiguousarray(voxels, np.int32),
+                              np.ascontiguousarray(active_views, np.uint8))

@@ -1,0 +1,125 @@
+"""Photo-consistency kernels (Warp): colour statistics of unoccluded voxel footprints, occlusion marking.
+
+Contract: ``ibmgpu.kernels.numpy.photo``. Per-view colour sums are integers (exact); the statistics across views
+are float32.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from ._common import pixel_span, projected_bounds, to_device
+
+
+@wp.func
+def clipped_footprint(Q: wp.array3d(dtype=wp.float32), view: int, i: int, j: int, k: int, height: int, width: int):
+    """(valid, r0, c0, r1, c1): the voxel's footprint clipped to the image; invalid behind or off the image."""
+    n_front, umin, umax, vmin, vmax = projected_bounds(Q, view, float(i), float(j), float(k), 1.0)
+    c0, c1 = pixel_span(umin, umax, width)
+    r0, r1 = pixel_span(vmin, vmax, height)
+    r0 = wp.max(r0, 0)
+    c0 = wp.max(c0, 0)
+    r1 = wp.min(r1, height - 1)
+    c1 = wp.min(c1, width - 1)
+    valid = n_front == 8 and r0 <= r1 and c0 <= c1
+    return valid, r0, c0, r1, c1
+
+
+@wp.kernel
+def layer_consistency_kernel(Q: wp.array3d(dtype=wp.float32), images: wp.array4d(dtype=wp.uint8),
+                             occlusion: wp.array3d(dtype=wp.uint8), voxels: wp.array2d(dtype=wp.int32),
+                             active_views: wp.array(dtype=wp.uint8), mean: wp.array2d(dtype=wp.float32),
+                             spread: wp.array(dtype=wp.float32), n_pixels: wp.array(dtype=wp.int32),
+                             n_views: wp.array(dtype=wp.int32)):
+    n = wp.tid()
+    height = images.shape[1]
+    width = images.shape[2]
+    total = wp.vec3(0.0, 0.0, 0.0)  # sums over views of the per-view mean colours
+    total_sq = wp.vec3(0.0, 0.0, 0.0)
+    count = int(0)
+    views_used = int(0)
+    for view in range(Q.shape[0]):
+        if active_views[view] == wp.uint8(0):
+            continue
+        valid, r0, c0, r1, c1 = clipped_footprint(Q, view, voxels[n, 0], voxels[n, 1], voxels[n, 2], height, width)
+        if not valid:
+            continue
+        view_sum = wp.vec3i(0, 0, 0)
+        view_count = int(0)
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                if occlusion[view, r, c] == wp.uint8(0):
+                    view_sum = view_sum + wp.vec3i(int(images[view, r, c, 0]), int(images[view, r, c, 1]),
+                                                   int(images[view, r, c, 2]))
+                    view_count += 1
+        if view_count > 0:
+            view_mean = wp.vec3(float(view_sum[0]), float(view_sum[1]), float(view_sum[2])) / float(view_count)
+            total = total + view_mean
+            total_sq = total_sq + wp.cw_mul(view_mean, view_mean)
+            count += view_count
+            views_used += 1
+    safe = float(wp.max(views_used, 1))
+    m = total / safe
+    variance = total_sq / safe - wp.cw_mul(m, m)
+    variance = wp.vec3(wp.max(variance[0], 0.0), wp.max(variance[1], 0.0), wp.max(variance[2], 0.0))
+    mean[n, 0] = m[0]
+    mean[n, 1] = m[1]
+    mean[n, 2] = m[2]
+    spread[n] = wp.sqrt((variance[0] + variance[1] + variance[2]) / 3.0)
+    n_pixels[n] = count
+    n_views[n] = views_used
+
+
+@wp.kernel
+def mark_occlusion_kernel(Q: wp.array3d(dtype=wp.float32), occlusion: wp.array3d(dtype=wp.uint8),
+                          voxels: wp.array2d(dtype=wp.int32), active_views: wp.array(dtype=wp.uint8)):
+    n, view = wp.tid()
+    if active_views[view] == wp.uint8(0):
+        return
+    valid, r0, c0, r1, c1 = clipped_footprint(Q, view, voxels[n, 0], voxels[n, 1], voxels[n, 2], occlusion.shape[1],
+                                              occlusion.shape[2])
+    if valid:
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                occlusion[view, r, c] = wp.uint8(1)
+
+
+@dataclass
+class PhotoViews:
+    """The views of one colouring / carving run, resident on the device; ``occlusion`` is updated in place."""
+
+    Q: wp.array
+    images: wp.array
+    occlusion: wp.array
+
+
+def upload_photo_views(Q, images, *, device="cpu") -> PhotoViews:
+    images_device = wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=device)
+    return PhotoViews(to_device(Q, wp.float32, device), images_device,
+                      wp.zeros(images.shape[:3], dtype=wp.uint8, device=device))
+
+
+def reset_occlusion(views, *, device="cpu") -> None:
+    views.occlusion.zero_()
+
+
+def layer_consistency(views, voxels, active_views, *, device="cpu"):
+    n = len(voxels)
+    mean = wp.zeros((n, 3), dtype=wp.float32, device=device)
+    spread = wp.zeros(n, dtype=wp.float32, device=device)
+    n_pixels = wp.zeros(n, dtype=wp.int32, device=device)
+    n_views = wp.zeros(n, dtype=wp.int32, device=device)
+    if n:
+        wp.launch(layer_consistency_kernel, dim=n,
+                  inputs=[views.Q, views.images, views.occlusion, to_device(voxels, wp.int32, device),
+                          to_device(active_views, wp.uint8, device)],
+                  outputs=[mean, spread, n_pixels, n_views], device=device)
+    return mean.numpy(), spread.numpy(), n_pixels.numpy(), n_views.numpy()
+
+
+def mark_occlusion(views, voxels, active_views, *, device="cpu") -> None:
+    if len(voxels):
+        wp.launch(mark_occlusion_kernel, dim=(len(voxels), views.Q.shape[0]),
+                  inputs=[views.Q, views.occlusion, to_device(voxels, wp.int32, device),
+                          to_device(active_views, wp.uint8, device)], device=device)
