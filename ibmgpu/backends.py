@@ -31,6 +31,7 @@ OPERATIONS: dict[str, str] = {
     "classify_cells": "visual_hull",
     "upload_photo_views": "photo",
     "reset_occlusion": "photo",
+    "splat_layer": "photo",
     "layer_consistency": "photo",
     "mark_occlusion": "photo",
 }

@@ -20,7 +20,7 @@ from . import backends
 from .camera import Camera
 from .grid import Volume, VoxelGrid
 from .memory import check_allocation
-from .visual_hull import check_box_is_seen, index_projections
+from .visual_hull import check_box_is_seen, index_projections, stack_silhouettes
 
 ConsistencyTest = Literal["spread", "noise"]
 
@@ -105,8 +105,9 @@ def stack_images(cameras: Sequence[Camera], images) -> np.ndarray:
     for view in range(len(cameras)):
         image = np.asarray(images[view])
         if image.shape != (height, width, 3) or image.dtype != np.uint8:
-            raise ValueError(f"image {view} is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) "
-                             "uint8 RGB")
+            raise ValueError(
+                f"image {view} is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) uint8 RGB"
+            )
         stack[view] = image
     return stack
 
@@ -114,15 +115,20 @@ def stack_images(cameras: Sequence[Camera], images) -> np.ndarray:
 class _Sweeper:
     """The kernels of one backend bound to one run's views, and the layer step both algorithms share."""
 
-    def __init__(self, cameras, images, grid, options: ConsistencyOptions, backend: str, device: str):
+    def __init__(self, cameras, images, grid, options: ConsistencyOptions, backend: str, device: str, masks=None):
         options.validate()
         check_box_is_seen(cameras, grid)
         self.options = options
         name = backends.choose_backend(backend, device, "photo-consistency")
         resolve = lambda operation: backends.resolve(operation, name, device)  # noqa: E731
-        self.views = resolve("upload_photo_views")(index_projections(cameras, grid), stack_images(cameras, images))
-        self._reset, self._consistency, self._mark = (resolve(op) for op in
-                                                     ("reset_occlusion", "layer_consistency", "mark_occlusion"))
+        stack = stack_images(cameras, images)
+        background = np.zeros(stack.shape[:3], np.uint8)
+        if masks is not None:  # background pixels explain nothing about the object: they never vote
+            background[:] = stack_silhouettes(cameras, masks) == 0
+        self.views = resolve("upload_photo_views")(index_projections(cameras, grid), stack, background)
+        self._reset, self._splat, self._consistency, self._mark = (
+            resolve(op) for op in ("reset_occlusion", "splat_layer", "layer_consistency", "mark_occlusion")
+        )
         self.centres = np.stack([camera.center for camera in cameras])
 
     def reset(self) -> None:
@@ -134,6 +140,7 @@ class _Sweeper:
         Returns:
             consistent (N,) bool, colours (N, 3) uint8 (mean of the unoccluded pixels), n_views (N,) int32.
         """
+        self._splat(self.views, voxels, active_views)
         mean, spread, _, n_views = self._consistency(self.views, voxels, active_views)
         colours = np.clip(np.round(mean), 0, 255).astype(np.uint8)
         return self.options.consistent(spread, n_views), colours, n_views
@@ -159,8 +166,13 @@ def separating_direction(cameras: Sequence[Camera], grid: VoxelGrid) -> np.ndarr
     A = np.zeros((n_rows, 5))
     A[: len(corners), :3], A[: len(corners), 3], A[: len(corners), 4] = -corners, 1.0, 1.0
     A[len(corners) :, :3], A[len(corners) :, 3], A[len(corners) :, 4] = centres, -1.0, 1.0
-    result = linprog([0, 0, 0, 0, -1], A_ub=A, b_ub=np.zeros(n_rows),
-                     bounds=[(-1, 1)] * 3 + [(None, None), (None, 1)], method="highs")
+    result = linprog(
+        [0, 0, 0, 0, -1],
+        A_ub=A,
+        b_ub=np.zeros(n_rows),
+        bounds=[(-1, 1)] * 3 + [(None, None), (None, 1)],
+        method="highs",
+    )
     if result.status != 0 or result.x[4] <= 1e-9 * np.abs(corners).max():
         raise ValueError(
             "the cameras violate the ordering constraint of voxel colouring: no plane separates all camera centres "
@@ -197,7 +209,7 @@ def voxel_coloring(
     options = ConsistencyOptions(**consistency)
     direction = separating_direction(cameras, grid)
     candidates = _initial_occupancy(cameras, masks, grid, backend, device)
-    sweeper = _Sweeper(cameras, images, grid, options, backend, device)
+    sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
     sweeper.reset()
     voxels = np.argwhere(candidates).astype(np.int32)
     distance = (grid.origin + (voxels + 0.5) * grid.voxel_size) @ direction
@@ -285,7 +297,7 @@ def space_carving(
             raise ValueError(f"initial occupancy has shape {occupancy.shape}, the grid {grid.shape}")
     if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
         raise ValueError(f"max_rounds must be a positive integer, got {max_rounds!r}")
-    sweeper = _Sweeper(cameras, images, grid, options, backend, device)
+    sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
     colors = np.zeros((*grid.shape, 3), np.uint8)
     report = CarvingReport()
     for round_index in range(1, max_rounds + 1):
@@ -299,13 +311,16 @@ def space_carving(
         if carved_this_round == 0:
             break
     if not occupancy.any():
-        raise ValueError("space carving removed every voxel: the threshold is too strict for these images (raise "
-                         "threshold) or the cameras do not agree with the images")
+        raise ValueError(
+            "space carving removed every voxel: the threshold is too strict for these images (raise "
+            "threshold) or the cameras do not agree with the images"
+        )
     return Volume(grid, occupancy, colors), report
 
 
-def _carving_pass(sweeper: _Sweeper, occupancy: np.ndarray, colors: np.ndarray, grid: VoxelGrid,
-                  direction: str) -> tuple[int, int]:
+def _carving_pass(
+    sweeper: _Sweeper, occupancy: np.ndarray, colors: np.ndarray, grid: VoxelGrid, direction: str
+) -> tuple[int, int]:
     """One plane sweep; updates ``occupancy`` and ``colors`` in place; returns (voxels tested, voxels carved)."""
     axis = "xyz".index(direction[1])
     forward = direction[0] == "+"

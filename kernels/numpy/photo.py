@@ -3,7 +3,8 @@
 All three backends share this contract (module ``photo``, same names and arguments):
 
 - ``Q`` (V, 3, 4) projects voxel *index* coordinates (as in ``visual_hull``); ``images`` (V, H, W, 3) uint8 RGB;
-  ``occlusion`` (V, H, W) uint8, 1 = the pixel is already explained by a voxel nearer to that camera.
+  ``occlusion`` (V, H, W) uint8, 1 = the pixel is already explained: by a voxel nearer to that camera, or, when
+  silhouettes are given, by the background (``reset_occlusion`` starts each sweep from the background).
 - A voxel's footprint in a view is the rounded bounding rectangle of its eight projected corners (the pixels
   ``floor(min + 0.5) .. floor(max + 0.5)``) clipped to the image; a view with a corner at depth <= 0 is skipped.
 - ``layer_consistency`` gathers, for each listed voxel and each view whose ``active_views`` flag is set, the mean
@@ -12,6 +13,10 @@ All three backends share this contract (module ``photo``, same names and argumen
   across views, 0..255 levels) and how many pixels and views contributed. Texture inside one footprint is not an
   inconsistency; disagreement between views is. Voxels of one layer do not occlude each other: occlusion is read
   here and written only by ``mark_occlusion``.
+- Within a layer, voxels can hide each other from grazing views, so each pixel of a footprint belongs to the
+  nearest voxel of the layer that covers it: ``splat_layer`` writes a per-view depth buffer (minimum camera
+  depth of the voxel centres, over unoccluded pixels) and then an item buffer (the voxel's index in the layer
+  where its depth is the minimum: nearest wins). ``layer_consistency`` then uses only the pixels a voxel owns.
 - ``mark_occlusion`` sets the footprint pixels of the listed voxels in the active views.
 """
 
@@ -23,21 +28,38 @@ _CORNERS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)],
 
 
 class PhotoViews(NamedTuple):
-    """The views of one colouring / carving run; ``occlusion`` is state the passes update."""
+    """The views of one colouring / carving run; ``occlusion``, ``depth`` and ``owner`` are state the passes update.
+
+    Attributes:
+        Q (V, 3, 4), images (V, H, W, 3) uint8, occlusion (V, H, W) uint8, depth (V, H, W) float32 (the layer's
+        nearest voxel depth per pixel, +inf where none), owner (V, H, W) int32 (that voxel's index, -1 where none).
+    """
 
     Q: np.ndarray
     images: np.ndarray
     occlusion: np.ndarray
+    depth: np.ndarray
+    owner: np.ndarray
+    background: np.ndarray
 
 
-def upload_photo_views(Q, images, *, device="cpu") -> PhotoViews:
-    """Keep ``Q`` (V, 3, 4) float64 and ``images`` (V, H, W, 3) uint8, with a cleared occlusion map (V, H, W)."""
-    return PhotoViews(np.asarray(Q, np.float64), images, np.zeros(images.shape[:3], np.uint8))
+def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
+    """Keep ``Q`` (V, 3, 4) float64, ``images`` (V, H, W, 3) uint8 and ``background`` (V, H, W) uint8 (1 = not the
+    object; all zeros without silhouettes), with buffers ready for a sweep."""
+    shape = images.shape[:3]
+    return PhotoViews(
+        np.asarray(Q, np.float64),
+        images,
+        background.copy(),
+        np.full(shape, np.inf, np.float32),
+        np.full(shape, -1, np.int32),
+        background,
+    )
 
 
 def reset_occlusion(views, *, device="cpu") -> None:
-    """Clear every view's occlusion bitmap (the start of a sweep)."""
-    views.occlusion[...] = 0
+    """Start every view's occlusion bitmap from its background (the start of a sweep)."""
+    views.occlusion[...] = views.background
 
 
 def footprints(Q: np.ndarray, voxels: np.ndarray, height: int, width: int):
@@ -74,6 +96,28 @@ def _footprint_pixels(r0, c0, r1, c1, valid):
     return owner, rows, cols
 
 
+def _centre_depth(Q: np.ndarray, voxels: np.ndarray) -> np.ndarray:
+    """(N,) float32 camera depth of the voxel centres (the third row of Q)."""
+    return ((voxels + 0.5) @ Q[2, :3] + Q[2, 3]).astype(np.float32)
+
+
+def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
+    """Fill the depth and owner buffers with the layer's voxels (N, 3) int32: nearest wins on unoccluded pixels."""
+    Q, images, occlusion, depth, owner, _ = views
+    height, width = images.shape[1:3]
+    depth[...] = np.inf
+    owner[...] = -1
+    for view in np.flatnonzero(active_views):
+        index, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
+        free = occlusion[view, rows, cols] == 0
+        index, rows, cols = index[free], rows[free], cols[free]
+        z = _centre_depth(Q[view], voxels)[index]
+        np.minimum.at(depth[view], (rows, cols), z)
+        nearest = z == depth[view, rows, cols]
+        # ties (equal depths) go to the highest index, as a deterministic rule every backend can follow
+        np.maximum.at(owner[view], (rows[nearest], cols[nearest]), index[nearest].astype(np.int32))
+
+
 def layer_consistency(views, voxels, active_views, *, device="cpu"):
     """Colour statistics of the unoccluded footprint pixels of each voxel.
 
@@ -84,7 +128,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
         mean (N, 3) float32 colour, spread (N,) float32, n_pixels (N,) int32, n_views (N,) int32 (views with at
         least one unoccluded footprint pixel).
     """
-    Q, images, occlusion = views
+    Q, images, occlusion, _, owner, _ = views
     n = len(voxels)
     height, width = images.shape[1:3]
     total = np.zeros((n, 3))  # sums over views of the per-view mean colours
@@ -92,12 +136,12 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
     n_pixels = np.zeros(n, np.int64)
     n_views = np.zeros(n, np.int64)
     for view in np.flatnonzero(active_views):
-        owner, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
-        free = occlusion[view, rows, cols] == 0
-        owner, rows, cols = owner[free], rows[free], cols[free]
+        index, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
+        mine = (occlusion[view, rows, cols] == 0) & (owner[view, rows, cols] == index)
+        index, rows, cols = index[mine], rows[mine], cols[mine]
         sums = np.zeros((n, 3))
-        np.add.at(sums, owner, images[view, rows, cols].astype(np.float64))
-        counts = np.bincount(owner, minlength=n)
+        np.add.at(sums, index, images[view, rows, cols].astype(np.float64))
+        counts = np.bincount(index, minlength=n)
         seen = counts > 0
         view_mean = sums[seen] / counts[seen, None]
         total[seen] += view_mean
@@ -113,7 +157,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
 
 def mark_occlusion(views, voxels, active_views, *, device="cpu") -> None:
     """Set the footprint pixels of ``voxels`` (M, 3) int32 in every active view's occlusion bitmap."""
-    Q, images, occlusion = views
+    Q, images, occlusion = views[:3]
     height, width = images.shape[1:3]
     for view in np.flatnonzero(active_views):
         _, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))

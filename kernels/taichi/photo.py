@@ -28,13 +28,18 @@ def clipped_footprint(Q: ti.template(), view: ti.i32, voxel: ti.math.vec3, heigh
 
 
 @ti.kernel
-def layer_consistency_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), images: ti.types.ndarray(dtype=ti.u8, ndim=4),
-                             occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
-                             voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                             active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
-                             mean: ti.types.ndarray(dtype=ti.f32, ndim=2), spread: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                             n_pixels: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                             n_views: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+def layer_consistency_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    images: ti.types.ndarray(dtype=ti.u8, ndim=4),
+    occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    owner: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    spread: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    n_pixels: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    n_views: ti.types.ndarray(dtype=ti.i32, ndim=1),
+):
     height, width = images.shape[1], images.shape[2]
     for n in range(voxels.shape[0]):
         total = ti.math.vec3(0.0)  # sums over views of the per-view mean colours
@@ -47,7 +52,7 @@ def layer_consistency_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), images: 
                 view_sum = ti.math.ivec3(0)
                 view_count = 0
                 for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
-                    if occlusion[view, r, c] == 0:
+                    if occlusion[view, r, c] == 0 and owner[view, r, c] == n:
                         view_sum += ti.math.ivec3(images[view, r, c, 0], images[view, r, c, 1], images[view, r, c, 2])
                         view_count += 1
                 if view_count > 0:
@@ -66,10 +71,58 @@ def layer_consistency_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), images: 
         n_views[n] = views_used
 
 
+@ti.func
+def centre_depth(Q: ti.template(), view: ti.i32, voxel: ti.math.vec3) -> ti.f32:
+    c = voxel + 0.5
+    return Q[view, 2, 0] * c[0] + Q[view, 2, 1] * c[1] + Q[view, 2, 2] * c[2] + Q[view, 2, 3]
+
+
 @ti.kernel
-def mark_occlusion_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=3), occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
-                          voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                          active_views: ti.types.ndarray(dtype=ti.u8, ndim=1)):
+def splat_depth_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
+):
+    height, width = occlusion.shape[1], occlusion.shape[2]
+    for n, view in ti.ndrange(voxels.shape[0], Q.shape[0]):
+        if active_views[view] != 0:
+            voxel = ti.math.vec3(voxels[n, 0], voxels[n, 1], voxels[n, 2])
+            rect = clipped_footprint(Q, view, voxel, height, width)
+            z = centre_depth(Q, view, voxel)
+            for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
+                if occlusion[view, r, c] == 0:
+                    ti.atomic_min(depth[view, r, c], z)
+
+
+@ti.kernel
+def splat_owner_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    owner: ti.types.ndarray(dtype=ti.i32, ndim=3),
+):
+    height, width = occlusion.shape[1], occlusion.shape[2]
+    for n, view in ti.ndrange(voxels.shape[0], Q.shape[0]):
+        if active_views[view] != 0:
+            voxel = ti.math.vec3(voxels[n, 0], voxels[n, 1], voxels[n, 2])
+            rect = clipped_footprint(Q, view, voxel, height, width)
+            z = centre_depth(Q, view, voxel)
+            for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
+                if occlusion[view, r, c] == 0 and depth[view, r, c] == z:
+                    ti.atomic_max(owner[view, r, c], n)  # ties: the highest index, as in the reference
+
+
+@ti.kernel
+def mark_occlusion_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
+):
     height, width = occlusion.shape[1], occlusion.shape[2]
     for n, view in ti.ndrange(voxels.shape[0], Q.shape[0]):
         if active_views[view] != 0:
@@ -86,23 +139,51 @@ def _device_array(array: np.ndarray, dtype):
 
 @dataclass
 class PhotoViews:
-    """The views of one colouring / carving run (Taichi ndarrays on CUDA); ``occlusion`` is updated in place."""
+    """The views of one colouring / carving run (Taichi ndarrays on CUDA); the buffers are updated in place."""
 
     Q: object
     images: object
     occlusion: object
+    depth: object
+    owner: object
+    background: object
 
 
-def upload_photo_views(Q, images, *, device="cpu") -> PhotoViews:
-    Q32 = np.ascontiguousarray(Q, np.float32)
-    occlusion = np.zeros(images.shape[:3], np.uint8)
+def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
+    shape = images.shape[:3]
+    arrays = [
+        np.ascontiguousarray(Q, np.float32),
+        np.ascontiguousarray(images),
+        background.copy(),
+        np.empty(shape, np.float32),
+        np.empty(shape, np.int32),
+        np.ascontiguousarray(background),
+    ]
     if device == "cpu":  # NumPy arrays are used in place on the CPU
-        return PhotoViews(Q32, np.ascontiguousarray(images), occlusion)
-    return PhotoViews(_device_array(Q32, ti.f32), _device_array(images, ti.u8), _device_array(occlusion, ti.u8))
+        return PhotoViews(*arrays)
+    dtypes = [ti.f32, ti.u8, ti.u8, ti.f32, ti.i32, ti.u8]
+    return PhotoViews(*(_device_array(array, dtype) for array, dtype in zip(arrays, dtypes, strict=True)))
 
 
 def reset_occlusion(views, *, device="cpu") -> None:
-    views.occlusion.fill(0)
+    if isinstance(views.occlusion, np.ndarray):
+        views.occlusion[...] = views.background
+    else:
+        views.occlusion.copy_from(views.background)
+
+
+def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
+    views.depth.fill(np.inf)
+    views.owner.fill(-1)
+    if len(voxels):
+        arguments = (
+            views.Q,
+            views.occlusion,
+            np.ascontiguousarray(voxels, np.int32),
+            np.ascontiguousarray(active_views, np.uint8),
+        )
+        splat_depth_kernel(*arguments, views.depth)
+        splat_owner_kernel(*arguments, views.depth, views.owner)
 
 
 def layer_consistency(views, voxels, active_views, *, device="cpu"):
@@ -112,12 +193,26 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
     n_pixels = np.zeros(n, np.int32)
     n_views = np.zeros(n, np.int32)
     if n:
-        layer_consistency_kernel(views.Q, views.images, views.occlusion, np.ascontiguousarray(voxels, np.int32),
-                                 np.ascontiguousarray(active_views, np.uint8), mean, spread, n_pixels, n_views)
+        layer_consistency_kernel(
+            views.Q,
+            views.images,
+            views.occlusion,
+            views.owner,
+            np.ascontiguousarray(voxels, np.int32),
+            np.ascontiguousarray(active_views, np.uint8),
+            mean,
+            spread,
+            n_pixels,
+            n_views,
+        )
     return mean, spread, n_pixels, n_views
 
 
 def mark_occlusion(views, voxels, active_views, *, device="cpu") -> None:
     if len(voxels):
-        mark_occlusion_kernel(views.Q, views.occlusion, np.ascontiguousarray(voxels, np.int32),
-                              np.ascontiguousarray(active_views, np.uint8))
+        mark_occlusion_kernel(
+            views.Q,
+            views.occlusion,
+            np.ascontiguousarray(voxels, np.int32),
+            np.ascontiguousarray(active_views, np.uint8),
+        )

@@ -27,11 +27,18 @@ def clipped_footprint(Q: wp.array3d(dtype=wp.float32), view: int, i: int, j: int
 
 
 @wp.kernel
-def layer_consistency_kernel(Q: wp.array3d(dtype=wp.float32), images: wp.array4d(dtype=wp.uint8),
-                             occlusion: wp.array3d(dtype=wp.uint8), voxels: wp.array2d(dtype=wp.int32),
-                             active_views: wp.array(dtype=wp.uint8), mean: wp.array2d(dtype=wp.float32),
-                             spread: wp.array(dtype=wp.float32), n_pixels: wp.array(dtype=wp.int32),
-                             n_views: wp.array(dtype=wp.int32)):
+def layer_consistency_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    images: wp.array4d(dtype=wp.uint8),
+    occlusion: wp.array3d(dtype=wp.uint8),
+    owner: wp.array3d(dtype=wp.int32),
+    voxels: wp.array2d(dtype=wp.int32),
+    active_views: wp.array(dtype=wp.uint8),
+    mean: wp.array2d(dtype=wp.float32),
+    spread: wp.array(dtype=wp.float32),
+    n_pixels: wp.array(dtype=wp.int32),
+    n_views: wp.array(dtype=wp.int32),
+):
     n = wp.tid()
     height = images.shape[1]
     width = images.shape[2]
@@ -49,9 +56,10 @@ def layer_consistency_kernel(Q: wp.array3d(dtype=wp.float32), images: wp.array4d
         view_count = int(0)
         for r in range(r0, r1 + 1):
             for c in range(c0, c1 + 1):
-                if occlusion[view, r, c] == wp.uint8(0):
-                    view_sum = view_sum + wp.vec3i(int(images[view, r, c, 0]), int(images[view, r, c, 1]),
-                                                   int(images[view, r, c, 2]))
+                if occlusion[view, r, c] == wp.uint8(0) and owner[view, r, c] == n:
+                    view_sum = view_sum + wp.vec3i(
+                        int(images[view, r, c, 0]), int(images[view, r, c, 1]), int(images[view, r, c, 2])
+                    )
                     view_count += 1
         if view_count > 0:
             view_mean = wp.vec3(float(view_sum[0]), float(view_sum[1]), float(view_sum[2])) / float(view_count)
@@ -71,14 +79,72 @@ def layer_consistency_kernel(Q: wp.array3d(dtype=wp.float32), images: wp.array4d
     n_views[n] = views_used
 
 
+@wp.func
+def centre_depth(Q: wp.array3d(dtype=wp.float32), view: int, i: int, j: int, k: int) -> float:
+    return (
+        Q[view, 2, 0] * (float(i) + 0.5)
+        + Q[view, 2, 1] * (float(j) + 0.5)
+        + Q[view, 2, 2] * (float(k) + 0.5)
+        + Q[view, 2, 3]
+    )
+
+
 @wp.kernel
-def mark_occlusion_kernel(Q: wp.array3d(dtype=wp.float32), occlusion: wp.array3d(dtype=wp.uint8),
-                          voxels: wp.array2d(dtype=wp.int32), active_views: wp.array(dtype=wp.uint8)):
+def splat_depth_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    occlusion: wp.array3d(dtype=wp.uint8),
+    voxels: wp.array2d(dtype=wp.int32),
+    active_views: wp.array(dtype=wp.uint8),
+    depth: wp.array3d(dtype=wp.float32),
+):
     n, view = wp.tid()
     if active_views[view] == wp.uint8(0):
         return
-    valid, r0, c0, r1, c1 = clipped_footprint(Q, view, voxels[n, 0], voxels[n, 1], voxels[n, 2], occlusion.shape[1],
-                                              occlusion.shape[2])
+    i, j, k = voxels[n, 0], voxels[n, 1], voxels[n, 2]
+    valid, r0, c0, r1, c1 = clipped_footprint(Q, view, i, j, k, occlusion.shape[1], occlusion.shape[2])
+    if valid:
+        z = centre_depth(Q, view, i, j, k)
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                if occlusion[view, r, c] == wp.uint8(0):
+                    wp.atomic_min(depth, view, r, c, z)
+
+
+@wp.kernel
+def splat_owner_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    occlusion: wp.array3d(dtype=wp.uint8),
+    voxels: wp.array2d(dtype=wp.int32),
+    active_views: wp.array(dtype=wp.uint8),
+    depth: wp.array3d(dtype=wp.float32),
+    owner: wp.array3d(dtype=wp.int32),
+):
+    n, view = wp.tid()
+    if active_views[view] == wp.uint8(0):
+        return
+    i, j, k = voxels[n, 0], voxels[n, 1], voxels[n, 2]
+    valid, r0, c0, r1, c1 = clipped_footprint(Q, view, i, j, k, occlusion.shape[1], occlusion.shape[2])
+    if valid:
+        z = centre_depth(Q, view, i, j, k)
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                if occlusion[view, r, c] == wp.uint8(0) and depth[view, r, c] == z:
+                    wp.atomic_max(owner, view, r, c, n)  # ties: the highest index, as in the reference
+
+
+@wp.kernel
+def mark_occlusion_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    occlusion: wp.array3d(dtype=wp.uint8),
+    voxels: wp.array2d(dtype=wp.int32),
+    active_views: wp.array(dtype=wp.uint8),
+):
+    n, view = wp.tid()
+    if active_views[view] == wp.uint8(0):
+        return
+    valid, r0, c0, r1, c1 = clipped_footprint(
+        Q, view, voxels[n, 0], voxels[n, 1], voxels[n, 2], occlusion.shape[1], occlusion.shape[2]
+    )
     if valid:
         for r in range(r0, r1 + 1):
             for c in range(c0, c1 + 1):
@@ -87,21 +153,47 @@ def mark_occlusion_kernel(Q: wp.array3d(dtype=wp.float32), occlusion: wp.array3d
 
 @dataclass
 class PhotoViews:
-    """The views of one colouring / carving run, resident on the device; ``occlusion`` is updated in place."""
+    """The views of one colouring / carving run, resident on the device; the buffers are updated in place."""
 
     Q: wp.array
     images: wp.array
     occlusion: wp.array
+    depth: wp.array
+    owner: wp.array
+    background: wp.array
 
 
-def upload_photo_views(Q, images, *, device="cpu") -> PhotoViews:
+def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
+    shape = images.shape[:3]
     images_device = wp.array(np.ascontiguousarray(images), dtype=wp.uint8, device=device)
-    return PhotoViews(to_device(Q, wp.float32, device), images_device,
-                      wp.zeros(images.shape[:3], dtype=wp.uint8, device=device))
+    background_device = wp.array(np.ascontiguousarray(background), dtype=wp.uint8, device=device)
+    return PhotoViews(
+        to_device(Q, wp.float32, device),
+        images_device,
+        wp.clone(background_device),
+        wp.empty(shape, dtype=wp.float32, device=device),
+        wp.empty(shape, dtype=wp.int32, device=device),
+        background_device,
+    )
 
 
 def reset_occlusion(views, *, device="cpu") -> None:
-    views.occlusion.zero_()
+    wp.copy(views.occlusion, views.background)
+
+
+def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
+    views.depth.fill_(float("inf"))
+    views.owner.fill_(-1)
+    if len(voxels):
+        inputs = [
+            views.Q,
+            views.occlusion,
+            to_device(voxels, wp.int32, device),
+            to_device(active_views, wp.uint8, device),
+        ]
+        dim = (len(voxels), views.Q.shape[0])
+        wp.launch(splat_depth_kernel, dim=dim, inputs=inputs, outputs=[views.depth], device=device)
+        wp.launch(splat_owner_kernel, dim=dim, inputs=[*inputs, views.depth], outputs=[views.owner], device=device)
 
 
 def layer_consistency(views, voxels, active_views, *, device="cpu"):
@@ -111,15 +203,33 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
     n_pixels = wp.zeros(n, dtype=wp.int32, device=device)
     n_views = wp.zeros(n, dtype=wp.int32, device=device)
     if n:
-        wp.launch(layer_consistency_kernel, dim=n,
-                  inputs=[views.Q, views.images, views.occlusion, to_device(voxels, wp.int32, device),
-                          to_device(active_views, wp.uint8, device)],
-                  outputs=[mean, spread, n_pixels, n_views], device=device)
+        wp.launch(
+            layer_consistency_kernel,
+            dim=n,
+            inputs=[
+                views.Q,
+                views.images,
+                views.occlusion,
+                views.owner,
+                to_device(voxels, wp.int32, device),
+                to_device(active_views, wp.uint8, device),
+            ],
+            outputs=[mean, spread, n_pixels, n_views],
+            device=device,
+        )
     return mean.numpy(), spread.numpy(), n_pixels.numpy(), n_views.numpy()
 
 
 def mark_occlusion(views, voxels, active_views, *, device="cpu") -> None:
     if len(voxels):
-        wp.launch(mark_occlusion_kernel, dim=(len(voxels), views.Q.shape[0]),
-                  inputs=[views.Q, views.occlusion, to_device(voxels, wp.int32, device),
-                          to_device(active_views, wp.uint8, device)], device=device)
+        wp.launch(
+            mark_occlusion_kernel,
+            dim=(len(voxels), views.Q.shape[0]),
+            inputs=[
+                views.Q,
+                views.occlusion,
+                to_device(voxels, wp.int32, device),
+                to_device(active_views, wp.uint8, device),
+            ],
+            device=device,
+        )
