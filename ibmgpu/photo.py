@@ -138,12 +138,13 @@ class _Sweeper:
         """Judge one layer's voxels (N, 3) with the active views.
 
         Returns:
-            consistent (N,) bool, colours (N, 3) uint8 (mean of the unoccluded pixels), n_views (N,) int32.
+            consistent (N,) bool, colours (N, 3) uint8 (mean over views of the unoccluded pixels), spread (N,)
+            float32, n_views (N,) int32.
         """
         self._splat(self.views, voxels, active_views)
         mean, spread, _, n_views = self._consistency(self.views, voxels, active_views)
         colours = np.clip(np.round(mean), 0, 255).astype(np.uint8)
-        return self.options.consistent(spread, n_views), colours, n_views
+        return self.options.consistent(spread, n_views), colours, spread, n_views
 
     def occlude(self, voxels: np.ndarray, active_views: np.ndarray) -> None:
         self._mark(self.views, voxels, active_views)
@@ -219,18 +220,20 @@ def voxel_coloring(
     bounds = np.flatnonzero(np.diff(layer_index)) + 1
     occupancy = np.zeros(grid.shape, bool)
     colors = np.zeros((*grid.shape, 3), np.uint8)
+    score = np.full(grid.shape, np.nan, np.float32)
     all_views = np.ones(len(cameras), np.uint8)
     layers = np.split(voxels, bounds)
     for index, layer in enumerate(layers):
         if progress is not None:
             progress(index, len(layers))
-        consistent, layer_colors, n_views = sweeper.layer(layer, all_views)
+        consistent, layer_colors, spread, n_views = sweeper.layer(layer, all_views)
         coloured = consistent & (n_views >= 1)  # a voxel no view sees stays empty (it is hidden, not coloured)
         kept = layer[coloured]
         occupancy[tuple(kept.T)] = True
         colors[tuple(kept.T)] = layer_colors[coloured]
+        score[tuple(kept.T)] = spread[coloured]
         sweeper.occlude(kept, all_views)
-    return Volume(grid, occupancy, colors)
+    return Volume(grid, occupancy, colors, score)
 
 
 SWEEPS = ("+x", "-x", "+y", "-y", "+z", "-z")
@@ -298,12 +301,12 @@ def space_carving(
     if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
         raise ValueError(f"max_rounds must be a positive integer, got {max_rounds!r}")
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
-    colors = np.zeros((*grid.shape, 3), np.uint8)
+    record = _ColourRecord(grid)
     report = CarvingReport()
     for round_index in range(1, max_rounds + 1):
         carved_this_round = 0
         for direction in SWEEPS:
-            tested, carved = _carving_pass(sweeper, occupancy, colors, grid, direction)
+            tested, carved = _carving_pass(sweeper, occupancy, record, grid, direction)
             report.passes.append((round_index, direction, tested, carved))
             carved_this_round += carved
             if progress is not None:
@@ -315,13 +318,28 @@ def space_carving(
             "space carving removed every voxel: the threshold is too strict for these images (raise "
             "threshold) or the cameras do not agree with the images"
         )
-    return Volume(grid, occupancy, colors), report
+    return Volume(grid, occupancy, record.colors, record.score), report
+
+
+class _ColourRecord:
+    """Per voxel, the colour and spread of the test that saw it from the most views (ties: the latest)."""
+
+    def __init__(self, grid: VoxelGrid):
+        self.colors = np.zeros((*grid.shape, 3), np.uint8)
+        self.score = np.full(grid.shape, np.nan, np.float32)
+        self.views = np.zeros(grid.shape, np.int32)
+
+    def update(self, voxels, colors, spread, n_views) -> None:
+        index = tuple(voxels.T)
+        better = (n_views > 0) & (n_views >= self.views[index])
+        chosen = tuple(voxels[better].T)
+        self.colors[chosen], self.score[chosen], self.views[chosen] = colors[better], spread[better], n_views[better]
 
 
 def _carving_pass(
-    sweeper: _Sweeper, occupancy: np.ndarray, colors: np.ndarray, grid: VoxelGrid, direction: str
+    sweeper: _Sweeper, occupancy: np.ndarray, record: _ColourRecord, grid: VoxelGrid, direction: str
 ) -> tuple[int, int]:
-    """One plane sweep; updates ``occupancy`` and ``colors`` in place; returns (voxels tested, voxels carved)."""
+    """One plane sweep; updates ``occupancy`` and ``record`` in place; returns (voxels tested, voxels carved)."""
     axis = "xyz".index(direction[1])
     forward = direction[0] == "+"
     n = grid.shape[axis]
@@ -341,13 +359,12 @@ def _carving_pass(
             slab = np.pad(slab, pad, constant_values=False)
         surface = surface_of(slab, axis, index)
         if len(surface) and active.any():
-            consistent, layer_colors, _ = sweeper.layer(surface, active)
+            consistent, layer_colors, spread, n_views = sweeper.layer(surface, active)
             tested += len(surface)
             bad = surface[~consistent]
             carved += len(bad)
             occupancy[tuple(bad.T)] = False
-            good = surface[consistent]
-            colors[tuple(good.T)] = layer_colors[consistent]
+            record.update(surface[consistent], layer_colors[consistent], spread[consistent], n_views[consistent])
         remaining = np.argwhere(np.take(occupancy, [index], axis=axis))
         if len(remaining) and active.any():
             remaining[:, axis] = index

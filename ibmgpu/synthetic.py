@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera, look_at
-from .grid import VoxelGrid
+from .grid import Volume, VoxelGrid
 
 
 class Solid:
@@ -318,3 +318,21 @@ def make_scene(
         n_views, radius=radius, elevation_deg=elevation_deg, target=(lo + hi) / 2, width=width, height=height
     )
     return SyntheticScene(solid, cameras, render(solid, cameras, **render_options))
+
+
+def surface_accuracy(volume: Volume, solid: Solid, *, fraction: float = 0.9) -> dict[str, float]:
+    """How close a reconstruction's surface lies to the analytic one (world units).
+
+    The reconstruction's surface is its marching-cubes mesh; distances are ``|sdf|`` at the mesh vertices (exact
+    for the sphere, box and torus; a lower bound for the dented box). Returns ``accuracy`` (the ``fraction``
+    quantile of the distances, the Middlebury "90 % accuracy"), ``mean`` and ``max``.
+    """
+    mesh = volume.to_mesh()
+    if len(mesh.vertices) == 0:
+        raise ValueError("the volume is empty: no surface to measure")
+    distance = np.abs(solid.sdf(np.asarray(mesh.vertices)))
+    return {
+        "accuracy": float(np.quantile(distance, fraction)),
+        "mean": float(distance.mean()),
+        "max": float(distance.max()),
+    }
