@@ -123,20 +123,43 @@ def scene_box(args, cameras, masks) -> tuple[np.ndarray, np.ndarray]:
     return silhouette_box(cameras, masks, margin=0.05)
 
 
-def write_volume_output(volume, path: Path, *, cameras=None, images=None, smooth: int = 0) -> str:
-    """Write ``volume`` as ``.npz`` or as a mesh (vertex colours from the views when images are given)."""
-    from .mesh import save_mesh, vertex_colors_from_views
+def write_volume_output(volume, path: Path, *, cameras=None, images=None, smooth: int = 0, points: bool = False) -> str:
+    """Write ``volume`` as ``.npz``, as coloured points (``points``: the voxel centres, PLY), or as a mesh whose
+    vertex colours come from the volume's own colours when it has them, else from the views when images are given."""
+    from .mesh import save_mesh, save_points, vertex_colors_from_views
 
     suffix = path.suffix.lower()
     if suffix == ".npz":
         volume.save(path)
         return f"{volume.n_occupied} voxels"
+    if points:
+        index = np.argwhere(volume.occupancy)
+        centres = volume.grid.origin + (index + 0.5) * volume.grid.voxel_size
+        save_points(centres, path, None if volume.colors is None else volume.colors[tuple(index.T)])
+        return f"{len(index)} coloured points"
     mesh = volume.to_mesh(smooth_iterations=smooth)
-    if images is not None:
+    colors = None
+    if volume.colors is not None:
+        colors = volume_colors_at(volume, np.asarray(mesh.vertices))
+    elif images is not None:
         colors = vertex_colors_from_views(mesh, volume, cameras, images)
+    if colors is not None and len(colors):
         mesh.visual.vertex_colors = np.hstack([colors, np.full((len(colors), 1), 255, np.uint8)])
     save_mesh(mesh, path)
     return f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}"
+
+
+def volume_colors_at(volume, points: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8: the colour of the nearest coloured occupied voxel to each point."""
+    from scipy.spatial import cKDTree
+
+    coloured = volume.occupancy & (np.isfinite(volume.score) if volume.score is not None else True)
+    index = np.argwhere(coloured)
+    if len(index) == 0:
+        return np.full((len(points), 3), 160, np.uint8)
+    centres = volume.grid.origin + (index + 0.5) * volume.grid.voxel_size
+    _, nearest = cKDTree(centres).query(points)
+    return volume.colors[tuple(index[nearest].T)]
 
 
 def _check_output(path: Path, allowed: tuple[str, ...]) -> None:
@@ -200,6 +223,83 @@ def run_hull(scene, args, outputs: list[Path]) -> None:
         )
         print(f"wrote {path} ({summary})")
     print(f"total {time.perf_counter() - started:.2f} s")
+
+
+def run_photo(scene, args, out: Path) -> None:
+    """Silhouettes (optional) -> box -> grid -> voxel colouring or space carving -> outputs and a rendering."""
+    from .grid import VoxelGrid
+    from .photo import space_carving, voxel_coloring
+
+    views = parse_views(args.views, len(scene))
+    if views is not None:
+        scene = scene.subset(views)
+    started = time.perf_counter()
+    masks = None
+    if args.silhouettes is not None or scene.masks is not None:
+        masks = scene_silhouettes(scene, args.silhouettes, args.background, not args.quiet)
+    if masks is None and args.bbox is None:
+        from .grid import common_view_box
+
+        lo, hi = common_view_box(scene.cameras)
+    else:
+        lo, hi = scene_box(args, scene.cameras, masks)
+    grid = VoxelGrid.from_bbox(lo, hi, args.resolution)
+    print(
+        f"{len(scene)} views, box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}, grid {grid.shape}"
+        f"{', starting from the visual hull of the silhouettes' if masks is not None else ''}"
+    )
+    images = [scene.images[v] for v in range(len(scene))]
+    consistency = dict(test=args.test, threshold=args.threshold, noise=args.noise, min_views=args.min_views)
+    common = dict(masks=masks, backend=args.backend, device=args.device, **consistency)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(desc=args.verb, unit="layer" if args.verb == "color" else "pass", leave=False)
+    if args.verb == "color":
+
+        def progress(layer, n_layers):
+            if bar is not None:
+                bar.total = n_layers
+                bar.update(1)
+
+        volume = voxel_coloring(scene.cameras, images, grid, progress=progress, **common)
+        summary = f"{volume.n_occupied} coloured voxels"
+    else:
+
+        def progress(round_index, direction, tested, carved):
+            if bar is not None:
+                bar.set_postfix(round=round_index, sweep=direction, tested=tested, carved=carved)
+                bar.update(1)
+
+        volume, report = space_carving(
+            scene.cameras, images, grid, max_rounds=args.max_rounds, progress=progress, **common
+        )
+        for round_index, direction, tested, carved in report.passes:
+            print(f"  round {round_index} sweep {direction}: tested {tested}, carved {carved}")
+        summary = f"photo hull {volume.n_occupied} voxels after {report.rounds} rounds ({report.carved} carved)"
+    if bar is not None:
+        bar.close()
+    print(f"{summary} in {time.perf_counter() - started:.2f} s")
+    print(f"wrote {out} ({write_volume_output(volume, out, smooth=args.smooth, points=args.points)})")
+    if args.render:
+        from .render import render_voxels, save_png
+
+        save_png(np.hstack([render_voxels(volume, scene.cameras[0]), images[0]]), args.render)
+        print(f"wrote {args.render} (the result from view 0, beside view 0's image)")
+
+
+def cmd_photo(args: argparse.Namespace) -> int:
+    from .scene import load_scene
+
+    out = Path(args.out)
+    _check_output(out, (".npz", *MESH_SUFFIXES))
+    if args.points and out.suffix.lower() != ".ply":
+        raise ValueError("--points writes a .ply point cloud")
+    if args.render:
+        _check_output(Path(args.render), (".png",))
+    run_photo(load_scene(args.scene), args, out)
+    return 0
 
 
 def cmd_hull(args: argparse.Namespace) -> int:
@@ -282,6 +382,30 @@ def build_parser() -> argparse.ArgumentParser:
     hull_options(hull)
     hull.add_argument("--out", required=True, help="output: .npz grid, or .ply / .obj / .glb mesh")
     hull.set_defaults(run=cmd_hull)
+
+    for verb, description in (
+        ("color", "voxel colouring (Seitz & Dyer; cameras on one side of the volume)"),
+        ("carve", "space carving to the photo hull (Kutulakos & Seitz)"),
+    ):
+        photo = verbs.add_parser(verb, help=description)
+        photo.add_argument("scene", help="scene folder (Middlebury, Oxford, COLMAP, NeRF)")
+        common(photo)
+        photo.add_argument(
+            "--silhouettes",
+            choices=["threshold", "chroma", "background"],
+            help="silhouettes to start from (default: the scene's masks/, else none: the whole box)",
+        )
+        photo.add_argument("--background", help="folder of empty-scene frames for --silhouettes background")
+        photo.add_argument("--test", choices=["spread", "noise"], default="spread", help="consistency test")
+        photo.add_argument("--threshold", type=float, default=18.0, help="colour spread allowed, levels 0..255")
+        photo.add_argument("--noise", type=float, default=3.0, help="image noise, levels (--test noise)")
+        photo.add_argument("--min-views", type=int, default=2, help="judge a voxel only when this many views see it")
+        photo.add_argument("--max-rounds", type=int, default=20, help="carving: rounds of six sweeps at most")
+        photo.add_argument("--points", action="store_true", help="write the coloured voxels as PLY points")
+        photo.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of a mesh output")
+        photo.add_argument("--render", help="also write a PNG of the result seen from view 0")
+        photo.add_argument("--out", required=True, help="output: .npz grid with colors, .ply/.obj/.glb mesh or points")
+        photo.set_defaults(run=cmd_photo)
 
     demo = verbs.add_parser("demo", help="reconstruct the bundled dinoSparseRing scene")
     demo.add_argument("scene", nargs="?", default=None, help="another scene folder instead of the bundled one")

@@ -248,21 +248,22 @@ def _initial_occupancy(cameras, masks, grid, backend, device) -> np.ndarray:
     return visual_hull(cameras, masks, grid, backend=backend, device=device, octree=True).occupancy
 
 
-def surface_of(occupancy_slab: np.ndarray, axis: int, index: int) -> np.ndarray:
+def slice_surface(occupancy: np.ndarray, axis: int, index: int) -> np.ndarray:
     """(N, 3) int32 voxels of slice ``index`` along ``axis`` that are occupied and have an empty 6-neighbour (or lie
     on the grid's border)."""
-    padded = np.pad(occupancy_slab, 1, constant_values=False)
-    core = padded[1:-1, 1:-1, 1:-1]
-    exposed = np.zeros_like(core)
-    for shift_axis in range(3):
-        for step in (-1, 1):
-            exposed |= ~np.roll(padded, step, axis=shift_axis)[1:-1, 1:-1, 1:-1]
-    surface = core & exposed
-    middle = [slice(None)] * 3
-    middle[axis] = 1
-    cells = np.argwhere(surface[tuple(middle)])
-    voxels = np.insert(cells, axis, index, axis=1) if len(cells) else np.zeros((0, 3), np.int64)
-    return voxels.astype(np.int32)
+    current = np.take(occupancy, index, axis=axis)
+    if not current.any():
+        return np.zeros((0, 3), np.int32)
+    n = occupancy.shape[axis]
+    exposed = np.ones_like(current) if index == 0 else ~np.take(occupancy, index - 1, axis=axis)
+    if index < n - 1:
+        exposed |= ~np.take(occupancy, index + 1, axis=axis)
+    else:
+        exposed[:] = True
+    padded = np.pad(current, 1, constant_values=False)
+    exposed |= ~padded[:-2, 1:-1] | ~padded[2:, 1:-1] | ~padded[1:-1, :-2] | ~padded[1:-1, 2:]
+    cells = np.argwhere(current & exposed)
+    return np.insert(cells, axis, index, axis=1).astype(np.int32)
 
 
 def space_carving(
@@ -351,13 +352,7 @@ def _carving_pass(
         near_face = grid.origin[axis] + (index if forward else index + 1) * grid.voxel_size
         behind = sweeper.centres[:, axis] < near_face if forward else sweeper.centres[:, axis] > near_face
         active = behind.astype(np.uint8)
-        lo, hi = max(index - 1, 0), min(index + 2, n)
-        slab = np.take(occupancy, range(lo, hi), axis=axis)
-        if index == 0 or index == n - 1:  # pad the slab so the slice sits in its middle
-            pad = [(0, 0)] * 3
-            pad[axis] = (1 if index == 0 else 0, 1 if index == n - 1 else 0)
-            slab = np.pad(slab, pad, constant_values=False)
-        surface = surface_of(slab, axis, index)
+        surface = slice_surface(occupancy, axis, index)
         if len(surface) and active.any():
             consistent, layer_colors, spread, n_views = sweeper.layer(surface, active)
             tested += len(surface)
@@ -365,8 +360,8 @@ def _carving_pass(
             carved += len(bad)
             occupancy[tuple(bad.T)] = False
             record.update(surface[consistent], layer_colors[consistent], spread[consistent], n_views[consistent])
-        remaining = np.argwhere(np.take(occupancy, [index], axis=axis))
-        if len(remaining) and active.any():
-            remaining[:, axis] = index
-            sweeper.occlude(remaining.astype(np.int32), active)
+        if active.any():
+            remaining = np.argwhere(np.take(occupancy, index, axis=axis))
+            if len(remaining):
+                sweeper.occlude(np.insert(remaining, axis, index, axis=1).astype(np.int32), active)
     return tested, carved

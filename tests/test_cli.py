@@ -72,3 +72,38 @@ def test_failed_hull_writes_nothing(tmp_path, capsys):
 def test_bad_scene_is_a_clear_error(tmp_path, capsys):
     assert main(["demo", str(tmp_path / "missing")]) == 2
     assert "scene folder not found" in capsys.readouterr().err
+
+
+def test_carve_and_color_verbs(tmp_path, capsys):
+    scene = make_scene("dented_box", 8, width=64, height=48, elevation_deg=40, shading=False)
+    folder = scene.write(tmp_path / "dented")
+    assert (
+        main(
+            [
+                "carve",
+                str(folder),
+                "--resolution",
+                "16",
+                "--max-rounds",
+                "2",
+                "--out",
+                str(tmp_path / "c.npz"),
+                "--render",
+                str(tmp_path / "c.png"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "round 1 sweep +x" in out and "starting from the visual hull" in out
+    carved = ibmgpu.Volume.load(tmp_path / "c.npz")
+    assert carved.colors is not None and carved.n_occupied > 0
+    assert cv2.imread(str(tmp_path / "c.png")).shape == (48, 128, 3)
+    assert (
+        main(["color", str(folder), "--resolution", "16", "--points", "--out", str(tmp_path / "p.ply"), "--quiet"]) == 0
+    )
+    cloud = trimesh.load(tmp_path / "p.ply")
+    assert len(cloud.vertices) > 0 and cloud.colors[:, :3].mean() > 20
+    assert main(["color", str(folder), "--points", "--out", str(tmp_path / "p.obj")]) == 2
+    assert "--points writes a .ply" in capsys.readouterr().err

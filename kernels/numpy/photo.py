@@ -16,7 +16,9 @@ All three backends share this contract (module ``photo``, same names and argumen
 - Within a layer, voxels can hide each other from grazing views, so each pixel of a footprint belongs to the
   nearest voxel of the layer that covers it: ``splat_layer`` writes a per-view depth buffer (minimum camera
   depth of the voxel centres, over unoccluded pixels) and then an item buffer (the voxel's index in the layer
-  where its depth is the minimum: nearest wins). ``layer_consistency`` then uses only the pixels a voxel owns.
+  where its depth is the minimum: nearest wins). ``layer_consistency`` then uses only the pixels a voxel owns,
+  and clears them (depth +inf, owner -1): every pixel a layer writes has an owner, so the buffers are clean for
+  the next layer without touching whole images.
 - ``mark_occlusion`` sets the footprint pixels of the listed voxels in the active views.
 """
 
@@ -105,8 +107,6 @@ def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
     """Fill the depth and owner buffers with the layer's voxels (N, 3) int32: nearest wins on unoccluded pixels."""
     Q, images, occlusion, depth, owner, _ = views
     height, width = images.shape[1:3]
-    depth[...] = np.inf
-    owner[...] = -1
     for view in np.flatnonzero(active_views):
         index, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
         free = occlusion[view, rows, cols] == 0
@@ -128,7 +128,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
         mean (N, 3) float32 colour, spread (N,) float32, n_pixels (N,) int32, n_views (N,) int32 (views with at
         least one unoccluded footprint pixel).
     """
-    Q, images, occlusion, _, owner, _ = views
+    Q, images, occlusion, depth, owner, _ = views
     n = len(voxels)
     height, width = images.shape[1:3]
     total = np.zeros((n, 3))  # sums over views of the per-view mean colours
@@ -139,6 +139,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
         index, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
         mine = (occlusion[view, rows, cols] == 0) & (owner[view, rows, cols] == index)
         index, rows, cols = index[mine], rows[mine], cols[mine]
+        depth[view, rows, cols], owner[view, rows, cols] = np.inf, -1
         sums = np.zeros((n, 3))
         np.add.at(sums, index, images[view, rows, cols].astype(np.float64))
         counts = np.bincount(index, minlength=n)

@@ -32,6 +32,7 @@ def layer_consistency_kernel(
     Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
     images: ti.types.ndarray(dtype=ti.u8, ndim=4),
     occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
     owner: ti.types.ndarray(dtype=ti.i32, ndim=3),
     voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
     active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
@@ -53,6 +54,8 @@ def layer_consistency_kernel(
                 view_count = 0
                 for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
                     if occlusion[view, r, c] == 0 and owner[view, r, c] == n:
+                        owner[view, r, c] = -1  # read once: leave the buffers clean for the next layer
+                        depth[view, r, c] = ti.math.inf
                         view_sum += ti.math.ivec3(images[view, r, c, 0], images[view, r, c, 1], images[view, r, c, 2])
                         view_count += 1
                 if view_count > 0:
@@ -155,8 +158,8 @@ def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
         np.ascontiguousarray(Q, np.float32),
         np.ascontiguousarray(images),
         background.copy(),
-        np.empty(shape, np.float32),
-        np.empty(shape, np.int32),
+        np.full(shape, np.inf, np.float32),  # cleared again by layer_consistency
+        np.full(shape, -1, np.int32),
         np.ascontiguousarray(background),
     ]
     if device == "cpu":  # NumPy arrays are used in place on the CPU
@@ -173,8 +176,6 @@ def reset_occlusion(views, *, device="cpu") -> None:
 
 
 def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
-    views.depth.fill(np.inf)
-    views.owner.fill(-1)
     if len(voxels):
         arguments = (
             views.Q,
@@ -197,6 +198,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
             views.Q,
             views.images,
             views.occlusion,
+            views.depth,
             views.owner,
             np.ascontiguousarray(voxels, np.int32),
             np.ascontiguousarray(active_views, np.uint8),

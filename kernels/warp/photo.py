@@ -31,6 +31,7 @@ def layer_consistency_kernel(
     Q: wp.array3d(dtype=wp.float32),
     images: wp.array4d(dtype=wp.uint8),
     occlusion: wp.array3d(dtype=wp.uint8),
+    depth: wp.array3d(dtype=wp.float32),
     owner: wp.array3d(dtype=wp.int32),
     voxels: wp.array2d(dtype=wp.int32),
     active_views: wp.array(dtype=wp.uint8),
@@ -57,6 +58,8 @@ def layer_consistency_kernel(
         for r in range(r0, r1 + 1):
             for c in range(c0, c1 + 1):
                 if occlusion[view, r, c] == wp.uint8(0) and owner[view, r, c] == n:
+                    owner[view, r, c] = -1  # read once: leave the buffers clean for the next layer
+                    depth[view, r, c] = wp.inf
                     view_sum = view_sum + wp.vec3i(
                         int(images[view, r, c, 0]), int(images[view, r, c, 1]), int(images[view, r, c, 2])
                     )
@@ -171,8 +174,8 @@ def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
         to_device(Q, wp.float32, device),
         images_device,
         wp.clone(background_device),
-        wp.empty(shape, dtype=wp.float32, device=device),
-        wp.empty(shape, dtype=wp.int32, device=device),
+        wp.full(shape, float("inf"), dtype=wp.float32, device=device),  # cleared again by layer_consistency
+        wp.full(shape, -1, dtype=wp.int32, device=device),
         background_device,
     )
 
@@ -182,8 +185,6 @@ def reset_occlusion(views, *, device="cpu") -> None:
 
 
 def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
-    views.depth.fill_(float("inf"))
-    views.owner.fill_(-1)
     if len(voxels):
         inputs = [
             views.Q,
@@ -210,6 +211,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
                 views.Q,
                 views.images,
                 views.occlusion,
+                views.depth,
                 views.owner,
                 to_device(voxels, wp.int32, device),
                 to_device(active_views, wp.uint8, device),

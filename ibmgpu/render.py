@@ -1,0 +1,80 @@
+"""A small honest renderer for looking at results: coloured voxels splatted into a camera with a z-buffer.
+
+Each occupied voxel with a colour becomes a square of its projected size, drawn far to near so the nearest wins;
+pixels no voxel covers keep the background. Good for checking a model by eye (``--render out.png``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Camera
+from .grid import Volume
+
+
+def render_voxels(volume: Volume, camera: Camera, *, background=(255, 255, 255), only_coloured: bool = True):
+    """(H, W, 3) uint8 image of the volume's voxels seen by ``camera``.
+
+    Args:
+        volume: a :class:`Volume` with ``colors`` (voxels without a colour are grey, or skipped when
+            ``only_coloured`` and a ``score`` marks which were coloured).
+        camera: a camera with an image size.
+    """
+    if camera.image_size is None:
+        raise ValueError("render_voxels needs a camera with an image size")
+    width, height = camera.image_size
+    image = np.empty((height, width, 3), np.uint8)
+    image[:] = np.asarray(background, np.uint8)
+    occupied = volume.occupancy.copy()
+    if only_coloured and volume.score is not None:
+        occupied &= np.isfinite(volume.score)
+    indices = np.argwhere(occupied)
+    if len(indices) == 0:
+        return image
+    grid = volume.grid
+    centres = grid.origin + (indices + 0.5) * grid.voxel_size
+    colours = (
+        volume.colors[tuple(indices.T)] if volume.colors is not None else np.full((len(indices), 3), 160, np.uint8)
+    )
+    pixels, depth = camera.project(centres)
+    front = depth > 0
+    pixels, depth, colours = pixels[front], depth[front], colours[front]
+    radius = np.maximum(0.5 * camera.K[0, 0] * grid.voxel_size / depth, 0.5)  # half the projected voxel size
+    reach = int(np.ceil(radius.max()))
+    flat, depths, splat_colours = [], [], []
+    for dv in range(-reach, reach + 1):
+        for du in range(-reach, reach + 1):
+            inside = (abs(du) <= radius + 0.5) & (abs(dv) <= radius + 0.5)
+            u = np.floor(pixels[inside, 0] + du + 0.5).astype(np.int64)
+            v = np.floor(pixels[inside, 1] + dv + 0.5).astype(np.int64)
+            ok = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+            flat.append(v[ok] * width + u[ok])
+            depths.append(depth[inside][ok])
+            splat_colours.append(colours[inside][ok])
+    flat, depths, splat_colours = np.concatenate(flat), np.concatenate(depths), np.concatenate(splat_colours)
+    order = np.lexsort((-depths, flat))  # per pixel, the nearest splat last
+    flat, splat_colours = flat[order], splat_colours[order]
+    last = np.r_[flat[1:] != flat[:-1], True]  # the final entry of each pixel's run: its nearest splat
+    image.reshape(-1, 3)[flat[last]] = splat_colours[last]
+    return image
+
+
+def save_png(image: np.ndarray, path: str | Path) -> None:
+    """Write an RGB image as PNG, atomically."""
+    import os
+    import tempfile
+
+    import cv2
+
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"{path}: renders are written as .png")
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
+    if not ok:
+        raise ValueError(f"{path}: PNG encoding failed")
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
+    with os.fdopen(descriptor, "wb") as f:
+        f.write(data.tobytes())
+    os.replace(temporary, path)
