@@ -8,8 +8,10 @@ mkdir -p "$out"
 # without an install, make the kernels/ folder importable as ibmgpu.kernels (what pyproject's package-dir does)
 [ -e ibmgpu/kernels ] || python3 -c "import ibmgpu.kernels" 2>/dev/null || ln -s ../kernels ibmgpu/kernels
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
-python3 -m pytest -q -p no:cacheprovider --device cuda tests/test_projection.py tests/test_visual_hull.py \
-    -k "${1:-parity}" 2>&1 | tail -40 | tee "$out/pytest-cuda.txt"
+python3 -m pytest -q -p no:cacheprovider -rA --device cuda tests/test_projection.py tests/test_visual_hull.py \
+    tests/test_photo.py -k "${1:-parity or match_the_reference}" 2>&1 | grep -E "PASSED|FAILED|SKIPPED|ERROR|passed|failed" \
+    | tail -80 | tee "$out/pytest-cuda.txt"
 python3 perf/bench_projection.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -8
 python3 perf/bench_visual_hull.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
+python3 perf/bench_photo.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -12
 cp perf/results/*cuda* "$out/" 2>/dev/null || true
