@@ -112,7 +112,8 @@ def _taichi(kind: str):
     if _taichi_arch is not None:
         ti.reset()
     arch = ti.cpu if kind == "cpu" else ti.cuda
-    ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True, log_level=ti.WARN)
+    # fast_math off: CUDA's approximate division would move footprints off the reference's pixels
+    ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True, log_level=ti.WARN, fast_math=False)
     actual = ti.lang.impl.current_cfg().arch
     if kind == "cuda" and actual != ti.cuda:  # Taichi silently falls back to the CPU
         ti.reset()

@@ -91,12 +91,14 @@ def kernel_only(backend: str, cameras, masks, grid, device: str):
         import warp as wp
 
         out = wp.empty(grid.shape, dtype=wp.uint8, device=device)
-        inputs = [views.Q, views.silhouettes, views.counts, 0, 0, 1]
+        no_mask = wp.zeros((1, 1), dtype=wp.uint32, device=device)
+        inputs = [views.Q, views.silhouettes, views.counts, no_mask, 0, 0, 1]
         return partial(wp.launch, module.hull_dense_kernel, dim=grid.shape, inputs=inputs, outputs=[out], device=device)
     import taichi as ti
 
     out = ti.ndarray(ti.u8, grid.shape)
-    return partial(module.hull_dense_kernel, views.Q, views.silhouettes, views.counts, 0, 0, 1, out)
+    no_mask = ti.ndarray(ti.u32, (1, 1))
+    return partial(module.hull_dense_kernel, views.Q, views.silhouettes, views.counts, no_mask, 0, 0, 1, out)
 
 
 def have_open3d() -> bool:

@@ -9,8 +9,9 @@ mkdir -p "$out"
 [ -e ibmgpu/kernels ] || python3 -c "import ibmgpu.kernels" 2>/dev/null || ln -s ../kernels ibmgpu/kernels
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 python3 -m pytest -q -p no:cacheprovider -rA --device cuda tests/test_projection.py tests/test_visual_hull.py \
-    tests/test_photo.py -k "${1:-parity or match_the_reference}" 2>&1 | grep -E "PASSED|FAILED|SKIPPED|ERROR|passed|failed" \
-    | tail -80 | tee "$out/pytest-cuda.txt"
+    tests/test_photo.py -k "${1:-parity or match_the_reference}" --tb=line -s 2>&1 \
+    | grep -E "PASSED|FAILED|SKIPPED|ERROR|passed|failed|IoU|same pixels|within one|assert|Error" | tail -90 \
+    | tee "$out/pytest-cuda.txt"
 python3 perf/bench_projection.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -8
 python3 perf/bench_visual_hull.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
 python3 perf/bench_photo.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -12
