@@ -34,22 +34,20 @@ def layer_consistency_kernel(
     occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
     depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
     owner: ti.types.ndarray(dtype=ti.i32, ndim=3),
-    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    rects: ti.types.ndarray(dtype=ti.i32, ndim=3),
     active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
     mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
     spread: ti.types.ndarray(dtype=ti.f32, ndim=1),
     n_pixels: ti.types.ndarray(dtype=ti.i32, ndim=1),
     n_views: ti.types.ndarray(dtype=ti.i32, ndim=1),
 ):
-    height, width = images.shape[1], images.shape[2]
-    for n in range(voxels.shape[0]):
+    for n in range(rects.shape[0]):
         total = ti.math.vec3(0.0)  # sums over views of the per-view mean colours
         total_sq = ti.math.vec3(0.0)
         count, views_used = 0, 0
-        voxel = ti.math.vec3(voxels[n, 0], voxels[n, 1], voxels[n, 2])
         for view in range(Q.shape[0]):
             if active_views[view] != 0:
-                rect = clipped_footprint(Q, view, voxel, height, width)
+                rect = rect4(rects[n, view, 0], rects[n, view, 1], rects[n, view, 2], rects[n, view, 3])
                 view_sum = ti.math.ivec3(0)
                 view_count = 0
                 for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
@@ -87,9 +85,15 @@ def splat_depth_kernel(
     voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
     active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
     depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    rects: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    zs: ti.types.ndarray(dtype=ti.f32, ndim=2),
 ):
+    """Nearest depth per pixel; each (voxel, view) footprint and depth are kept so the later passes of the layer
+    use exactly these values (recomputing them in another kernel could round differently)."""
     height, width = occlusion.shape[1], occlusion.shape[2]
     for n, view in ti.ndrange(voxels.shape[0], Q.shape[0]):
+        rect = rect4(1, 0, 0, -1)  # empty unless the view sees the voxel
+        z = ti.math.inf
         if active_views[view] != 0:
             voxel = ti.math.vec3(voxels[n, 0], voxels[n, 1], voxels[n, 2])
             rect = clipped_footprint(Q, view, voxel, height, width)
@@ -97,26 +101,24 @@ def splat_depth_kernel(
             for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
                 if occlusion[view, r, c] == 0:
                     ti.atomic_min(depth[view, r, c], z)
+        for corner in ti.static(range(4)):
+            rects[n, view, corner] = rect[corner]
+        zs[n, view] = z
 
 
 @ti.kernel
 def splat_owner_kernel(
-    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
     occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
-    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    rects: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    zs: ti.types.ndarray(dtype=ti.f32, ndim=2),
     depth: ti.types.ndarray(dtype=ti.f32, ndim=3),
     owner: ti.types.ndarray(dtype=ti.i32, ndim=3),
 ):
-    height, width = occlusion.shape[1], occlusion.shape[2]
-    for n, view in ti.ndrange(voxels.shape[0], Q.shape[0]):
-        if active_views[view] != 0:
-            voxel = ti.math.vec3(voxels[n, 0], voxels[n, 1], voxels[n, 2])
-            rect = clipped_footprint(Q, view, voxel, height, width)
-            z = centre_depth(Q, view, voxel)
-            for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
-                if occlusion[view, r, c] == 0 and depth[view, r, c] == z:
-                    ti.atomic_max(owner[view, r, c], n)  # ties: the highest index, as in the reference
+    for n, view in ti.ndrange(rects.shape[0], rects.shape[1]):
+        z = zs[n, view]
+        for r, c in ti.ndrange((rects[n, view, 0], rects[n, view, 2] + 1), (rects[n, view, 1], rects[n, view, 3] + 1)):
+            if occlusion[view, r, c] == 0 and depth[view, r, c] == z:
+                ti.atomic_max(owner[view, r, c], n)  # ties: the highest index, as in the reference
 
 
 @ti.kernel
@@ -150,6 +152,8 @@ class PhotoViews:
     depth: object
     owner: object
     background: object
+    rects: object = None  # (N, V, 4) footprints of the layer last splatted, and their depths (N, V)
+    zs: object = None
 
 
 def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
@@ -176,15 +180,22 @@ def reset_occlusion(views, *, device="cpu") -> None:
 
 
 def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
+    n_views = views.Q.shape[0]
+    views.rects = np.empty((len(voxels), n_views, 4), np.int32)
+    views.zs = np.empty((len(voxels), n_views), np.float32)
     if len(voxels):
-        arguments = (
+        if device != "cpu":  # keep the layer's footprints on the GPU between its passes
+            views.rects, views.zs = ti.ndarray(ti.i32, views.rects.shape), ti.ndarray(ti.f32, views.zs.shape)
+        splat_depth_kernel(
             views.Q,
             views.occlusion,
             np.ascontiguousarray(voxels, np.int32),
             np.ascontiguousarray(active_views, np.uint8),
+            views.depth,
+            views.rects,
+            views.zs,
         )
-        splat_depth_kernel(*arguments, views.depth)
-        splat_owner_kernel(*arguments, views.depth, views.owner)
+        splat_owner_kernel(views.occlusion, views.rects, views.zs, views.depth, views.owner)
 
 
 def layer_consistency(views, voxels, active_views, *, device="cpu"):
@@ -200,7 +211,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
             views.occlusion,
             views.depth,
             views.owner,
-            np.ascontiguousarray(voxels, np.int32),
+            views.rects,
             np.ascontiguousarray(active_views, np.uint8),
             mean,
             spread,

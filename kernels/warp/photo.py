@@ -33,7 +33,7 @@ def layer_consistency_kernel(
     occlusion: wp.array3d(dtype=wp.uint8),
     depth: wp.array3d(dtype=wp.float32),
     owner: wp.array3d(dtype=wp.int32),
-    voxels: wp.array2d(dtype=wp.int32),
+    rects: wp.array3d(dtype=wp.int32),
     active_views: wp.array(dtype=wp.uint8),
     mean: wp.array2d(dtype=wp.float32),
     spread: wp.array(dtype=wp.float32),
@@ -41,8 +41,6 @@ def layer_consistency_kernel(
     n_views: wp.array(dtype=wp.int32),
 ):
     n = wp.tid()
-    height = images.shape[1]
-    width = images.shape[2]
     total = wp.vec3(0.0, 0.0, 0.0)  # sums over views of the per-view mean colours
     total_sq = wp.vec3(0.0, 0.0, 0.0)
     count = int(0)
@@ -50,9 +48,7 @@ def layer_consistency_kernel(
     for view in range(Q.shape[0]):
         if active_views[view] == wp.uint8(0):
             continue
-        valid, r0, c0, r1, c1 = clipped_footprint(Q, view, voxels[n, 0], voxels[n, 1], voxels[n, 2], height, width)
-        if not valid:
-            continue
+        r0, c0, r1, c1 = rects[n, view, 0], rects[n, view, 1], rects[n, view, 2], rects[n, view, 3]
         view_sum = wp.vec3i(0, 0, 0)
         view_count = int(0)
         for r in range(r0, r1 + 1):
@@ -99,14 +95,27 @@ def splat_depth_kernel(
     voxels: wp.array2d(dtype=wp.int32),
     active_views: wp.array(dtype=wp.uint8),
     depth: wp.array3d(dtype=wp.float32),
+    rects: wp.array3d(dtype=wp.int32),
+    zs: wp.array2d(dtype=wp.float32),
 ):
+    """Nearest depth per pixel; each (voxel, view) footprint and depth are kept so the later passes of the layer
+    use exactly these values (recomputing them in another kernel could round differently)."""
     n, view = wp.tid()
+    rects[n, view, 0] = 1  # empty rectangle unless the view sees the voxel
+    rects[n, view, 1] = 0
+    rects[n, view, 2] = 0
+    rects[n, view, 3] = -1
     if active_views[view] == wp.uint8(0):
         return
     i, j, k = voxels[n, 0], voxels[n, 1], voxels[n, 2]
     valid, r0, c0, r1, c1 = clipped_footprint(Q, view, i, j, k, occlusion.shape[1], occlusion.shape[2])
     if valid:
         z = centre_depth(Q, view, i, j, k)
+        rects[n, view, 0] = r0
+        rects[n, view, 1] = c0
+        rects[n, view, 2] = r1
+        rects[n, view, 3] = c1
+        zs[n, view] = z
         for r in range(r0, r1 + 1):
             for c in range(c0, c1 + 1):
                 if occlusion[view, r, c] == wp.uint8(0):
@@ -115,24 +124,18 @@ def splat_depth_kernel(
 
 @wp.kernel
 def splat_owner_kernel(
-    Q: wp.array3d(dtype=wp.float32),
     occlusion: wp.array3d(dtype=wp.uint8),
-    voxels: wp.array2d(dtype=wp.int32),
-    active_views: wp.array(dtype=wp.uint8),
+    rects: wp.array3d(dtype=wp.int32),
+    zs: wp.array2d(dtype=wp.float32),
     depth: wp.array3d(dtype=wp.float32),
     owner: wp.array3d(dtype=wp.int32),
 ):
     n, view = wp.tid()
-    if active_views[view] == wp.uint8(0):
-        return
-    i, j, k = voxels[n, 0], voxels[n, 1], voxels[n, 2]
-    valid, r0, c0, r1, c1 = clipped_footprint(Q, view, i, j, k, occlusion.shape[1], occlusion.shape[2])
-    if valid:
-        z = centre_depth(Q, view, i, j, k)
-        for r in range(r0, r1 + 1):
-            for c in range(c0, c1 + 1):
-                if occlusion[view, r, c] == wp.uint8(0) and depth[view, r, c] == z:
-                    wp.atomic_max(owner, view, r, c, n)  # ties: the highest index, as in the reference
+    z = zs[n, view]
+    for r in range(rects[n, view, 0], rects[n, view, 2] + 1):
+        for c in range(rects[n, view, 1], rects[n, view, 3] + 1):
+            if occlusion[view, r, c] == wp.uint8(0) and depth[view, r, c] == z:
+                wp.atomic_max(owner, view, r, c, n)  # ties: the highest index, as in the reference
 
 
 @wp.kernel
@@ -164,6 +167,8 @@ class PhotoViews:
     depth: wp.array
     owner: wp.array
     background: wp.array
+    rects: wp.array | None = None  # (N, V, 4) footprints of the layer last splatted, and their depths (N, V)
+    zs: wp.array | None = None
 
 
 def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
@@ -185,16 +190,27 @@ def reset_occlusion(views, *, device="cpu") -> None:
 
 
 def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
+    n_views = views.Q.shape[0]
+    views.rects = wp.empty((len(voxels), n_views, 4), dtype=wp.int32, device=device)
+    views.zs = wp.empty((len(voxels), n_views), dtype=wp.float32, device=device)
     if len(voxels):
+        dim = (len(voxels), n_views)
         inputs = [
             views.Q,
             views.occlusion,
             to_device(voxels, wp.int32, device),
             to_device(active_views, wp.uint8, device),
         ]
-        dim = (len(voxels), views.Q.shape[0])
-        wp.launch(splat_depth_kernel, dim=dim, inputs=inputs, outputs=[views.depth], device=device)
-        wp.launch(splat_owner_kernel, dim=dim, inputs=[*inputs, views.depth], outputs=[views.owner], device=device)
+        wp.launch(
+            splat_depth_kernel, dim=dim, inputs=inputs, outputs=[views.depth, views.rects, views.zs], device=device
+        )
+        wp.launch(
+            splat_owner_kernel,
+            dim=dim,
+            inputs=[views.occlusion, views.rects, views.zs, views.depth],
+            outputs=[views.owner],
+            device=device,
+        )
 
 
 def layer_consistency(views, voxels, active_views, *, device="cpu"):
@@ -213,7 +229,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
                 views.occlusion,
                 views.depth,
                 views.owner,
-                to_device(voxels, wp.int32, device),
+                views.rects,
                 to_device(active_views, wp.uint8, device),
             ],
             outputs=[mean, spread, n_pixels, n_views],
