@@ -42,7 +42,10 @@ def layer_consistency_kernel(
     n_views: ti.types.ndarray(dtype=ti.i32, ndim=1),
 ):
     for n in range(rects.shape[0]):
-        total = ti.math.vec3(0.0)  # sums over views of the per-view mean colours
+        # sums over views of the per-view mean colours, shifted by the first view's (no float32 cancellation when
+        # the views agree: the spread of identical colours stays 0)
+        shift = ti.math.vec3(0.0)
+        total = ti.math.vec3(0.0)
         total_sq = ti.math.vec3(0.0)
         count, views_used = 0, 0
         for view in range(Q.shape[0]):
@@ -58,13 +61,16 @@ def layer_consistency_kernel(
                         view_count += 1
                 if view_count > 0:
                     view_mean = ti.cast(view_sum, ti.f32) / view_count
-                    total += view_mean
-                    total_sq += view_mean * view_mean
+                    if views_used == 0:
+                        shift = view_mean
+                    total += view_mean - shift
+                    total_sq += (view_mean - shift) * (view_mean - shift)
                     count += view_count
                     views_used += 1
         safe = ti.cast(ti.max(views_used, 1), ti.f32)
         m = total / safe
         variance = ti.max(total_sq / safe - m * m, 0.0)
+        m += shift
         for channel in ti.static(range(3)):
             mean[n, channel] = m[channel]
         spread[n] = ti.sqrt((variance[0] + variance[1] + variance[2]) / 3.0)

@@ -41,7 +41,10 @@ def layer_consistency_kernel(
     n_views: wp.array(dtype=wp.int32),
 ):
     n = wp.tid()
-    total = wp.vec3(0.0, 0.0, 0.0)  # sums over views of the per-view mean colours
+    # sums over views of the per-view mean colours, shifted by the first view's (no float32 cancellation when the
+    # views agree: the spread of identical colours stays 0)
+    shift = wp.vec3(0.0, 0.0, 0.0)
+    total = wp.vec3(0.0, 0.0, 0.0)
     total_sq = wp.vec3(0.0, 0.0, 0.0)
     count = int(0)
     views_used = int(0)
@@ -62,13 +65,16 @@ def layer_consistency_kernel(
                     view_count += 1
         if view_count > 0:
             view_mean = wp.vec3(float(view_sum[0]), float(view_sum[1]), float(view_sum[2])) / float(view_count)
-            total = total + view_mean
-            total_sq = total_sq + wp.cw_mul(view_mean, view_mean)
+            if views_used == 0:
+                shift = view_mean
+            total = total + (view_mean - shift)
+            total_sq = total_sq + wp.cw_mul(view_mean - shift, view_mean - shift)
             count += view_count
             views_used += 1
     safe = float(wp.max(views_used, 1))
     m = total / safe
     variance = total_sq / safe - wp.cw_mul(m, m)
+    m = m + shift
     variance = wp.vec3(wp.max(variance[0], 0.0), wp.max(variance[1], 0.0), wp.max(variance[2], 0.0))
     mean[n, 0] = m[0]
     mean[n, 1] = m[1]
