@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import ibmgpu
+from ibmgpu.cli import bundled_scene_path
 from ibmgpu.synthetic import ring_cameras
 
 from .tolerances import tolerance
@@ -54,9 +55,9 @@ def test_parity_random_scenes(backend_device, seed):
     assert_matches_reference(cameras, X, backend, device)
 
 
-def test_parity_real_cameras(backend_device, shared_data):
+def test_parity_real_cameras(backend_device):
     backend, device = backend_device
-    scene = ibmgpu.load_scene(shared_data / "dinoSparseRing")
+    scene = ibmgpu.load_scene(bundled_scene_path())  # the bundled copy of dinoSparseRing
     X = np.random.default_rng(1).uniform([-0.07, -0.02, -0.06], [0.02, 0.07, 0.02], (5000, 3))
     assert_matches_reference(scene.cameras, X, backend, device)
 

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import ibmgpu
+from ibmgpu.cli import bundled_scene_path
 from ibmgpu.mesh import render_mask
 from ibmgpu.silhouettes import chroma_key, threshold_silhouette
 from ibmgpu.synthetic import make_scene, render, ring_cameras, solid_by_name
@@ -65,9 +66,9 @@ def test_parity_synthetic(backend_device, partial_scene, torus_scene, conservati
         assert_same_occupancy(result, reference, f"{name}, {backend} on {device}")
 
 
-def test_parity_dino(backend_device, shared_data):
+def test_parity_dino(backend_device):
     backend, device = backend_device
-    scene = ibmgpu.load_scene(shared_data / "dinoSparseRing")
+    scene = ibmgpu.load_scene(bundled_scene_path())  # the bundled copy of dinoSparseRing: present on any machine
     masks = [threshold_silhouette(image) for image in scene.images]
     grid = ibmgpu.VoxelGrid.from_bbox(*ibmgpu.silhouette_box(scene.cameras, masks, margin=0.05), 40)
     for conservative in (False, True):
