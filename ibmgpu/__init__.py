@@ -3,6 +3,7 @@
 ``import ibmgpu`` is cheap: Warp and Taichi start only when a kernel first needs them (see ``ibmgpu.backends``).
 """
 
+from . import silhouettes
 from .backends import available as available_backends
 from .camera import Camera
 from .errors import BackendUnavailableError, MemoryBudgetError, SceneFormatError
@@ -43,4 +44,5 @@ __all__ = [
     "ConsistencyOptions",
     "space_carving",
     "voxel_coloring",
+    "silhouettes",
 ]
