@@ -33,6 +33,7 @@ OPERATIONS: dict[str, str] = {
     "reset_occlusion": "photo",
     "splat_layer": "photo",
     "layer_consistency": "photo",
+    "layer_ncc": "photo",
     "mark_occlusion": "photo",
 }
 

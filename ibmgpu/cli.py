@@ -249,7 +249,9 @@ def run_photo(scene, args, out: Path) -> None:
         f"{', starting from the visual hull of the silhouettes' if masks is not None else ''}"
     )
     images = [scene.images[v] for v in range(len(scene))]
-    consistency = dict(test=args.test, threshold=args.threshold, noise=args.noise, min_views=args.min_views)
+    consistency = dict(
+        test=args.test, threshold=args.threshold, noise=args.noise, min_ncc=args.min_ncc, min_views=args.min_views
+    )
     common = dict(masks=masks, backend=args.backend, device=args.device, **consistency)
     bar = None
     if not args.quiet:
@@ -396,7 +398,8 @@ def build_parser() -> argparse.ArgumentParser:
             help="silhouettes to start from (default: the scene's masks/, else none: the whole box)",
         )
         photo.add_argument("--background", help="folder of empty-scene frames for --silhouettes background")
-        photo.add_argument("--test", choices=["spread", "noise"], default="spread", help="consistency test")
+        photo.add_argument("--test", choices=["spread", "noise", "ncc"], default="spread", help="consistency test")
+        photo.add_argument("--min-ncc", type=float, default=0.4, help="correlation needed by --test ncc (-1..1)")
         photo.add_argument("--threshold", type=float, default=18.0, help="colour spread allowed, levels 0..255")
         photo.add_argument("--noise", type=float, default=3.0, help="image noise, levels (--test noise)")
         photo.add_argument("--min-views", type=int, default=2, help="judge a voxel only when this many views see it")

@@ -22,7 +22,7 @@ from .grid import Volume, VoxelGrid
 from .memory import check_allocation
 from .visual_hull import check_box_is_seen, index_projections, stack_silhouettes
 
-ConsistencyTest = Literal["spread", "noise"]
+ConsistencyTest = Literal["spread", "noise", "ncc"]
 
 
 @dataclass(frozen=True)
@@ -33,10 +33,17 @@ class ConsistencyOptions:
         test: "spread": the colour spread (RMS of the per-channel standard deviations of its unoccluded footprint
             pixels, 0..255 levels) is at most ``threshold``; "noise": at most
             ``sqrt(threshold**2 + noise**2 * (1 + 1 / n_views))`` — the image noise of every pixel, plus the
-            uncertainty of a mean over few views, is allowed on top of the texture tolerance.
+            uncertainty of a mean over few views, is allowed on top of the texture tolerance; "ncc": the mean pairwise
+            normalised cross-correlation of the 3 x 3 RGB patches around the voxel's projected centre, over the
+            views that see that pixel, is at least ``min_ncc`` (insensitive to gain and offset between views; flat
+            patches carry no evidence).
         threshold: levels (0..255). Default 18: on the synthetic textured scenes (noise 0-4 levels, shading on)
             true-surface voxels spread 5-15 levels and voxels off the surface 30-60 (tests/test_photo.py).
         noise: per-pixel image noise, levels (test "noise").
+        min_ncc: the correlation a voxel needs under the "ncc" test (-1..1). Default 0.4, from the synthetic dented
+            box (16 views, 128 x 96, 32^3): it carves 41 % of the dent and loses 4.5 % of the true voxels (0.2:
+            29 % / 3.3 %; 0.6: 59 % / 8 %). The spread test does better on that scene (97 % / 2 %), so it is the
+            default; NCC is for views whose gain or exposure differ.
         min_views: a voxel is judged only when at least this many views see part of it; fewer keep it (one view
             cannot contradict itself).
     """
@@ -44,11 +51,14 @@ class ConsistencyOptions:
     test: ConsistencyTest = "spread"
     threshold: float = 18.0
     noise: float = 3.0
+    min_ncc: float = 0.4
     min_views: int = 2
 
     def validate(self) -> None:
-        if self.test not in ("spread", "noise"):
-            raise ValueError(f"test must be 'spread' or 'noise', got {self.test!r}")
+        if self.test not in ("spread", "noise", "ncc"):
+            raise ValueError(f"test must be 'spread', 'noise' or 'ncc', got {self.test!r}")
+        if not -1 <= self.min_ncc <= 1:
+            raise ValueError(f"min_ncc must be in [-1, 1], got {self.min_ncc}")
         if not 0 < self.threshold <= 255:
             raise ValueError(f"threshold must be in (0, 255] levels, got {self.threshold}")
         if not 0 <= self.noise <= 255:
@@ -56,8 +66,10 @@ class ConsistencyOptions:
         if isinstance(self.min_views, bool) or not isinstance(self.min_views, int | np.integer) or self.min_views < 1:
             raise ValueError(f"min_views must be an integer >= 1, got {self.min_views!r}")
 
-    def consistent(self, spread: np.ndarray, n_views: np.ndarray) -> np.ndarray:
-        """(N,) bool: voxels whose spread passes (those seen by fewer than ``min_views`` views always pass)."""
+    def consistent(self, spread: np.ndarray, n_views: np.ndarray, ncc=None, ncc_views=None) -> np.ndarray:
+        """(N,) bool: voxels that pass (those seen by fewer than ``min_views`` views always pass)."""
+        if self.test == "ncc":
+            return (ncc >= self.min_ncc) | (ncc_views < self.min_views)
         if self.test == "spread":
             limit = np.full(spread.shape, self.threshold)
         else:
@@ -126,8 +138,8 @@ class _Sweeper:
         if masks is not None:  # background pixels explain nothing about the object: they never vote
             background[:] = stack_silhouettes(cameras, masks) == 0
         self.views = resolve("upload_photo_views")(index_projections(cameras, grid), stack, background)
-        self._reset, self._splat, self._consistency, self._mark = (
-            resolve(op) for op in ("reset_occlusion", "splat_layer", "layer_consistency", "mark_occlusion")
+        self._reset, self._splat, self._ncc, self._consistency, self._mark = (
+            resolve(op) for op in ("reset_occlusion", "splat_layer", "layer_ncc", "layer_consistency", "mark_occlusion")
         )
         self.centres = np.stack([camera.center for camera in cameras])
 
@@ -142,9 +154,10 @@ class _Sweeper:
             float32, n_views (N,) int32.
         """
         self._splat(self.views, voxels, active_views)
-        mean, spread, _, n_views = self._consistency(self.views, voxels, active_views)
+        ncc, ncc_views = self._ncc(self.views, voxels, active_views) if self.options.test == "ncc" else (None, None)
+        mean, spread, _, n_views = self._consistency(self.views, voxels, active_views)  # clears the splat buffers
         colours = np.clip(np.round(mean), 0, 255).astype(np.uint8)
-        return self.options.consistent(spread, n_views), colours, spread, n_views
+        return self.options.consistent(spread, n_views, ncc, ncc_views), colours, spread, n_views
 
     def occlude(self, voxels: np.ndarray, active_views: np.ndarray) -> None:
         self._mark(self.views, voxels, active_views)

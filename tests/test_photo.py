@@ -22,7 +22,7 @@ def dented():
 
 def jittered(grid: ibmgpu.VoxelGrid) -> ibmgpu.VoxelGrid:
     """The grid moved off the scene's symmetries, where float32 and float64 footprints tie on pixel boundaries."""
-    return ibmgpu.VoxelGrid(grid.origin + 0.0123, grid.voxel_size * 1.01, grid.shape)
+    return ibmgpu.VoxelGrid(grid.origin + [0.0123, -0.0071, 0.0043], grid.voxel_size * 1.01, grid.shape)
 
 
 def run_layer(backend, device, Q, images, background, layer, marked, active):
@@ -53,6 +53,34 @@ def test_layer_kernels_match_the_reference(backend_device, dented):
     # float32 sums of per-view means (0..255) against float64: 1e-2 levels, far below one colour level
     np.testing.assert_allclose(mean[same], reference[0][same], atol=1e-2)
     np.testing.assert_allclose(spread[same], reference[1][same], atol=1e-2)
+
+
+def test_ncc_kernel_matches_the_reference(backend_device, dented):
+    backend, device = backend_device
+    grid = jittered(dented.grid(24))
+    Q = visual_hull_module.index_projections(dented.cameras, grid)
+    background = (~dented.masks).astype(np.uint8)
+    voxels = np.argwhere(np.ones(grid.shape)).astype(np.int32)
+    layer, marked = voxels[voxels[:, 2] == 14], voxels[voxels[:, 2] > 18]
+    active = np.ones(len(dented.cameras), np.uint8)
+    results = {}
+    for name, dev in (("numpy", "cpu"), (backend, device)):
+        resolve = lambda operation, name=name, dev=dev: backends.resolve(operation, name, dev)  # noqa: E731
+        views = resolve("upload_photo_views")(Q, dented.images, background)
+        resolve("reset_occlusion")(views)
+        resolve("mark_occlusion")(views, marked, active)
+        results[name] = resolve("layer_ncc")(views, layer, active)
+    (ncc, n_views), (reference, reference_views) = results[backend], results["numpy"]
+    same = np.asarray(n_views) == reference_views
+    assert same.mean() >= 0.99 and (reference_views >= 2).mean() > 0.5
+    np.testing.assert_allclose(np.asarray(ncc)[same], reference[same], atol=1e-4)
+
+
+def test_ncc_carving_stays_inside_the_hull_and_carves(dented):
+    grid = dented.grid(24)
+    hull = ibmgpu.visual_hull(dented.cameras, dented.masks, grid).occupancy
+    carved, _ = ibmgpu.space_carving(dented.cameras, dented.images, grid, masks=dented.masks, test="ncc", max_rounds=3)
+    assert not np.any(carved.occupancy & ~hull) and carved.n_occupied < hull.sum()
 
 
 @pytest.mark.parametrize("algorithm", ["carving", "coloring"])

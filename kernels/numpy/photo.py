@@ -19,6 +19,12 @@ All three backends share this contract (module ``photo``, same names and argumen
   where its depth is the minimum: nearest wins). ``layer_consistency`` then uses only the pixels a voxel owns,
   and clears them (depth +inf, owner -1): every pixel a layer writes has an owner, so the buffers are clean for
   the next layer without touching whole images.
+- ``layer_ncc`` (the "ncc" test): in each active view whose pixel at the projected centre (``floor(u + 0.5),
+  floor(v + 0.5)``) no earlier layer has explained (occlusion only: in-layer ownership goes to overlapping
+  neighbours' footprints as often as to the voxel itself, so it would hide most centres), the 3 x 3 RGB patch
+  around it, made zero-mean and unit-length (views where
+  it falls off the image or is flat are skipped); the score is the mean pairwise correlation of those patches,
+  ``(n |mean of the unit patches|^2 - 1) / (n - 1)``, with n the number of views used (score 1 when n < 2).
 - ``mark_occlusion`` sets the footprint pixels of the listed voxels in the active views.
 """
 
@@ -26,6 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+PATCH_RADIUS = 1  # NCC patches are (2 r + 1)^2 pixels: 3 x 3 (fixed: the GPU kernels keep a patch in registers)
 _CORNERS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=np.float64)
 
 
@@ -116,6 +123,47 @@ def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
         nearest = z == depth[view, rows, cols]
         # ties (equal depths) go to the highest index, as a deterministic rule every backend can follow
         np.maximum.at(owner[view], (rows[nearest], cols[nearest]), index[nearest].astype(np.int32))
+
+
+def layer_ncc(views, voxels, active_views, *, device="cpu"):
+    """Mean pairwise normalised cross-correlation of the voxels' patches over the views that see their centres.
+
+    Returns:
+        ncc (N,) float32 in [-1, 1] (1 when fewer than two views qualify), n_views (N,) int32.
+    """
+    Q, images, occlusion, _, owner, _ = views
+    n = len(voxels)
+    height, width = images.shape[1:3]
+    radius = PATCH_RADIUS
+    offsets = np.arange(-radius, radius + 1)
+    total = np.zeros((n, (2 * radius + 1) ** 2 * 3))
+    n_views = np.zeros(n, np.int64)
+    centres = voxels.astype(np.float64) + 0.5
+    for view in np.flatnonzero(active_views):
+        h = centres @ Q[view, :, :3].T + Q[view, :, 3]
+        in_front = h[:, 2] > 0
+        safe = np.where(in_front, h[:, 2], 1.0)
+        u, v = h[:, 0] / safe, h[:, 1] / safe
+        inside = (
+            in_front
+            & (u >= radius - 0.5)
+            & (u < width - radius - 0.5)
+            & (v >= radius - 0.5)
+            & (v < height - radius - 0.5)
+        )
+        r = np.floor(np.where(inside, v, radius) + 0.5).astype(np.int64)
+        c = np.floor(np.where(inside, u, radius) + 0.5).astype(np.int64)
+        visible = inside & (occlusion[view, r, c] == 0)
+        patch = images[view][r[:, None, None] + offsets[None, :, None], c[:, None, None] + offsets[None, None, :]]
+        patch = patch.reshape(n, -1).astype(np.float64)
+        patch -= patch.mean(axis=1, keepdims=True)
+        norm = np.linalg.norm(patch, axis=1)
+        use = visible & (norm > 1e-6)
+        total[use] += patch[use] / norm[use, None]
+        n_views += use
+    mean = total / np.maximum(n_views, 1)[:, None]
+    score = (n_views * (mean * mean).sum(axis=1) - 1) / np.maximum(n_views - 1, 1)
+    return np.where(n_views >= 2, score, 1.0).astype(np.float32), n_views.astype(np.int32)
 
 
 def layer_consistency(views, voxels, active_views, *, device="cpu"):

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from ._common import pixel_index, projected_bounds
+from ._common import pixel_index, project, projected_bounds
 
 rect4 = ti.types.vector(4, ti.i32)
 
@@ -127,6 +127,51 @@ def splat_owner_kernel(
                 ti.atomic_max(owner[view, r, c], n)  # ties: the highest index, as in the reference
 
 
+PATCH = 27  # a 3 x 3 RGB patch
+patch_vector = ti.types.vector(PATCH, ti.f32)
+
+
+@ti.kernel
+def layer_ncc_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    images: ti.types.ndarray(dtype=ti.u8, ndim=4),
+    occlusion: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    owner: ti.types.ndarray(dtype=ti.i32, ndim=3),
+    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    active_views: ti.types.ndarray(dtype=ti.u8, ndim=1),
+    ncc: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    n_views: ti.types.ndarray(dtype=ti.i32, ndim=1),
+):
+    height, width = ti.cast(images.shape[1], ti.f32), ti.cast(images.shape[2], ti.f32)
+    for n in range(voxels.shape[0]):
+        total = patch_vector(0.0)
+        used = 0
+        X = ti.math.vec3(voxels[n, 0] + 0.5, voxels[n, 1] + 0.5, voxels[n, 2] + 0.5)
+        for view in range(Q.shape[0]):
+            if active_views[view] != 0:
+                p = project(Q, view, X)
+                if p[2] > 0.0 and p[0] >= 0.5 and p[0] < width - 1.5 and p[1] >= 0.5 and p[1] < height - 1.5:
+                    r = ti.cast(ti.floor(p[1] + 0.5), ti.i32)
+                    c = ti.cast(ti.floor(p[0] + 0.5), ti.i32)
+                    if occlusion[view, r, c] == 0:
+                        patch = patch_vector(0.0)
+                        for index in ti.static(range(PATCH)):
+                            pixel = index // 3
+                            patch[index] = ti.cast(
+                                images[view, r + pixel // 3 - 1, c + pixel % 3 - 1, index % 3], ti.f32
+                            )
+                        patch -= patch.sum() / PATCH
+                        norm = patch.norm()
+                        if norm > 1.0e-6:
+                            total += patch / norm
+                            used += 1
+        score = 1.0
+        if used >= 2:
+            score = (used * total.dot(total) / (used * used) - 1.0) / (used - 1)
+        ncc[n] = score
+        n_views[n] = used
+
+
 @ti.kernel
 def mark_occlusion_kernel(
     Q: ti.types.ndarray(dtype=ti.f32, ndim=3),
@@ -202,6 +247,23 @@ def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
             views.zs,
         )
         splat_owner_kernel(views.occlusion, views.rects, views.zs, views.depth, views.owner)
+
+
+def layer_ncc(views, voxels, active_views, *, device="cpu"):
+    ncc = np.ones(len(voxels), np.float32)
+    n_views = np.zeros(len(voxels), np.int32)
+    if len(voxels):
+        layer_ncc_kernel(
+            views.Q,
+            views.images,
+            views.occlusion,
+            views.owner,
+            np.ascontiguousarray(voxels, np.int32),
+            np.ascontiguousarray(active_views, np.uint8),
+            ncc,
+            n_views,
+        )
+    return ncc, n_views
 
 
 def layer_consistency(views, voxels, active_views, *, device="cpu"):

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from ._common import pixel_span, projected_bounds, to_device
+from ._common import pixel_span, project, projected_bounds, to_device
 
 
 @wp.func
@@ -144,6 +144,60 @@ def splat_owner_kernel(
                 wp.atomic_max(owner, view, r, c, n)  # ties: the highest index, as in the reference
 
 
+PATCH = 27  # a 3 x 3 RGB patch
+patch_vector = wp.types.vector(length=PATCH, dtype=wp.float32)
+
+
+@wp.kernel
+def layer_ncc_kernel(
+    Q: wp.array3d(dtype=wp.float32),
+    images: wp.array4d(dtype=wp.uint8),
+    occlusion: wp.array3d(dtype=wp.uint8),
+    owner: wp.array3d(dtype=wp.int32),
+    voxels: wp.array2d(dtype=wp.int32),
+    active_views: wp.array(dtype=wp.uint8),
+    ncc: wp.array(dtype=wp.float32),
+    n_views: wp.array(dtype=wp.int32),
+):
+    n = wp.tid()
+    height = float(images.shape[1])
+    width = float(images.shape[2])
+    total = patch_vector()
+    used = int(0)
+    X = wp.vec3(float(voxels[n, 0]) + 0.5, float(voxels[n, 1]) + 0.5, float(voxels[n, 2]) + 0.5)
+    for view in range(Q.shape[0]):
+        if active_views[view] == wp.uint8(0):
+            continue
+        p = project(Q, view, X)
+        if not (p[2] > 0.0 and p[0] >= 0.5 and p[0] < width - 1.5 and p[1] >= 0.5 and p[1] < height - 1.5):
+            continue
+        r = int(wp.floor(p[1] + 0.5))
+        c = int(wp.floor(p[0] + 0.5))
+        if occlusion[view, r, c] != wp.uint8(0):
+            continue
+        patch = patch_vector()
+        mean = float(0.0)
+        for index in range(PATCH):
+            pixel = index // 3
+            value = float(images[view, r + pixel // 3 - 1, c + pixel % 3 - 1, index % 3])
+            patch[index] = value
+            mean += value
+        mean = mean / float(PATCH)
+        norm = float(0.0)
+        for index in range(PATCH):
+            patch[index] = patch[index] - mean
+            norm += patch[index] * patch[index]
+        norm = wp.sqrt(norm)
+        if norm > 1.0e-6:
+            total = total + patch / norm
+            used += 1
+    score = float(1.0)
+    if used >= 2:
+        score = (float(used) * wp.dot(total, total) / float(used * used) - 1.0) / float(used - 1)
+    ncc[n] = score
+    n_views[n] = used
+
+
 @wp.kernel
 def mark_occlusion_kernel(
     Q: wp.array3d(dtype=wp.float32),
@@ -217,6 +271,22 @@ def splat_layer(views, voxels, active_views, *, device="cpu") -> None:
             outputs=[views.owner],
             device=device,
         )
+
+
+def layer_ncc(views, voxels, active_views, *, device="cpu"):
+    ncc = wp.ones(len(voxels), dtype=wp.float32, device=device)
+    n_views = wp.zeros(len(voxels), dtype=wp.int32, device=device)
+    if len(voxels):
+        inputs = [
+            views.Q,
+            views.images,
+            views.occlusion,
+            views.owner,
+            to_device(voxels, wp.int32, device),
+            to_device(active_views, wp.uint8, device),
+        ]
+        wp.launch(layer_ncc_kernel, dim=len(voxels), inputs=inputs, outputs=[ncc, n_views], device=device)
+    return ncc.numpy(), n_views.numpy()
 
 
 def layer_consistency(views, voxels, active_views, *, device="cpu"):
