@@ -1,0 +1,226 @@
+"""Plane-sweep multi-baseline stereo (Collins 1996; Okutomi & Kanade 1993).
+
+For a reference view, planes fronto-parallel to it are swept through the scene, uniformly in inverse depth. At each
+plane every other view is warped onto the reference through the plane's homography, matched over w x w windows
+(SSD, SAD or zero-mean NCC, with box sums so the cost per pixel does not depend on w) and the costs are averaged
+over views (SSSD, SSAD, SNCC). Depth is the winner-take-all plane, refined by a parabola through its neighbours;
+confidence compares the best cost with the best one off its neighbourhood. Kernel contract:
+:mod:`ibmgpu.kernels.numpy.sweep`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from . import backends
+from .camera import Camera
+from .memory import check_allocation
+
+Cost = Literal["sssd", "ssad", "sncc"]
+COST_CODES = {"sssd": 0, "ssad": 1, "sncc": 2}
+
+
+@dataclass
+class DepthMap:
+    """A reference view's depth.
+
+    Attributes:
+        depth: (H, W) float32 depth along the reference camera's axis, NaN where nothing matched.
+        cost: (H, W) float32 best aggregated cost (+inf where nothing matched).
+        confidence: (H, W) float32 in [0, 1]: 1 - best / second best (off the best plane's neighbours).
+        depths: (D,) float64 plane depths swept. volume: (D, H, W) float32 costs when kept, else None.
+        ref: index of the reference view; camera: its camera.
+    """
+
+    depth: np.ndarray
+    cost: np.ndarray
+    confidence: np.ndarray
+    depths: np.ndarray
+    ref: int
+    camera: Camera
+    volume: np.ndarray | None = None
+
+    def points(self, image: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """World points (N, 3) of the valid pixels, and their colours (N, 3) uint8 from ``image`` when given."""
+        v, u = np.nonzero(np.isfinite(self.depth))
+        X = self.camera.backproject(np.stack([u, v], axis=1).astype(np.float64), self.depth[v, u].astype(np.float64))
+        return X, (None if image is None else np.asarray(image)[v, u])
+
+
+def plane_depths(near: float, far: float, n_planes: int) -> np.ndarray:
+    """(D,) depths from near to far, uniform in inverse depth."""
+    if not (np.isfinite(near) and np.isfinite(far)) or near <= 0 or far <= near:
+        raise ValueError(f"the depth range must satisfy 0 < near < far, got near={near}, far={far}")
+    if n_planes < 2:
+        raise ValueError(f"at least 2 planes are needed, got {n_planes}")
+    return 1.0 / np.linspace(1.0 / near, 1.0 / far, n_planes)
+
+
+def plane_homography(reference: Camera, source: Camera, depth: float) -> np.ndarray:
+    """(3, 3) map from reference pixels to source pixels through the plane at ``depth`` in front of the reference
+    (fronto-parallel to it): four image corners back-projected onto the plane and projected into the source."""
+    import cv2
+
+    width, height = reference.image_size
+    corners = np.array([[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]])
+    X = reference.backproject(corners, np.full(4, depth))
+    projected, _ = source.project(X)
+    return cv2.getPerspectiveTransform(corners.astype(np.float32), projected.astype(np.float32)).astype(np.float64)
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 grey levels 0..255 of an RGB or grey image."""
+    image = np.asarray(image)
+    if image.ndim == 3:
+        import cv2
+
+        return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    return image.astype(np.float32)
+
+
+def refine_winner(volume: np.ndarray, depths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Winner-take-all with parabolic refinement in inverse depth.
+
+    Returns:
+        depth (H, W) float32 (NaN where no plane has a finite cost), best cost (H, W), confidence (H, W).
+    """
+    n_planes = len(volume)
+    best = np.argmin(volume, axis=0)
+    rows, cols = np.indices(best.shape)
+    best_cost = volume[best, rows, cols]
+    lower = volume[np.maximum(best - 1, 0), rows, cols]
+    upper = volume[np.minimum(best + 1, n_planes - 1), rows, cols]
+    interior = (best > 0) & (best < n_planes - 1) & np.isfinite(lower) & np.isfinite(upper)
+    curvature = lower - 2 * best_cost + upper
+    with np.errstate(invalid="ignore", divide="ignore"):
+        offset = np.where(interior & (curvature > 0), 0.5 * (lower - upper) / curvature, 0.0)
+    offset = np.clip(offset, -0.5, 0.5)
+    inverse = 1.0 / depths
+    step = inverse[1] - inverse[0]
+    depth = 1.0 / (inverse[best] + offset * step)
+    # second best away from the winner's neighbourhood
+    masked = volume.copy()
+    for shift in (-1, 0, 1):
+        index = np.clip(best + shift, 0, n_planes - 1)
+        masked[index, rows, cols] = np.inf
+    second = masked.min(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        confidence = np.where(np.isfinite(second) & (second > 0), 1.0 - best_cost / second, 0.0)
+    valid = np.isfinite(best_cost)
+    return (np.where(valid, depth, np.nan).astype(np.float32), best_cost.astype(np.float32),
+            np.clip(np.where(valid, confidence, 0.0), 0, 1).astype(np.float32))
+
+
+def plane_sweep(
+    cameras: Sequence[Camera],
+    images,
+    *,
+    ref: int,
+    depths: np.ndarray | None = None,
+    depth_range: tuple[float, float] | None = None,
+    n_planes: int = 64,
+    cost: Cost = "sncc",
+    window: int = 5,
+    sources: Sequence[int] | None = None,
+    masks=None,
+    keep_volume: bool = False,
+    backend: str = "auto",
+    device: str = "cpu",
+) -> DepthMap:
+    """Depth of view ``ref`` by a fronto-parallel plane sweep over the other views.
+
+    Args:
+        cameras, images: V views (RGB or grey; sources may differ in size from the reference).
+        ref: the reference view. sources: the views matched against it (default: all others).
+        depths: (D,) plane depths; or ``depth_range=(near, far)`` with ``n_planes`` uniform in inverse depth.
+        cost: "sssd", "ssad" or "sncc" (sum of 1 - NCC), averaged over the views that see a pixel's window.
+        window: odd window side w (pixels). masks: optional; pixels outside the reference mask are NaN.
+        keep_volume: return the (D, H, W) cost volume too.
+
+    Raises:
+        ValueError: a bad index, depth range, window or cost; MemoryBudgetError: the volume does not fit.
+    """
+    n_views = len(cameras)
+    if len(images) != n_views:
+        raise ValueError(f"{n_views} cameras but {len(images)} images")
+    if not isinstance(ref, int | np.integer) or not 0 <= ref < n_views:
+        raise ValueError(f"ref must be a view index in 0..{n_views - 1}, got {ref!r}")
+    sources = [v for v in range(n_views) if v != ref] if sources is None else list(sources)
+    if not sources or any(not 0 <= s < n_views or s == ref for s in sources):
+        raise ValueError(f"sources must be other view indices in 0..{n_views - 1}, got {sources}")
+    if cost not in COST_CODES:
+        raise ValueError(f"cost must be one of {', '.join(COST_CODES)}, got {cost!r}")
+    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
+        raise ValueError(f"window must be an odd positive integer, got {window!r}")
+    if depths is None:
+        if depth_range is None:
+            raise ValueError("give depths= or depth_range=(near, far)")
+        depths = plane_depths(float(depth_range[0]), float(depth_range[1]), int(n_planes))
+    depths = np.asarray(depths, dtype=np.float64)
+    if depths.ndim != 1 or len(depths) < 2 or not np.all(np.isfinite(depths)) or np.any(depths <= 0):
+        raise ValueError("depths must be at least 2 positive finite plane depths")
+    reference = cameras[ref]
+    if reference.image_size is None:
+        raise ValueError("the reference camera needs its image size")
+    ref_grey = to_grey(images[ref])
+    width, height = reference.image_size
+    if ref_grey.shape != (height, width):
+        raise ValueError(f"image {ref} is {ref_grey.shape[1]}x{ref_grey.shape[0]}, its camera {width}x{height}")
+    source_grey = [to_grey(images[s]) for s in sources]
+    if len({g.shape for g in source_grey}) > 1:
+        raise ValueError(f"the source views must share one image size, got {sorted({g.shape for g in source_grey})}")
+    for s, grey in zip(sources, source_grey, strict=True):
+        if cameras[s].image_size is not None and grey.shape != cameras[s].image_size[::-1]:
+            raise ValueError(f"image {s} does not match its camera's size {cameras[s].image_size}")
+    n_planes = len(depths)
+    terms_per_source = 4 if cost == "sncc" else 2
+    check_allocation(n_planes * height * width * 4 + 2 * len(sources) * terms_per_source * height * width * 4,
+                     f"cost volume of {n_planes} planes x {width}x{height}")
+    name = backends.choose_backend(backend, device, "plane sweep")
+    resolve = lambda operation: backends.resolve(operation, name, device)  # noqa: E731
+    plane_terms, box_sums, plane_cost = resolve("plane_terms"), resolve("box_sums"), resolve("plane_cost")
+    code = COST_CODES[cost]
+    stack = np.ascontiguousarray(np.stack(source_grey))
+    ref_sums = box_sums(np.stack([ref_grey, ref_grey * ref_grey, np.ones_like(ref_grey)]), window)
+    volume = np.empty((n_planes, height, width), np.float32)
+    for index, depth in enumerate(depths):
+        homographies = np.stack([plane_homography(reference, cameras[s], depth) for s in sources])
+        terms = plane_terms(ref_grey, stack, homographies, code)
+        boxed = box_sums(terms.reshape(-1, height, width), window).reshape(terms.shape)
+        volume[index] = plane_cost(boxed, ref_sums, code)
+    depth_map, best_cost, confidence = refine_winner(volume, depths)
+    if masks is not None:
+        outside = ~np.asarray(masks[ref], dtype=bool)
+        depth_map[outside] = np.nan
+    return DepthMap(depth_map, best_cost, confidence, depths, ref, reference, volume if keep_volume else None)
+
+
+def rectified_cameras(width: int, height: int, focal: float = 1.0e3, baseline: float = 1.0) -> list[Camera]:
+    """Left and right cameras of a rectified pair: identical K, the right one ``baseline`` along +x.
+
+    A plane at depth Z is the disparity ``d = focal * baseline / Z`` (left u minus right u).
+    """
+    K = np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return [Camera(K, np.eye(3), np.zeros(3), width=width, height=height),
+            Camera(K, np.eye(3), np.array([-baseline, 0.0, 0.0]), width=width, height=height)]
+
+
+def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.ndarray:
+    """Disparity (H, W) float32 of a rectified pair (left reference) by the plane sweep; NaN where invalid.
+
+    ``disparities`` are the candidate disparities in pixels (they become fronto-parallel planes).
+    """
+    left, right = np.asarray(left), np.asarray(right)
+    height, width = left.shape[:2]
+    focal, baseline = 1.0e3, 1.0
+    cameras = rectified_cameras(width, height, focal, baseline)
+    disparities = np.asarray(disparities, dtype=np.float64)
+    if np.any(disparities <= 0):
+        raise ValueError("disparities must be positive")
+    depths = focal * baseline / np.sort(disparities)[::-1]  # near (large disparity) to far
+    result = plane_sweep(cameras, [left, right], ref=0, depths=depths, **options)
+    return (focal * baseline / result.depth).astype(np.float32)

@@ -1,0 +1,91 @@
+"""Plane-sweep stereo reference, float64: warping through plane homographies, per-pixel terms, box sums, costs.
+
+All three backends share this contract (module ``sweep``, same names and arguments):
+
+- Images are grey float32 (H, W); pixel centres at integers. A homography (3, 3) maps a reference pixel
+  ``(u, v, 1)`` to a source pixel (up to scale) for one plane.
+- ``plane_terms`` samples each source bilinearly at the mapped position (valid when it falls within
+  ``[0, W - 1] x [0, H - 1]`` and in front) and writes per-pixel terms for the cost: "ssd" ``[(x - y)^2, valid]``,
+  "sad" ``[|x - y|, valid]``, "ncc" ``[y, y^2, x y, valid]``, x the reference, y the warped source; invalid pixels
+  hold zeros. Shape (S, T, H, W).
+- ``box_sums`` adds each (H, W) image over the w x w window around every pixel, clipped at the image border, with
+  running sums: the cost per pixel does not depend on w.
+- ``plane_cost`` turns the window sums into one cost per pixel: a source counts at a pixel only when its whole
+  (clipped) window is valid; the cost is the mean over counting sources of the per-window mean squared or absolute
+  difference ("ssd", "sad") or of ``1 - NCC`` with zero-mean normalised cross-correlation ("ncc"; pixels whose
+  reference window is flat, variance < ``FLAT`` grey levels^2, get no NCC). No counting source: +inf.
+"""
+
+import numpy as np
+
+COSTS = {"ssd": 0, "sad": 1, "ncc": 2}
+TERMS = {0: 2, 1: 2, 2: 4}
+FLAT = 1e-2  # reference windows with less variance (grey levels^2) carry no NCC evidence
+
+
+def plane_terms(ref, sources, homographies, cost, *, device="cpu"):
+    """Per-pixel cost terms (S, T, H, W) float32 of each source warped onto the reference for one plane."""
+    height, width = ref.shape
+    n_sources, source_height, source_width = sources.shape
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    terms = np.zeros((n_sources, TERMS[cost], height, width), np.float32)
+    x = ref.astype(np.float64).ravel()
+    for s in range(n_sources):
+        h = homographies[s] @ pixels
+        in_front = h[2] > 0
+        safe = np.where(in_front, h[2], 1.0)
+        su, sv = h[0] / safe, h[1] / safe
+        valid = in_front & (su >= 0) & (su <= source_width - 1) & (sv >= 0) & (sv <= source_height - 1)
+        su, sv = np.where(valid, su, 0.0), np.where(valid, sv, 0.0)
+        u0 = np.minimum(np.floor(su).astype(np.int64), source_width - 2)
+        v0 = np.minimum(np.floor(sv).astype(np.int64), source_height - 2)
+        fu, fv = su - u0, sv - v0
+        image = sources[s].astype(np.float64)
+        y = ((1 - fv) * ((1 - fu) * image[v0, u0] + fu * image[v0, u0 + 1])
+             + fv * ((1 - fu) * image[v0 + 1, u0] + fu * image[v0 + 1, u0 + 1]))
+        if cost == 0:
+            rows = [(x - y) ** 2]
+        elif cost == 1:
+            rows = [np.abs(x - y)]
+        else:
+            rows = [y, y * y, x * y]
+        for t, row in enumerate([*rows, np.ones_like(x)]):
+            terms[s, t] = np.where(valid, row, 0.0).reshape(height, width)
+    return terms
+
+
+def box_sums(images, window, *, device="cpu"):
+    """Sums (N, H, W) float32 of images (N, H, W) over the clipped w x w window around each pixel."""
+    radius = window // 2
+    n, height, width = images.shape
+    padded = np.zeros((n, height + 1, width + 1))
+    padded[:, 1:, 1:] = np.cumsum(np.cumsum(images.astype(np.float64), axis=1), axis=2)
+    r0 = np.clip(np.arange(height) - radius, 0, height)
+    r1 = np.clip(np.arange(height) + radius + 1, 0, height)
+    c0 = np.clip(np.arange(width) - radius, 0, width)
+    c1 = np.clip(np.arange(width) + radius + 1, 0, width)
+    total = (padded[:, r1][:, :, c1] - padded[:, r0][:, :, c1] - padded[:, r1][:, :, c0] + padded[:, r0][:, :, c0])
+    return total.astype(np.float32)
+
+
+def plane_cost(boxed_terms, ref_sums, cost, *, device="cpu"):
+    """One plane's cost (H, W) float32 from the window sums of its terms (S, T, H, W) and the reference's window
+    sums ``ref_sums`` (3, H, W) = [sum x, sum x^2, window pixel count]."""
+    boxed = boxed_terms.astype(np.float64)
+    sum_x, sum_xx, count = (ref_sums[i].astype(np.float64) for i in range(3))
+    full = boxed[:, -1] >= count - 0.5  # the whole (clipped) window is valid in that source
+    if cost in (0, 1):
+        per_source = boxed[:, 0] / count
+    else:
+        sum_y, sum_yy, sum_xy = boxed[:, 0], boxed[:, 1], boxed[:, 2]
+        var_x = sum_xx - sum_x * sum_x / count
+        var_y = sum_yy - sum_y * sum_y / count
+        covariance = sum_xy - sum_x * sum_y / count
+        textured = (var_x > FLAT * count) & (var_y > FLAT * count)
+        ncc = covariance / np.sqrt(np.where(textured, var_x * var_y, 1.0))
+        per_source = 1.0 - ncc
+        full &= textured
+    counting = full.sum(axis=0)
+    total = np.where(full, per_source, 0.0).sum(axis=0)
+    return np.where(counting > 0, total / np.maximum(counting, 1), np.inf).astype(np.float32)
