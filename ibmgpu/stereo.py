@@ -111,8 +111,11 @@ def refine_winner(volume: np.ndarray, depths: np.ndarray) -> tuple[np.ndarray, n
     with np.errstate(invalid="ignore", divide="ignore"):
         confidence = np.where(np.isfinite(second) & (second > 0), 1.0 - best_cost / second, 0.0)
     valid = np.isfinite(best_cost)
-    return (np.where(valid, depth, np.nan).astype(np.float32), best_cost.astype(np.float32),
-            np.clip(np.where(valid, confidence, 0.0), 0, 1).astype(np.float32))
+    return (
+        np.where(valid, depth, np.nan).astype(np.float32),
+        best_cost.astype(np.float32),
+        np.clip(np.where(valid, confidence, 0.0), 0, 1).astype(np.float32),
+    )
 
 
 def plane_sweep(
@@ -178,8 +181,10 @@ def plane_sweep(
             raise ValueError(f"image {s} does not match its camera's size {cameras[s].image_size}")
     n_planes = len(depths)
     terms_per_source = 4 if cost == "sncc" else 2
-    check_allocation(n_planes * height * width * 4 + 2 * len(sources) * terms_per_source * height * width * 4,
-                     f"cost volume of {n_planes} planes x {width}x{height}")
+    check_allocation(
+        n_planes * height * width * 4 + 2 * len(sources) * terms_per_source * height * width * 4,
+        f"cost volume of {n_planes} planes x {width}x{height}",
+    )
     name = backends.choose_backend(backend, device, "plane sweep")
     resolve = lambda operation: backends.resolve(operation, name, device)  # noqa: E731
     plane_terms, box_sums, plane_cost = resolve("plane_terms"), resolve("box_sums"), resolve("plane_cost")
@@ -205,8 +210,10 @@ def rectified_cameras(width: int, height: int, focal: float = 1.0e3, baseline: f
     A plane at depth Z is the disparity ``d = focal * baseline / Z`` (left u minus right u).
     """
     K = np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
-    return [Camera(K, np.eye(3), np.zeros(3), width=width, height=height),
-            Camera(K, np.eye(3), np.array([-baseline, 0.0, 0.0]), width=width, height=height)]
+    return [
+        Camera(K, np.eye(3), np.zeros(3), width=width, height=height),
+        Camera(K, np.eye(3), np.array([-baseline, 0.0, 0.0]), width=width, height=height),
+    ]
 
 
 def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.ndarray:

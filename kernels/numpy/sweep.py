@@ -42,8 +42,9 @@ def plane_terms(ref, sources, homographies, cost, *, device="cpu"):
         v0 = np.minimum(np.floor(sv).astype(np.int64), source_height - 2)
         fu, fv = su - u0, sv - v0
         image = sources[s].astype(np.float64)
-        y = ((1 - fv) * ((1 - fu) * image[v0, u0] + fu * image[v0, u0 + 1])
-             + fv * ((1 - fu) * image[v0 + 1, u0] + fu * image[v0 + 1, u0 + 1]))
+        y = (1 - fv) * ((1 - fu) * image[v0, u0] + fu * image[v0, u0 + 1]) + fv * (
+            (1 - fu) * image[v0 + 1, u0] + fu * image[v0 + 1, u0 + 1]
+        )
         if cost == 0:
             rows = [(x - y) ** 2]
         elif cost == 1:
@@ -65,7 +66,7 @@ def box_sums(images, window, *, device="cpu"):
     r1 = np.clip(np.arange(height) + radius + 1, 0, height)
     c0 = np.clip(np.arange(width) - radius, 0, width)
     c1 = np.clip(np.arange(width) + radius + 1, 0, width)
-    total = (padded[:, r1][:, :, c1] - padded[:, r0][:, :, c1] - padded[:, r1][:, :, c0] + padded[:, r0][:, :, c0])
+    total = padded[:, r1][:, :, c1] - padded[:, r0][:, :, c1] - padded[:, r1][:, :, c0] + padded[:, r0][:, :, c0]
     return total.astype(np.float32)
 
 

@@ -27,7 +27,7 @@ _NUMPY_DTYPES = {
 }
 
 
-def to_device(array: np.ndarray, dtype, device: str):
+def to_device(array, dtype, device: str):
     """A Warp array of ``dtype`` holding ``array`` (a copy on CUDA; shared memory on the CPU when the NumPy dtype
     already matches). ``wp.vec3`` takes an (N, 3) array."""
     host = np.ascontiguousarray(array, dtype=_NUMPY_DTYPES[dtype])
