@@ -94,10 +94,12 @@ def refine_winner(volume: np.ndarray, depths: np.ndarray) -> tuple[np.ndarray, n
     best_cost = volume[best, rows, cols]
     lower = volume[np.maximum(best - 1, 0), rows, cols]
     upper = volume[np.minimum(best + 1, n_planes - 1), rows, cols]
-    interior = (best > 0) & (best < n_planes - 1) & np.isfinite(lower) & np.isfinite(upper)
-    curvature = lower - 2 * best_cost + upper
+    interior = (best > 0) & (best < n_planes - 1) & np.isfinite(lower) & np.isfinite(upper) & np.isfinite(best_cost)
+    with np.errstate(invalid="ignore"):
+        curvature = lower - 2 * best_cost + upper
     with np.errstate(invalid="ignore", divide="ignore"):
-        offset = np.where(interior & (curvature > 0), 0.5 * (lower - upper) / curvature, 0.0)
+        curvature = np.where(interior, curvature, 0.0)
+        offset = np.where(curvature > 0, 0.5 * (lower - upper) / np.where(curvature > 0, curvature, 1.0), 0.0)
     offset = np.clip(offset, -0.5, 0.5)
     inverse = 1.0 / depths
     step = inverse[1] - inverse[0]
@@ -231,3 +233,103 @@ def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.
     depths = focal * baseline / np.sort(disparities)[::-1]  # near (large disparity) to far
     result = plane_sweep(cameras, [left, right], ref=0, depths=depths, **options)
     return (focal * baseline / result.depth).astype(np.float32)
+
+
+def fuse_depth_maps(
+    depth_maps: Sequence[DepthMap], images, *, min_agree: int = 2, tolerance: float = 0.002, min_confidence: float = 0.0
+):
+    """Fuse several reference views' depth maps into one coloured point cloud (geometric consistency).
+
+    A point of one map (with confidence at least ``min_confidence``) is kept when at least ``min_agree`` other maps
+    see it at a depth within ``tolerance`` (relative) of their own depth at the pixel it projects to.
+
+    Args:
+        depth_maps: maps of different reference views. images: all scene images (indexed by ``DepthMap.ref``).
+
+    Returns:
+        points (N, 3) float64, colours (N, 3) uint8, and the median reprojection distance (pixels): each kept point
+        is moved to the depth an agreeing map gives at its projection there and projected back into its own view.
+    """
+    if min_agree < 1 or min_agree > len(depth_maps) - 1:
+        raise ValueError(f"min_agree must be between 1 and {len(depth_maps) - 1} (the other maps), got {min_agree}")
+    kept_points, kept_colours, reprojection = [], [], []
+    if min_confidence > 0:
+        depth_maps = [_confident(m, min_confidence) for m in depth_maps]
+    for index, source in enumerate(depth_maps):
+        X, colours = source.points(images[source.ref])
+        if len(X) == 0:
+            continue
+        v, u = np.nonzero(np.isfinite(source.depth))
+        agree = np.zeros(len(X), np.int64)
+        distances = np.full((len(X), len(depth_maps)), np.nan)
+        for other_index, other in enumerate(depth_maps):
+            if other_index == index:
+                continue
+            pixels, depth = other.camera.project(X)
+            width, height = other.camera.image_size
+            col, row = np.floor(pixels[:, 0] + 0.5).astype(np.int64), np.floor(pixels[:, 1] + 0.5).astype(np.int64)
+            inside = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+            theirs = np.full(len(X), np.nan)
+            theirs[inside] = other.depth[row[inside], col[inside]]
+            with np.errstate(invalid="ignore"):
+                match = inside & (np.abs(theirs - depth) <= tolerance * depth)
+            agree += match
+            if match.any():
+                back = other.camera.backproject(pixels[match], theirs[match])  # their depth along our point's ray
+                seen, _ = source.camera.project(back)
+                distances[match, other_index] = np.linalg.norm(seen - np.stack([u[match], v[match]], 1), axis=1)
+        keep = agree >= min_agree
+        kept_points.append(X[keep])
+        kept_colours.append(colours[keep])
+        reprojection.append(np.nanmedian(distances[keep], axis=1) if keep.any() else np.zeros(0))
+    if not kept_points or sum(len(p) for p in kept_points) == 0:
+        raise ValueError("no point is consistent across the depth maps: check the depth range and the views")
+    distances = np.concatenate(reprojection)
+    return np.concatenate(kept_points), np.concatenate(kept_colours), float(np.median(distances))
+
+
+def _confident(depth_map: DepthMap, min_confidence: float) -> DepthMap:
+    depth = np.where(depth_map.confidence >= min_confidence, depth_map.depth, np.nan).astype(np.float32)
+    return DepthMap(depth, depth_map.cost, depth_map.confidence, depth_map.depths, depth_map.ref, depth_map.camera)
+
+
+def depth_range_of_box(camera: Camera, lo, hi, margin: float = 0.05) -> tuple[float, float]:
+    """(near, far) depths of a world box's corners in a camera, widened by ``margin`` of the span."""
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    _, depth = camera.project(corners)
+    if np.any(depth <= 0):
+        raise ValueError("the box reaches behind the reference camera; give --depth-range explicitly")
+    span = depth.max() - depth.min()
+    return max(depth.min() - margin * span, 1e-6 * depth.max()), depth.max() + margin * span
+
+
+def write_pfm(path, image: np.ndarray) -> None:
+    """Write a float32 (H, W) image as PFM (little-endian, bottom row first), atomically."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    path = Path(path)
+    data = np.flipud(np.asarray(image, dtype="<f4"))
+    header = f"Pf\n{data.shape[1]} {data.shape[0]}\n-1.0\n".encode()
+    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".pfm")
+    with os.fdopen(descriptor, "wb") as f:
+        f.write(header + data.tobytes())
+    os.replace(temporary, path)
+
+
+def colour_depth(depth: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB colour map of inverse depth (near = warm); invalid pixels black."""
+    import cv2
+
+    valid = np.isfinite(depth)
+    out = np.zeros((*depth.shape, 3), np.uint8)
+    if not valid.any():
+        return out
+    inverse = 1.0 / depth[valid]
+    lo, hi = np.percentile(inverse, [1, 99])
+    scaled = np.zeros(depth.shape, np.uint8)
+    scaled[valid] = np.clip((inverse - lo) / max(hi - lo, 1e-12) * 255, 0, 255).astype(np.uint8)
+    coloured = cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO)[:, :, ::-1]
+    out[valid] = coloured[valid]
+    return out

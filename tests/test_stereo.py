@@ -1,0 +1,189 @@
+"""Plane-sweep stereo: kernel parity, analytic truth, Middlebury pairs against OpenCV SGBM, fusion on a ring."""
+
+import cv2
+import numpy as np
+import pytest
+
+import ibmgpu
+from ibmgpu import backends
+from ibmgpu.silhouettes import threshold_silhouette
+from ibmgpu.stereo import (
+    COST_CODES,
+    depth_range_of_box,
+    disparity_sweep,
+    fuse_depth_maps,
+    plane_depths,
+    plane_homography,
+    plane_sweep,
+)
+from ibmgpu.synthetic import make_scene
+
+
+@pytest.fixture(scope="module")
+def textured():
+    """A textured sphere (unshaded, noise-free) from six nearby views."""
+    return make_scene("sphere", 24, width=120, height=90, radius=3.0, elevation_deg=20, shading=False)
+
+
+@pytest.mark.parametrize("cost", ["sssd", "ssad", "sncc"])
+def test_kernels_match_the_reference(backend_device, textured, cost):
+    backend, device = backend_device
+    cameras, images = textured.cameras, textured.images
+    ref_grey = cv2.cvtColor(images[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+    sources = np.stack([cv2.cvtColor(images[i], cv2.COLOR_RGB2GRAY).astype(np.float32) for i in (1, 23)])
+    homographies = np.stack([plane_homography(cameras[0], cameras[i], 2.7) for i in (1, 23)])
+    code = COST_CODES[cost]
+    results = {}
+    for name, dev in (("numpy", "cpu"), (backend, device)):
+        terms = backends.resolve("plane_terms", name, dev)(ref_grey, sources, homographies, code)
+        boxed = backends.resolve("box_sums", name, dev)(terms.reshape(-1, 90, 120), 5).reshape(terms.shape)
+        ref_sums = backends.resolve("box_sums", name, dev)(np.stack([ref_grey, ref_grey**2, np.ones_like(ref_grey)]), 5)
+        results[name] = (terms, boxed, backends.resolve("plane_cost", name, dev)(boxed, ref_sums, code))
+    (terms, boxed, plane), (ref_terms, ref_boxed, ref_plane) = results[backend], results["numpy"]
+    np.testing.assert_allclose(terms, ref_terms, rtol=1e-3, atol=1e-2)  # float32 bilinear, grey levels up to 255^2
+    np.testing.assert_allclose(boxed, ref_boxed, rtol=1e-4, atol=0.5)
+    finite = np.isfinite(ref_plane)
+    assert np.array_equal(finite, np.isfinite(plane))
+    # float32 window sums: 1 - NCC near 0 loses ~1e-3 to cancellation
+    np.testing.assert_allclose(plane[finite], ref_plane[finite], rtol=1e-3, atol=5e-3)
+
+
+@pytest.mark.parametrize("cost", ["sssd", "ssad"])
+def test_cost_is_minimal_at_the_true_plane(textured, cost):
+    """Noise-free textured renders: the winning plane is the one nearest the true depth (or its neighbour).
+
+    Pixels within 7 px of the silhouette are left out (the limb is foreshortened and partly hidden from the other
+    views). SNCC is not asserted here: this texture is smooth at the 5 px scale, so a window holds a near-linear ramp
+    whose correlation is ~1 at many shifts (measured: 0.67 within one plane) -- NCC needs texture at the window's
+    scale.
+    """
+    truth = textured.views.depths[0]
+    near, far = float(np.nanmin(truth)) * 0.95, float(np.nanmax(truth)) * 1.05
+    depths = plane_depths(near, far, 48)
+    result = plane_sweep(
+        textured.cameras,
+        list(textured.images),
+        ref=0,
+        sources=[1, 23],
+        depths=depths,
+        cost=cost,
+        window=5,
+        keep_volume=True,
+    )
+    inner = cv2.erode(textured.masks[0].astype(np.uint8), np.ones((15, 15), np.uint8)).astype(bool)
+    true_index = np.abs(1 / depths[:, None, None] - 1 / truth[None]).argmin(axis=0)
+    best = np.argmin(result.volume, axis=0)
+    share = np.mean(np.abs(best - true_index)[inner] <= 1)
+    error = np.abs(result.depth - truth)[inner] / truth[inner]
+    print(f"winner within one plane of the truth: {share:.4f}; relative depth error median {np.median(error):.5f}")
+    assert share >= 0.99
+    assert np.median(error) < 0.005
+
+
+def _pair(shared_data, name):
+    if name == "tsukuba":
+        folder, left, right, truth, scale, max_disparity = (
+            "middlebury2001_tsukuba",
+            "im3.png",
+            "im4.png",
+            "disp3.pgm",
+            16,
+            16,
+        )
+    else:
+        folder, left, right, truth, scale, max_disparity = (
+            "middlebury2003_teddy",
+            "im2.png",
+            "im6.png",
+            "disp2.pgm",
+            4,
+            64,
+        )
+    root = shared_data / folder
+    L, R = (cv2.imread(str(root / f))[:, :, ::-1].copy() for f in (left, right))
+    return L, R, cv2.imread(str(root / truth), cv2.IMREAD_UNCHANGED).astype(float) / scale, max_disparity
+
+
+def _bad(disparity, truth):
+    known = truth > 0
+    return float(np.mean((~np.isfinite(disparity) | (np.abs(disparity - truth) > 1))[known]))
+
+
+@pytest.mark.parametrize("name", ["tsukuba", "teddy"])
+def test_middlebury_pairs_against_sgbm(shared_data, name):
+    L, R, truth, max_disparity = _pair(shared_data, name)
+    rates = {}
+    for cost in ("sssd", "ssad", "sncc"):
+        for window in (5, 9):
+            disparity = disparity_sweep(L, R, np.arange(1, max_disparity + 1.0), cost=cost, window=window)
+            rates[f"{cost} w{window}"] = _bad(disparity, truth)
+    grey_l, grey_r = (cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in (L, R))
+    sgbm = cv2.StereoSGBM_create(
+        0, 16 * int(np.ceil((max_disparity + 1) / 16)), 5, P1=8 * 25, P2=32 * 25, mode=cv2.STEREO_SGBM_MODE_HH
+    )
+    sgbm_disparity = sgbm.compute(grey_l, grey_r).astype(float) / 16
+    rates["opencv sgbm"] = _bad(np.where(sgbm_disparity > 0, sgbm_disparity, np.nan), truth)
+    print(name, {k: round(100 * v, 1) for k, v in rates.items()})
+    assert rates["sncc w9"] < 0.35
+    if name == "teddy":
+        assert rates["sncc w9"] < rates["opencv sgbm"]  # the target: SNCC beats SGBM on teddy
+
+
+def test_fused_ring_points_lie_in_the_hull(shared_data):
+    scene = ibmgpu.load_scene(shared_data / "dinoSparseRing")
+    masks = [threshold_silhouette(image) for image in scene.images]
+    lo, hi = ibmgpu.silhouette_box(scene.cameras, masks, margin=0.02)
+    grid = ibmgpu.VoxelGrid.from_bbox(lo, hi, 96)
+    hull = ibmgpu.visual_hull(scene.cameras, masks, grid, conservative=True).occupancy
+    images = list(scene.images)
+    refs = [0, 1, 2, 3, 4, 5]
+    maps = [
+        plane_sweep(
+            scene.cameras,
+            images,
+            ref=ref,
+            sources=[(ref - 1) % 16, (ref + 1) % 16],
+            depth_range=depth_range_of_box(scene.cameras[ref], lo, hi),
+            n_planes=128,
+            cost="sncc",
+            window=9,
+            masks=masks,
+        )
+        for ref in refs
+    ]
+    # a dense ring and fine depth sampling allow a strict agreement (0.1 % of the depth, ~0.6 mm)
+    points, colours, reprojection = fuse_depth_maps(maps, images, min_agree=2, tolerance=0.001, min_confidence=0.2)
+    index = grid.world_to_index(points)
+    in_grid = np.all((index >= 0) & (index < np.array(grid.shape)), axis=1)
+    inside = np.zeros(len(points), bool)
+    inside[in_grid] = hull[tuple(index[in_grid].T)]
+    print(
+        f"{len(points)} fused points, {inside.mean():.4f} inside the conservative hull, median reprojection "
+        f"{reprojection:.3f} px"
+    )
+    assert inside.mean() >= 0.95 and reprojection < 1.0 and colours.shape == points.shape
+
+
+class TestBadInput:
+    def test_errors(self, textured):
+        cameras, images = textured.cameras, list(textured.images)
+        with pytest.raises(ValueError, match="ref must be a view index"):
+            plane_sweep(cameras, images, ref=40, depth_range=(1, 2))
+        with pytest.raises(ValueError, match="0 < near < far"):
+            plane_sweep(cameras, images, ref=0, depth_range=(2, 1))
+        with pytest.raises(ValueError, match="0 < near < far"):
+            plane_sweep(cameras, images, ref=0, depth_range=(0, 1))
+        with pytest.raises(ValueError, match="window must be an odd"):
+            plane_sweep(cameras, images, ref=0, depth_range=(1, 2), window=4)
+        with pytest.raises(ValueError, match="cost must be one of"):
+            plane_sweep(cameras, images, ref=0, depth_range=(1, 2), cost="census")
+        smaller = images.copy()
+        smaller[3] = smaller[3][:-4]
+        with pytest.raises(ValueError, match="share one image size"):
+            plane_sweep(cameras, smaller, ref=0, depth_range=(1, 2))
+        ibmgpu.set_memory_budget(10_000)
+        try:
+            with pytest.raises(ibmgpu.MemoryBudgetError, match="cost volume of 64 planes"):
+                plane_sweep(cameras, images, ref=0, depth_range=(1, 2))
+        finally:
+            ibmgpu.set_memory_budget(None)
