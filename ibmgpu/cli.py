@@ -304,6 +304,84 @@ def cmd_photo(args: argparse.Namespace) -> int:
     return 0
 
 
+def nearest_views(cameras, ref: int, count: int) -> list[int]:
+    """The ``count`` views whose centres are nearest the reference's (the natural stereo partners on a ring)."""
+    centres = np.stack([camera.center for camera in cameras])
+    distance = np.linalg.norm(centres - centres[ref], axis=1)
+    distance[ref] = np.inf
+    return [int(v) for v in np.argsort(distance)[:count]]
+
+
+def cmd_stereo(args: argparse.Namespace) -> int:
+    """Plane sweep for one reference view (depth map or its points), or fused points over all views."""
+    from .mesh import save_points
+    from .render import save_png
+    from .scene import load_scene
+    from .stereo import colour_depth, depth_range_of_box, fuse_depth_maps, plane_sweep, write_pfm
+
+    out = Path(args.out)
+    allowed = (".ply",) if args.fuse else (".pfm", ".png", ".ply")
+    _check_output(out, allowed)
+    scene = load_scene(args.scene)
+    images = [scene.images[v] for v in range(len(scene))]
+    masks = None
+    if args.silhouettes is not None or scene.masks is not None:
+        masks = scene_silhouettes(scene, args.silhouettes, None, not args.quiet)
+
+    def depth_range(ref):
+        if args.depth_range is not None:
+            return tuple(args.depth_range)
+        if masks is None and args.bbox is None:
+            raise ValueError("give --depth-range NEAR FAR (or --bbox, or silhouettes to bound the scene)")
+        lo, hi = scene_box(args, scene.cameras, masks)
+        return depth_range_of_box(scene.cameras[ref], lo, hi)
+
+    refs = list(range(len(scene))) if args.fuse else [args.ref]
+    if not args.fuse and not 0 <= args.ref < len(scene):
+        raise ValueError(f"--ref {args.ref} does not exist: the scene has views 0..{len(scene) - 1}")
+    maps = []
+    started = time.perf_counter()
+    for ref in _progress(refs, not args.quiet and len(refs) > 1, "plane sweeps"):
+        sources = parse_views(args.sources, len(scene)) if args.sources else nearest_views(scene.cameras, ref, 2)
+        maps.append(
+            plane_sweep(
+                scene.cameras,
+                images,
+                ref=ref,
+                sources=sources,
+                depth_range=depth_range(ref),
+                n_planes=args.planes,
+                cost=args.cost,
+                window=args.window,
+                masks=masks,
+                backend=args.backend,
+                device=args.device,
+            )
+        )
+    print(
+        f"{len(maps)} depth map(s), {args.planes} planes, {args.cost} w{args.window}, "
+        f"{time.perf_counter() - started:.2f} s"
+    )
+    if args.fuse:
+        points, colours, reprojection = fuse_depth_maps(
+            maps, images, min_agree=args.min_agree, tolerance=args.tolerance, min_confidence=args.min_confidence
+        )
+        save_points(points, out, colours)
+        print(f"wrote {out} ({len(points)} fused points, median reprojection {reprojection:.3f} px)")
+        return 0
+    depth_map = maps[0]
+    valid = np.isfinite(depth_map.depth)
+    if out.suffix.lower() == ".pfm":
+        write_pfm(out, depth_map.depth)
+    elif out.suffix.lower() == ".png":
+        save_png(colour_depth(depth_map.depth), out)
+    else:
+        points, colours = depth_map.points(images[args.ref])
+        save_points(points, out, colours)
+    print(f"wrote {out} ({valid.mean() * 100:.1f} % of pixels with a depth)")
+    return 0
+
+
 def cmd_hull(args: argparse.Namespace) -> int:
     from .scene import load_scene
 
@@ -409,6 +487,29 @@ def build_parser() -> argparse.ArgumentParser:
         photo.add_argument("--render", help="also write a PNG of the result seen from view 0")
         photo.add_argument("--out", required=True, help="output: .npz grid with colors, .ply/.obj/.glb mesh or points")
         photo.set_defaults(run=cmd_photo)
+
+    stereo = verbs.add_parser("stereo", help="plane-sweep multi-baseline stereo (depth map, or --fuse all views)")
+    stereo.add_argument("scene", help="scene folder (Middlebury, Oxford, COLMAP, NeRF)")
+    common(stereo)
+    stereo.add_argument("--ref", type=int, default=0, help="reference view")
+    stereo.add_argument("--sources", help="source views (default: the two nearest cameras)")
+    stereo.add_argument(
+        "--depth-range",
+        type=float,
+        nargs=2,
+        metavar=("NEAR", "FAR"),
+        help="plane depths (default: the box from the silhouettes or --bbox)",
+    )
+    stereo.add_argument("--planes", type=int, default=128, help="planes, uniform in inverse depth")
+    stereo.add_argument("--cost", choices=["sssd", "ssad", "sncc"], default="sncc")
+    stereo.add_argument("--window", type=int, default=9, help="odd window side, pixels")
+    stereo.add_argument("--silhouettes", choices=["threshold", "chroma"], help="mask the reference (and bound depth)")
+    stereo.add_argument("--fuse", action="store_true", help="every view as reference, fused into coloured points")
+    stereo.add_argument("--min-agree", type=int, default=2, help="fusion: other depth maps that must agree")
+    stereo.add_argument("--tolerance", type=float, default=0.002, help="fusion: relative depth agreement")
+    stereo.add_argument("--min-confidence", type=float, default=0.2, help="fusion: drop less confident depths")
+    stereo.add_argument("--out", required=True, help="depth.pfm | depth.png (colour map) | points.ply")
+    stereo.set_defaults(run=cmd_stereo)
 
     demo = verbs.add_parser("demo", help="reconstruct the bundled dinoSparseRing scene")
     demo.add_argument("scene", nargs="?", default=None, help="another scene folder instead of the bundled one")

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check: CUDA parity tests and the benchmarks, on a machine whose Python can import warp and taichi
 # (e.g. PYTHONPATH from ../shared/device's install.sh). Run from the repository root; logs and results go to
-# ${OUT:-perf/results}. Usage: bash perf/gpu_run.sh [pytest -k expression]
+# ${OUT:-perf/results}. Usage: [BENCHES="sweep photo"] bash perf/gpu_run.sh [pytest -k expression]
 set -uo pipefail
 out=${OUT:-perf/results}
 mkdir -p "$out"
@@ -9,10 +9,10 @@ mkdir -p "$out"
 [ -e ibmgpu/kernels ] || python3 -c "import ibmgpu.kernels" 2>/dev/null || ln -s ../kernels ibmgpu/kernels
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
 python3 -m pytest -q -p no:cacheprovider -rA --device cuda tests/test_projection.py tests/test_visual_hull.py \
-    tests/test_photo.py -k "${1:-parity or match_the_reference}" --tb=line -s 2>&1 \
+    tests/test_photo.py tests/test_stereo.py -k "${1:-parity or match_the_reference}" --tb=line -s 2>&1 \
     | grep -E "PASSED|FAILED|SKIPPED|ERROR|passed|failed|IoU|same pixels|within one|assert|Error" | tail -90 \
     | tee "$out/pytest-cuda.txt"
-python3 perf/bench_projection.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -8
-python3 perf/bench_visual_hull.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
-python3 perf/bench_photo.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -12
+for bench in ${BENCHES:-projection visual_hull photo sweep}; do
+    python3 "perf/bench_$bench.py" --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
+done
 cp perf/results/*cuda* "$out/" 2>/dev/null || true

@@ -107,3 +107,54 @@ def test_carve_and_color_verbs(tmp_path, capsys):
     assert len(cloud.vertices) > 0 and cloud.colors[:, :3].mean() > 20
     assert main(["color", str(folder), "--points", "--out", str(tmp_path / "p.obj")]) == 2
     assert "--points writes a .ply" in capsys.readouterr().err
+
+
+def test_stereo_verb(tmp_path, capsys):
+    scene = make_scene("sphere", 12, width=64, height=48, shading=False)
+    folder = scene.write(tmp_path / "sphere")
+    for name in ("d.pfm", "d.png", "p.ply"):
+        assert (
+            main(
+                [
+                    "stereo",
+                    str(folder),
+                    "--ref",
+                    "0",
+                    "--planes",
+                    "16",
+                    "--window",
+                    "5",
+                    "--cost",
+                    "sssd",
+                    "--out",
+                    str(tmp_path / name),
+                    "--quiet",
+                ]
+            )
+            == 0
+        )
+    header = (tmp_path / "d.pfm").read_bytes()[:12]
+    assert header.startswith(b"Pf\n64 48\n")
+    assert cv2.imread(str(tmp_path / "d.png")).shape == (48, 64, 3)
+    assert (
+        main(
+            [
+                "stereo",
+                str(folder),
+                "--fuse",
+                "--planes",
+                "16",
+                "--window",
+                "5",
+                "--min-agree",
+                "1",
+                "--out",
+                str(tmp_path / "f.ply"),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert "fused points" in capsys.readouterr().out
+    assert main(["stereo", str(folder), "--ref", "30", "--out", str(tmp_path / "x.pfm")]) == 2
+    assert "--ref 30 does not exist" in capsys.readouterr().err

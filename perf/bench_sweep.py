@@ -1,0 +1,106 @@
+"""Plane-sweep stereo: pixel x plane x view samples per second, every backend vs the NumPy reference; and for a
+rectified pair OpenCV's StereoSGBM, the peer a user would pick.
+
+Scene: a textured sphere from a ring (reference + 4 source views), 640x480, 5x5 SNCC. Usage:
+``python perf/bench_sweep.py [--device cpu|cuda] [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from harness import Timing, synchronize, time_call, write_results  # noqa: E402
+
+from ibmgpu import backends  # noqa: E402
+from ibmgpu.stereo import disparity_sweep, plane_sweep  # noqa: E402
+from ibmgpu.synthetic import make_scene  # noqa: E402
+
+
+def sgbm(left, right, disparities):
+    import cv2
+
+    grey = [cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY) for image in (left, right)]
+    matcher = cv2.StereoSGBM_create(
+        0, 16 * int(np.ceil(disparities / 16)), 5, P1=200, P2=800, mode=cv2.STEREO_SGBM_MODE_HH
+    )
+    return matcher.compute(*grey)
+
+
+def run(device: str, width: int, height: int, plane_counts, repeats: int) -> list[Timing]:
+    scene = make_scene("sphere", 24, width=width, height=height, radius=3.0, elevation_deg=20, shading=False)
+    images = list(scene.images)
+    names = (["numpy"] if device == "cpu" else []) + [b for b in backends.ACCELERATED_BACKENDS if _starts(b, device)]
+    timings = []
+    for planes in plane_counts:
+        samples = width * height * planes * 4
+        case = f"{width}x{height}, {planes} planes, 4 views, sncc 5x5"
+        for name in names:
+            if name == "numpy" and planes > 32:
+                continue  # the reference is timed on the smallest sweep
+            call = partial(
+                plane_sweep,
+                scene.cameras,
+                images,
+                ref=0,
+                sources=[1, 2, 22, 23],
+                depth_range=(2.3, 3.2),
+                n_planes=planes,
+                cost="sncc",
+                window=5,
+                backend=name,
+                device=device,
+            )
+            stats = time_call(call, repeats=1 if name == "numpy" else repeats, sync=partial(synchronize, name, device))
+            timings.append(Timing("sweep", case, f"ibmgpu-{name}", device, samples, "sample", **stats))
+            print(
+                f"{case:44s} {name:8s} {stats['median_s']:.3f} s  {samples / stats['median_s']:.3g} samples/s",
+                flush=True,
+            )
+    if device == "cpu":  # two rectified views: the pair a user would hand to OpenCV
+        left, right = images[0], images[1]
+        case = f"rectified-style pair {width}x{height}, 64 disparities"
+        samples = width * height * 64
+        for name, call in (
+            ("opencv-sgbm", partial(sgbm, left, right, 64)),
+            (
+                "ibmgpu-taichi",
+                partial(disparity_sweep, left, right, np.arange(1, 65.0), cost="sncc", window=5, backend="taichi"),
+            ),
+        ):
+            stats = time_call(call, repeats=repeats)
+            timings.append(Timing("sweep", case, name, device, samples, "sample", **stats))
+    return timings
+
+
+def _starts(backend, device) -> bool:
+    try:
+        backends.start_backend(backend, device)
+    except backends.BackendUnavailableError as error:
+        print(f"skip {backend} on {device}: {error}")
+        return False
+    return True
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--quick", action="store_true")
+    args = parser.parse_args(argv)
+    gpu = args.device != "cpu"
+    if args.quick:
+        width, height, planes = 160, 120, [8]
+    else:
+        width, height, planes = 640, 480, ([64, 256] if gpu else [32, 64])
+    timings = run(args.device, width, height, planes, repeats=2 if args.quick else 3)
+    write_results("sweep", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", args.device.replace(":", ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
