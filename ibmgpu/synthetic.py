@@ -228,12 +228,13 @@ def render(
     shading: bool = True,
     noise: float = 0.0,
     seed: int = 0,
+    texture_frequency: float = 9.0,
 ) -> SyntheticViews:
     """Render ``solid`` from each camera (which needs an image size).
 
-    Colour = texture albedo times Lambertian shading under a fixed light (view-independent, so a matte surface
-    point has one colour in every view); background pixels take ``background``. ``noise`` adds seeded Gaussian
-    noise of that standard deviation (in 0..255 levels).
+    Colour = texture albedo (:func:`texture` at ``texture_frequency``) times Lambertian shading under a fixed light
+    (view-independent, so a matte surface point has one colour in every view); background pixels take
+    ``background``. ``noise`` adds seeded Gaussian noise of that standard deviation (in 0..255 levels).
     """
     rng = np.random.default_rng(seed)
     images, masks, depths = [], [], []
@@ -244,7 +245,7 @@ def render(
         lengths = sphere_trace(solid, camera.center, directions)
         hit = np.isfinite(lengths)
         points = camera.center + lengths[hit, None] * directions[hit]
-        colour = texture(points)
+        colour = texture(points, texture_frequency)
         if shading:
             colour = colour * (0.35 + 0.65 * np.clip(solid.normal(points) @ LIGHT_DIRECTION, 0.0, 1.0))[:, None]
         rgb = np.tile(np.asarray(background, dtype=np.float64), (len(directions), 1))

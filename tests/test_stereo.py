@@ -21,8 +21,9 @@ from ibmgpu.synthetic import make_scene
 
 @pytest.fixture(scope="module")
 def textured():
-    """A textured sphere (unshaded, noise-free) from six nearby views."""
-    return make_scene("sphere", 24, width=120, height=90, radius=3.0, elevation_deg=20, shading=False)
+    """A textured sphere (unshaded, noise-free) on a ring of 24 views; texture at the matching window's scale."""
+    return make_scene("sphere", 24, width=120, height=90, radius=3.0, elevation_deg=20, shading=False,
+                      texture_frequency=40.0)
 
 
 @pytest.mark.parametrize("cost", ["sssd", "ssad", "sncc"])
@@ -44,18 +45,17 @@ def test_kernels_match_the_reference(backend_device, textured, cost):
     np.testing.assert_allclose(boxed, ref_boxed, rtol=1e-4, atol=0.5)
     finite = np.isfinite(ref_plane)
     assert np.array_equal(finite, np.isfinite(plane))
-    # float32 window sums: 1 - NCC near 0 loses ~1e-3 to cancellation
-    np.testing.assert_allclose(plane[finite], ref_plane[finite], rtol=1e-3, atol=5e-3)
+    # float32 window sums (sum y^2 ~ 1.6e6 for 5x5): low-contrast windows lose ~1e-2 of 1 - NCC to cancellation
+    np.testing.assert_allclose(plane[finite], ref_plane[finite], rtol=1e-3, atol=1e-2)
 
 
-@pytest.mark.parametrize("cost", ["sssd", "ssad"])
+@pytest.mark.parametrize("cost", ["sssd", "ssad", "sncc"])
 def test_cost_is_minimal_at_the_true_plane(textured, cost):
     """Noise-free textured renders: the winning plane is the one nearest the true depth (or its neighbour).
 
     Pixels within 7 px of the silhouette are left out (the limb is foreshortened and partly hidden from the other
-    views). SNCC is not asserted here: this texture is smooth at the 5 px scale, so a window holds a near-linear ramp
-    whose correlation is ~1 at many shifts (measured: 0.67 within one plane) -- NCC needs texture at the window's
-    scale.
+    views). The texture varies at the 5 px window's scale: with the default, smoother texture a window holds a
+    near-linear ramp whose correlation is ~1 at many shifts (SNCC measured 0.67 within one plane there).
     """
     truth = textured.views.depths[0]
     near, far = float(np.nanmin(truth)) * 0.95, float(np.nanmax(truth)) * 1.05
