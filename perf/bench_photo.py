@@ -14,10 +14,9 @@ from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 import ibmgpu  # noqa: E402
-from ibmgpu import backends  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
 
 HISTORICAL = "Seitz & Dyer 1997: 7.6 M voxels tested in 7 min on a 250 MHz SGI Indigo2 (~18 k voxel tests/s)"
@@ -35,13 +34,7 @@ def carving(scene, grid, backend, device):
 
 def run(device: str, coloring_sizes, carving_sizes, repeats: int) -> list[Timing]:
     scene = make_scene("dented_box", 16, width=320, height=240, elevation_deg=40, shading=False, noise=2.0)
-    implementations = ["numpy"] if device == "cpu" else []
-    for backend in backends.ACCELERATED_BACKENDS:
-        try:
-            backends.start_backend(backend, device)
-            implementations.append(backend)
-        except backends.BackendUnavailableError as error:
-            print(f"skip {backend} on {device}: {error}")
+    implementations = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
     timings = []
     for algorithm, sizes in (("coloring", coloring_sizes), ("carving", carving_sizes)):
         for resolution in sizes:

@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 import ibmgpu  # noqa: E402
-from ibmgpu import backends  # noqa: E402
 from ibmgpu.synthetic import ring_cameras  # noqa: E402
 
 
@@ -46,12 +45,7 @@ def implementations(device: str, cameras, P: np.ndarray, X: np.ndarray, with_ope
         if with_opencv:  # OpenCV takes ~15 s per call at 1e6 points x 36 views
             calls["opencv"] = (partial(opencv_peer, cameras, X), "numpy")
         calls["ibmgpu-numpy"] = (partial(ibmgpu.project_points, P, X, backend="numpy"), "numpy")
-    for backend in backends.ACCELERATED_BACKENDS:
-        try:
-            backends.start_backend(backend, device)
-        except backends.BackendUnavailableError as error:
-            print(f"skip {backend} on {device}: {error}")
-            continue
+    for backend in runnable_backends(device):
         calls[f"ibmgpu-{backend}"] = (partial(ibmgpu.project_points, P, X, backend=backend, device=device), backend)
     return calls
 

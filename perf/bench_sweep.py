@@ -15,9 +15,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
-from ibmgpu import backends  # noqa: E402
 from ibmgpu.stereo import disparity_sweep, plane_sweep  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
 
@@ -35,7 +34,7 @@ def sgbm(left, right, disparities):
 def run(device: str, width: int, height: int, plane_counts, repeats: int) -> list[Timing]:
     scene = make_scene("sphere", 24, width=width, height=height, radius=3.0, elevation_deg=20, shading=False)
     images = list(scene.images)
-    names = (["numpy"] if device == "cpu" else []) + [b for b in backends.ACCELERATED_BACKENDS if _starts(b, device)]
+    names = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
     timings = []
     for planes in plane_counts:
         samples = width * height * planes * 4
@@ -76,15 +75,6 @@ def run(device: str, width: int, height: int, plane_counts, repeats: int) -> lis
             stats = time_call(call, repeats=repeats)
             timings.append(Timing("sweep", case, name, device, samples, "sample", **stats))
     return timings
-
-
-def _starts(backend, device) -> bool:
-    try:
-        backends.start_backend(backend, device)
-    except backends.BackendUnavailableError as error:
-        print(f"skip {backend} on {device}: {error}")
-        return False
-    return True
 
 
 def main(argv=None) -> int:

@@ -15,10 +15,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 import ibmgpu  # noqa: E402
-from ibmgpu import backends  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
 
 SHARED = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
@@ -113,13 +112,7 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
     cameras, masks, (lo, hi) = load_views(scene)
     views = len(cameras)
     timings = []
-    accelerated = []
-    for backend in backends.ACCELERATED_BACKENDS:
-        try:
-            backends.start_backend(backend, device)
-            accelerated.append(backend)
-        except backends.BackendUnavailableError as error:
-            print(f"skip {backend} on {device}: {error}")
+    accelerated = runnable_backends(device)
     for kind, sizes in (("dense", dense_sizes), ("octree", octree_sizes)):
         for resolution in sizes:
             grid = ibmgpu.VoxelGrid.from_bbox(lo, hi, resolution)

@@ -40,6 +40,20 @@ class Timing:
         return self.work / self.median_s
 
 
+def runnable_backends(device: str) -> list[str]:
+    """The accelerated backends that start on ``device`` (each one that cannot is reported and left out)."""
+    from ibmgpu import backends
+
+    found = []
+    for backend in backends.ACCELERATED_BACKENDS:
+        try:
+            backends.start_backend(backend, device)
+            found.append(backend)
+        except backends.BackendUnavailableError as error:
+            print(f"skip {backend} on {device}: {error}")
+    return found
+
+
 def synchronize(backend: str, device: str) -> None:
     """Wait for the device: kernels launched by the backend have finished when this returns."""
     if backend == "warp":
