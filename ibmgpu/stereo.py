@@ -82,42 +82,75 @@ def to_grey(image: np.ndarray) -> np.ndarray:
     return image.astype(np.float32)
 
 
-def refine_winner(volume: np.ndarray, depths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Winner-take-all with parabolic refinement in inverse depth.
+class WinnerTracker:
+    """Winner-take-all over planes seen one at a time, without keeping the cost volume.
 
-    Returns:
-        depth (H, W) float32 (NaN where no plane has a finite cost), best cost (H, W), confidence (H, W).
+    Per pixel it keeps the best cost and plane, the costs of the planes beside it (for the parabola), and the best
+    cost off the winner's neighbourhood (for the confidence): ``min`` over planes ``<= best - 2`` taken when the
+    winner last changed, and over planes ``>= best + 2`` since. The result equals the same reduction of the full
+    volume (first minimum on ties).
     """
-    n_planes = len(volume)
-    best = np.argmin(volume, axis=0)
-    rows, cols = np.indices(best.shape)
-    best_cost = volume[best, rows, cols]
-    lower = volume[np.maximum(best - 1, 0), rows, cols]
-    upper = volume[np.minimum(best + 1, n_planes - 1), rows, cols]
-    interior = (best > 0) & (best < n_planes - 1) & np.isfinite(lower) & np.isfinite(upper) & np.isfinite(best_cost)
-    with np.errstate(invalid="ignore"):
-        curvature = lower - 2 * best_cost + upper
-    with np.errstate(invalid="ignore", divide="ignore"):
-        curvature = np.where(interior, curvature, 0.0)
-        offset = np.where(curvature > 0, 0.5 * (lower - upper) / np.where(curvature > 0, curvature, 1.0), 0.0)
-    offset = np.clip(offset, -0.5, 0.5)
-    inverse = 1.0 / depths
-    step = inverse[1] - inverse[0]
-    depth = 1.0 / (inverse[best] + offset * step)
-    # second best away from the winner's neighbourhood
-    masked = volume.copy()
-    for shift in (-1, 0, 1):
-        index = np.clip(best + shift, 0, n_planes - 1)
-        masked[index, rows, cols] = np.inf
-    second = masked.min(axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        confidence = np.where(np.isfinite(second) & (second > 0), 1.0 - best_cost / second, 0.0)
-    valid = np.isfinite(best_cost)
-    return (
-        np.where(valid, depth, np.nan).astype(np.float32),
-        best_cost.astype(np.float32),
-        np.clip(np.where(valid, confidence, 0.0), 0, 1).astype(np.float32),
-    )
+
+    def __init__(self, shape: tuple[int, int]):
+        self.best = np.full(shape, np.inf, np.float32)
+        self.index = np.zeros(shape, np.int64)
+        self.lower = np.full(shape, np.inf, np.float32)
+        self.upper = np.full(shape, np.inf, np.float32)
+        self.left_of_best = np.full(shape, np.inf, np.float32)  # min of planes <= best - 2
+        self.right_of_best = np.full(shape, np.inf, np.float32)  # min of planes >= best + 2
+        self._previous = np.full(shape, np.inf, np.float32)  # plane i - 1
+        self._prefix_lag = np.full(shape, np.inf, np.float32)  # min of planes <= i - 2
+        self._count = 0
+
+    def update(self, cost: np.ndarray) -> None:
+        i = self._count
+        better = cost < self.best
+        after = self.index + 1 == i  # this plane is the winner's upper neighbour
+        self.upper = np.where(after & ~better, cost, self.upper)
+        self.right_of_best = np.where(
+            ~better & (i >= self.index + 2), np.minimum(self.right_of_best, cost), self.right_of_best
+        )
+        self.left_of_best = np.where(better, self._prefix_lag, self.left_of_best)
+        self.lower = np.where(better, self._previous, self.lower)
+        self.upper = np.where(better, np.inf, self.upper)
+        self.right_of_best = np.where(better, np.inf, self.right_of_best)
+        self.index = np.where(better, i, self.index)
+        self.best = np.where(better, cost, self.best)
+        self._prefix_lag = np.minimum(self._prefix_lag, self._previous)
+        self._previous = cost
+        self._count += 1
+
+    def result(self, depths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """depth (H, W) float32 (NaN where no plane matched), best cost, confidence in [0, 1]."""
+        n_planes = len(depths)
+        if self._count != n_planes:
+            raise ValueError(f"{self._count} planes were reduced, {n_planes} depths given")
+        best, lower, upper = self.best.astype(np.float64), self.lower.astype(np.float64), self.upper.astype(np.float64)
+        interior = (self.index > 0) & (self.index < n_planes - 1) & np.isfinite(lower) & np.isfinite(upper)
+        interior &= np.isfinite(best)
+        with np.errstate(invalid="ignore"):
+            curvature = np.where(interior, lower - 2 * best + upper, 0.0)
+            offset = np.where(curvature > 0, 0.5 * (lower - upper) / np.where(curvature > 0, curvature, 1.0), 0.0)
+        offset = np.clip(offset, -0.5, 0.5)
+        inverse = 1.0 / depths
+        depth = 1.0 / (inverse[self.index] + offset * (inverse[1] - inverse[0]))
+        second = np.minimum(self.left_of_best, self.right_of_best).astype(np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            confidence = np.where(np.isfinite(second) & (second > 0), 1.0 - best / second, 0.0)
+        valid = np.isfinite(best)
+        return (
+            np.where(valid, depth, np.nan).astype(np.float32),
+            self.best,
+            np.clip(np.where(valid, confidence, 0.0), 0, 1).astype(np.float32),
+        )
+
+
+def refine_winner(volume: np.ndarray, depths: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Winner-take-all with parabolic refinement of a whole (D, H, W) cost volume (see :class:`WinnerTracker`)."""
+    tracker = WinnerTracker(volume.shape[1:])
+    for plane in volume:
+        tracker.update(plane)
+    return tracker.result(depths)
 
 
 def plane_sweep(
@@ -144,7 +177,8 @@ def plane_sweep(
         depths: (D,) plane depths; or ``depth_range=(near, far)`` with ``n_planes`` uniform in inverse depth.
         cost: "sssd", "ssad" or "sncc" (sum of 1 - NCC), averaged over the views that see a pixel's window.
         window: odd window side w (pixels). masks: optional; pixels outside the reference mask are NaN.
-        keep_volume: return the (D, H, W) cost volume too.
+        keep_volume: return the (D, H, W) cost volume too (otherwise planes are reduced as they are computed:
+            memory is a few (H, W) images whatever the number of planes).
 
     Raises:
         ValueError: a bad index, depth range, window or cost; MemoryBudgetError: the volume does not fit.
@@ -193,17 +227,21 @@ def plane_sweep(
     code = COST_CODES[cost]
     stack = np.ascontiguousarray(np.stack(source_grey))
     ref_sums = box_sums(np.stack([ref_grey, ref_grey * ref_grey, np.ones_like(ref_grey)]), window)
-    volume = np.empty((n_planes, height, width), np.float32)
+    volume = np.empty((n_planes, height, width), np.float32) if keep_volume else None
+    tracker = WinnerTracker((height, width))  # reduced on the fly: the volume is kept only when asked for
     for index, depth in enumerate(depths):
         homographies = np.stack([plane_homography(reference, cameras[s], depth) for s in sources])
         terms = plane_terms(ref_grey, stack, homographies, code)
         boxed = box_sums(terms.reshape(-1, height, width), window).reshape(terms.shape)
-        volume[index] = plane_cost(boxed, ref_sums, code)
-    depth_map, best_cost, confidence = refine_winner(volume, depths)
+        cost_plane = plane_cost(boxed, ref_sums, code)
+        tracker.update(cost_plane)
+        if volume is not None:
+            volume[index] = cost_plane
+    depth_map, best_cost, confidence = tracker.result(depths)
     if masks is not None:
         outside = ~np.asarray(masks[ref], dtype=bool)
         depth_map[outside] = np.nan
-    return DepthMap(depth_map, best_cost, confidence, depths, ref, reference, volume if keep_volume else None)
+    return DepthMap(depth_map, best_cost, confidence, depths, ref, reference, volume)
 
 
 def rectified_cameras(width: int, height: int, focal: float = 1.0e3, baseline: float = 1.0) -> list[Camera]:

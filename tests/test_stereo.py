@@ -22,8 +22,9 @@ from ibmgpu.synthetic import make_scene
 @pytest.fixture(scope="module")
 def textured():
     """A textured sphere (unshaded, noise-free) on a ring of 24 views; texture at the matching window's scale."""
-    return make_scene("sphere", 24, width=120, height=90, radius=3.0, elevation_deg=20, shading=False,
-                      texture_frequency=40.0)
+    return make_scene(
+        "sphere", 24, width=120, height=90, radius=3.0, elevation_deg=20, shading=False, texture_frequency=40.0
+    )
 
 
 @pytest.mark.parametrize("cost", ["sssd", "ssad", "sncc"])
@@ -164,6 +165,35 @@ def test_fused_ring_points_lie_in_the_hull(shared_data):
     assert inside.mean() >= 0.95 and reprojection < 1.0 and colours.shape == points.shape
 
 
+def test_online_reduction_equals_the_volume_reduction(rng):
+    """The tracker's WTA, parabola and confidence equal a direct computation on the whole volume."""
+    from ibmgpu.stereo import refine_winner
+
+    volume = rng.random((12, 7, 9)).astype(np.float32)
+    volume[:, 0, 0] = np.inf  # nothing matched
+    volume[3:5, 1, 1] = 0.0  # a tie: the first minimum wins
+    depths = plane_depths(1.0, 3.0, 12)
+    depth, best, confidence = refine_winner(volume, depths)
+    index = np.argmin(volume, axis=0)
+    assert np.isnan(depth[0, 0]) and index[1, 1] == 3
+    for r in range(7):
+        for c in range(9):
+            if r == 0 and c == 0:
+                continue
+            i = index[r, c]
+            masked = volume[:, r, c].copy()
+            masked[max(i - 1, 0) : i + 2] = np.inf
+            expected_confidence = 1 - volume[i, r, c] / masked.min() if masked.min() > 0 else 0.0
+            assert confidence[r, c] == pytest.approx(np.clip(expected_confidence, 0, 1), abs=1e-6)
+            inverse = 1 / depths
+            offset = 0.0
+            if 0 < i < 11:
+                lo, mid, hi = volume[i - 1, r, c], volume[i, r, c], volume[i + 1, r, c]
+                curvature = lo - 2 * mid + hi
+                offset = np.clip(0.5 * (lo - hi) / curvature, -0.5, 0.5) if curvature > 0 else 0.0
+            assert depth[r, c] == pytest.approx(1 / (inverse[i] + offset * (inverse[1] - inverse[0])), rel=1e-5)
+
+
 class TestBadInput:
     def test_errors(self, textured):
         cameras, images = textured.cameras, list(textured.images)
@@ -184,6 +214,6 @@ class TestBadInput:
         ibmgpu.set_memory_budget(10_000)
         try:
             with pytest.raises(ibmgpu.MemoryBudgetError, match="cost volume of 64 planes"):
-                plane_sweep(cameras, images, ref=0, depth_range=(1, 2))
+                plane_sweep(cameras, images, ref=0, depth_range=(1, 2), keep_volume=True)
         finally:
             ibmgpu.set_memory_budget(None)
