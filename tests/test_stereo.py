@@ -130,8 +130,9 @@ def test_middlebury_pairs_against_sgbm(shared_data, name):
         assert rates["sncc w9"] < rates["opencv sgbm"]  # the target: SNCC beats SGBM on teddy
 
 
-def test_fused_ring_points_lie_in_the_hull(shared_data):
-    scene = ibmgpu.load_scene(shared_data / "dinoSparseRing")
+@pytest.mark.parametrize("name", ["dinoSparseRing", "templeSparseRing"])
+def test_fused_ring_points_lie_in_the_hull(shared_data, name):
+    scene = ibmgpu.load_scene(shared_data / name)
     masks = [threshold_silhouette(image) for image in scene.images]
     lo, hi = ibmgpu.silhouette_box(scene.cameras, masks, margin=0.02)
     grid = ibmgpu.VoxelGrid.from_bbox(lo, hi, 96)
@@ -159,7 +160,7 @@ def test_fused_ring_points_lie_in_the_hull(shared_data):
     inside = np.zeros(len(points), bool)
     inside[in_grid] = hull[tuple(index[in_grid].T)]
     print(
-        f"{len(points)} fused points, {inside.mean():.4f} inside the conservative hull, median reprojection "
+        f"{name}: {len(points)} fused points, {inside.mean():.4f} inside the conservative hull, median reprojection "
         f"{reprojection:.3f} px"
     )
     assert inside.mean() >= 0.95 and reprojection < 1.0 and colours.shape == points.shape
