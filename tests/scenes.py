@@ -16,7 +16,7 @@ def write_blank_images(folder: Path, names, cameras) -> None:
         cv2.imwrite(str(path), np.zeros((camera.height, camera.width, 3), np.uint8))
 
 
-def test_cameras(n_views: int = 5):
+def small_cameras(n_views: int = 5):
     """Exactly orthonormal cameras with a non-centred principal point (so half-pixel shifts show)."""
     cameras = ring_cameras(n_views, radius=2.5, elevation_deg=30.0, width=40, height=30, focal=57.3)
     from ibmgpu import Camera

@@ -14,7 +14,7 @@ from ibmgpu.io.colmap import write_colmap
 from ibmgpu.io.middlebury import write_middlebury
 from ibmgpu.io.nerf import write_nerf
 
-from .scenes import test_cameras as make_cameras
+from .scenes import small_cameras as make_cameras
 from .scenes import write_blank_images
 
 FUZZ = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])

@@ -12,7 +12,7 @@ from ibmgpu.io.colmap import quaternion_to_rotation, rotation_to_quaternion, wri
 from ibmgpu.io.middlebury import write_middlebury
 from ibmgpu.io.nerf import write_nerf
 
-from .scenes import test_cameras as make_cameras
+from .scenes import small_cameras as make_cameras
 from .scenes import write_blank_images
 from .tolerances import tolerance
 
