@@ -47,38 +47,36 @@ def plane_terms_kernel(
                 terms[s, n_terms - 1, v, u] = 1.0
 
 
-@ti.kernel
-def row_window_kernel(
-    images: ti.types.ndarray(dtype=ti.f32, ndim=3), radius: ti.i32, out: ti.types.ndarray(dtype=ti.f32, ndim=3)
-):
-    width = images.shape[2]
-    for n, r in ti.ndrange(images.shape[0], images.shape[1]):
-        running = 0.0
-        for c in range(ti.min(radius, width)):
-            running += images[n, r, c]
-        for c in range(width):
-            if c + radius < width:
-                running += images[n, r, c + radius]
-            if c - radius - 1 >= 0:
-                running -= images[n, r, c - radius - 1]
-            out[n, r, c] = running
+@ti.func
+def line_value(images: ti.template(), n: ti.i32, line: ti.i32, position: ti.i32, along_columns: ti.i32) -> ti.f32:
+    """Element ``position`` of row ``line`` (or of column ``line`` when ``along_columns``)."""
+    value = images[n, line, position] if along_columns == 0 else images[n, position, line]
+    return value
 
 
 @ti.kernel
-def column_window_kernel(
-    images: ti.types.ndarray(dtype=ti.f32, ndim=3), radius: ti.i32, out: ti.types.ndarray(dtype=ti.f32, ndim=3)
+def window_pass_kernel(
+    images: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    radius: ti.i32,
+    along_columns: ti.i32,
+    out: ti.types.ndarray(dtype=ti.f32, ndim=3),
 ):
-    height = images.shape[1]
-    for n, c in ti.ndrange(images.shape[0], images.shape[2]):
+    """Sums over the clipped 1-D window of every element of one row (or column) by a running sum."""
+    lines = images.shape[1] if along_columns == 0 else images.shape[2]
+    length = images.shape[2] if along_columns == 0 else images.shape[1]
+    for n, line in ti.ndrange(images.shape[0], lines):
         running = 0.0
-        for r in range(ti.min(radius, height)):
-            running += images[n, r, c]
-        for r in range(height):
-            if r + radius < height:
-                running += images[n, r + radius, c]
-            if r - radius - 1 >= 0:
-                running -= images[n, r - radius - 1, c]
-            out[n, r, c] = running
+        for position in range(ti.min(radius, length)):
+            running += line_value(images, n, line, position, along_columns)
+        for position in range(length):
+            if position + radius < length:
+                running += line_value(images, n, line, position + radius, along_columns)
+            if position - radius - 1 >= 0:
+                running -= line_value(images, n, line, position - radius - 1, along_columns)
+            if along_columns == 0:
+                out[n, line, position] = running
+            else:
+                out[n, position, line] = running
 
 
 @ti.kernel
@@ -127,8 +125,8 @@ def box_sums(images, window, *, device="cpu"):
     images = np.ascontiguousarray(images, np.float32)
     rows = np.empty_like(images)
     out = np.empty_like(images)
-    row_window_kernel(images, window // 2, rows)
-    column_window_kernel(rows, window // 2, out)
+    window_pass_kernel(images, window // 2, 0, rows)
+    window_pass_kernel(rows, window // 2, 1, out)
     return out
 
 

@@ -54,38 +54,35 @@ def plane_terms_kernel(
     terms[s, n_terms - 1, v, u] = 1.0
 
 
-@wp.kernel
-def row_window_kernel(images: wp.array3d(dtype=wp.float32), radius: int, out: wp.array3d(dtype=wp.float32)):
-    n, r = wp.tid()
-    width = images.shape[2]
-    running = float(0.0)
-    for c in range(wp.min(radius, width)):
-        running += images[n, r, c]
-    for c in range(width):
-        entering = c + radius
-        leaving = c - radius - 1
-        if entering < width:
-            running += images[n, r, entering]
-        if leaving >= 0:
-            running -= images[n, r, leaving]
-        out[n, r, c] = running
+@wp.func
+def line_value(images: wp.array3d(dtype=wp.float32), n: int, line: int, position: int, along_columns: int) -> float:
+    """Element ``position`` of row ``line`` (or of column ``line`` when ``along_columns``)."""
+    if along_columns != 0:
+        return images[n, position, line]
+    return images[n, line, position]
 
 
 @wp.kernel
-def column_window_kernel(images: wp.array3d(dtype=wp.float32), radius: int, out: wp.array3d(dtype=wp.float32)):
-    n, c = wp.tid()
-    height = images.shape[1]
+def window_pass_kernel(
+    images: wp.array3d(dtype=wp.float32), radius: int, along_columns: int, out: wp.array3d(dtype=wp.float32)
+):
+    """Sums over the clipped 1-D window of every element of one row (or column) by a running sum."""
+    n, line = wp.tid()
+    length = images.shape[2]
+    if along_columns != 0:
+        length = images.shape[1]
     running = float(0.0)
-    for r in range(wp.min(radius, height)):
-        running += images[n, r, c]
-    for r in range(height):
-        entering = r + radius
-        leaving = r - radius - 1
-        if entering < height:
-            running += images[n, entering, c]
-        if leaving >= 0:
-            running -= images[n, leaving, c]
-        out[n, r, c] = running
+    for position in range(wp.min(radius, length)):
+        running += line_value(images, n, line, position, along_columns)
+    for position in range(length):
+        if position + radius < length:
+            running += line_value(images, n, line, position + radius, along_columns)
+        if position - radius - 1 >= 0:
+            running -= line_value(images, n, line, position - radius - 1, along_columns)
+        if along_columns != 0:
+            out[n, position, line] = running
+        else:
+            out[n, line, position] = running
 
 
 @wp.kernel
@@ -146,8 +143,8 @@ def box_sums(images, window, *, device="cpu"):
     source = to_device(images, wp.float32, device)
     rows = wp.empty((n, height, width), dtype=wp.float32, device=device)
     out = wp.empty((n, height, width), dtype=wp.float32, device=device)
-    wp.launch(row_window_kernel, dim=(n, height), inputs=[source, window // 2], outputs=[rows], device=device)
-    wp.launch(column_window_kernel, dim=(n, width), inputs=[rows, window // 2], outputs=[out], device=device)
+    wp.launch(window_pass_kernel, dim=(n, height), inputs=[source, window // 2, 0], outputs=[rows], device=device)
+    wp.launch(window_pass_kernel, dim=(n, width), inputs=[rows, window // 2, 1], outputs=[out], device=device)
     return out.numpy()
 
 
