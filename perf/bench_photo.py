@@ -8,13 +8,12 @@ carving starts from the visual hull and counts the surface voxels it tests. Usag
 
 from __future__ import annotations
 
-import argparse
 import sys
 from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
@@ -58,9 +57,7 @@ def run(device: str, coloring_sizes, carving_sizes, repeats: int) -> list[Timing
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--quick", action="store_true")
+    parser = benchmark_arguments(__doc__)
     args = parser.parse_args(argv)
     gpu = args.device != "cpu"
     if args.quick:

@@ -6,7 +6,6 @@ camera. Work = points x views. Usage: ``python perf/bench_projection.py [--devic
 
 from __future__ import annotations
 
-import argparse
 import sys
 from functools import partial
 from pathlib import Path
@@ -14,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import ring_cameras  # noqa: E402
@@ -65,9 +64,7 @@ def run(device: str, quick: bool) -> list[Timing]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--quick", action="store_true", help="small sizes, few repeats")
+    parser = benchmark_arguments(__doc__)
     args = parser.parse_args(argv)
     baseline = "numpy-by-hand" if args.device == "cpu" else "ibmgpu-warp"
     write_results("projection", run(args.device, args.quick), baseline, args.device.replace(":", ""))

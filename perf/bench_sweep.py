@@ -7,7 +7,6 @@ Scene: a textured sphere from a ring (reference + 4 source views), 640x480, 5x5 
 
 from __future__ import annotations
 
-import argparse
 import sys
 from functools import partial
 from pathlib import Path
@@ -15,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 from ibmgpu.stereo import disparity_sweep, plane_sweep  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
@@ -78,9 +77,7 @@ def run(device: str, width: int, height: int, plane_counts, repeats: int) -> lis
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
-    parser.add_argument("--quick", action="store_true")
+    parser = benchmark_arguments(__doc__)
     args = parser.parse_args(argv)
     gpu = args.device != "cpu"
     if args.quick:

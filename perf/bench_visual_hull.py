@@ -7,7 +7,6 @@ pairs free). Usage: ``python perf/bench_visual_hull.py [--device cpu|cuda] [--qu
 
 from __future__ import annotations
 
-import argparse
 import sys
 from functools import partial
 from pathlib import Path
@@ -15,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
@@ -153,10 +152,8 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--device", default="cpu")
+    parser = benchmark_arguments(__doc__)
     parser.add_argument("--scene", choices=["synthetic", "oxford"], default="synthetic")
-    parser.add_argument("--quick", action="store_true")
     parser.add_argument("--dense", default=None, help="dense resolutions, e.g. 128,256")
     parser.add_argument("--octree", default=None, help="octree resolutions, e.g. 256,512")
     args = parser.parse_args(argv)

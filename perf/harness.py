@@ -40,6 +40,16 @@ class Timing:
         return self.work / self.median_s
 
 
+def benchmark_arguments(doc: str):
+    """The parser every ``bench_*.py`` starts from: ``--device`` and ``--quick``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    parser.add_argument("--quick", action="store_true", help="small sizes, few repeats")
+    return parser
+
+
 def runnable_backends(device: str) -> list[str]:
     """The accelerated backends that start on ``device`` (each one that cannot is reported and left out)."""
     from ibmgpu import backends
