@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import importlib
+import importlib.util
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -157,9 +158,7 @@ def available() -> dict[str, list[str]]:
     cuda = [f"cuda:{i}" for i in range(cuda_device_count())]
     found = {"numpy": ["cpu"]}
     for backend in ACCELERATED_BACKENDS:
-        try:
-            importlib.import_module(backend)
-        except ImportError:
+        if importlib.util.find_spec(backend) is None:  # installed? (importing would start seconds of set-up)
             continue
         found[backend] = ["cpu"] + (cuda if backend == "warp" else cuda[:1])
     return found
