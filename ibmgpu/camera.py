@@ -79,8 +79,9 @@ class Camera:
         if K[2, 2] == 0 or K[0, 0] / K[2, 2] <= 0 or K[1, 1] / K[2, 2] <= 0:
             raise ValueError(f"K must have positive focal lengths and K[2, 2] != 0, got {K.tolist()}")
         K = K / K[2, 2]
-        orthogonality = np.abs(R.T @ R - np.eye(3)).max()
-        if orthogonality > _ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > _ROTATION_TOL:
+        with np.errstate(over="ignore", invalid="ignore"):  # a huge R overflows to inf: refused just below
+            orthogonality = np.abs(R.T @ R - np.eye(3)).max()
+        if not orthogonality <= _ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > _ROTATION_TOL:
             raise ValueError(
                 f"R is not a rotation (|R^T R - I| = {orthogonality:.2e}, det R = {np.linalg.det(R):.6f}); "
                 "pass an orthonormal matrix with det +1, or build the camera with Camera.from_P"
