@@ -1,7 +1,7 @@
 """Two-view geometry kernels: RANSAC hypothesis scoring (hypothesis x correspondence tests per second) and batched
 triangulation (points per second) on every backend, against the NumPy reference and OpenCV's
-``cv2.triangulatePoints`` (two views) as the peer. Usage: ``python perf/bench_geometry.py [--device cpu|cuda]
-[--quick]``.
+``cv2.triangulatePoints`` (two views) and PyTorch (``perf/torch_peers.py``, float64) as the peers.
+Usage: ``python perf/bench_geometry.py [--device cpu|cuda] [--quick]``.
 """
 
 from __future__ import annotations
@@ -13,7 +13,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+import torch_peers  # noqa: E402
+from harness import (  # noqa: E402
+    Timing,
+    benchmark_arguments,
+    result_tag,
+    runnable_backends,
+    synchronize,
+    time_call,
+    torch_peer_runs,
+    write_results,
+)
 
 from ibmgpu import backends  # noqa: E402
 from ibmgpu.camera import look_at  # noqa: E402
@@ -43,13 +53,19 @@ def run(device: str, n_hypotheses: int, n_matches: int, n_points: int, repeats: 
     models = rng.normal(size=(n_hypotheses, 3, 3))
     x1, x2 = pixels[:n_matches, 0], pixels[:n_matches, 1]
     names = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
+    with_torch = torch_peer_runs(device)
     timings = []
     case = f"score {n_hypotheses} F hypotheses x {n_matches} matches"
+    calls = {}
     for name in names:
-        call = partial(backends.resolve("score_hypotheses", name, device), models, x1, x2, 0, 1.0)
-        stats = time_call(call, repeats=repeats, sync=partial(synchronize, name, device))
-        timings.append(Timing("geometry", case, f"ibmgpu-{name}", device, n_hypotheses * n_matches, "test", **stats))
-        print(f"{case:48s} {name:8s} {stats['median_s']:.4f} s", flush=True)
+        score = backends.resolve("score_hypotheses", name, device)
+        calls[f"ibmgpu-{name}"] = (partial(score, models, x1, x2, 0, 1.0), name)
+    if with_torch:
+        calls["pytorch"] = (partial(torch_peers.score_hypotheses, models, x1, x2, 1.0, device), "torch")
+    for name, (call, backend) in calls.items():
+        stats = time_call(call, repeats=repeats, sync=partial(synchronize, backend, device))
+        timings.append(Timing("geometry", case, name, device, n_hypotheses * n_matches, "test", **stats))
+        print(f"{case:48s} {name:14s} {stats['median_s']:.4f} s", flush=True)
     points = pixels[:n_points]
     visible = np.ones((n_points, 2), np.uint8)
     for method, label in ((0, "linear"), (2, "nonlinear")):
@@ -62,6 +78,10 @@ def run(device: str, n_hypotheses: int, n_matches: int, n_points: int, repeats: 
         if device == "cpu" and method == 0:
             stats = time_call(partial(opencv_triangulation, P, points), repeats=repeats)
             timings.append(Timing("geometry", case, "opencv", device, n_points, "point", **stats))
+        if with_torch and method == 0:
+            call = partial(torch_peers.triangulate_linear, P, points, device)
+            stats = time_call(call, repeats=repeats, sync=partial(synchronize, "torch", device))
+            timings.append(Timing("geometry", case, "pytorch", device, n_points, "point", **stats))
     return timings
 
 
@@ -71,7 +91,7 @@ def main(argv=None) -> int:
     sizes = (256, 2_000, 20_000) if args.quick else (2_048, 20_000, 1_000_000)
     timings = run(args.device, *sizes, repeats=2 if args.quick else 5)
     gpu = args.device != "cpu"
-    write_results("geometry", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", args.device.replace(":", ""))
+    write_results("geometry", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", result_tag(args))
     return 0
 
 

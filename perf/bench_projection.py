@@ -1,7 +1,8 @@
 """Batched projection of N points through V cameras: ibmgpu backends vs the peers a user would pick.
 
-Peers: NumPy as a user writes it (homogeneous matmul per camera, float64) and OpenCV ``cv2.projectPoints`` per
-camera. Work = points x views. Usage: ``python perf/bench_projection.py [--device cpu|cuda] [--quick]``.
+Peers: NumPy as a user writes it (homogeneous matmul per camera, float64), OpenCV ``cv2.projectPoints`` per
+camera, and PyTorch (one einsum, float32; ``perf/torch_peers.py``) on the same device. Work = points x views.
+Usage: ``python perf/bench_projection.py [--device cpu|cuda] [--quick]``.
 """
 
 from __future__ import annotations
@@ -13,7 +14,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+import torch_peers  # noqa: E402
+from harness import (  # noqa: E402
+    Timing,
+    benchmark_arguments,
+    result_tag,
+    runnable_backends,
+    synchronize,
+    time_call,
+    torch_peer_runs,
+    write_results,
+)
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import ring_cameras  # noqa: E402
@@ -44,6 +55,8 @@ def implementations(device: str, cameras, P: np.ndarray, X: np.ndarray, with_ope
         if with_opencv:  # OpenCV takes ~15 s per call at 1e6 points x 36 views
             calls["opencv"] = (partial(opencv_peer, cameras, X), "numpy")
         calls["ibmgpu-numpy"] = (partial(ibmgpu.project_points, P, X, backend="numpy"), "numpy")
+    if torch_peer_runs(device):
+        calls["pytorch"] = (partial(torch_peers.project_points, P, X, device), "torch")
     for backend in runnable_backends(device):
         calls[f"ibmgpu-{backend}"] = (partial(ibmgpu.project_points, P, X, backend=backend, device=device), backend)
     return calls
@@ -67,7 +80,7 @@ def main(argv=None) -> int:
     parser = benchmark_arguments(__doc__)
     args = parser.parse_args(argv)
     baseline = "numpy-by-hand" if args.device == "cpu" else "ibmgpu-warp"
-    write_results("projection", run(args.device, args.quick), baseline, args.device.replace(":", ""))
+    write_results("projection", run(args.device, args.quick), baseline, result_tag(args))
     return 0
 
 

@@ -1,5 +1,6 @@
-"""Plane-sweep stereo: pixel x plane x view samples per second, every backend vs the NumPy reference; and for a
-rectified pair OpenCV's StereoSGBM, the peer a user would pick.
+"""Plane-sweep stereo: pixel x plane x view samples per second, every backend vs the NumPy reference and a plain
+PyTorch sweep (``grid_sample`` + ``avg_pool2d``, ``perf/torch_peers.py``); and for a rectified pair OpenCV's
+StereoSGBM, the peer a user would pick.
 
 Scene: a textured sphere from a ring (reference + 4 source views), 640x480, 5x5 SNCC. Usage:
 ``python perf/bench_sweep.py [--device cpu|cuda] [--quick]``.
@@ -14,9 +15,20 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+import torch_peers  # noqa: E402
+from harness import (  # noqa: E402
+    Timing,
+    benchmark_arguments,
+    result_tag,
+    runnable_backends,
+    synchronize,
+    time_call,
+    torch_peer_runs,
+    write_results,
+)
 
-from ibmgpu.stereo import disparity_sweep, plane_sweep  # noqa: E402
+from ibmgpu.io.images import to_grey  # noqa: E402
+from ibmgpu.stereo import disparity_sweep, plane_depths, plane_homographies, plane_sweep  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
 
 
@@ -30,10 +42,20 @@ def sgbm(left, right, disparities):
     return matcher.compute(*grey)
 
 
+def torch_sweep(cameras, images, ref, sources, depth_range, planes, device):
+    """The PyTorch peer from the same inputs as ``plane_sweep`` (grey conversion and homographies included)."""
+    depths = plane_depths(*depth_range, planes)
+    homographies = plane_homographies(cameras[ref], [cameras[s] for s in sources], depths)
+    grey = np.stack([to_grey(images[s]) for s in sources])
+    index, _ = torch_peers.plane_sweep_sncc(to_grey(images[ref]), grey, homographies, 5, device)
+    return depths[index]
+
+
 def run(device: str, width: int, height: int, plane_counts, repeats: int) -> list[Timing]:
     scene = make_scene("sphere", 24, width=width, height=height, radius=3.0, elevation_deg=20, shading=False)
     images = list(scene.images)
     names = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
+    with_torch = torch_peer_runs(device)
     timings = []
     for planes in plane_counts:
         samples = width * height * planes * 4
@@ -60,6 +82,11 @@ def run(device: str, width: int, height: int, plane_counts, repeats: int) -> lis
                 f"{case:44s} {name:8s} {stats['median_s']:.3f} s  {samples / stats['median_s']:.3g} samples/s",
                 flush=True,
             )
+        if with_torch and (device != "cpu" or planes <= 32):
+            call = partial(torch_sweep, scene.cameras, images, 0, [1, 2, 22, 23], (2.3, 3.2), planes, device)
+            stats = time_call(call, repeats=repeats, sync=partial(synchronize, "torch", device))
+            timings.append(Timing("sweep", case, "pytorch", device, samples, "sample", **stats))
+            print(f"{case:44s} pytorch  {stats['median_s']:.3f} s  {samples / stats['median_s']:.3g} samples/s")
     if device == "cpu":  # two rectified views: the pair a user would hand to OpenCV
         left, right = images[0], images[1]
         case = f"rectified-style pair {width}x{height}, 64 disparities"
@@ -85,7 +112,7 @@ def main(argv=None) -> int:
     else:
         width, height, planes = 640, 480, ([64, 256] if gpu else [32, 64])
     timings = run(args.device, width, height, planes, repeats=2 if args.quick else 3)
-    write_results("sweep", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", args.device.replace(":", ""))
+    write_results("sweep", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", result_tag(args))
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Visual hull, dense and octree: ibmgpu backends vs NumPy as a user writes it and Open3D's carve_silhouette.
+"""Visual hull, dense and octree: ibmgpu backends vs NumPy as a user writes it, Open3D's carve_silhouette and PyTorch.
 
 Scene: a synthetic 48-view ring (640x480) of the concave dented box, or ``--scene oxford`` for the Oxford dinosaur
 (36 views, chroma key, from ../shared/data). Work = voxels x views (nominal: early exit makes most voxel-view
@@ -14,7 +14,17 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+import torch_peers  # noqa: E402
+from harness import (  # noqa: E402
+    Timing,
+    benchmark_arguments,
+    result_tag,
+    runnable_backends,
+    synchronize,
+    time_call,
+    torch_peer_runs,
+    write_results,
+)
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
@@ -112,6 +122,8 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
     views = len(cameras)
     timings = []
     accelerated = runnable_backends(device)
+    with_torch = torch_peer_runs(device)
+    P = np.stack([camera.P for camera in cameras])
     for kind, sizes in (("dense", dense_sizes), ("octree", octree_sizes)):
         for resolution in sizes:
             grid = ibmgpu.VoxelGrid.from_bbox(lo, hi, resolution)
@@ -127,6 +139,12 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
                     )
                     if have_open3d():
                         calls["open3d"] = (partial(open3d_carve, cameras, masks, grid), "numpy")
+            if with_torch and kind == "dense" and resolution <= (512 if device != "cpu" else 256):
+                # one pass over the whole grid per view: ~40 B per voxel of temporaries, so 1024^3 does not fit
+                torch_call = partial(
+                    torch_peers.visual_hull, P, masks, grid.origin, grid.voxel_size, grid.shape, device
+                )
+                calls["pytorch"] = (torch_call, "torch")
             for backend in accelerated:
                 if kind == "dense":
                     call = partial(ibmgpu.visual_hull, cameras, masks, grid, backend=backend, device=device)
@@ -139,7 +157,7 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
                         backend,
                     )
             for name, (call, backend) in calls.items():
-                slow = name in ("ibmgpu-numpy", "open3d", "numpy-by-hand")
+                slow = name in ("ibmgpu-numpy", "open3d", "numpy-by-hand") or (name == "pytorch" and device == "cpu")
                 stats = time_call(call, repeats=1 if slow else repeats, sync=partial(synchronize, backend, device))
                 extra = {}
                 if name.startswith("ibmgpu") and kind == "octree" and "kernel" not in name:
@@ -171,7 +189,7 @@ def main(argv=None) -> int:
         f"visual_hull-{args.scene}",
         timings,
         "numpy-by-hand" if not gpu else "ibmgpu-warp",
-        args.device.replace(":", ""),
+        result_tag(args),
     )
     return 0
 

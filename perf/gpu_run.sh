@@ -1,15 +1,15 @@
 #!/usr/bin/env bash
 # The GPU check: CUDA parity tests and the benchmarks, on a machine whose Python can import warp and taichi
 # (e.g. PYTHONPATH from ../shared/device's install.sh). Run from the repository root; logs and results go to
-# ${OUT:-perf/results}. Usage: [BENCHES="sweep photo"] bash perf/gpu_run.sh [pytest -k expression]
+# ${OUT:-perf/results}. Usage: [BENCHES="sweep photo"] bash perf/gpu_run.sh [pytest -k expression, default: the whole parity suite]
 set -uo pipefail
 out=${OUT:-perf/results}
 mkdir -p "$out"
 # without an install, make the kernels/ folder importable as ibmgpu.kernels (what pyproject's package-dir does)
 [ -e ibmgpu/kernels ] || python3 -c "import ibmgpu.kernels" 2>/dev/null || ln -s ../kernels ibmgpu/kernels
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | tee "$out/gpu.txt"
-python3 -m pytest -q -p no:cacheprovider -rA --device cuda tests/test_projection.py tests/test_visual_hull.py \
-    tests/test_photo.py tests/test_stereo.py tests/test_graphcut.py tests/test_geometry.py -k "${1:-parity or match_the_reference}" --tb=line -s 2>&1 \
+# the parity suite: every test parametrised over (backend, device), here on cuda only
+python3 -m pytest -q -p no:cacheprovider -rA --device cuda tests -k "${1:-cuda}" --tb=line -s 2>&1 \
     | grep -E "PASSED|FAILED|SKIPPED|ERROR|passed|failed|IoU|same pixels|within one|assert|Error" | tail -90 \
     | tee "$out/pytest-cuda.txt"
 for bench in ${BENCHES:-projection visual_hull photo sweep graphcut}; do

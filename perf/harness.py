@@ -50,6 +50,25 @@ def benchmark_arguments(doc: str):
     return parser
 
 
+def result_tag(args) -> str:
+    """The device part of the result file names; ``--quick`` runs get their own files (they never overwrite the
+    full results)."""
+    return args.device.replace(":", "") + ("-quick" if args.quick else "")
+
+
+def torch_peer_runs(device: str) -> bool:
+    """Whether the PyTorch peer (``perf/torch_peers.py``) can run on ``device``; says why not when it cannot."""
+    try:
+        import torch
+    except ImportError:
+        print("no PyTorch row: torch is not installed")
+        return False
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        print(f"no PyTorch row: torch {torch.__version__} sees no CUDA device")
+        return False
+    return True
+
+
 def runnable_backends(device: str) -> list[str]:
     """The accelerated backends that start on ``device`` (each one that cannot is reported and left out)."""
     from ibmgpu import backends
@@ -74,6 +93,10 @@ def synchronize(backend: str, device: str) -> None:
         import taichi as ti
 
         ti.sync()
+    elif backend == "torch" and device.startswith("cuda"):
+        import torch
+
+        torch.cuda.synchronize(device)
 
 
 def time_call(fn: Callable[[], object], *, repeats: int = 7, sync: Callable[[], None] = lambda: None) -> dict:
