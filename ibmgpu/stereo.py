@@ -24,8 +24,8 @@ from .memory import check_allocation, memory_budget
 
 Cost = Literal["sssd", "ssad", "sncc"]
 COST_CODES = {"sssd": 0, "ssad": 1, "sncc": 2}
-# scratch for the planes processed together (measured on an H100, 256 planes: 256 MB = 6 planes per chunk 0.143 s
-# with Warp, 4 GB = 100 planes 0.212 s; the CPU is no faster with more)
+# scratch for the planes processed together (measured on an H100, running window sums, 256 planes: 256 MB = 6 planes
+# per chunk 0.143 s with Warp, 4 GB = 100 planes 0.212 s; the CPU is no faster with more)
 SWEEP_SCRATCH_BYTES = 256 << 20
 
 
@@ -204,6 +204,7 @@ def plane_sweep(
     masks=None,
     keep_volume: bool = False,
     smoothness: tuple[float, float] | None = None,
+    windows: str = "auto",
     backend: str = "auto",
     device: str = "cpu",
 ) -> DepthMap:
@@ -219,6 +220,9 @@ def plane_sweep(
             memory is a few (H, W) images whatever the number of planes).
         smoothness: (p1, p2) to take the winner of the semi-global aggregation of the volume
             (:func:`semi_global_aggregation`) instead of the raw costs; the volume is then kept (4 copies' memory).
+        windows: how Warp and Taichi form the window sums: "running" (cost independent of w), "direct" (w^2
+            samples per pixel and source, every (plane, pixel) independent) or "auto" (direct on CUDA); the same
+            costs either way (``ibmgpu.kernels.numpy.sweep``).
 
     Raises:
         ValueError: a bad index, depth range, window or cost; MemoryBudgetError: the volume does not fit.
@@ -257,7 +261,9 @@ def plane_sweep(
             raise ValueError(f"image {s} does not match its camera's size {cameras[s].image_size}")
     n_planes = len(depths)
     plane_bytes = height * width * 4
-    scratch_per_plane = 2 * len(sources) * (4 if cost == "sncc" else 2) * plane_bytes
+    name = backends.choose_backend(backend, device, "plane sweep")
+    direct = _sweep.uses_direct_windows(windows, device) and name != "numpy"
+    scratch_per_plane = _sweep.sweep_scratch_bytes(height, width, len(sources), COST_CODES[cost], direct)
     if smoothness is not None:
         p1, p2 = (float(v) for v in smoothness)
         if not (np.isfinite(p1) and np.isfinite(p2) and 0 <= p1 <= p2):
@@ -267,7 +273,6 @@ def plane_sweep(
         volumes * n_planes * plane_bytes + scratch_per_plane + 8 * plane_bytes,
         f"plane sweep of {n_planes} planes x {width}x{height} ({'volume kept' if volumes else 'reduced on the fly'})",
     )
-    name = backends.choose_backend(backend, device, "plane sweep")
     scratch = min(SWEEP_SCRATCH_BYTES, memory_budget() // 4)
     chunk = int(max(1, min(n_planes, scratch // scratch_per_plane)))
     sweep_winner = backends.resolve("sweep_winner", name, device)
@@ -280,6 +285,7 @@ def plane_sweep(
         window,
         chunk,
         keep_volume or smoothness is not None,
+        windows=windows,
     )
     if smoothness is None:
         depth_map, best_cost, confidence = winner_depth(state, index, depths)

@@ -27,9 +27,11 @@ def textured():
     )
 
 
+@pytest.mark.parametrize("windows", ["running", "direct"])
 @pytest.mark.parametrize("cost", ["sssd", "ssad", "sncc"])
-def test_kernels_match_the_reference(backend_device, textured, cost):
-    """The fused sweep (chunks of 3 planes, the last one ragged) against the NumPy reference's separate steps."""
+def test_kernels_match_the_reference(backend_device, textured, cost, windows):
+    """The fused sweep (chunks of 3 planes, the last one ragged; both ways of forming the window sums) against the
+    NumPy reference's separate steps."""
     backend, device = backend_device
     cameras, images = textured.cameras, textured.images
     ref_grey = cv2.cvtColor(images[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
@@ -37,11 +39,10 @@ def test_kernels_match_the_reference(backend_device, textured, cost):
     depths = plane_depths(2.4, 3.1, 8)
     homographies = np.array([[plane_homography(cameras[0], cameras[i], d) for i in (1, 23)] for d in depths])
     code = COST_CODES[cost]
-    results = {
-        name: backends.resolve("sweep_winner", name, dev)(ref_grey, sources, homographies, code, 5, 3, True)
-        for name, dev in (("numpy", "cpu"), (backend, device))
-    }
-    (state, index, volume), (_, ref_index, ref_volume) = results[backend], results["numpy"]
+    reference_sweep = backends.resolve("sweep_winner", "numpy", "cpu")
+    _, ref_index, ref_volume = reference_sweep(ref_grey, sources, homographies, code, 5, 3, True)
+    sweep = backends.resolve("sweep_winner", backend, device)
+    state, index, volume = sweep(ref_grey, sources, homographies, code, 5, 3, True, windows=windows)
     finite = np.isfinite(ref_volume)
     assert np.array_equal(finite, np.isfinite(volume))
     # float32 window sums (sum y^2 ~ 1.6e6 for 5x5): low-contrast windows lose ~1e-2 of 1 - NCC to cancellation

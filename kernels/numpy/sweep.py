@@ -22,8 +22,12 @@ The computation is defined by the reference's three steps below; the operation a
   after the best, the best cost left and right off the best's neighbourhood; then two running minima), ``index``
   (H, W) int32 (the best plane, the first one on ties; 0 where every plane is +inf) and the volume or None.
 
-The NumPy reference keeps the steps apart; the compiled backends fuse them (terms with the column sums, then row
-sums, then the cost with the reduction) and keep every array on the device between planes.
+The NumPy reference keeps the steps apart; the compiled backends fuse them and keep every array on the device
+between planes. They take one more keyword, ``windows``, the way they form the window sums: "running" (terms with
+the column running sums, then row running sums: the cost per pixel does not depend on w — what a CPU wants),
+"direct" (one thread per (plane, pixel) adds its w x w window's samples itself and writes the cost: w^2 samples
+per source, no scratch traffic, every thread independent — what a GPU wants), or "auto" (direct on CUDA,
+running on the CPU; ``uses_direct_windows``). Either way the costs go through the same reduction.
 """
 
 import numpy as np
@@ -102,6 +106,21 @@ def plane_cost(boxed_terms, ref_sums, cost, *, device="cpu"):
     return np.where(counting > 0, total / np.maximum(counting, 1), np.inf).astype(np.float32)
 
 
+WINDOW_METHODS = ("auto", "running", "direct")
+
+
+def uses_direct_windows(windows, device):
+    """Whether a compiled backend forms the window sums directly (module docstring) for ``windows`` on ``device``."""
+    if windows not in WINDOW_METHODS:
+        raise ValueError(f"windows must be one of {', '.join(WINDOW_METHODS)}, got {windows!r}")
+    return windows == "direct" or (windows == "auto" and str(device).startswith("cuda"))
+
+
+def sweep_scratch_bytes(height, width, n_sources, cost, direct):
+    """Device scratch per plane of a chunk: the costs (direct window sums), or the terms' column and row sums too."""
+    return height * width * 4 * (1 if direct else 1 + 2 * n_sources * TERMS[cost])
+
+
 # rows of the per-pixel reduction state: what the depth and confidence need, then two running minima
 BEST, LOWER, UPPER, LEFT, RIGHT, PREVIOUS, PREFIX = range(7)
 N_STATE = 7
@@ -131,12 +150,14 @@ def winner_update(state, index, cost, plane):
     state[PREVIOUS] = cost
 
 
-def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, device="cpu"):
+def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
     """Winner-take-all over the planes of ``homographies`` (D, S, 3, 3): (state, index, volume or None).
 
     ``chunk`` planes are processed together by the compiled backends (their scratch memory is about
-    2 x chunk x S x terms x H x W float32); the reference takes one plane at a time whatever it is.
+    ``sweep_scratch_bytes``); the reference takes one plane at a time whatever it is, and has one way of forming
+    the window sums whatever ``windows`` says (it is checked, not used).
     """
+    uses_direct_windows(windows, device)
     height, width = ref.shape
     n_planes = homographies.shape[0]
     ref = ref.astype(np.float32)

@@ -1,20 +1,24 @@
 """Plane-sweep kernels (Taichi, float32): homography warping with bilinear sampling, window sums, costs, and the
-winner-take-all reduction, fused into three launches per chunk of planes.
+winner-take-all reduction, fused into two or four launches per chunk of planes.
 
-Contract: ``ibmgpu.kernels.numpy.sweep``. Per chunk: (1) one iteration per (plane, source, column) warps the
-source and runs the column window sums down the column (the term leaving the window is sampled again rather than
-stored); (2) one per row runs the row window sums; (3) one per pixel turns the sums into each plane's cost and
-folds it into the reduction. The cost per pixel does not depend on the window. Scratch arrays stay on the device.
+Contract: ``ibmgpu.kernels.numpy.sweep``. Per chunk of planes, with running window sums: (1) one iteration per
+(plane, source, column) warps the source and runs the column window sums down the column (the term leaving the
+window is sampled again rather than stored); (2) one per row runs the row window sums; (3) one per (plane, pixel)
+turns the sums into the plane's cost. With direct window sums, one iteration per (plane, pixel) samples its
+window and writes the cost. Then one per pixel folds the chunk's costs into the reduction. Scratch arrays stay on
+the device.
 """
 
 import numpy as np
 import taichi as ti
 
+from ..numpy.sweep import uses_direct_windows
 from ._common import bilinear
 
 FLAT = 1.0e-2
 N_STATE = 7
 BEST, LOWER, UPPER, LEFT, RIGHT, PREVIOUS, PREFIX = range(N_STATE)
+vec2d = ti.types.vector(2, ti.f64)
 vec4d = ti.types.vector(4, ti.f64)
 
 
@@ -107,58 +111,112 @@ def window_pass_kernel(
 
 
 @ti.func
-def window_cost(boxed: ti.template(), d, n_sources, n_terms, v, u, sums, cost) -> ti.f32:
-    """Plane ``d``'s cost at (v, u) from the window sums of its terms and ``sums`` = [sum x, sum x^2, count]
-    (float64 arithmetic on the float32 sums, as the reference: the variances cancel)."""
-    sum_x, count = sums[0], sums[2]
-    var_x = sums[1] - sum_x * sum_x / count
-    total = ti.f64(0.0)
-    counting = 0
-    for s in range(n_sources):
-        base = (d * n_sources + s) * n_terms
-        if ti.cast(boxed[base + n_terms - 1, v, u], ti.f64) >= count - 0.5:
-            if cost < 2:
-                total += ti.cast(boxed[base, v, u], ti.f64) / count
-                counting += 1
-            else:
-                sum_y = ti.cast(boxed[base, v, u], ti.f64)
-                var_y = ti.cast(boxed[base + 1, v, u], ti.f64) - sum_y * sum_y / count
-                covariance = ti.cast(boxed[base + 2, v, u], ti.f64) - sum_x * sum_y / count
-                if var_x > FLAT * count and var_y > FLAT * count:
-                    total += 1.0 - covariance / ti.sqrt(var_x * var_y)
-                    counting += 1
-    result = ti.math.inf
-    if counting > 0:
-        result = ti.cast(total / counting, ti.f32)
+def source_cost(terms, n_terms, sums, cost) -> ti.math.vec2:
+    """(1, cost) of one source from the window sums of its terms (validity last of ``n_terms``, float64) and the
+    reference's ``sums`` = [sum x, sum x^2, count]; (0, 0) where the source does not count (float64 arithmetic,
+    as the reference: the variances cancel)."""
+    count = sums[2]
+    result = vec2d(0.0)
+    if terms[n_terms - 1] >= count - 0.5:
+        if cost < 2:
+            result = vec2d(1.0, terms[0] / count)
+        else:
+            var_x = sums[1] - sums[0] * sums[0] / count
+            var_y = terms[1] - terms[0] * terms[0] / count
+            covariance = terms[2] - sums[0] * terms[0] / count
+            if var_x > FLAT * count and var_y > FLAT * count:
+                result = vec2d(1.0, 1.0 - covariance / ti.sqrt(var_x * var_y))
     return result
 
 
+@ti.func
+def mean_cost(total) -> ti.f32:
+    """The mean over the counting sources of ``total`` = sum of ``source_cost``; +inf when none counts."""
+    result = ti.math.inf
+    if total[0] > 0.0:
+        result = ti.cast(total[1] / total[0], ti.f32)
+    return result
+
+
+@ti.func
+def reference_sums(ref_sums: ti.template(), v, u):
+    return ti.cast(ti.math.vec3(ref_sums[0, v, u], ref_sums[1, v, u], ref_sums[2, v, u]), ti.f64)
+
+
 @ti.kernel
-def cost_winner_kernel(
+def boxed_cost_kernel(
     boxed: ti.types.ndarray(dtype=ti.f32, ndim=3),
     ref_sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    n_planes: ti.i32,
+    count: ti.i32,
     n_sources: ti.i32,
     n_terms: ti.i32,
+    cost: ti.i32,
+    offset: ti.i32,
+    costs: ti.types.ndarray(dtype=ti.f32, ndim=3),
+):
+    """Cost of plane ``d`` < ``count`` of the chunk at each pixel from the window sums of its terms, to
+    ``costs[offset + d]``."""
+    for d, v, u in ti.ndrange(count, costs.shape[1], costs.shape[2]):
+        sums = reference_sums(ref_sums, v, u)
+        total = vec2d(0.0)
+        for s in range(n_sources):
+            row = (d * n_sources + s) * n_terms
+            terms = vec4d(0.0)
+            for t in ti.static(range(4)):
+                if t < n_terms:
+                    terms[t] = ti.cast(boxed[row + t, v, u], ti.f64)
+            total += source_cost(terms, n_terms, sums, cost)
+        costs[offset + d, v, u] = mean_cost(total)
+
+
+@ti.kernel
+def direct_cost_kernel(
+    ref: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    sources: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    homographies: ti.types.ndarray(dtype=ti.f32, ndim=4),
+    ref_sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    count: ti.i32,
     first: ti.i32,
     cost: ti.i32,
-    keep_volume: ti.i32,
+    radius: ti.i32,
+    n_terms: ti.i32,
+    offset: ti.i32,
+    costs: ti.types.ndarray(dtype=ti.f32, ndim=3),
+):
+    """Cost of plane ``first + d``, d < ``count``, at each pixel, its clipped window's terms sampled and added
+    here, to ``costs[offset + d]``."""
+    height, width = ref.shape[0], ref.shape[1]
+    for d, v, u in ti.ndrange(count, height, width):
+        sums = reference_sums(ref_sums, v, u)
+        total = vec2d(0.0)
+        for s in range(sources.shape[0]):
+            terms = vec4d(0.0)
+            for row in range(ti.max(v - radius, 0), ti.min(v + radius + 1, height)):
+                for column in range(ti.max(u - radius, 0), ti.min(u + radius + 1, width)):
+                    terms += ti.cast(pixel_terms(ref, sources, homographies, first + d, s, row, column, cost), ti.f64)
+            total += source_cost(terms, n_terms, sums, cost)
+        costs[offset + d, v, u] = mean_cost(total)
+
+
+@ti.kernel
+def winner_fold_kernel(
+    costs: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    offset: ti.i32,
+    n_planes: ti.i32,
+    first: ti.i32,
     state: ti.types.ndarray(dtype=ti.f32, ndim=3),
     index: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    volume: ti.types.ndarray(dtype=ti.f32, ndim=3),
 ):
-    """Costs of planes ``first .. first + n_planes - 1`` at each pixel, folded in order into its reduction."""
+    """Planes ``first .. first + n_planes - 1`` (their costs at ``costs[offset ..]``) folded in order into the
+    reduction at each pixel."""
     for v, u in ti.ndrange(index.shape[0], index.shape[1]):
-        sums = ti.cast(ti.math.vec3(ref_sums[0, v, u], ref_sums[1, v, u], ref_sums[2, v, u]), ti.f64)
         best, lower, upper = state[BEST, v, u], state[LOWER, v, u], state[UPPER, v, u]
         left, right = state[LEFT, v, u], state[RIGHT, v, u]
         previous, prefix = state[PREVIOUS, v, u], state[PREFIX, v, u]
         winner = index[v, u]
         for d in range(n_planes):
             plane = first + d
-            c = window_cost(boxed, d, n_sources, n_terms, v, u, sums, cost)
-            if keep_volume != 0:
-                volume[plane, v, u] = c
+            c = costs[offset + d, v, u]
             if c < best:
                 left, lower, upper, right = prefix, previous, ti.math.inf, ti.math.inf
                 winner, best = plane, c
@@ -181,11 +239,12 @@ def _device_array(array, dtype):
     return out
 
 
-def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, device="cpu"):
+def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
     height, width = ref.shape
     n_planes, n_sources = homographies.shape[:2]
     n_terms = 4 if cost == 2 else 2
     radius = window // 2
+    direct = uses_direct_windows(windows, device)
     chunk = max(1, min(int(chunk), n_planes))
     ref = np.ascontiguousarray(ref, np.float32)
     ref_device = _device_array(ref, ti.f32)
@@ -196,20 +255,36 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
     ref_sums = ti.ndarray(ti.f32, (3, height, width))
     window_pass_kernel(reference_images, 3, radius, 0, rows)
     window_pass_kernel(rows, 3, radius, 1, ref_sums)
-    columns = ti.ndarray(ti.f32, (chunk * n_sources * n_terms, height, width))
-    boxed = ti.ndarray(ti.f32, (chunk * n_sources * n_terms, height, width))
+    if not direct:
+        columns = ti.ndarray(ti.f32, (chunk * n_sources * n_terms, height, width))
+        boxed = ti.ndarray(ti.f32, (chunk * n_sources * n_terms, height, width))
     state = ti.ndarray(ti.f32, (N_STATE, height, width))
     state.fill(np.inf)
     index = ti.ndarray(ti.i32, (height, width))
     index.fill(0)
-    volume = ti.ndarray(ti.f32, (n_planes, height, width) if keep_volume else (1, 1, 1))
+    costs = ti.ndarray(ti.f32, (n_planes if keep_volume else chunk, height, width))
     for first in range(0, n_planes, chunk):
         count = min(chunk, n_planes - first)
-        column_terms_kernel(
-            ref_device, sources_device, homographies_device, count, first, int(cost), radius, n_terms, columns
-        )
-        window_pass_kernel(columns, count * n_sources * n_terms, radius, 0, boxed)
-        cost_winner_kernel(
-            boxed, ref_sums, count, n_sources, n_terms, first, int(cost), int(keep_volume), state, index, volume
-        )
-    return state.to_numpy(), index.to_numpy(), volume.to_numpy() if keep_volume else None
+        offset = first if keep_volume else 0
+        if direct:
+            direct_cost_kernel(
+                ref_device,
+                sources_device,
+                homographies_device,
+                ref_sums,
+                count,
+                first,
+                int(cost),
+                radius,
+                n_terms,
+                offset,
+                costs,
+            )
+        else:
+            column_terms_kernel(
+                ref_device, sources_device, homographies_device, count, first, int(cost), radius, n_terms, columns
+            )
+            window_pass_kernel(columns, count * n_sources * n_terms, radius, 0, boxed)
+            boxed_cost_kernel(boxed, ref_sums, count, n_sources, n_terms, int(cost), offset, costs)
+        winner_fold_kernel(costs, offset, count, first, state, index)
+    return state.to_numpy(), index.to_numpy(), costs.to_numpy() if keep_volume else None

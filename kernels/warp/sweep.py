@@ -1,15 +1,18 @@
 """Plane-sweep kernels (Warp, float32): homography warping with bilinear sampling, window sums, costs, and the
-winner-take-all reduction, fused into three launches per chunk of planes with every array kept on the device.
+winner-take-all reduction, fused into two or four launches per chunk of planes with every array kept on the
+device.
 
-Contract: ``ibmgpu.kernels.numpy.sweep``. Per chunk: (1) one thread per (plane, source, column) warps the source
-and runs the column window sums down the column (the term leaving the window is sampled again rather than
-stored); (2) one thread per row runs the row window sums; (3) one thread per pixel turns the sums into each
-plane's cost and folds it into the reduction. The cost per pixel does not depend on the window.
+Contract: ``ibmgpu.kernels.numpy.sweep``. Per chunk of planes, with running window sums: (1) one thread per
+(plane, source, column) warps the source and runs the column window sums down the column (the term leaving the
+window is sampled again rather than stored); (2) one thread per row runs the row window sums; (3) one thread per
+(plane, pixel) turns the sums into the plane's cost. With direct window sums, one thread per (plane, pixel)
+samples its window and writes the cost. Then one thread per pixel folds the chunk's costs into the reduction.
 """
 
 import numpy as np
 import warp as wp
 
+from ..numpy.sweep import uses_direct_windows
 from ._common import bilinear, to_device
 
 FLAT = wp.constant(wp.float64(1.0e-2))
@@ -111,59 +114,110 @@ def window_pass_kernel(
 
 
 @wp.func
-def window_cost(
-    boxed: wp.array3d(dtype=wp.float32),
-    d: int,
-    n_sources: int,
-    n_terms: int,
-    v: int,
-    u: int,
-    sums: wp.vec3d,
-    cost: int,
-) -> float:
-    """Plane ``d``'s cost at (v, u) from the window sums of its terms and ``sums`` = [sum x, sum x^2, count]
-    (float64 arithmetic on the float32 sums, as the reference: the variances cancel)."""
-    sum_x = sums[0]
+def source_cost(terms: wp.vec4d, n_terms: int, sums: wp.vec3d, cost: int) -> wp.vec2d:
+    """(1, cost) of one source from the window sums of its terms (validity last of ``n_terms``) and the
+    reference's ``sums`` = [sum x, sum x^2, count]; (0, 0) where the source does not count (float64 arithmetic,
+    as the reference: the variances cancel)."""
     count = sums[2]
-    var_x = sums[1] - sum_x * sum_x / count
-    total = wp.float64(0.0)
-    counting = int(0)
-    for s in range(n_sources):
-        base = (d * n_sources + s) * n_terms
-        if wp.float64(boxed[base + n_terms - 1, v, u]) < count - wp.float64(0.5):
-            continue
-        if cost < 2:
-            total += wp.float64(boxed[base, v, u]) / count
-            counting += 1
-        else:
-            sum_y = wp.float64(boxed[base, v, u])
-            var_y = wp.float64(boxed[base + 1, v, u]) - sum_y * sum_y / count
-            covariance = wp.float64(boxed[base + 2, v, u]) - sum_x * sum_y / count
-            if var_x > FLAT * count and var_y > FLAT * count:
-                total += wp.float64(1.0) - covariance / wp.sqrt(var_x * var_y)
-                counting += 1
-    if counting > 0:
-        return wp.float32(total / wp.float64(counting))
+    if terms[n_terms - 1] < count - wp.float64(0.5):
+        return wp.vec2d()
+    if cost < 2:
+        return wp.vec2d(wp.float64(1.0), terms[0] / count)
+    var_x = sums[1] - sums[0] * sums[0] / count
+    var_y = terms[1] - terms[0] * terms[0] / count
+    covariance = terms[2] - sums[0] * terms[0] / count
+    if var_x > FLAT * count and var_y > FLAT * count:
+        return wp.vec2d(wp.float64(1.0), wp.float64(1.0) - covariance / wp.sqrt(var_x * var_y))
+    return wp.vec2d()
+
+
+@wp.func
+def mean_cost(total: wp.vec2d) -> float:
+    """The mean over the counting sources of ``total`` = sum of ``source_cost``; +inf when none counts."""
+    if total[0] > wp.float64(0.0):
+        return wp.float32(total[1] / total[0])
     return wp.inf
 
 
+@wp.func
+def reference_sums(ref_sums: wp.array3d(dtype=wp.float32), v: int, u: int) -> wp.vec3d:
+    return wp.vec3d(wp.float64(ref_sums[0, v, u]), wp.float64(ref_sums[1, v, u]), wp.float64(ref_sums[2, v, u]))
+
+
+@wp.func
+def boxed_term(boxed: wp.array3d(dtype=wp.float32), row: int, t: int, n_terms: int, v: int, u: int) -> wp.float64:
+    if t < n_terms:
+        return wp.float64(boxed[row + t, v, u])
+    return wp.float64(0.0)
+
+
 @wp.kernel
-def cost_winner_kernel(
+def boxed_cost_kernel(
     boxed: wp.array3d(dtype=wp.float32),
     ref_sums: wp.array3d(dtype=wp.float32),
-    n_planes: int,
     n_sources: int,
     n_terms: int,
+    cost: int,
+    offset: int,
+    costs: wp.array3d(dtype=wp.float32),
+):
+    """Cost of plane ``d`` of the chunk at (v, u) from the window sums of its terms, to ``costs[offset + d]``."""
+    d, v, u = wp.tid()
+    sums = reference_sums(ref_sums, v, u)
+    total = wp.vec2d()
+    for s in range(n_sources):
+        row = (d * n_sources + s) * n_terms
+        terms = wp.vec4d(
+            boxed_term(boxed, row, 0, n_terms, v, u),
+            boxed_term(boxed, row, 1, n_terms, v, u),
+            boxed_term(boxed, row, 2, n_terms, v, u),
+            boxed_term(boxed, row, 3, n_terms, v, u),
+        )
+        total += source_cost(terms, n_terms, sums, cost)
+    costs[offset + d, v, u] = mean_cost(total)
+
+
+@wp.kernel
+def direct_cost_kernel(
+    ref: wp.array2d(dtype=wp.float32),
+    sources: wp.array3d(dtype=wp.float32),
+    homographies: wp.array4d(dtype=wp.float32),
+    ref_sums: wp.array3d(dtype=wp.float32),
     first: int,
     cost: int,
-    keep_volume: int,
+    radius: int,
+    n_terms: int,
+    offset: int,
+    costs: wp.array3d(dtype=wp.float32),
+):
+    """Cost of plane ``first + d`` at (v, u), its clipped window's terms sampled and added here, to
+    ``costs[offset + d]``."""
+    d, v, u = wp.tid()
+    height = ref.shape[0]
+    width = ref.shape[1]
+    sums = reference_sums(ref_sums, v, u)
+    total = wp.vec2d()
+    for s in range(sources.shape[0]):
+        terms = wp.vec4d()
+        for row in range(wp.max(v - radius, 0), wp.min(v + radius + 1, height)):
+            for column in range(wp.max(u - radius, 0), wp.min(u + radius + 1, width)):
+                terms += wp.vec4d(pixel_terms(ref, sources, homographies, first + d, s, row, column, cost))
+        total += source_cost(terms, n_terms, sums, cost)
+    costs[offset + d, v, u] = mean_cost(total)
+
+
+@wp.kernel
+def winner_fold_kernel(
+    costs: wp.array3d(dtype=wp.float32),
+    offset: int,
+    n_planes: int,
+    first: int,
     state: wp.array3d(dtype=wp.float32),
     index: wp.array2d(dtype=wp.int32),
-    volume: wp.array3d(dtype=wp.float32),
 ):
-    """Costs of planes ``first .. first + n_planes - 1`` at one pixel, folded in order into its reduction."""
+    """Planes ``first .. first + n_planes - 1`` (their costs at ``costs[offset ..]``) folded in order into the
+    reduction at one pixel."""
     v, u = wp.tid()
-    sums = wp.vec3d(wp.float64(ref_sums[0, v, u]), wp.float64(ref_sums[1, v, u]), wp.float64(ref_sums[2, v, u]))
     best = state[BEST, v, u]
     lower = state[LOWER, v, u]
     upper = state[UPPER, v, u]
@@ -174,9 +228,7 @@ def cost_winner_kernel(
     winner = index[v, u]
     for d in range(n_planes):
         plane = first + d
-        c = window_cost(boxed, d, n_sources, n_terms, v, u, sums, cost)
-        if keep_volume != 0:
-            volume[plane, v, u] = c
+        c = costs[offset + d, v, u]
         if c < best:
             left = prefix
             lower = previous
@@ -211,43 +263,72 @@ def window_sums(images, radius, device):
     return out
 
 
-def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, device="cpu"):
+def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
     height, width = ref.shape
     n_planes, n_sources = homographies.shape[:2]
     n_terms = 4 if cost == 2 else 2
     radius = window // 2
+    direct = uses_direct_windows(windows, device)
     chunk = max(1, min(int(chunk), n_planes))
     ref = np.ascontiguousarray(ref, np.float32)
     ref_device = to_device(ref, wp.float32, device)
     sources_device = to_device(sources, wp.float32, device)
     homographies_device = to_device(homographies, wp.float32, device)
     ref_sums = window_sums(to_device(np.stack([ref, ref * ref, np.ones_like(ref)]), wp.float32, device), radius, device)
-    columns = wp.empty((chunk * n_sources * n_terms, height, width), dtype=wp.float32, device=device)
-    boxed = wp.empty_like(columns)
+    if not direct:
+        columns = wp.empty((chunk * n_sources * n_terms, height, width), dtype=wp.float32, device=device)
+        boxed = wp.empty_like(columns)
     state = wp.full((N_STATE, height, width), wp.inf, dtype=wp.float32, device=device)
     index = wp.zeros((height, width), dtype=wp.int32, device=device)
-    volume = wp.empty((n_planes, height, width) if keep_volume else (1, 1, 1), dtype=wp.float32, device=device)
+    costs = wp.empty((n_planes if keep_volume else chunk, height, width), dtype=wp.float32, device=device)
     for first in range(0, n_planes, chunk):
         count = min(chunk, n_planes - first)
+        offset = first if keep_volume else 0
+        if direct:
+            wp.launch(
+                direct_cost_kernel,
+                dim=(count, height, width),
+                inputs=[
+                    ref_device,
+                    sources_device,
+                    homographies_device,
+                    ref_sums,
+                    first,
+                    int(cost),
+                    radius,
+                    n_terms,
+                    offset,
+                ],
+                outputs=[costs],
+                device=device,
+            )
+        else:
+            wp.launch(
+                column_terms_kernel,
+                dim=(count, n_sources, width),
+                inputs=[ref_device, sources_device, homographies_device, first, int(cost), radius, n_terms],
+                outputs=[columns],
+                device=device,
+            )
+            wp.launch(
+                window_pass_kernel,
+                dim=(count * n_sources * n_terms, height),
+                inputs=[columns, radius, 0],
+                outputs=[boxed],
+                device=device,
+            )
+            wp.launch(
+                boxed_cost_kernel,
+                dim=(count, height, width),
+                inputs=[boxed, ref_sums, n_sources, n_terms, int(cost), offset],
+                outputs=[costs],
+                device=device,
+            )
         wp.launch(
-            column_terms_kernel,
-            dim=(count, n_sources, width),
-            inputs=[ref_device, sources_device, homographies_device, first, int(cost), radius, n_terms],
-            outputs=[columns],
-            device=device,
-        )
-        wp.launch(
-            window_pass_kernel,
-            dim=(count * n_sources * n_terms, height),
-            inputs=[columns, radius, 0],
-            outputs=[boxed],
-            device=device,
-        )
-        wp.launch(
-            cost_winner_kernel,
+            winner_fold_kernel,
             dim=(height, width),
-            inputs=[boxed, ref_sums, count, n_sources, n_terms, first, int(cost), int(keep_volume)],
-            outputs=[state, index, volume],
+            inputs=[costs, offset, count, first],
+            outputs=[state, index],
             device=device,
         )
-    return state.numpy(), index.numpy(), volume.numpy() if keep_volume else None
+    return state.numpy(), index.numpy(), costs.numpy() if keep_volume else None
