@@ -54,7 +54,11 @@ def torch_sweep(cameras, images, ref, sources, depth_range, planes, device):
 def run(device: str, width: int, height: int, plane_counts, repeats: int) -> list[Timing]:
     scene = make_scene("sphere", 24, width=width, height=height, radius=3.0, elevation_deg=20, shading=False)
     images = list(scene.images)
-    names = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
+    accelerated = runnable_backends(device)
+    names = (["numpy"] if device == "cpu" else []) + accelerated
+    # both ways of forming the window sums: the default of the device, and the other one
+    other = "running" if device != "cpu" else "direct"
+    names += [f"{name}-{other}" for name in accelerated]
     with_torch = torch_peer_runs(device)
     timings = []
     for planes in plane_counts:
@@ -63,6 +67,7 @@ def run(device: str, width: int, height: int, plane_counts, repeats: int) -> lis
         for name in names:
             if name == "numpy" and planes > 32:
                 continue  # the reference is timed on the smallest sweep
+            backend, _, windows = name.partition("-")
             call = partial(
                 plane_sweep,
                 scene.cameras,
@@ -73,10 +78,13 @@ def run(device: str, width: int, height: int, plane_counts, repeats: int) -> lis
                 n_planes=planes,
                 cost="sncc",
                 window=5,
-                backend=name,
+                windows=windows or "auto",
+                backend=backend,
                 device=device,
             )
-            stats = time_call(call, repeats=1 if name == "numpy" else repeats, sync=partial(synchronize, name, device))
+            stats = time_call(
+                call, repeats=1 if name == "numpy" else repeats, sync=partial(synchronize, backend, device)
+            )
             timings.append(Timing("sweep", case, f"ibmgpu-{name}", device, samples, "sample", **stats))
             print(
                 f"{case:44s} {name:8s} {stats['median_s']:.3f} s  {samples / stats['median_s']:.3g} samples/s",
