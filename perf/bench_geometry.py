@@ -40,6 +40,18 @@ def scene(n_points: int, rng):
     return P, pixels
 
 
+# Work models for perf/floors.py (flops, bytes per unit; the algorithm's, not our implementation's):
+# a Sampson test = F x1 and F^T x2 (2 x 9 FMA), x2^T F x1 (3 FMA), the squares and sums of the denominator (7),
+# a division, the inlier compare and the MSAC add (~3); the matches stay in cache across hypotheses.
+SCORING_MODEL = {"flops_per_unit": 55.0, "bytes_per_unit": 0.0}
+# a linear 2-view point = 4 rows of 4 (4 FMA each), their norms (4 FMA, a root, 4 divisions each), the 3 x 3
+# normal matrix and right side (9 x 4 FMA), a 3 x 3 solve (~50); reading 2 x 2 float64 pixels, writing 3
+LINEAR_MODEL = {"flops_per_unit": 210.0, "bytes_per_unit": 56.0}
+# nonlinear: the linear point, then 10 Gauss-Newton steps of 2 projections with their 2 x 3 Jacobians (~60 each),
+# a 3 x 3 normal matrix (2 x 2 x 9 FMA) and a solve (~50)
+NONLINEAR_MODEL = {"flops_per_unit": 210.0 + 10 * (2 * 60 + 72 + 50), "bytes_per_unit": 56.0}
+
+
 def opencv_triangulation(P, pixels):
     import cv2
 
@@ -64,24 +76,26 @@ def run(device: str, n_hypotheses: int, n_matches: int, n_points: int, repeats: 
         calls["pytorch"] = (partial(torch_peers.score_hypotheses, models, x1, x2, 1.0, device), "torch")
     for name, (call, backend) in calls.items():
         stats = time_call(call, repeats=repeats, sync=partial(synchronize, backend, device))
-        timings.append(Timing("geometry", case, name, device, n_hypotheses * n_matches, "test", **stats))
+        timings.append(
+            Timing("geometry", case, name, device, n_hypotheses * n_matches, "test", **stats, extra=SCORING_MODEL)
+        )
         print(f"{case:48s} {name:14s} {stats['median_s']:.4f} s", flush=True)
     points = pixels[:n_points]
     visible = np.ones((n_points, 2), np.uint8)
-    for method, label in ((0, "linear"), (2, "nonlinear")):
+    for method, label, model in ((0, "linear", LINEAR_MODEL), (2, "nonlinear", NONLINEAR_MODEL)):
         case = f"triangulate {n_points} points, 2 views, {label}"
         for name in names:
             call = partial(backends.resolve("triangulate", name, device), P, points, visible, method, 10)
             stats = time_call(call, repeats=repeats, sync=partial(synchronize, name, device))
-            timings.append(Timing("geometry", case, f"ibmgpu-{name}", device, n_points, "point", **stats))
+            timings.append(Timing("geometry", case, f"ibmgpu-{name}", device, n_points, "point", **stats, extra=model))
             print(f"{case:48s} {name:8s} {stats['median_s']:.4f} s", flush=True)
         if device == "cpu" and method == 0:
             stats = time_call(partial(opencv_triangulation, P, points), repeats=repeats)
-            timings.append(Timing("geometry", case, "opencv", device, n_points, "point", **stats))
+            timings.append(Timing("geometry", case, "opencv", device, n_points, "point", **stats, extra=model))
         if with_torch and method == 0:
             call = partial(torch_peers.triangulate_linear, P, points, device)
             stats = time_call(call, repeats=repeats, sync=partial(synchronize, "torch", device))
-            timings.append(Timing("geometry", case, "pytorch", device, n_points, "point", **stats))
+            timings.append(Timing("geometry", case, "pytorch", device, n_points, "point", **stats, extra=model))
     return timings
 
 

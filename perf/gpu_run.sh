@@ -12,10 +12,11 @@ nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader | 
 python3 -m pytest -q -p no:cacheprovider -rA --device cuda tests -k "${1:-cuda}" --tb=line -s 2>&1 \
     | grep -E "PASSED|FAILED|SKIPPED|ERROR|passed|failed|IoU|same pixels|within one|assert|Error" | tail -90 \
     | tee "$out/pytest-cuda.txt"
-for bench in ${BENCHES:-projection visual_hull photo sweep graphcut}; do
+for bench in ${BENCHES:-projection visual_hull photo sweep graphcut geometry}; do
     python3 "perf/bench_$bench.py" --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
 done
 # achieved / floor of every CUDA result (the card's copy and FMA peaks measured by Warp kernels)
 python3 perf/floors.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
+python3 perf/summary.py > /dev/null
 # the benchmarks write perf/results/NAME-MACHINE-cuda.{json,md}; the test log above is already in $out
-[ "$out" = perf/results ] || cp perf/results/*-cuda.json perf/results/*-cuda.md "$out/" 2>/dev/null || true
+[ "$out" = perf/results ] || cp perf/results/*-cuda.json perf/results/*-cuda.md perf/results/summary.md "$out/" 2>/dev/null || true

@@ -1,4 +1,5 @@
-"""Run every ``perf/bench_*.py`` for a device: ``python perf/run.py [--device cuda] [--quick] [--only projection]``."""
+"""Run every ``perf/bench_*.py`` for a device, then the floors and the summary table (``perf/results/summary.md``):
+``python perf/run.py [--device cuda] [--quick] [--only projection]``."""
 
 from __future__ import annotations
 
@@ -27,6 +28,12 @@ def main(argv=None) -> int:
     for family in families:
         module = importlib.import_module(f"bench_{family}")
         module.main(["--device", args.device, *(["--quick"] if args.quick else [])])
+    if not args.quick:  # achieved / floor of the new results, then the table of every result
+        import floors
+        import summary
+
+        floors.main(["--device", args.device])
+        summary.main()
     return 0
 
 
