@@ -9,8 +9,8 @@ is ``floor / median`` (1.0 = at the machine's limit). Peaks are measured on the 
 - GPU (``--device cuda``): a Warp device-to-device copy kernel over 1 GiB (read + write) and an FMA-bound Warp
   kernel (8 independent multiply-add chains per thread, 2 flops each) — what a kernel of ours can reach.
 
-Usage: ``python perf/floors.py [--device cpu]`` measures the peaks and prints achieved ÷ floor for every result
-file of that device in ``perf/results/``.
+Usage: ``python perf/floors.py [--device cpu] [--reuse-peaks]`` measures the peaks (or takes those stored in
+``floors-DEVICE.json``) and prints achieved ÷ floor for every result file of that device in ``perf/results/``.
 """
 
 from __future__ import annotations
@@ -123,8 +123,12 @@ def floor_seconds(family: str, work: float, peaks: dict, extra: dict | None = No
     return max(work * flops / peaks["flops"], work * nbytes / peaks["bandwidth"])
 
 
-def report(device: str) -> str:
-    peaks = measure_cpu_peaks() if device == "cpu" else measure_warp_peaks(device)
+def report(device: str, reuse_peaks: bool = False) -> str:
+    tag = device.replace(":", "")
+    if reuse_peaks:  # e.g. results of a GPU merged on another machine: the peaks that GPU measured
+        peaks = json.loads((RESULTS / f"floors-{tag}.json").read_text())["peaks"]
+    else:
+        peaks = measure_cpu_peaks() if device == "cpu" else measure_warp_peaks(device)
     lines = [
         f"peaks ({device}): {peaks['bandwidth'] / 1e9:.1f} GB/s copy, "
         f"{peaks['flops'] / 1e9:.1f} GFLOP/s float32 matmul",
@@ -142,7 +146,6 @@ def report(device: str) -> str:
                 f"| {t['family']} | {t['case']} | {t['implementation']} | {t['median_s']:.4g} | {floor:.3g} | "
                 f"{floor / t['median_s']:.3f} |"
             )
-    tag = device.replace(":", "")
     (RESULTS / f"floors-{tag}.json").write_text(json.dumps({"peaks": peaks, "models": WORK_MODELS}, indent=2))
     return "\n".join(lines)
 
@@ -150,8 +153,9 @@ def report(device: str) -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--reuse-peaks", action="store_true", help="take the peaks from floors-DEVICE.json")
     args = parser.parse_args(argv)
-    table = report(args.device)
+    table = report(args.device, args.reuse_peaks)
     (RESULTS / f"floors-{args.device.replace(':', '')}.md").write_text(table + "\n")
     print(table)
     return 0
