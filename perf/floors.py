@@ -131,7 +131,7 @@ def report(device: str, reuse_peaks: bool = False) -> str:
         peaks = measure_cpu_peaks() if device == "cpu" else measure_warp_peaks(device)
     lines = [
         f"peaks ({device}): {peaks['bandwidth'] / 1e9:.1f} GB/s copy, "
-        f"{peaks['flops'] / 1e9:.1f} GFLOP/s float32 matmul",
+        f"{peaks['flops'] / 1e9:.1f} GFLOP/s float32 " + ("matmul" if device == "cpu" else "FMA kernel"),
         "",
         "| family | case | implementation | median (s) | floor (s) | achieved ÷ floor |",
         "|---|---|---|---:|---:|---:|",
