@@ -141,12 +141,14 @@ class Volume:
 
     def occupied_bbox(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(lo, hi) world box of the occupied voxels (their outer faces), or None when empty."""
-        indices = np.argwhere(self.occupancy)
-        if len(indices) == 0:
-            return None
-        lo = self.grid.origin + indices.min(axis=0) * self.grid.voxel_size
-        hi = self.grid.origin + (indices.max(axis=0) + 1) * self.grid.voxel_size
-        return lo, hi
+        first, last = np.zeros(3, int), np.zeros(3, int)
+        for axis in range(3):  # the occupied slices along each axis (no voxel list: grids have 10^7+ voxels)
+            others = tuple(a for a in range(3) if a != axis)
+            slices = np.flatnonzero(np.any(self.occupancy, axis=others))
+            if len(slices) == 0:
+                return None
+            first[axis], last[axis] = slices[0], slices[-1]
+        return self.grid.origin + first * self.grid.voxel_size, self.grid.origin + (last + 1) * self.grid.voxel_size
 
     def save(self, path: str | Path) -> None:
         """Write the ``.npz`` of DESIGN.md (``occupancy``, ``origin``, ``voxel_size``, optional ``colors``,

@@ -60,6 +60,74 @@ def setup_work(scene, hull, options: GraphCutOptions, energy, sample: int = 2000
     return float(flops), 40.0 * occupancy.size / len(band)
 
 
+def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str):
+    """A zero-argument call launching just Warp's setup kernels on inputs already on the device, outputs left
+    there: the three distance passes, rho's patch correlation over the voxels near the band, the n-link weights
+    (from the rho the host computed: the score -> rho map is elementwise). What a device-resident setup pays, next
+    to the whole call that takes NumPy in and gives NumPy out."""
+    import warp as wp
+    from ibmgpu.kernels.warp import graphcut as kernels
+    from ibmgpu.kernels.warp._common import to_device
+
+    from ibmgpu.graphcut import PATCH_RADIUS, VoxelGrid, _dilate, neighbourhood
+    from ibmgpu.io.images import to_grey
+    from ibmgpu.visual_hull import index_projections
+
+    h = hull.grid.voxel_size
+    occupancy = np.pad(hull.occupancy, 1)
+    grid_shape = occupancy.shape
+    origin = hull.grid.origin - h
+    squared = np.zeros(grid_shape, np.float32)
+    squared[occupancy] = np.inf
+    passes = []
+    source = to_device(squared, wp.float32, device)
+    for axis in range(3):
+        others = [n for a, n in enumerate(grid_shape) if a != axis]
+        length = grid_shape[axis]
+        out = wp.empty(grid_shape, dtype=wp.float32, device=device)
+        scratch = [
+            wp.empty((others[0] * others[1], length), dtype=wp.int32, device=device),
+            wp.empty((others[0] * others[1], length + 1), dtype=wp.float32, device=device),
+        ]
+        passes.append((tuple(others), [source, axis, length, others[1], *scratch], out))
+        source = out
+    distance = to_device(np.sqrt(squared_distance(occupancy)), wp.float32, device)
+    voxels = np.argwhere(_dilate(energy.band)).astype(np.int32)
+    n = len(voxels)
+    photo_inputs = [
+        to_device(index_projections(scene.cameras, VoxelGrid(origin, h, grid_shape)), wp.float32, device),
+        to_device(np.stack([to_grey(image) for image in scene.images]), wp.float32, device),
+        to_device(np.array([(camera.center - origin) / h for camera in scene.cameras]), wp.vec3, device),
+        to_device(np.array([1.0 / (np.sqrt(c.K[0, 0] * c.K[1, 1]) * h) for c in scene.cameras]), wp.float32, device),
+        distance,
+        to_device(voxels, wp.int32, device),
+        float(np.cos(np.radians(options.max_angle_deg))),
+        float(np.cos(np.radians(options.max_pair_angle_deg))),
+        float(options.patch_voxels / (2 * PATCH_RADIUS)),
+    ]
+    photo_outputs = [wp.empty(n, dtype=wp.float32, device=device), wp.empty(n, dtype=wp.int32, device=device)]
+    offsets, factors = neighbourhood(options.connectivity)
+    rho = to_device(energy.rho, wp.float32, device)
+    weight_inputs = [rho, to_device(offsets, wp.int32, device), to_device(factors * h**2, wp.float32, device)]
+    weights = wp.empty((len(offsets), *grid_shape), dtype=wp.float32, device=device)
+
+    def launch():
+        for dim, inputs, out in passes:
+            wp.launch(kernels.distance_pass_kernel, dim=dim, inputs=inputs, outputs=[out], device=device)
+        wp.launch(kernels.photo_consistency_kernel, dim=n, inputs=photo_inputs, outputs=photo_outputs, device=device)
+        wp.launch(
+            kernels.edge_weights_kernel, dim=weights.shape, inputs=weight_inputs, outputs=[weights], device=device
+        )
+
+    return launch
+
+
+def squared_distance(occupancy: np.ndarray) -> np.ndarray:
+    from ibmgpu.graphcut import inside_distance
+
+    return inside_distance(occupancy, backend="auto") ** 2
+
+
 def run(device: str, sizes, reference_size: int, repeats: int) -> list[Timing]:
     scene = concave_scene(320, 240)
     images = list(scene.images)
@@ -97,6 +165,22 @@ def run(device: str, sizes, reference_size: int, repeats: int) -> list[Timing]:
                 + ", ".join(f"{k} {v:.3f}" for k, v in stages.items()),
                 flush=True,
             )
+        if "warp" in implementations and device != "cpu":
+            call = warp_kernel_only(scene, hull, OPTIONS, energy, device)
+            stats = time_call(call, repeats=repeats, sync=partial(synchronize, "warp", device))
+            timings.append(
+                Timing(
+                    "graphcut",
+                    f"setup {case}",
+                    "ibmgpu-warp-kernel-only",
+                    device,
+                    n_band,
+                    "band voxel",
+                    **stats,
+                    extra=work_model,
+                )
+            )
+            print(f"setup {case:44s} warp kernels only {stats['median_s']:.4f} s", flush=True)
         if device == "cpu":
             solve = partial(minimum_cut, energy)
             stats = time_call(solve, repeats=repeats)

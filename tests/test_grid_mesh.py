@@ -28,6 +28,17 @@ def test_from_bbox_resolution_is_along_the_longest_side():
             VoxelGrid.from_bbox(*bad)
 
 
+def test_occupied_bbox_bounds_the_occupied_voxels(rng):
+    grid = VoxelGrid(np.array([1.0, -2.0, 0.5]), 0.25, (9, 7, 5))
+    assert Volume(grid, np.zeros(grid.shape, bool)).occupied_bbox() is None
+    occupancy = np.zeros(grid.shape, bool)
+    occupancy[tuple(rng.integers(0, grid.shape, size=(6, 3)).T)] = True
+    indices = np.argwhere(occupancy)
+    lo, hi = Volume(grid, occupancy).occupied_bbox()
+    np.testing.assert_allclose(lo, grid.origin + indices.min(axis=0) * grid.voxel_size)
+    np.testing.assert_allclose(hi, grid.origin + (indices.max(axis=0) + 1) * grid.voxel_size)
+
+
 def test_npz_round_trip_and_keys(tmp_path, rng):
     grid = VoxelGrid((-1.0, 0.5, 2.0), 0.25, (4, 5, 6))
     volume = Volume(
