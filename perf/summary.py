@@ -72,7 +72,9 @@ def summary() -> str:
         for t in sorted(rows, key=lambda t: -t["median_s"]):
             floor = floor_seconds(family, t["work"], device_peaks, t.get("extra")) if device_peaks else None
             achieved = f"{floor / t['median_s']:.3f}" if floor else "-"
-            versus_peer = "-" if is_peer(t["implementation"]) else ratio(fastest_peer, t["median_s"])
+            # kernel-only rows leave out the transfers a whole call (and every peer) pays: no ratio to a peer
+            comparable = not is_peer(t["implementation"]) and "kernel-only" not in t["implementation"]
+            versus_peer = ratio(fastest_peer, t["median_s"]) if comparable else "-"
             lines.append(
                 f"| {family} | {case} | {device} | {t['implementation']} | {t['median_s']:.4g} | "
                 f"{ratio(reference, t['median_s'])} | {versus_peer} | {achieved} |"
