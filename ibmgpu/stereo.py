@@ -96,7 +96,8 @@ def winner_depth(state: np.ndarray, index: np.ndarray, depths: np.ndarray) -> tu
     """Depth, best cost and confidence (H, W) float32 from a winner-take-all reduction over ``depths``.
 
     ``state`` (7, H, W) and ``index`` (H, W) as returned by the ``sweep_winner`` kernels. The winner's depth is
-    refined by the parabola through its neighbours' costs (in inverse depth, at most half a plane); confidence is
+    refined by the parabola through its neighbours' costs (in plane units, at most half a plane, mapped to inverse
+    depth by the step to the neighbour it moves toward); confidence is
     ``1 - best / second`` with the second best taken off the winner's neighbourhood; NaN depth where no plane
     matched.
     """
@@ -109,7 +110,9 @@ def winner_depth(state: np.ndarray, index: np.ndarray, depths: np.ndarray) -> tu
         offset = np.where(curvature > 0, 0.5 * (lower - upper) / np.where(curvature > 0, curvature, 1.0), 0.0)
     offset = np.clip(offset, -0.5, 0.5)
     inverse = 1.0 / depths
-    depth = 1.0 / (inverse[index] + offset * (inverse[1] - inverse[0]))
+    # the step in inverse depth toward the neighbour the offset points at (planes need not be evenly spaced)
+    toward = np.clip(index + np.where(offset > 0, 1, -1), 0, n_planes - 1)
+    depth = 1.0 / (inverse[index] + np.abs(offset) * (inverse[toward] - inverse[index]))
     second = np.minimum(state[_sweep.LEFT], state[_sweep.RIGHT]).astype(np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
         confidence = np.where(np.isfinite(second) & (second > 0), 1.0 - best / second, 0.0)

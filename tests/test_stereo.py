@@ -56,6 +56,22 @@ def test_kernels_match_the_reference(backend_device, textured, cost, windows):
     print(f"{backend} on {device}: worst volume difference {np.abs(volume[finite] - ref_volume[finite]).max():.2e}")
 
 
+@pytest.mark.parametrize("true_plane", [3.3, 2.8])
+def test_sub_plane_refinement_follows_uneven_planes(true_plane):
+    """A parabola of costs in plane units peaks between planes: the depth is that fraction of the step to the
+    neighbour it lies toward, in inverse depth, whatever the spacing of the planes."""
+    from ibmgpu.stereo import refine_winner
+
+    depths = np.array([2.0, 2.1, 2.3, 2.6, 3.0, 3.5, 4.1])
+    volume = ((np.arange(len(depths)) - true_plane) ** 2).astype(np.float32)[:, None, None] * np.ones((1, 2, 3))
+    depth, best, _ = refine_winner(volume.astype(np.float32), depths)
+    inverse = 1 / depths
+    winner, fraction = int(round(true_plane)), true_plane - round(true_plane)
+    neighbour = winner + (1 if fraction > 0 else -1)
+    expected = 1 / (inverse[winner] + abs(fraction) * (inverse[neighbour] - inverse[winner]))
+    np.testing.assert_allclose(depth, expected, rtol=1e-5)
+
+
 def assert_reduction_of(volume, state, index):
     """The backend's reduction state equals the reference reduction of its own volume exactly."""
     from ibmgpu.kernels.numpy import sweep as reference
