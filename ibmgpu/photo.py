@@ -225,28 +225,44 @@ def voxel_coloring(
     candidates = _initial_occupancy(cameras, masks, grid, backend, device)
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
     sweeper.reset()
-    voxels = np.argwhere(candidates).astype(np.int32)
-    distance = (grid.origin + (voxels + 0.5) * grid.voxel_size) @ direction
-    layer_index = np.floor((distance - distance.min()) / grid.voxel_size).astype(np.int64)
-    order = np.argsort(layer_index, kind="stable")
-    voxels, layer_index = voxels[order], layer_index[order]
-    bounds = np.flatnonzero(np.diff(layer_index)) + 1
+    flat, layers = sweep_layers(candidates, direction)
     occupancy = np.zeros(grid.shape, bool)
     colors = np.zeros((*grid.shape, 3), np.uint8)
     score = np.full(grid.shape, np.nan, np.float32)
     all_views = np.ones(len(cameras), np.uint8)
-    layers = np.split(voxels, bounds)
-    for index, layer in enumerate(layers):
+    for index, members in enumerate(layers):
         if progress is not None:
             progress(index, len(layers))
-        consistent, layer_colors, spread, n_views = sweeper.layer(layer, all_views)
+        layer = flat[members]
+        voxels = np.stack(np.unravel_index(layer, grid.shape), axis=1).astype(np.int32)
+        consistent, layer_colors, spread, n_views = sweeper.layer(voxels, all_views)
         coloured = consistent & (n_views >= 1)  # a voxel no view sees stays empty (it is hidden, not coloured)
         kept = layer[coloured]
-        occupancy[tuple(kept.T)] = True
-        colors[tuple(kept.T)] = layer_colors[coloured]
-        score[tuple(kept.T)] = spread[coloured]
-        sweeper.occlude(kept, all_views)
+        occupancy.reshape(-1)[kept] = True
+        colors.reshape(-1, 3)[kept] = layer_colors[coloured]
+        score.reshape(-1)[kept] = spread[coloured]
+        sweeper.occlude(voxels[coloured], all_views)
     return Volume(grid, occupancy, colors, score)
+
+
+def sweep_layers(candidates: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, list[slice]]:
+    """The candidates' C-order flat indices sorted into layers one voxel thick along ``direction`` (unit), nearest
+    the cameras first, and each layer's slice of them. A voxel's layer is ``floor(index . direction - minimum)``:
+    centres and voxel size cancel, so slices of an axis-aligned sweep are exact integers (no rounding merges two)."""
+    flat = np.flatnonzero(candidates)
+    if len(flat) == 0:
+        return flat, []
+    nx, ny, nz = candidates.shape
+    slab = np.arange(ny)[:, None] * float(direction[1]) + np.arange(nz)[None, :] * float(direction[2])
+    # index . direction of the candidates in C order, one i-slab at a time (no (N, 3) index array)
+    position = np.concatenate([(i * float(direction[0]) + slab)[candidates[i]] for i in range(nx)])
+    layer = np.floor(position - position.min() + 1e-9)
+    # a stable sort keeps C order within a layer; on 16-bit keys NumPy's stable sort is a radix sort
+    layer = layer.astype(np.int16 if layer.max() < 2**15 else np.int32)
+    order = np.argsort(layer, kind="stable")
+    flat, layer = flat[order], layer[order]
+    bounds = [0, *(np.flatnonzero(np.diff(layer)) + 1), len(flat)]
+    return flat, [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
 
 SWEEPS = ("+x", "-x", "+y", "-y", "+z", "-z")

@@ -201,3 +201,25 @@ class TestBadInput:
         cameras = ring_cameras(4, elevation_deg=0, width=128, height=96)
         with pytest.raises(ValueError, match="use space carving"):
             ibmgpu.voxel_coloring(cameras, dented.images[:4], dented.grid(8))
+
+
+@pytest.mark.parametrize("direction", [(0.0, 0.0, 1.0), (0.0, -1.0, 0.0), (0.3, -0.2, 0.93)])
+def test_sweep_layers_are_one_voxel_thick_in_depth_order(rng, direction):
+    """Voxel colouring's layers: every candidate once, each layer one slab of index . d (nearest first), C order
+    inside a layer; along an axis exactly one slice per layer (rounding must not merge two slices)."""
+    from ibmgpu.photo import sweep_layers
+
+    candidates = rng.random((9, 7, 8)) < 0.6
+    d = np.asarray(direction) / np.linalg.norm(direction)
+    flat, layers = sweep_layers(candidates, d)
+    assert sorted(flat) == list(np.flatnonzero(candidates))
+    position = np.stack(np.unravel_index(flat, candidates.shape), axis=1) @ d
+    first = [position[layer].min() for layer in layers]
+    assert np.all(np.diff(first) > 0)
+    for layer in layers:
+        assert position[layer].max() - position[layer].min() < 1.0
+        assert np.all(np.diff(flat[layer]) > 0)
+    if np.count_nonzero(d) == 1:
+        axis = int(np.flatnonzero(d)[0])
+        for layer in layers:
+            assert len(set(np.unravel_index(flat[layer], candidates.shape)[axis])) == 1
