@@ -133,6 +133,13 @@ def inside_distance(occupancy: np.ndarray, *, backend: str = "auto", device: str
     return np.sqrt(squared[1:-1, 1:-1, 1:-1])
 
 
+def consistency_cost(score: np.ndarray, sigma: float) -> np.ndarray:
+    """rho in [0, 1] of mean NCC scores in [-1, 1]: 0 at perfect agreement, 1 at anticorrelation."""
+    angle = np.pi / 4 * (np.clip(score.astype(np.float64), -1, 1) - 1)
+    with np.errstate(over="ignore"):
+        return (1 - np.exp(-(np.tan(np.maximum(angle, -np.pi / 2 + 1e-9)) ** 2) / sigma**2)).astype(np.float32)
+
+
 @functools.cache
 def neighbourhood(connectivity: int) -> tuple[np.ndarray, np.ndarray]:
     """Edge directions and their area weights for 6- or 26-connectivity.
@@ -300,18 +307,19 @@ def graph_cut_energy(
         near_band = _dilate(band)
         centres = np.array([(camera.center - grid.origin) / h for camera in cameras])
         pixel_size = np.array([1.0 / (np.sqrt(camera.K[0, 0] * camera.K[1, 1]) * h) for camera in cameras])
-        rho, _ = backends.resolve("photo_consistency", name, device)(
+        score, _ = backends.resolve("photo_consistency", name, device)(
             index_projections(cameras, grid),
             np.stack([to_grey(image) for image in stack]),
             centres,
             pixel_size,
             distance,
-            near_band.view(np.uint8),
+            _voxel_list(near_band),
             np.cos(np.radians(options.max_angle_deg)),
             np.cos(np.radians(options.max_pair_angle_deg)),
             options.patch_voxels / (2 * PATCH_RADIUS),
-            options.sigma,
         )
+        rho = np.ones(grid.shape, np.float32)
+        rho[near_band] = consistency_cost(score, options.sigma)
 
     with stage("n-links"):
         offsets, factors = neighbourhood(options.connectivity)
@@ -362,3 +370,12 @@ def _dilate(mask: np.ndarray) -> np.ndarray:
         step[there] |= grown[here]
         grown = step
     return grown
+
+
+def _voxel_list(mask: np.ndarray) -> np.ndarray:
+    """(N, 3) int32 indices of a mask's voxels (C order)."""
+    indices = np.nonzero(mask)
+    voxels = np.empty((len(indices[0]), 3), np.int32)
+    for axis in range(3):
+        voxels[:, axis] = indices[axis]
+    return voxels

@@ -62,9 +62,9 @@ def setup_work(scene, hull, options: GraphCutOptions, energy, sample: int = 2000
 
 def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str):
     """A zero-argument call launching just Warp's setup kernels on inputs already on the device, outputs left
-    there: the three distance passes, rho over the voxels near the band, the n-link weights (of the rho the whole
-    call computed). What a device-resident setup pays, next to the whole call that takes NumPy in and gives NumPy
-    out."""
+    there: the three distance passes, rho's patch correlation over the voxels near the band, the n-link weights
+    (from the rho the host computed: the score -> rho map is elementwise). What a device-resident setup pays, next
+    to the whole call that takes NumPy in and gives NumPy out."""
     import warp as wp
     from ibmgpu.kernels.warp import graphcut as kernels
     from ibmgpu.kernels.warp._common import to_device
@@ -92,23 +92,20 @@ def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str)
         passes.append((tuple(others), [source, axis, length, others[1], *scratch], out))
         source = out
     distance = to_device(np.sqrt(squared_distance(occupancy)), wp.float32, device)
-    mask = _dilate(energy.band).view(np.uint8)
+    voxels = np.argwhere(_dilate(energy.band)).astype(np.int32)
+    n = len(voxels)
     photo_inputs = [
         to_device(index_projections(scene.cameras, VoxelGrid(origin, h, grid_shape)), wp.float32, device),
         to_device(np.stack([to_grey(image) for image in scene.images]), wp.float32, device),
         to_device(np.array([(camera.center - origin) / h for camera in scene.cameras]), wp.vec3, device),
         to_device(np.array([1.0 / (np.sqrt(c.K[0, 0] * c.K[1, 1]) * h) for c in scene.cameras]), wp.float32, device),
         distance,
-        to_device(mask, wp.uint8, device),
+        to_device(voxels, wp.int32, device),
         float(np.cos(np.radians(options.max_angle_deg))),
         float(np.cos(np.radians(options.max_pair_angle_deg))),
         float(options.patch_voxels / (2 * PATCH_RADIUS)),
-        float(options.sigma),
     ]
-    photo_outputs = [
-        wp.empty(grid_shape, dtype=wp.float32, device=device),
-        wp.empty(grid_shape, dtype=wp.uint8, device=device),
-    ]
+    photo_outputs = [wp.empty(n, dtype=wp.float32, device=device), wp.empty(n, dtype=wp.int32, device=device)]
     offsets, factors = neighbourhood(options.connectivity)
     rho = to_device(energy.rho, wp.float32, device)
     weight_inputs = [rho, to_device(offsets, wp.int32, device), to_device(factors * h**2, wp.float32, device)]
@@ -117,9 +114,7 @@ def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str)
     def launch():
         for dim, inputs, out in passes:
             wp.launch(kernels.distance_pass_kernel, dim=dim, inputs=inputs, outputs=[out], device=device)
-        wp.launch(
-            kernels.photo_consistency_kernel, dim=grid_shape, inputs=photo_inputs, outputs=photo_outputs, device=device
-        )
+        wp.launch(kernels.photo_consistency_kernel, dim=n, inputs=photo_inputs, outputs=photo_outputs, device=device)
         wp.launch(
             kernels.edge_weights_kernel, dim=weights.shape, inputs=weight_inputs, outputs=[weights], device=device
         )

@@ -44,29 +44,24 @@ def test_energy_kernels_match_the_reference(backend_device, concave):
     scene, hull = concave
     grid = hull.grid
     distance = inside_distance(hull.occupancy, backend="numpy")
-    mask = (hull.occupancy & (distance <= 4)).astype(np.uint8)
+    voxels = np.argwhere(hull.occupancy & (distance <= 4)).astype(np.int32)
     Q = index_projections(scene.cameras, grid)
     centres = np.array([(c.center - grid.origin) / grid.voxel_size for c in scene.cameras])
     pixel_size = np.array([1 / (np.sqrt(c.K[0, 0] * c.K[1, 1]) * grid.voxel_size) for c in scene.cameras])
     grey = np.stack([to_grey(image) for image in scene.images])
-    angles = np.cos(np.radians(60)), np.cos(np.radians(40))
-    arguments = (Q, grey, centres, pixel_size, distance, mask, *angles, 0.5, 0.5)
-    rho, used = backends.resolve("photo_consistency", backend, device)(*arguments)
-    ref_rho, ref_used = backends.resolve("photo_consistency", "numpy", "cpu")(*arguments)
-    off = mask == 0
-    assert np.all(rho[off] == 1) and np.all(used[off] == 0) and np.all(ref_rho[off] == 1)
+    arguments = (Q, grey, centres, pixel_size, distance, voxels, np.cos(np.radians(60)), np.cos(np.radians(40)), 0.5)
+    score, used = backends.resolve("photo_consistency", backend, device)(*arguments)
+    ref_score, ref_used = backends.resolve("photo_consistency", "numpy", "cpu")(*arguments)
     # a view sits on the angle or image-border test only by float32 rounding: allow a few such voxels
-    same = (used == ref_used)[~off]
+    same = used == ref_used
     assert same.mean() > 0.999
-    # the NCC score to 2e-3; rho = 1 - exp(-tan^2(pi/4 (C - 1)) / sigma^2) has slope <= 1.6 in C at sigma 0.5
-    np.testing.assert_allclose(rho[~off][same], ref_rho[~off][same], atol=4e-3)
-    assert np.ptp(ref_rho[~off]) > 0.5  # the comparison covers consistent and inconsistent voxels alike
+    np.testing.assert_allclose(score[same], ref_score[same], atol=2e-3)
     rho = np.random.default_rng(3).random(grid.shape).astype(np.float32)
     offsets, factors = neighbourhood(26)
     weights = backends.resolve("edge_weights", backend, device)(rho, offsets, factors)
     expected = backends.resolve("edge_weights", "numpy", "cpu")(rho, offsets, factors)
     np.testing.assert_allclose(weights, expected, rtol=1e-6)
-    print(f"{backend} on {device}: {int(mask.sum())} voxels, views agree on {same.mean():.5f}")
+    print(f"{backend} on {device}: {len(voxels)} voxels, views agree on {same.mean():.5f}")
 
 
 def test_crofton_weights_measure_area_in_every_direction():

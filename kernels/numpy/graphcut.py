@@ -7,12 +7,12 @@ All three backends share this contract (module ``graphcut``, same names and argu
   passes, one per axis, turn 0 / +inf feature indicators into the squared Euclidean distance transform in voxel
   units (Felzenszwalb & Huttenlocher's separable transform; the kernels use its lower envelope of parabolas,
   O(n) per line, the reference the direct minimum).
-- ``photo_consistency(Q, grey, centres, pixel_size, distance, mask, cos_max_angle, cos_pair_angle, min_spacing,
-  sigma)``: for each voxel of ``mask`` (nx, ny, nz) uint8 (centre ``x = (i, j, k) + 0.5`` in index coordinates,
-  projected by ``Q`` (V, 3, 4) as in ``visual_hull``): the outward normal ``n`` is minus the central-difference
-  gradient of ``distance`` (nx, ny, nz) float32, the distance inside the hull (one-sided at the grid border). A view
-  is a candidate when its direction ``d_v`` (unit, from x to its centre ``centres[v]``, index coordinates) is
-  within the angle of n, ``d_v . n > cos_max_angle``: the paper's visibility from the hull. The patch is the
+- ``photo_consistency(Q, grey, centres, pixel_size, distance, voxels, cos_max_angle, cos_pair_angle,
+  min_spacing)``: for each listed voxel (N, 3) int32 (centre ``x = voxels + 0.5`` in index coordinates, projected
+  by ``Q`` (V, 3, 4) as in ``visual_hull``): the outward normal ``n`` is minus the central-difference gradient of
+  ``distance`` (nx, ny, nz) float32, the distance inside the hull (one-sided at the grid border). A view is a
+  candidate when its direction ``d_v`` (unit, from x to its centre ``centres[v]``, index coordinates) is within
+  the angle of n, ``d_v . n > cos_max_angle``: the paper's visibility from the hull. The patch is the
   (2 R + 1)^2 grid ``x + (a e1 + b e2) s``, a, b in -R..R (a slowest), on the tangent plane: ``e1`` the
   normalised part of (1, 0, 0) (or (0, 1, 0) when |n_x| >= 0.9) orthogonal to n, ``e2 = n x e1``; ``s`` is one
   pixel of the nearest candidate, ``min depth * pixel_size`` (``pixel_size`` (V,): index units per pixel at unit
@@ -22,9 +22,8 @@ All three backends share this contract (module ``graphcut``, same names and argu
   Each valid view in turn is a reference, its partners the other valid views within the pair angle of it
   (``d_v . d_ref > cos_pair_angle``: wide baselines do not correlate); the score is the best reference's mean
   NCC with its partners (the first best; robust to the views the hull wrongly calls visible, e.g. into a
-  concavity): the score C (0 when no reference has a partner). Returns ``rho`` (nx, ny, nz) float32, the cost
-  ``consistency_cost(C, sigma)`` of each mask voxel and 1 elsewhere, and ``partners`` (nx, ny, nz) uint8, the best
-  reference's partner count (0 elsewhere). One pass over the grid: no voxel list, the cost computed in place.
+  concavity), ``score`` (N,) float32, 0 when no reference has a partner; ``n_views`` (N,) int32 counts its
+  partners.
 - ``edge_weights(rho, offsets, factors)``: (K, nx, ny, nz) float32, ``w[k, p] = factors[k] * (rho[p] +
   rho[p + offsets[k]]) / 2`` for the edge from voxel p to its neighbour at ``offsets`` (K, 3) int32 (rho
   interpolated to the edge midpoint); 0 where that neighbour is off the grid.
@@ -84,21 +83,12 @@ def bilinear(image, u, v):
     )
 
 
-def consistency_cost(score, sigma):
-    """rho in [0, 1] (float32) of mean NCC scores C in [-1, 1]: ``1 - exp(-tan^2(pi / 4 (C - 1)) / sigma^2)``,
-    0 at perfect agreement, 1 at anticorrelation (Vogiatzis et al.'s mapping; the tangent is kept finite)."""
-    angle = np.pi / 4 * (np.clip(np.asarray(score, np.float64), -1, 1) - 1)
-    with np.errstate(over="ignore"):
-        return (1 - np.exp(-(np.tan(np.maximum(angle, -np.pi / 2 + 1e-6)) ** 2) / sigma**2)).astype(np.float32)
-
-
 def photo_consistency(
-    Q, grey, centres, pixel_size, distance, mask, cos_max_angle, cos_pair_angle, min_spacing, sigma, *, device="cpu"
+    Q, grey, centres, pixel_size, distance, voxels, cos_max_angle, cos_pair_angle, min_spacing, *, device="cpu"
 ):
-    """rho (nx, ny, nz) float32 of the mask's voxels from the best mean NCC of their tangent patches between a
-    view and its nearby views (1 off the mask), and that view's partner count (nx, ny, nz) uint8."""
-    mask = np.asarray(mask).astype(bool)
-    voxels = np.argwhere(mask)
+    """Best mean NCC (N,) float32 of each voxel's tangent patch between a view and its nearby views, and that
+    view's partner count (N,) int32."""
+    voxels = np.asarray(voxels, np.int64).reshape(-1, 3)
     score, used = np.zeros(len(voxels), np.float32), np.zeros(len(voxels), np.int32)
     for start in range(0, len(voxels), VOXELS_PER_BLOCK):
         block = slice(start, start + VOXELS_PER_BLOCK)
@@ -113,11 +103,7 @@ def photo_consistency(
             cos_pair_angle,
             min_spacing,
         )
-    rho = np.ones(mask.shape, np.float32)
-    rho[mask] = consistency_cost(score, sigma)
-    partners = np.zeros(mask.shape, np.uint8)
-    partners[mask] = np.minimum(used, 255)
-    return rho, partners
+    return score, used
 
 
 def _photo_consistency_block(

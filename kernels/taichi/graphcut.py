@@ -129,93 +129,52 @@ def photo_consistency_kernel(
     centres: ti.types.ndarray(dtype=ti.f32, ndim=2),
     pixel_size: ti.types.ndarray(dtype=ti.f32, ndim=1),
     distance: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    mask: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    voxels: ti.types.ndarray(dtype=ti.i32, ndim=2),
     cos_max_angle: ti.f32,
     cos_pair_angle: ti.f32,
     min_spacing: ti.f32,
-    sigma: ti.f32,
-    rho: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    partners: ti.types.ndarray(dtype=ti.u8, ndim=3),
+    score: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    n_views: ti.types.ndarray(dtype=ti.i32, ndim=1),
 ):
-    for i, j, k in ti.ndrange(mask.shape[0], mask.shape[1], mask.shape[2]):
-        rho[i, j, k] = 1.0
-        partners[i, j, k] = ti.u8(0)
-        if mask[i, j, k] != 0:
-            result = voxel_consistency(
-                Q,
-                grey,
-                centres,
-                pixel_size,
-                distance,
-                ti.math.ivec3(i, j, k),
-                cos_max_angle,
-                cos_pair_angle,
-                min_spacing,
-                sigma,
-            )
-            rho[i, j, k] = result[0]
-            partners[i, j, k] = ti.cast(ti.min(result[1], 255.0), ti.u8)
-
-
-@ti.func
-def consistency_cost(score, sigma) -> ti.f32:
-    """``1 - exp(-tan^2(pi / 4 (C - 1)) / sigma^2)`` (the reference's ``consistency_cost``)."""
-    angle = ti.max(0.25 * ti.math.pi * (ti.math.clamp(score, -1.0, 1.0) - 1.0), -0.5 * ti.math.pi + 1.0e-6)
-    tangent = ti.tan(angle)
-    return 1.0 - ti.exp(-tangent * tangent / (sigma * sigma))
-
-
-@ti.func
-def voxel_consistency(
-    Q: ti.template(),
-    grey: ti.template(),
-    centres: ti.template(),
-    pixel_size: ti.template(),
-    distance: ti.template(),
-    voxel,
-    cos_max_angle,
-    cos_pair_angle,
-    min_spacing,
-    sigma,
-) -> ti.math.vec2:
-    """(rho, partner count as a float) of one voxel (the module contract)."""
-    X = ti.cast(voxel, ti.f32) + 0.5
-    normal = outward_normal(distance, voxel)
-    helper = ti.math.vec3(1.0, 0.0, 0.0)
-    if ti.abs(normal[0]) >= 0.9:
-        helper = ti.math.vec3(0.0, 1.0, 0.0)
-    e1 = helper - helper.dot(normal) * normal
-    e1 = e1 / ti.max(e1.norm(), 1.0e-12)
-    e2 = normal.cross(e1)
-    spacing = ti.math.inf
-    for view in range(Q.shape[0]):
-        if direction_to(centres, view, X).dot(normal) > cos_max_angle:
-            depth = Q[view, 2, 0] * X[0] + Q[view, 2, 1] * X[1] + Q[view, 2, 2] * X[2] + Q[view, 2, 3]
-            if depth > 0.0:
-                spacing = ti.min(spacing, depth * pixel_size[view])
-    best = -ti.math.inf
-    best_count = 0
-    if spacing < ti.math.inf:
-        spacing = ti.max(spacing, min_spacing)
-        for ref in range(Q.shape[0]):
-            ref_direction = direction_to(centres, ref, X)
-            if ref_direction.dot(normal) > cos_max_angle:
-                reference = unit_patch(Q, grey, ref, X, e1, e2, spacing)
-                if reference.dot(reference) >= 0.5:
-                    total = 0.0
-                    count = 0
-                    for view in range(Q.shape[0]):
-                        direction = direction_to(centres, view, X)
-                        if view != ref and direction.dot(normal) > cos_max_angle:
-                            if direction.dot(ref_direction) > cos_pair_angle:
-                                patch = unit_patch(Q, grey, view, X, e1, e2, spacing)
-                                if patch.dot(patch) > 0.5:
-                                    total += patch.dot(reference)
-                                    count += 1
-                    if count > 0 and total / count > best:
-                        best, best_count = total / count, count
-    score = best if best_count > 0 else 0.0
-    return ti.math.vec2(consistency_cost(score, sigma), ti.cast(best_count, ti.f32))
+    for n in range(voxels.shape[0]):
+        voxel = ti.math.ivec3(voxels[n, 0], voxels[n, 1], voxels[n, 2])
+        X = ti.cast(voxel, ti.f32) + 0.5
+        normal = outward_normal(distance, voxel)
+        helper = ti.math.vec3(1.0, 0.0, 0.0)
+        if ti.abs(normal[0]) >= 0.9:
+            helper = ti.math.vec3(0.0, 1.0, 0.0)
+        e1 = helper - helper.dot(normal) * normal
+        e1 = e1 / ti.max(e1.norm(), 1.0e-12)
+        e2 = normal.cross(e1)
+        spacing = ti.math.inf
+        for view in range(Q.shape[0]):
+            if direction_to(centres, view, X).dot(normal) > cos_max_angle:
+                depth = Q[view, 2, 0] * X[0] + Q[view, 2, 1] * X[1] + Q[view, 2, 2] * X[2] + Q[view, 2, 3]
+                if depth > 0.0:
+                    spacing = ti.min(spacing, depth * pixel_size[view])
+        best = -ti.math.inf
+        best_count = 0
+        if spacing < ti.math.inf:
+            spacing = ti.max(spacing, min_spacing)
+            for ref in range(Q.shape[0]):
+                ref_direction = direction_to(centres, ref, X)
+                if ref_direction.dot(normal) > cos_max_angle:
+                    reference = unit_patch(Q, grey, ref, X, e1, e2, spacing)
+                    if reference.dot(reference) >= 0.5:
+                        total = 0.0
+                        count = 0
+                        for view in range(Q.shape[0]):
+                            direction = direction_to(centres, view, X)
+                            if view != ref and direction.dot(normal) > cos_max_angle:
+                                if direction.dot(ref_direction) > cos_pair_angle:
+                                    patch = unit_patch(Q, grey, view, X, e1, e2, spacing)
+                                    if patch.dot(patch) > 0.5:
+                                        total += patch.dot(reference)
+                                        count += 1
+                        if count > 0 and total / count > best:
+                            best, best_count = total / count, count
+        score[n] = best if best_count > 0 else 0.0
+        n_views[n] = best_count
 
 
 @ti.func
@@ -256,25 +215,26 @@ def distance_pass(f, axis, *, device="cpu"):
 
 
 def photo_consistency(
-    Q, grey, centres, pixel_size, distance, mask, cos_max_angle, cos_pair_angle, min_spacing, sigma, *, device="cpu"
+    Q, grey, centres, pixel_size, distance, voxels, cos_max_angle, cos_pair_angle, min_spacing, *, device="cpu"
 ):
-    rho = np.empty(mask.shape, np.float32)
-    partners = np.empty(mask.shape, np.uint8)
-    photo_consistency_kernel(
-        np.ascontiguousarray(Q, np.float32),
-        np.ascontiguousarray(grey, np.float32),
-        np.ascontiguousarray(centres, np.float32),
-        np.ascontiguousarray(pixel_size, np.float32),
-        np.ascontiguousarray(distance, np.float32),
-        np.ascontiguousarray(mask, np.uint8),
-        float(cos_max_angle),
-        float(cos_pair_angle),
-        float(min_spacing),
-        float(sigma),
-        rho,
-        partners,
-    )
-    return rho, partners
+    n = len(voxels)
+    score = np.zeros(n, np.float32)
+    n_views = np.zeros(n, np.int32)
+    if n:
+        photo_consistency_kernel(
+            np.ascontiguousarray(Q, np.float32),
+            np.ascontiguousarray(grey, np.float32),
+            np.ascontiguousarray(centres, np.float32),
+            np.ascontiguousarray(pixel_size, np.float32),
+            np.ascontiguousarray(distance, np.float32),
+            np.ascontiguousarray(voxels, np.int32),
+            float(cos_max_angle),
+            float(cos_pair_angle),
+            float(min_spacing),
+            score,
+            n_views,
+        )
+    return score, n_views
 
 
 def edge_weights(rho, offsets, factors, *, device="cpu"):

@@ -2,8 +2,7 @@
 
 Contract: ``ibmgpu.kernels.numpy.graphcut``. The distance pass runs one thread per line with Felzenszwalb &
 Huttenlocher's lower envelope of parabolas (O(n) per line; its vertices and boundaries in scratch arrays); the
-photo-consistency runs one thread per grid voxel (those off the mask only write rho = 1) with its 5 x 5 patch in
-registers.
+photo-consistency runs one thread per voxel with its 5 x 5 patch in registers.
 """
 
 import numpy as np
@@ -139,14 +138,6 @@ def unit_patch(
     return samples / norm
 
 
-@wp.func
-def consistency_cost(score: float, sigma: float) -> float:
-    """``1 - exp(-tan^2(pi / 4 (C - 1)) / sigma^2)`` (the reference's ``consistency_cost``)."""
-    angle = wp.max(0.25 * wp.pi * (wp.clamp(score, -1.0, 1.0) - 1.0), -0.5 * wp.pi + 1.0e-6)
-    tangent = wp.tan(angle)
-    return 1.0 - wp.exp(-tangent * tangent / (sigma * sigma))
-
-
 @wp.kernel
 def photo_consistency_kernel(
     Q: wp.array3d(dtype=wp.float32),
@@ -154,22 +145,18 @@ def photo_consistency_kernel(
     centres: wp.array(dtype=wp.vec3),
     pixel_size: wp.array(dtype=wp.float32),
     distance: wp.array3d(dtype=wp.float32),
-    mask: wp.array3d(dtype=wp.uint8),
+    voxels: wp.array2d(dtype=wp.int32),
     cos_max_angle: float,
     cos_pair_angle: float,
     min_spacing: float,
-    sigma: float,
-    rho: wp.array3d(dtype=wp.float32),
-    partners: wp.array3d(dtype=wp.uint8),
+    score: wp.array(dtype=wp.float32),
+    n_views: wp.array(dtype=wp.int32),
 ):
-    i, j, k = wp.tid()
-    partners[i, j, k] = wp.uint8(0)
-    if mask[i, j, k] == wp.uint8(0):
-        rho[i, j, k] = 1.0
-        return
-    rho[i, j, k] = consistency_cost(0.0, sigma)
-    X = wp.vec3(float(i) + 0.5, float(j) + 0.5, float(k) + 0.5)
-    normal = outward_normal(distance, i, j, k)
+    n = wp.tid()
+    score[n] = 0.0
+    n_views[n] = 0
+    X = wp.vec3(float(voxels[n, 0]) + 0.5, float(voxels[n, 1]) + 0.5, float(voxels[n, 2]) + 0.5)
+    normal = outward_normal(distance, voxels[n, 0], voxels[n, 1], voxels[n, 2])
     helper = wp.vec3(1.0, 0.0, 0.0)
     if wp.abs(normal[0]) >= 0.9:
         helper = wp.vec3(0.0, 1.0, 0.0)
@@ -212,8 +199,8 @@ def photo_consistency_kernel(
                 best = mean
                 best_count = count
     if best_count > 0:
-        rho[i, j, k] = consistency_cost(best, sigma)
-        partners[i, j, k] = wp.uint8(wp.min(best_count, 255))
+        score[n] = best
+        n_views[n] = best_count
 
 
 @wp.kernel
@@ -251,25 +238,25 @@ def distance_pass(f, axis, *, device="cpu"):
 
 
 def photo_consistency(
-    Q, grey, centres, pixel_size, distance, mask, cos_max_angle, cos_pair_angle, min_spacing, sigma, *, device="cpu"
+    Q, grey, centres, pixel_size, distance, voxels, cos_max_angle, cos_pair_angle, min_spacing, *, device="cpu"
 ):
-    shape = mask.shape
-    rho = wp.empty(shape, dtype=wp.float32, device=device)
-    partners = wp.empty(shape, dtype=wp.uint8, device=device)
-    inputs = [
-        to_device(Q, wp.float32, device),
-        to_device(grey, wp.float32, device),
-        to_device(centres, wp.vec3, device),
-        to_device(pixel_size, wp.float32, device),
-        to_device(distance, wp.float32, device),
-        to_device(mask, wp.uint8, device),
-        float(cos_max_angle),
-        float(cos_pair_angle),
-        float(min_spacing),
-        float(sigma),
-    ]
-    wp.launch(photo_consistency_kernel, dim=shape, inputs=inputs, outputs=[rho, partners], device=device)
-    return rho.numpy(), partners.numpy()
+    n = len(voxels)
+    score = wp.zeros(n, dtype=wp.float32, device=device)
+    n_views = wp.zeros(n, dtype=wp.int32, device=device)
+    if n:
+        inputs = [
+            to_device(Q, wp.float32, device),
+            to_device(grey, wp.float32, device),
+            to_device(centres, wp.vec3, device),
+            to_device(pixel_size, wp.float32, device),
+            to_device(distance, wp.float32, device),
+            to_device(voxels, wp.int32, device),
+            float(cos_max_angle),
+            float(cos_pair_angle),
+            float(min_spacing),
+        ]
+        wp.launch(photo_consistency_kernel, dim=n, inputs=inputs, outputs=[score, n_views], device=device)
+    return score.numpy(), n_views.numpy()
 
 
 def edge_weights(rho, offsets, factors, *, device="cpu"):
