@@ -102,24 +102,21 @@ def winner_depth(state: np.ndarray, index: np.ndarray, depths: np.ndarray) -> tu
     matched.
     """
     n_planes = len(depths)
-    best, lower, upper = (state[i].astype(np.float64) for i in (_sweep.BEST, _sweep.LOWER, _sweep.UPPER))
-    index = index.astype(np.int64)
-    interior = (index > 0) & (index < n_planes - 1) & np.isfinite(lower) & np.isfinite(upper) & np.isfinite(best)
-    with np.errstate(invalid="ignore"):
-        curvature = np.where(interior, lower - 2 * best + upper, 0.0)
-        offset = np.where(curvature > 0, 0.5 * (lower - upper) / np.where(curvature > 0, curvature, 1.0), 0.0)
-    offset = np.clip(offset, -0.5, 0.5)
+    best, lower, upper = state[_sweep.BEST], state[_sweep.LOWER], state[_sweep.UPPER]
+    second = np.minimum(state[_sweep.LEFT], state[_sweep.RIGHT])
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        curvature = lower - 2 * best + upper  # not finite unless all three costs are
+        interior = (index > 0) & (index < n_planes - 1) & np.isfinite(curvature) & (curvature > 0)
+        offset = np.clip(np.where(interior, 0.5 * (lower - upper) / curvature, 0.0), -0.5, 0.5)
+        confidence = np.where(np.isfinite(second) & (second > 0), 1 - best / second, 0.0)
     inverse = 1.0 / depths
     # the step in inverse depth toward the neighbour the offset points at (planes need not be evenly spaced)
     toward = np.clip(index + np.where(offset > 0, 1, -1), 0, n_planes - 1)
     depth = 1.0 / (inverse[index] + np.abs(offset) * (inverse[toward] - inverse[index]))
-    second = np.minimum(state[_sweep.LEFT], state[_sweep.RIGHT]).astype(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        confidence = np.where(np.isfinite(second) & (second > 0), 1.0 - best / second, 0.0)
     valid = np.isfinite(best)
     return (
         np.where(valid, depth, np.nan).astype(np.float32),
-        state[_sweep.BEST].astype(np.float32),
+        best.astype(np.float32),
         np.clip(np.where(valid, confidence, 0.0), 0, 1).astype(np.float32),
     )
 
