@@ -15,6 +15,10 @@ python3 -m pytest -q -p no:cacheprovider -rA --device cuda tests -k "${1:-cuda}"
 for bench in ${BENCHES:-projection visual_hull photo sweep graphcut geometry}; do
     python3 "perf/bench_$bench.py" --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
 done
+# where voxel colouring's GPU time goes (per-layer steps timed apart)
+for backend in warp taichi; do
+    python3 perf/profile_photo.py --device cuda --backend "$backend" 2>&1 | grep -v '^\[Taichi\]' | tee -a "$out/profile-photo-cuda.txt"
+done
 # achieved / floor of every CUDA result (the card's copy and FMA peaks measured by Warp kernels)
 python3 perf/floors.py --device cuda 2>&1 | grep -v '^\[Taichi\]' | tail -40
 python3 perf/summary.py > /dev/null
