@@ -82,6 +82,23 @@ class GraphCutOptions:
         if not np.isfinite(self.patch_voxels) or self.patch_voxels < 0:
             raise ValueError(f"patch_voxels must be >= 0, got {self.patch_voxels}")
 
+    def kernel_arguments(self) -> tuple[float, float, float]:
+        """(cos_max_angle, cos_pair_angle, min_spacing) of the ``photo_consistency`` kernels."""
+        return (
+            float(np.cos(np.radians(self.max_angle_deg))),
+            float(np.cos(np.radians(self.max_pair_angle_deg))),
+            self.patch_voxels / (2 * PATCH_RADIUS),
+        )
+
+
+def view_arguments(cameras: Sequence[Camera], stack: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, ...]:
+    """(Q, grey, centres, pixel_size) of the ``photo_consistency`` kernels on ``grid``: index projections (V, 3, 4),
+    grey images (V, H, W), camera centres (V, 3) and one pixel at unit depth (V,), both in index units."""
+    h = grid.voxel_size
+    centres = np.array([(camera.center - grid.origin) / h for camera in cameras])
+    pixel_size = np.array([1.0 / (np.sqrt(camera.K[0, 0] * camera.K[1, 1]) * h) for camera in cameras])
+    return index_projections(cameras, grid), np.stack([to_grey(image) for image in stack]), centres, pixel_size
+
 
 @dataclass
 class GraphCutResult:
@@ -305,18 +322,8 @@ def graph_cut_energy(
 
     with stage("photo-consistency"):
         near_band = _dilate(band)
-        centres = np.array([(camera.center - grid.origin) / h for camera in cameras])
-        pixel_size = np.array([1.0 / (np.sqrt(camera.K[0, 0] * camera.K[1, 1]) * h) for camera in cameras])
         score, _ = backends.resolve("photo_consistency", name, device)(
-            index_projections(cameras, grid),
-            np.stack([to_grey(image) for image in stack]),
-            centres,
-            pixel_size,
-            distance,
-            _voxel_list(near_band),
-            np.cos(np.radians(options.max_angle_deg)),
-            np.cos(np.radians(options.max_pair_angle_deg)),
-            options.patch_voxels / (2 * PATCH_RADIUS),
+            *view_arguments(cameras, stack, grid), distance, _voxel_list(near_band), *options.kernel_arguments()
         )
         rho = np.ones(grid.shape, np.float32)
         rho[near_band] = consistency_cost(score, options.sigma)

@@ -69,14 +69,12 @@ def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str)
     from ibmgpu.kernels.warp import graphcut as kernels
     from ibmgpu.kernels.warp._common import to_device
 
-    from ibmgpu.graphcut import PATCH_RADIUS, VoxelGrid, _dilate, neighbourhood
-    from ibmgpu.io.images import to_grey
-    from ibmgpu.visual_hull import index_projections
+    from ibmgpu.graphcut import VoxelGrid, _dilate, inside_distance, neighbourhood, view_arguments
 
     h = hull.grid.voxel_size
     occupancy = np.pad(hull.occupancy, 1)
     grid_shape = occupancy.shape
-    origin = hull.grid.origin - h
+    padded = VoxelGrid(hull.grid.origin - h, h, grid_shape)
     squared = np.zeros(grid_shape, np.float32)
     squared[occupancy] = np.inf
     passes = []
@@ -91,19 +89,21 @@ def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str)
         ]
         passes.append((tuple(others), [source, axis, length, others[1], *scratch], out))
         source = out
-    distance = to_device(np.sqrt(squared_distance(occupancy)), wp.float32, device)
+    distance = to_device(inside_distance(occupancy, backend="warp", device=device), wp.float32, device)
     voxels = np.argwhere(_dilate(energy.band)).astype(np.int32)
     n = len(voxels)
     photo_inputs = [
-        to_device(index_projections(scene.cameras, VoxelGrid(origin, h, grid_shape)), wp.float32, device),
-        to_device(np.stack([to_grey(image) for image in scene.images]), wp.float32, device),
-        to_device(np.array([(camera.center - origin) / h for camera in scene.cameras]), wp.vec3, device),
-        to_device(np.array([1.0 / (np.sqrt(c.K[0, 0] * c.K[1, 1]) * h) for c in scene.cameras]), wp.float32, device),
+        *(
+            to_device(array, dtype, device)
+            for array, dtype in zip(
+                view_arguments(scene.cameras, scene.images, padded),
+                (wp.float32, wp.float32, wp.vec3, wp.float32),
+                strict=True,
+            )
+        ),
         distance,
         to_device(voxels, wp.int32, device),
-        float(np.cos(np.radians(options.max_angle_deg))),
-        float(np.cos(np.radians(options.max_pair_angle_deg))),
-        float(options.patch_voxels / (2 * PATCH_RADIUS)),
+        *options.kernel_arguments(),
     ]
     photo_outputs = [wp.empty(n, dtype=wp.float32, device=device), wp.empty(n, dtype=wp.int32, device=device)]
     offsets, factors = neighbourhood(options.connectivity)
@@ -120,12 +120,6 @@ def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str)
         )
 
     return launch
-
-
-def squared_distance(occupancy: np.ndarray) -> np.ndarray:
-    from ibmgpu.graphcut import inside_distance
-
-    return inside_distance(occupancy, backend="auto") ** 2
 
 
 def run(device: str, sizes, reference_size: int, repeats: int) -> list[Timing]:

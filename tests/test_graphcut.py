@@ -6,10 +6,9 @@ import scipy.ndimage
 
 import ibmgpu
 from ibmgpu import backends
-from ibmgpu.graphcut import GraphCutOptions, inside_distance, neighbourhood, volumetric_graph_cut
-from ibmgpu.io.images import to_grey
+from ibmgpu.graphcut import GraphCutOptions, inside_distance, neighbourhood, view_arguments, volumetric_graph_cut
 from ibmgpu.synthetic import SyntheticScene, chamfer_distance, render, ring_cameras, solid_by_name
-from ibmgpu.visual_hull import index_projections, visual_hull
+from ibmgpu.visual_hull import visual_hull
 
 
 @pytest.fixture(scope="module")
@@ -45,11 +44,8 @@ def test_energy_kernels_match_the_reference(backend_device, concave):
     grid = hull.grid
     distance = inside_distance(hull.occupancy, backend="numpy")
     voxels = np.argwhere(hull.occupancy & (distance <= 4)).astype(np.int32)
-    Q = index_projections(scene.cameras, grid)
-    centres = np.array([(c.center - grid.origin) / grid.voxel_size for c in scene.cameras])
-    pixel_size = np.array([1 / (np.sqrt(c.K[0, 0] * c.K[1, 1]) * grid.voxel_size) for c in scene.cameras])
-    grey = np.stack([to_grey(image) for image in scene.images])
-    arguments = (Q, grey, centres, pixel_size, distance, voxels, np.cos(np.radians(60)), np.cos(np.radians(40)), 0.5)
+    views = view_arguments(scene.cameras, scene.images, grid)
+    arguments = (*views, distance, voxels, np.cos(np.radians(60)), np.cos(np.radians(40)), 0.5)
     score, used = backends.resolve("photo_consistency", backend, device)(*arguments)
     ref_score, ref_used = backends.resolve("photo_consistency", "numpy", "cpu")(*arguments)
     # a view sits on the angle or image-border test only by float32 rounding: allow a few such voxels
