@@ -17,7 +17,6 @@ import torch_peers  # noqa: E402
 from harness import (  # noqa: E402
     Timing,
     benchmark_arguments,
-    result_tag,
     runnable_backends,
     synchronize,
     time_call,
@@ -104,8 +103,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     sizes = (256, 2_000, 20_000) if args.quick else (2_048, 20_000, 1_000_000)
     timings = run(args.device, *sizes, repeats=2 if args.quick else 5)
-    gpu = args.device != "cpu"
-    write_results("geometry", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", result_tag(args))
+    write_results("geometry", timings, args)
     return 0
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, result_tag, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 from ibmgpu.graphcut import GraphCutOptions, graph_cut_energy, minimum_cut  # noqa: E402
 from ibmgpu.synthetic import SyntheticScene, render, ring_cameras, solid_by_name  # noqa: E402
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
     else:
         sizes, reference_size = [48, 96], 48
     timings = run(args.device, sizes, reference_size, repeats=2 if args.quick else 3)
-    write_results("graphcut", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", result_tag(args))
+    write_results("graphcut", timings, args)
     return 0
 
 

@@ -13,7 +13,7 @@ from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, result_tag, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         coloring_sizes, carving_sizes = [64, 128], [32, 64]
     print(HISTORICAL)
     timings = run(args.device, coloring_sizes, carving_sizes, repeats=2 if args.quick else 3)
-    write_results("photo", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", result_tag(args))
+    write_results("photo", timings, args)
     print(HISTORICAL)
     return 0
 

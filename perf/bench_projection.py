@@ -18,7 +18,6 @@ import torch_peers  # noqa: E402
 from harness import (  # noqa: E402
     Timing,
     benchmark_arguments,
-    result_tag,
     runnable_backends,
     synchronize,
     time_call,
@@ -79,8 +78,7 @@ def run(device: str, quick: bool) -> list[Timing]:
 def main(argv=None) -> int:
     parser = benchmark_arguments(__doc__)
     args = parser.parse_args(argv)
-    baseline = "numpy-by-hand" if args.device == "cpu" else "ibmgpu-warp"
-    write_results("projection", run(args.device, args.quick), baseline, result_tag(args))
+    write_results("projection", run(args.device, args.quick), args, cpu_baseline="numpy-by-hand")
     return 0
 
 

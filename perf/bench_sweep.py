@@ -19,7 +19,6 @@ import torch_peers  # noqa: E402
 from harness import (  # noqa: E402
     Timing,
     benchmark_arguments,
-    result_tag,
     runnable_backends,
     synchronize,
     time_call,
@@ -120,7 +119,7 @@ def main(argv=None) -> int:
     else:
         width, height, planes = 640, 480, ([64, 256] if gpu else [32, 64])
     timings = run(args.device, width, height, planes, repeats=2 if args.quick else 3)
-    write_results("sweep", timings, "ibmgpu-numpy" if not gpu else "ibmgpu-warp", result_tag(args))
+    write_results("sweep", timings, args)
     return 0
 
 

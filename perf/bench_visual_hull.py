@@ -18,7 +18,6 @@ import torch_peers  # noqa: E402
 from harness import (  # noqa: E402
     Timing,
     benchmark_arguments,
-    result_tag,
     runnable_backends,
     synchronize,
     time_call,
@@ -185,12 +184,7 @@ def main(argv=None) -> int:
         [int(n) for n in octree.split(",")],
         repeats=3 if args.quick else 5,
     )
-    write_results(
-        f"visual_hull-{args.scene}",
-        timings,
-        "numpy-by-hand" if not gpu else "ibmgpu-warp",
-        result_tag(args),
-    )
+    write_results(f"visual_hull-{args.scene}", timings, args, cpu_baseline="numpy-by-hand")
     return 0
 
 

@@ -182,11 +182,13 @@ def markdown_table(timings: list[Timing], baseline: str) -> str:
     return "\n".join(rows)
 
 
-def write_results(family: str, timings: list[Timing], baseline: str, device_tag: str) -> Path:
-    """Write the JSON record and the markdown table; print the table. Returns the JSON path."""
+def write_results(family: str, timings: list[Timing], args, cpu_baseline: str = "ibmgpu-numpy") -> Path:
+    """Write the JSON record and the markdown table of a run with ``args`` (``--device``, ``--quick``); print the
+    table. Ratios are to ``cpu_baseline`` on the CPU and to Warp on a GPU. Returns the JSON path."""
     RESULTS.mkdir(parents=True, exist_ok=True)
     meta = machine()
-    stem = f"{family}-{meta['host']}-{device_tag}"
+    baseline = cpu_baseline if args.device == "cpu" else "ibmgpu-warp"
+    stem = f"{family}-{meta['host']}-{result_tag(args)}"
     record = {"family": family, "machine": meta, "timings": [asdict(t) | {"throughput": t.throughput} for t in timings]}
     path = RESULTS / f"{stem}.json"
     path.write_text(json.dumps(record, indent=2) + "\n")
