@@ -7,7 +7,7 @@ from . import silhouettes
 from .backends import available as available_backends
 from .calibration import calibrate_from_points, calibrate_planar, calibrate_stereo
 from .camera import Camera
-from .errors import BackendUnavailableError, MemoryBudgetError, SceneFormatError
+from .errors import BackendUnavailableError, InputError, MemoryBudgetError, SceneFormatError
 from .geometry import ransac, recover_pose, rectify_pair, triangulate_points
 from .graphcut import GraphCutOptions, GraphCutResult, volumetric_graph_cut
 from .grid import Volume, VoxelGrid, common_view_box, silhouette_box
@@ -23,6 +23,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "BackendUnavailableError",
+    "InputError",
     "Camera",
     "MemoryBudgetError",
     "Scene",

@@ -18,7 +18,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .errors import BackendUnavailableError
+from .errors import BackendUnavailableError, InputError
 
 BACKENDS = ("numpy", "warp", "taichi")
 ACCELERATED_BACKENDS = ("warp", "taichi")
@@ -75,7 +75,7 @@ def parse_device(device: str | Device) -> Device:
         return Device("cuda", 0)
     if text.startswith("cuda:") and text[5:].isdigit():
         return Device("cuda", int(text[5:]))
-    raise ValueError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
+    raise InputError(f"device must be 'cpu', 'cuda' or 'cuda:N', got {device!r}")
 
 
 @functools.cache
@@ -135,7 +135,7 @@ def start_backend(backend: str, device: str | Device) -> None:
     """Start ``backend`` on ``device`` (idempotent), or raise BackendUnavailableError naming what is available."""
     dev = parse_device(device)
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(BACKENDS)} or 'auto', got {backend!r}")
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)} or 'auto', got {backend!r}")
     if backend == "numpy":
         if dev.kind != "cpu":
             raise BackendUnavailableError(f"backend 'numpy' runs on the CPU only, not {dev}; {_available_text()}")
@@ -197,7 +197,7 @@ def resolve(operation: str, backend: str = "auto", device: str | Device = "cpu")
         BackendUnavailableError: the backend or device cannot run here (the message lists what can).
     """
     if operation not in OPERATIONS:
-        raise ValueError(f"unknown operation {operation!r}; registered: {', '.join(sorted(OPERATIONS))}")
+        raise InputError(f"unknown operation {operation!r}; registered: {', '.join(sorted(OPERATIONS))}")
     dev = parse_device(device)
     name = choose_backend(backend, dev, operation)
     module = importlib.import_module(f"ibmgpu.kernels.{name}.{OPERATIONS[operation]}")

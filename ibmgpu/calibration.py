@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Camera
+from .errors import InputError
 from .optimize import levenberg_marquardt
 from .projective import dlt_rows, homogeneous, homography_dlt, normalising_transform, null_vector
 
@@ -28,13 +29,13 @@ def resection_dlt(X: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """
     X, pixels = np.asarray(X, np.float64), np.asarray(pixels, np.float64)
     if X.ndim != 2 or X.shape[1] != 3 or pixels.shape != (len(X), 2):
-        raise ValueError(f"need (N, 3) points and (N, 2) pixels, got {X.shape} and {pixels.shape}")
+        raise InputError(f"need (N, 3) points and (N, 2) pixels, got {X.shape} and {pixels.shape}")
     if len(X) < 6:
-        raise ValueError(f"resection needs at least 6 correspondences, got {len(X)}")
+        raise InputError(f"resection needs at least 6 correspondences, got {len(X)}")
     centred = X - X.mean(axis=0)
     singular = np.linalg.svd(centred, compute_uv=False)
     if singular[2] <= 1e-9 * singular[0]:
-        raise ValueError("the 3D points are coplanar (or collinear): DLT resection needs points spanning 3D")
+        raise InputError("the 3D points are coplanar (or collinear): DLT resection needs points spanning 3D")
     TX, Tx = normalising_transform(X), normalising_transform(pixels)
     Xn = homogeneous(X) @ TX.T
     xn = homogeneous(pixels) @ Tx.T
@@ -121,7 +122,7 @@ def project(K: np.ndarray, dist: np.ndarray, R: np.ndarray, t: np.ndarray, X: np
 def intrinsics_from_homographies(homographies: Sequence[np.ndarray]) -> np.ndarray:
     """Zhang's closed form: K (3, 3) from >= 3 plane-to-image homographies (the image of the absolute conic)."""
     if len(homographies) < 3:
-        raise ValueError(f"Zhang's closed form needs at least 3 views of the plane, got {len(homographies)}")
+        raise InputError(f"Zhang's closed form needs at least 3 views of the plane, got {len(homographies)}")
 
     def v(H, i, j):
         h_i, h_j = H[:, i], H[:, j]
@@ -145,7 +146,7 @@ def intrinsics_from_homographies(homographies: Sequence[np.ndarray]) -> np.ndarr
     v0 = (B12 * B13 - B11 * B23) / (B11 * B22 - B12 * B12)
     lam = B33 - (B13 * B13 + v0 * (B12 * B13 - B11 * B23)) / B11
     if lam / B11 <= 0 or lam * B11 / (B11 * B22 - B12 * B12) <= 0:
-        raise ValueError("Zhang's closed form found no real focal length: the homographies are inconsistent")
+        raise InputError("Zhang's closed form found no real focal length: the homographies are inconsistent")
     alpha = np.sqrt(lam / B11)
     beta = np.sqrt(lam * B11 / (B11 * B22 - B12 * B12))
     gamma = -B12 * alpha * alpha * beta / lam
@@ -225,11 +226,11 @@ def calibrate_planar(
     """
     board = np.asarray(board, np.float64)
     if board.ndim != 2 or board.shape[1] != 3 or np.any(np.abs(board[:, 2]) > 0):
-        raise ValueError("the board must be (M, 3) points on the plane z = 0")
+        raise InputError("the board must be (M, 3) points on the plane z = 0")
     views = [np.asarray(v, np.float64) for v in views]
     for index, v in enumerate(views):
         if v.shape != (len(board), 2):
-            raise ValueError(f"view {index}: {v.shape} pixels for a board of {len(board)} points")
+            raise InputError(f"view {index}: {v.shape} pixels for a board of {len(board)} points")
     homographies = [homography_dlt(board[:, :2], v) for v in views]
     K = intrinsics_from_homographies(homographies)
     if not skew:
@@ -282,7 +283,7 @@ def calibrate_from_points(
     width, height = image_size
     start = Camera.from_P(P, width=width, height=height)
     if start.cheirality < 0:
-        raise ValueError("the points are behind the camera the DLT found: check the correspondences")
+        raise InputError("the points are behind the camera the DLT found: check the correspondences")
     n_dist = N_DISTORTION if distortion else 0
     X, pixels = np.asarray(X, np.float64), np.asarray(pixels, np.float64)
 
@@ -330,7 +331,7 @@ def calibrate_stereo(
     averaged by SVD, translation by the mean) and refined by Levenberg-Marquardt over it and the left board poses
     on both cameras' reprojection errors, intrinsics fixed (OpenCV's ``CALIB_FIX_INTRINSIC``)."""
     if len(left_views) != len(right_views):
-        raise ValueError(f"{len(left_views)} left views but {len(right_views)} right views: pairs are needed")
+        raise InputError(f"{len(left_views)} left views but {len(right_views)} right views: pairs are needed")
     left = calibrate_planar(board, left_views, image_size)
     right = calibrate_planar(board, right_views, image_size)
     relative = [Rr @ Rl.T for Rl, Rr in zip(left.rotations, right.rotations, strict=True)]

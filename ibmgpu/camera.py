@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import InputError
+
 _ROTATION_TOL = (
     1e-4  # |R^T R - I|, |det R - 1| allowed: Middlebury files print R to ~1e-6 orthonormality; kept as given
 )
@@ -24,9 +26,9 @@ _ROTATION_TOL = (
 def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     array = np.asarray(value, dtype=np.float64)
     if array.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {array.shape}")
+        raise InputError(f"{name} must have shape {shape}, got {array.shape}")
     if not np.all(np.isfinite(array)):
-        raise ValueError(f"{name} contains NaN or infinity: {array.tolist()}")
+        raise InputError(f"{name} contains NaN or infinity: {array.tolist()}")
     return array
 
 
@@ -76,29 +78,29 @@ class Camera:
         R = _as_matrix("R", self.R, (3, 3))
         t = _as_matrix("t", np.ravel(self.t) if np.ndim(self.t) == 2 else self.t, (3,))
         if np.any(np.abs(np.tril(K, -1)) > 1e-12 * max(1.0, np.abs(K).max())):
-            raise ValueError(f"K must be upper triangular (OpenCV convention), got {K.tolist()}")
+            raise InputError(f"K must be upper triangular (OpenCV convention), got {K.tolist()}")
         if K[2, 2] == 0 or K[0, 0] / K[2, 2] <= 0 or K[1, 1] / K[2, 2] <= 0:
-            raise ValueError(f"K must have positive focal lengths and K[2, 2] != 0, got {K.tolist()}")
+            raise InputError(f"K must have positive focal lengths and K[2, 2] != 0, got {K.tolist()}")
         K = K / K[2, 2]
         with np.errstate(over="ignore", invalid="ignore"):  # a huge R overflows to inf: refused just below
             orthogonality = np.abs(R.T @ R - np.eye(3)).max()
         if not orthogonality <= _ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > _ROTATION_TOL:
-            raise ValueError(
+            raise InputError(
                 f"R is not a rotation (|R^T R - I| = {orthogonality:.2e}, det R = {np.linalg.det(R):.6f}); "
                 "pass an orthonormal matrix with det +1, or build the camera with Camera.from_P"
             )
         for name in ("width", "height"):
             value = getattr(self, name)
             if value is not None and (int(value) != value or value <= 0):
-                raise ValueError(f"{name} must be a positive integer or None, got {value!r}")
+                raise InputError(f"{name} must be a positive integer or None, got {value!r}")
         if self.cheirality not in (1, -1):
-            raise ValueError(f"cheirality must be +1 or -1, got {self.cheirality!r}")
+            raise InputError(f"cheirality must be +1 or -1, got {self.cheirality!r}")
         for name, value in (("K", K), ("R", R), ("t", t)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
         P = self.cheirality * (K @ np.hstack([R, t[:, None]]))
         if not np.all(np.isfinite(P)):
-            raise ValueError(f"K [R | t] overflows float64 (t = {t.tolist()}): rescale the scene")
+            raise InputError(f"K [R | t] overflows float64 (t = {t.tolist()}): rescale the scene")
         P.setflags(write=False)
         object.__setattr__(self, "_P", P)
 
@@ -117,7 +119,7 @@ class Camera:
         P = _as_matrix("P", P, (3, 4))
         M = P[:, :3]
         if np.linalg.matrix_rank(M, tol=1e-12 * np.abs(M).max()) < 3:
-            raise ValueError(f"P must have a rank-3 left 3x3 block to be a finite camera, got {P.tolist()}")
+            raise InputError(f"P must have a rank-3 left 3x3 block to be a finite camera, got {P.tolist()}")
         K, R, scale = rq_decompose(M)
         t = np.linalg.solve(scale * K, P[:, 3])  # P = scale K [R | t]
         return cls(K, R, t, width=width, height=height, cheirality=1 if scale > 0 else -1)
@@ -161,7 +163,7 @@ class Camera:
         single = X.ndim == 1
         X = np.atleast_2d(X)
         if X.shape[-1] != 3:
-            raise ValueError(f"X must have shape (N, 3), got {X.shape}")
+            raise InputError(f"X must have shape (N, 3), got {X.shape}")
         homogeneous = X @ self._P[:, :3].T + self._P[:, 3]
         depth = homogeneous[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -184,14 +186,14 @@ class Camera:
             (4 or 5, 4) float64 rows ``(a, b, c, d)``; a world point X is inside when ``a X + d >= 0`` for every row.
         """
         if self.image_size is None:
-            raise ValueError("frustum_planes needs the image size: build the camera with width= and height=")
+            raise InputError("frustum_planes needs the image size: build the camera with width= and height=")
         width, height = self.image_size
         return image_rectangle_planes(self, -0.5, -0.5, width - 0.5, height - 0.5, near=near)
 
     def frustum_corners(self, near: float, far: float) -> np.ndarray:
         """(8, 3) world corners of the view frustum between depths near and far (near corners first)."""
         if self.image_size is None:
-            raise ValueError("frustum_corners needs the image size: build the camera with width= and height=")
+            raise InputError("frustum_corners needs the image size: build the camera with width= and height=")
         width, height = self.image_size
         corners = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
         return np.vstack([self.backproject(corners, np.full(4, d)) for d in (near, far)])
@@ -260,11 +262,11 @@ def look_at(center, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]
     center, target, up = (np.asarray(a, dtype=np.float64) for a in (center, target, up))
     z = target - center
     if np.linalg.norm(z) == 0:
-        raise ValueError("look_at: centre and target coincide")
+        raise InputError("look_at: centre and target coincide")
     z /= np.linalg.norm(z)
     x = np.cross(z, up)
     if np.linalg.norm(x) < 1e-9:
-        raise ValueError("look_at: the viewing direction is parallel to up; choose another up vector")
+        raise InputError("look_at: the viewing direction is parallel to up; choose another up vector")
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R = np.stack([x, y, z])

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from . import backends
-from .errors import BackendUnavailableError, MemoryBudgetError, SceneFormatError
+from .errors import BackendUnavailableError, InputError, MemoryBudgetError
 from .mesh import MESH_SUFFIXES
 
 DEMO_SCENE = "dinoSparseRing"
@@ -86,10 +86,10 @@ def parse_views(text: str | None, n_views: int) -> list[int] | None:
             else:
                 views.append(int(part))
         except ValueError:
-            raise ValueError(f"--views must be a list like 0,3,5 or 0-7, got {text!r}") from None
+            raise InputError(f"--views must be a list like 0,3,5 or 0-7, got {text!r}") from None
     bad = [v for v in views if not 0 <= v < n_views]
     if bad:
-        raise ValueError(f"--views {bad} do not exist: the scene has views 0..{n_views - 1}")
+        raise InputError(f"--views {bad} do not exist: the scene has views 0..{n_views - 1}")
     return views
 
 
@@ -104,10 +104,10 @@ def scene_silhouettes(scene, method: str | None, background: str | None, progres
     images = _progress(scene.images, progress, f"silhouettes ({method})")
     if method == "background":
         if background is None:
-            raise ValueError("--silhouettes background needs --background FOLDER (frames of the empty scene)")
+            raise InputError("--silhouettes background needs --background FOLDER (frames of the empty scene)")
         frames = folder_images(background)
         if len(frames) < 2:
-            raise ValueError(f"--background {background}: needs at least 2 images of the empty scene")
+            raise InputError(f"--background {background}: needs at least 2 images of the empty scene")
         model = BackgroundModel.fit([read_rgb(path) for path in frames])
         return compute_silhouettes(images, method, background=model)
     return compute_silhouettes(images, method)
@@ -127,7 +127,7 @@ def scene_box(args, cameras, masks) -> tuple[np.ndarray, np.ndarray]:
     if args.bbox is not None:
         lo, hi = np.array(args.bbox[:3], dtype=float), np.array(args.bbox[3:], dtype=float)
         if np.any(hi <= lo):
-            raise ValueError(f"--bbox needs X0 Y0 Z0 X1 Y1 Z1 with X1 > X0 etc., got {args.bbox}")
+            raise InputError(f"--bbox needs X0 Y0 Z0 X1 Y1 Z1 with X1 > X0 etc., got {args.bbox}")
         return lo, hi
     return silhouette_box(cameras, masks, margin=0.05)
 
@@ -173,9 +173,9 @@ def volume_colors_at(volume, points: np.ndarray) -> np.ndarray:
 
 def _check_output(path: Path, allowed: tuple[str, ...]) -> None:
     if path.suffix.lower() not in allowed:
-        raise ValueError(f"--out {path}: unknown extension, expected one of {', '.join(allowed)}")
+        raise InputError(f"--out {path}: unknown extension, expected one of {', '.join(allowed)}")
     if not path.parent.exists():
-        raise ValueError(f"--out {path}: folder {path.parent} does not exist")
+        raise InputError(f"--out {path}: folder {path.parent} does not exist")
 
 
 def compute_hull(scene, args):
@@ -315,7 +315,7 @@ def cmd_photo(args: argparse.Namespace) -> int:
     out = Path(args.out)
     _check_output(out, (".npz", *MESH_SUFFIXES))
     if args.points and out.suffix.lower() != ".ply":
-        raise ValueError("--points writes a .ply point cloud")
+        raise InputError("--points writes a .ply point cloud")
     if args.render:
         _check_output(Path(args.render), (".png",))
     run_photo(load_scene(args.scene), args, out)
@@ -350,13 +350,13 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         if args.depth_range is not None:
             return tuple(args.depth_range)
         if masks is None and args.bbox is None:
-            raise ValueError("give --depth-range NEAR FAR (or --bbox, or silhouettes to bound the scene)")
+            raise InputError("give --depth-range NEAR FAR (or --bbox, or silhouettes to bound the scene)")
         lo, hi = scene_box(args, scene.cameras, masks)
         return depth_range_of_box(scene.cameras[ref], lo, hi)
 
     refs = list(range(len(scene))) if args.fuse else [args.ref]
     if not args.fuse and not 0 <= args.ref < len(scene):
-        raise ValueError(f"--ref {args.ref} does not exist: the scene has views 0..{len(scene) - 1}")
+        raise InputError(f"--ref {args.ref} does not exist: the scene has views 0..{len(scene) - 1}")
     maps = []
     started = time.perf_counter()
     for ref in _progress(refs, not args.quiet and len(refs) > 1, "plane sweeps"):
@@ -466,9 +466,9 @@ def _board_size(text: str) -> tuple[int, int]:
     try:
         columns, rows = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise ValueError(f"--board must be COLUMNSxROWS inner corners, e.g. 9x6, got {text!r}") from None
+        raise InputError(f"--board must be COLUMNSxROWS inner corners, e.g. 9x6, got {text!r}") from None
     if columns < 2 or rows < 2:
-        raise ValueError(f"--board needs at least 2x2 inner corners, got {text!r}")
+        raise InputError(f"--board needs at least 2x2 inner corners, got {text!r}")
     return columns, rows
 
 
@@ -497,7 +497,7 @@ def _detect_corners(paths: list[Path], columns: int, rows: int, quiet: bool) -> 
         found = find_chessboard(read_rgb(path), columns, rows)
         (missing.append(path.name) if found is None else corners.append(found))
     if missing:
-        raise ValueError(f"no {columns}x{rows} chessboard found in {', '.join(missing)}: remove them or fix --board")
+        raise InputError(f"no {columns}x{rows} chessboard found in {', '.join(missing)}: remove them or fix --board")
     return corners
 
 
@@ -529,23 +529,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.render:
         _check_output(Path(args.render), (".png",))
     if args.square <= 0:
-        raise ValueError(f"--square must be positive, got {args.square}")
+        raise InputError(f"--square must be positive, got {args.square}")
     columns, rows = _board_size(args.board)
     board = chessboard_points(columns, rows, args.square)
     if args.stereo:
         if args.images:
-            raise ValueError("give either IMAGES or --stereo LEFT RIGHT, not both")
+            raise InputError("give either IMAGES or --stereo LEFT RIGHT, not both")
         left_paths, right_paths = _image_list([args.stereo[0]]), _image_list([args.stereo[1]])
         if len(left_paths) != len(right_paths):
-            raise ValueError(f"--stereo: {len(left_paths)} left images but {len(right_paths)} right images")
+            raise InputError(f"--stereo: {len(left_paths)} left images but {len(right_paths)} right images")
         paths = left_paths
     else:
         paths = _image_list(args.images)
     if len(paths) < 3:
-        raise ValueError(f"calibration needs at least 3 views of the board, got {len(paths)}")
+        raise InputError(f"calibration needs at least 3 views of the board, got {len(paths)}")
     sizes = {image_size(p) for p in paths + (right_paths if args.stereo else [])}
     if len(sizes) > 1:
-        raise ValueError(f"the images have different sizes: {sorted(sizes)}")
+        raise InputError(f"the images have different sizes: {sorted(sizes)}")
     size = sizes.pop()
     left = _detect_corners(paths, columns, rows, args.quiet)
     board_info = {"columns": columns, "rows": rows, "square": args.square}
@@ -769,7 +769,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
-    except (SceneFormatError, BackendUnavailableError, MemoryBudgetError, FileNotFoundError, ValueError) as error:
+    except (InputError, BackendUnavailableError, MemoryBudgetError, FileNotFoundError) as error:
         print(f"ibmgpu {args.verb}: error: {error}", file=sys.stderr)
         return 2
 

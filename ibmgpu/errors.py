@@ -5,7 +5,15 @@ from __future__ import annotations
 from pathlib import Path
 
 
-class SceneFormatError(ValueError):
+class InputError(ValueError):
+    """Bad input from the user (an argument, an option, a file's content): the message names it and the fix.
+
+    The CLI reports these (and their subclasses) as one line with exit status 2; any other exception is an
+    internal error, reported as such.
+    """
+
+
+class SceneFormatError(InputError):
     """A scene file or folder cannot be read: names the file and, for text formats, the 1-based line."""
 
     def __init__(self, message: str, path: str | Path | None = None, line: int | None = None):

@@ -13,6 +13,7 @@ from typing import Literal
 import numpy as np
 
 from . import backends
+from .errors import InputError
 from .kernels.numpy.geometry import model_errors
 from .projective import homogeneous, homography_dlt, normalising_transform, null_vector
 
@@ -24,11 +25,11 @@ KIND = {"fundamental": 0, "homography": 1}
 def _check_pairs(x1, x2, minimum: int, what: str) -> tuple[np.ndarray, np.ndarray]:
     x1, x2 = np.asarray(x1, np.float64), np.asarray(x2, np.float64)
     if x1.shape != x2.shape or x1.ndim != 2 or x1.shape[1] != 2:
-        raise ValueError(f"correspondences must be two (N, 2) arrays of one shape, got {x1.shape}, {x2.shape}")
+        raise InputError(f"correspondences must be two (N, 2) arrays of one shape, got {x1.shape}, {x2.shape}")
     if len(x1) < minimum:
-        raise ValueError(f"{what} needs at least {minimum} correspondences, got {len(x1)}")
+        raise InputError(f"{what} needs at least {minimum} correspondences, got {len(x1)}")
     if not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
-        raise ValueError("correspondences must be finite")
+        raise InputError("correspondences must be finite")
     return x1, x2
 
 
@@ -82,13 +83,13 @@ def ransac(
         ValueError: too few or non-finite correspondences, a bad threshold or confidence, no non-degenerate sample.
     """
     if model not in MINIMAL:
-        raise ValueError(f"model must be 'fundamental' or 'homography', got {model!r}")
+        raise InputError(f"model must be 'fundamental' or 'homography', got {model!r}")
     size = MINIMAL[model]
     x1, x2 = _check_pairs(x1, x2, size, f"RANSAC for a {model}")
     if not threshold > 0:
-        raise ValueError(f"threshold must be positive (pixels), got {threshold}")
+        raise InputError(f"threshold must be positive (pixels), got {threshold}")
     if not 0 < confidence < 1:
-        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+        raise InputError(f"confidence must be in (0, 1), got {confidence}")
     score = backends.resolve("score_hypotheses", backends.choose_backend(backend, device, "RANSAC"), device)
     rng = np.random.default_rng(seed)
     n = len(x1)
@@ -111,7 +112,7 @@ def ransac(
             ratio = counts[i] / n
             needed = _iterations_needed(ratio, size, confidence)
     if best is None or best_key[0] < size:
-        raise ValueError(f"RANSAC found no {model} supported by {size} correspondences: check the matches")
+        raise InputError(f"RANSAC found no {model} supported by {size} correspondences: check the matches")
     inliers = model_errors(best[None], x1, x2, KIND[model])[0] < threshold**2
     for _ in range(10):  # refit on the inliers while the consensus grows
         try:
@@ -235,12 +236,12 @@ def triangulate_points(
     P = np.asarray(projections, np.float64)
     pixels = np.asarray(pixels, np.float64)
     if P.ndim != 3 or P.shape[1:] != (3, 4):
-        raise ValueError(f"projections must be (V, 3, 4), got {P.shape}")
+        raise InputError(f"projections must be (V, 3, 4), got {P.shape}")
     if pixels.ndim != 3 or pixels.shape[1:] != (len(P), 2):
-        raise ValueError(f"pixels must be (N, {len(P)}, 2), got {pixels.shape}")
+        raise InputError(f"pixels must be (N, {len(P)}, 2), got {pixels.shape}")
     visible = np.ones(pixels.shape[:2], bool) if visible is None else np.asarray(visible, bool)
     if method not in TRIANGULATION_METHODS:
-        raise ValueError(f"method must be linear, midpoint or nonlinear, got {method!r}")
+        raise InputError(f"method must be linear, midpoint or nonlinear, got {method!r}")
     name = backends.choose_backend(backend, device, "triangulation")
     triangulate = backends.resolve("triangulate", name, device)
     return triangulate(P, pixels, visible.astype(np.uint8), TRIANGULATION_METHODS[method], int(iterations))
@@ -305,14 +306,14 @@ def rectify_pair(left, right) -> RectifiedPair:
     from .camera import Camera
 
     if left.cheirality < 0 or right.cheirality < 0:
-        raise ValueError("rectification needs proper cameras (a mirror-image calibration has cheirality -1)")
+        raise InputError("rectification needs proper cameras (a mirror-image calibration has cheirality -1)")
     baseline = right.center - left.center
     if np.linalg.norm(baseline) <= 1e-12 * max(1.0, np.linalg.norm(left.center)):
-        raise ValueError("the two cameras share a centre: there is no baseline to rectify along")
+        raise InputError("the two cameras share a centre: there is no baseline to rectify along")
     x = baseline / np.linalg.norm(baseline)
     y = np.cross(left.R[2], x)
     if np.linalg.norm(y) < 1e-6:
-        raise ValueError("the baseline is along the optical axis: the epipoles are inside the images")
+        raise InputError("the baseline is along the optical axis: the epipoles are inside the images")
     y /= np.linalg.norm(y)
     R = np.stack([x, y, np.cross(x, y)])
     K = (left.K + right.K) / 2

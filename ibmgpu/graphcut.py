@@ -22,6 +22,7 @@ import numpy as np
 
 from . import backends
 from .camera import Camera
+from .errors import InputError
 from .grid import Volume, VoxelGrid
 from .io.images import to_grey
 from .kernels.numpy.graphcut import PATCH_RADIUS, neighbour_slices
@@ -68,19 +69,19 @@ class GraphCutOptions:
 
     def validate(self, grid: VoxelGrid) -> None:
         if self.offset is not None and (not np.isfinite(self.offset) or self.offset < grid.voxel_size):
-            raise ValueError(f"offset must be at least one voxel ({grid.voxel_size:.4g}), got {self.offset}")
+            raise InputError(f"offset must be at least one voxel ({grid.voxel_size:.4g}), got {self.offset}")
         if not np.isfinite(self.balloon) or self.balloon < 0:
-            raise ValueError(f"the ballooning term lambda must be >= 0, got {self.balloon}")
+            raise InputError(f"the ballooning term lambda must be >= 0, got {self.balloon}")
         if not np.isfinite(self.sigma) or self.sigma <= 0:
-            raise ValueError(f"sigma must be positive, got {self.sigma}")
+            raise InputError(f"sigma must be positive, got {self.sigma}")
         if not 0 < self.max_angle_deg < 90:
-            raise ValueError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
+            raise InputError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
         if not 0 < self.max_pair_angle_deg < 180:
-            raise ValueError(f"max_pair_angle_deg must be in (0, 180), got {self.max_pair_angle_deg}")
+            raise InputError(f"max_pair_angle_deg must be in (0, 180), got {self.max_pair_angle_deg}")
         if self.connectivity not in (6, 26):
-            raise ValueError(f"connectivity must be 6 or 26, got {self.connectivity!r}")
+            raise InputError(f"connectivity must be 6 or 26, got {self.connectivity!r}")
         if not np.isfinite(self.patch_voxels) or self.patch_voxels < 0:
-            raise ValueError(f"patch_voxels must be >= 0, got {self.patch_voxels}")
+            raise InputError(f"patch_voxels must be >= 0, got {self.patch_voxels}")
 
     def kernel_arguments(self) -> tuple[float, float, float]:
         """(cos_max_angle, cos_pair_angle, min_spacing) of the ``photo_consistency`` kernels."""
@@ -168,7 +169,7 @@ def neighbourhood(connectivity: int) -> tuple[np.ndarray, np.ndarray]:
     6-connectivity that is ``4/3 pi``, Vogiatzis et al.'s weight.
     """
     if connectivity not in (6, 26):
-        raise ValueError(f"connectivity must be 6 or 26, got {connectivity!r}")
+        raise InputError(f"connectivity must be 6 or 26, got {connectivity!r}")
     steps = [np.array(o) for o in np.ndindex(3, 3, 3)]
     offsets = [o - 1 for o in steps if (o - 1).any()]
     if connectivity == 6:
@@ -294,7 +295,7 @@ def graph_cut_energy(
     """
     options.validate(hull.grid)
     if hull.n_occupied == 0:
-        raise ValueError("the visual hull is empty: nothing to cut")
+        raise InputError("the visual hull is empty: nothing to cut")
     stack = stack_images(cameras, images)
     check_allocation(
         int(np.prod(np.add(hull.grid.shape, 2))) * GRID_BYTES_PER_VOXEL,
@@ -312,7 +313,7 @@ def graph_cut_energy(
     deepest = float(distance.max())
     offset = max(DEFAULT_OFFSET_SHARE * deepest, 1.0) if options.offset is None else options.offset / h
     if deepest <= offset:
-        raise ValueError(
+        raise InputError(
             f"the offset ({offset * h:.4g}, {offset:.1f} voxels) is as thick as the hull "
             f"(its deepest voxel is {deepest * h:.4g} below the surface): nothing would stay inside"
         )

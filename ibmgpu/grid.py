@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera, image_rectangle_planes
+from .errors import InputError
 from .memory import check_allocation
 
 
@@ -35,13 +36,13 @@ class VoxelGrid:
     def __post_init__(self):
         origin = np.asarray(self.origin, dtype=np.float64).reshape(-1)
         if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-            raise ValueError(f"origin must be 3 finite numbers, got {self.origin!r}")
+            raise InputError(f"origin must be 3 finite numbers, got {self.origin!r}")
         voxel_size = float(self.voxel_size)
         if not np.isfinite(voxel_size) or voxel_size <= 0:
-            raise ValueError(f"voxel_size must be a positive finite number, got {self.voxel_size!r}")
+            raise InputError(f"voxel_size must be a positive finite number, got {self.voxel_size!r}")
         shape = tuple(int(n) for n in self.shape)
         if len(shape) != 3 or any(n <= 0 for n in shape) or any(n != m for n, m in zip(shape, self.shape, strict=True)):
-            raise ValueError(f"shape must be 3 positive integers, got {self.shape!r}")
+            raise InputError(f"shape must be 3 positive integers, got {self.shape!r}")
         origin.setflags(write=False)
         object.__setattr__(self, "origin", origin)
         object.__setattr__(self, "voxel_size", voxel_size)
@@ -56,11 +57,11 @@ class VoxelGrid:
         """
         lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
         if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise ValueError(f"bbox corners must be 3 finite numbers each, got {lo!r}, {hi!r}")
+            raise InputError(f"bbox corners must be 3 finite numbers each, got {lo!r}, {hi!r}")
         if np.any(hi <= lo):
-            raise ValueError(f"bbox must have hi > lo on every axis, got lo={lo.tolist()} hi={hi.tolist()}")
+            raise InputError(f"bbox must have hi > lo on every axis, got lo={lo.tolist()} hi={hi.tolist()}")
         if int(resolution) != resolution or resolution < 1:
-            raise ValueError(f"resolution must be a positive integer, got {resolution!r}")
+            raise InputError(f"resolution must be a positive integer, got {resolution!r}")
         extent = hi - lo
         voxel_size = float(extent.max() / resolution)
         shape = np.maximum(1, np.ceil(extent / voxel_size - 1e-9)).astype(int)
@@ -121,19 +122,19 @@ class Volume:
         shape = self.grid.shape
         self.occupancy = np.asarray(self.occupancy)
         if self.occupancy.shape != shape or self.occupancy.dtype != bool:
-            raise ValueError(
+            raise InputError(
                 f"occupancy must be bool of shape {shape}, got {self.occupancy.dtype} {self.occupancy.shape}"
             )
         if self.colors is not None:
             self.colors = np.asarray(self.colors)
             if self.colors.shape != (*shape, 3) or self.colors.dtype != np.uint8:
-                raise ValueError(
+                raise InputError(
                     f"colors must be uint8 of shape {(*shape, 3)}, got {self.colors.dtype} {self.colors.shape}"
                 )
         if self.score is not None:
             self.score = np.asarray(self.score, dtype=np.float32)
             if self.score.shape != shape:
-                raise ValueError(f"score must have shape {shape}, got {self.score.shape}")
+                raise InputError(f"score must have shape {shape}, got {self.score.shape}")
 
     @property
     def n_occupied(self) -> int:
@@ -180,10 +181,10 @@ class Volume:
         with np.load(path) as data:
             missing = [key for key in ("occupancy", "origin", "voxel_size") if key not in data]
             if missing:
-                raise ValueError(f"{path}: not an ibmgpu grid file, missing keys {missing}")
+                raise InputError(f"{path}: not an ibmgpu grid file, missing keys {missing}")
             occupancy = data["occupancy"]
             if occupancy.ndim != 3:
-                raise ValueError(f"{path}: occupancy must be 3-D, got shape {occupancy.shape}")
+                raise InputError(f"{path}: occupancy must be 3-D, got shape {occupancy.shape}")
             try:
                 grid = VoxelGrid(data["origin"], float(data["voxel_size"]), occupancy.shape)
                 return cls(
@@ -193,7 +194,7 @@ class Volume:
                     data["score"] if "score" in data else None,
                 )
             except ValueError as error:
-                raise ValueError(f"{path}: {error}") from None
+                raise InputError(f"{path}: {error}") from None
 
     def to_mesh(self, **options):
         """Marching-cubes surface of the occupancy (see :func:`ibmgpu.mesh.occupancy_to_mesh`)."""
@@ -216,9 +217,9 @@ def _box_of_halfspaces(planes: np.ndarray, what: str) -> tuple[np.ndarray, np.nd
             cost[axis] = sign
             result = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 3, method="highs")
             if result.status == 3:
-                raise ValueError(f"{what} is unbounded along axis {'xyz'[axis]}; pass an explicit bbox (--bbox)")
+                raise InputError(f"{what} is unbounded along axis {'xyz'[axis]}; pass an explicit bbox (--bbox)")
             if result.status != 0:
-                raise ValueError(f"{what} is empty (the views share no common volume); pass an explicit bbox (--bbox)")
+                raise InputError(f"{what} is empty (the views share no common volume); pass an explicit bbox (--bbox)")
             out[axis] = result.x[axis]
     return lo, hi
 
@@ -230,7 +231,7 @@ def common_view_box(cameras: Sequence[Camera], *, margin: float = 0.0) -> tuple[
         ValueError: a camera lacks an image size, or the intersection is empty or unbounded.
     """
     if not cameras:
-        raise ValueError("common_view_box needs at least one camera")
+        raise InputError("common_view_box needs at least one camera")
     planes = np.vstack([camera.frustum_planes() for camera in cameras])
     lo, hi = _box_of_halfspaces(planes, "the intersection of the camera frusta")
     pad = margin * (hi - lo)
@@ -252,15 +253,15 @@ def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> 
         ValueError: a mask is empty or of the wrong size, or the cones leave the box unbounded.
     """
     if len(cameras) != len(masks) or not cameras:
-        raise ValueError(f"silhouette_box: {len(cameras)} cameras but {len(masks)} masks")
+        raise InputError(f"silhouette_box: {len(cameras)} cameras but {len(masks)} masks")
     planes = []
     for view, camera in enumerate(cameras):
         mask = np.asarray(masks[view], dtype=bool)
         if mask.shape != (camera.height, camera.width):
-            raise ValueError(f"mask {view} has shape {mask.shape}, its camera is {camera.height}x{camera.width}")
+            raise InputError(f"mask {view} has shape {mask.shape}, its camera is {camera.height}x{camera.width}")
         rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
         if len(rows) == 0:
-            raise ValueError(f"mask {view} is empty: the object is not seen in that view; drop it (--views)")
+            raise InputError(f"mask {view} is empty: the object is not seen in that view; drop it (--views)")
         u0, u1, v0, v1 = cols[0] - 0.5, cols[-1] + 0.5, rows[0] - 0.5, rows[-1] + 0.5
         sides = image_rectangle_planes(camera, u0, v0, u1, v1)
         touches = [cols[0] == 0, cols[-1] == camera.width - 1, rows[0] == 0, rows[-1] == camera.height - 1]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-from .errors import MemoryBudgetError
+from .errors import InputError, MemoryBudgetError
 
 DEFAULT_FRACTION = 0.5  # of the memory available now
 _budget_override: int | None = None
@@ -36,7 +36,7 @@ def set_memory_budget(nbytes: int | None) -> None:
     """Set the budget in bytes for this process (None: back to the default)."""
     global _budget_override
     if nbytes is not None and nbytes <= 0:
-        raise ValueError(f"memory budget must be positive, got {nbytes}")
+        raise InputError(f"memory budget must be positive, got {nbytes}")
     _budget_override = None if nbytes is None else int(nbytes)
 
 

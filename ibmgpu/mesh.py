@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputError
 from .grid import Volume, VoxelGrid
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
@@ -36,9 +37,9 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
 
     values = np.asarray(values, dtype=np.float32)
     if values.shape != grid.shape:
-        raise ValueError(f"values must have the grid's shape {grid.shape}, got {values.shape}")
+        raise InputError(f"values must have the grid's shape {grid.shape}, got {values.shape}")
     if inside not in ("above", "below"):
-        raise ValueError(f"inside must be 'above' or 'below', got {inside!r}")
+        raise InputError(f"inside must be 'above' or 'below', got {inside!r}")
     field = values if inside == "above" else -values
     level = level if inside == "above" else -level
     outside = min(float(field.min()), level) - 1.0
@@ -86,7 +87,7 @@ def save_mesh(mesh, path: str | Path) -> None:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
-        raise ValueError(f"mesh file {path}: unknown format {suffix!r}, expected one of {', '.join(MESH_SUFFIXES)}")
+        raise InputError(f"mesh file {path}: unknown format {suffix!r}, expected one of {', '.join(MESH_SUFFIXES)}")
     _atomic_export(lambda name: mesh.export(name, file_type=suffix[1:]), path)
 
 
@@ -101,14 +102,14 @@ def save_points(points, path: str | Path, colors=None) -> None:
 
     path = Path(path)
     if path.suffix.lower() != ".ply":
-        raise ValueError(f"point cloud file {path}: points are written as .ply")
+        raise InputError(f"point cloud file {path}: points are written as .ply")
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+        raise InputError(f"points must have shape (N, 3), got {points.shape}")
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != points.shape or colors.dtype != np.uint8:
-            raise ValueError(f"colors must be uint8 of shape {points.shape}, got {colors.dtype} {colors.shape}")
+            raise InputError(f"colors must be uint8 of shape {points.shape}, got {colors.dtype} {colors.shape}")
         colors = np.hstack([colors, np.full((len(colors), 1), 255, np.uint8)])
     cloud = trimesh.PointCloud(points, colors=colors)
     _atomic_export(lambda name: cloud.export(name, file_type="ply"), path)
@@ -123,7 +124,7 @@ def render_mask(mesh, camera) -> np.ndarray:
     import cv2
 
     if camera.image_size is None:
-        raise ValueError("render_mask needs a camera with an image size")
+        raise InputError("render_mask needs a camera with an image size")
     width, height = camera.image_size
     image = np.zeros((height, width), np.uint8)
     if len(mesh.faces) == 0:

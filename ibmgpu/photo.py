@@ -18,6 +18,7 @@ import numpy as np
 
 from . import backends
 from .camera import Camera
+from .errors import InputError
 from .grid import Volume, VoxelGrid
 from .memory import check_allocation
 from .visual_hull import check_box_is_seen, index_projections, stack_silhouettes
@@ -56,15 +57,15 @@ class ConsistencyOptions:
 
     def validate(self) -> None:
         if self.test not in ("spread", "noise", "ncc"):
-            raise ValueError(f"test must be 'spread', 'noise' or 'ncc', got {self.test!r}")
+            raise InputError(f"test must be 'spread', 'noise' or 'ncc', got {self.test!r}")
         if not -1 <= self.min_ncc <= 1:
-            raise ValueError(f"min_ncc must be in [-1, 1], got {self.min_ncc}")
+            raise InputError(f"min_ncc must be in [-1, 1], got {self.min_ncc}")
         if not 0 < self.threshold <= 255:
-            raise ValueError(f"threshold must be in (0, 255] levels, got {self.threshold}")
+            raise InputError(f"threshold must be in (0, 255] levels, got {self.threshold}")
         if not 0 <= self.noise <= 255:
-            raise ValueError(f"noise must be in [0, 255] levels, got {self.noise}")
+            raise InputError(f"noise must be in [0, 255] levels, got {self.noise}")
         if isinstance(self.min_views, bool) or not isinstance(self.min_views, int | np.integer) or self.min_views < 1:
-            raise ValueError(f"min_views must be an integer >= 1, got {self.min_views!r}")
+            raise InputError(f"min_views must be an integer >= 1, got {self.min_views!r}")
 
     def consistent(self, spread: np.ndarray, n_views: np.ndarray, ncc=None, ncc_views=None) -> np.ndarray:
         """(N,) bool: voxels that pass (those seen by fewer than ``min_views`` views always pass)."""
@@ -103,21 +104,21 @@ class CarvingReport:
 def stack_images(cameras: Sequence[Camera], images) -> np.ndarray:
     """(V, H, W, 3) uint8 images checked against their cameras (one size for all views)."""
     if len(cameras) == 0:
-        raise ValueError("photo-consistency needs at least one view")
+        raise InputError("photo-consistency needs at least one view")
     if len(images) != len(cameras):
-        raise ValueError(f"{len(cameras)} cameras but {len(images)} images")
+        raise InputError(f"{len(cameras)} cameras but {len(images)} images")
     sizes = {camera.image_size for camera in cameras}
     if None in sizes:
-        raise ValueError("every camera needs its image size (width, height)")
+        raise InputError("every camera needs its image size (width, height)")
     if len(sizes) > 1:
-        raise ValueError(f"images of different sizes are not supported: the views have sizes {sorted(sizes)}")
+        raise InputError(f"images of different sizes are not supported: the views have sizes {sorted(sizes)}")
     width, height = sizes.pop()
     check_allocation(len(cameras) * height * width * 4, "image stack and occlusion maps")
     stack = np.empty((len(cameras), height, width, 3), np.uint8)
     for view in range(len(cameras)):
         image = np.asarray(images[view])
         if image.shape != (height, width, 3) or image.dtype != np.uint8:
-            raise ValueError(
+            raise InputError(
                 f"image {view} is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) uint8 RGB"
             )
         stack[view] = image
@@ -188,7 +189,7 @@ def separating_direction(cameras: Sequence[Camera], grid: VoxelGrid) -> np.ndarr
         method="highs",
     )
     if result.status != 0 or result.x[4] <= 1e-9 * np.abs(corners).max():
-        raise ValueError(
+        raise InputError(
             "the cameras violate the ordering constraint of voxel colouring: no plane separates all camera centres "
             "from the box (cameras surround the volume); use space carving, or a subset of views on one side "
             "(--views)"
@@ -327,9 +328,9 @@ def space_carving(
     else:
         occupancy = np.array(initial.occupancy if isinstance(initial, Volume) else initial, dtype=bool)
         if occupancy.shape != grid.shape:
-            raise ValueError(f"initial occupancy has shape {occupancy.shape}, the grid {grid.shape}")
+            raise InputError(f"initial occupancy has shape {occupancy.shape}, the grid {grid.shape}")
     if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
-        raise ValueError(f"max_rounds must be a positive integer, got {max_rounds!r}")
+        raise InputError(f"max_rounds must be a positive integer, got {max_rounds!r}")
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
     record = _ColourRecord(grid)
     report = CarvingReport()
@@ -344,7 +345,7 @@ def space_carving(
         if carved_this_round == 0:
             break
     if not occupancy.any():
-        raise ValueError(
+        raise InputError(
             "space carving removed every voxel: the threshold is too strict for these images (raise "
             "threshold) or the cameras do not agree with the images"
         )

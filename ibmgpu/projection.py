@@ -9,6 +9,7 @@ import numpy as np
 
 from . import backends
 from .camera import Camera, stack_projections
+from .errors import InputError
 from .memory import check_allocation
 
 Backend = Literal["numpy", "warp", "taichi", "auto"]
@@ -35,12 +36,12 @@ def project_points(
     """
     P = stack_projections(cameras) if not isinstance(cameras, np.ndarray) else np.asarray(cameras, dtype=np.float64)
     if P.ndim != 3 or P.shape[1:] != (3, 4):
-        raise ValueError(f"cameras must be a list of Camera or a (V, 3, 4) array, got shape {P.shape}")
+        raise InputError(f"cameras must be a list of Camera or a (V, 3, 4) array, got shape {P.shape}")
     X = np.ascontiguousarray(points, dtype=np.float64)
     if X.ndim != 2 or X.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {X.shape}")
+        raise InputError(f"points must have shape (N, 3), got {X.shape}")
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(X))):
-        raise ValueError("cameras and points must be finite (found NaN or infinity)")
+        raise InputError("cameras and points must be finite (found NaN or infinity)")
     check_allocation(P.shape[0] * X.shape[0] * 3 * 8, f"projection of {X.shape[0]} points through {P.shape[0]} views")
     implementation = backends.resolve("project_points", backend, device)
     return implementation(np.ascontiguousarray(P), X)

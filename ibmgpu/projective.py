@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import InputError
+
 
 def normalising_transform(points: np.ndarray) -> np.ndarray:
     """Hartley's similarity (d+1, d+1) moving (N, d) points to their centroid and mean distance sqrt(d)."""
@@ -13,7 +15,7 @@ def normalising_transform(points: np.ndarray) -> np.ndarray:
     centre = points.mean(axis=0)
     spread = np.mean(np.linalg.norm(points - centre, axis=1))
     if not np.isfinite(spread) or spread <= 0:
-        raise ValueError("the points all coincide: no normalisation (and no estimate) is possible")
+        raise InputError("the points all coincide: no normalisation (and no estimate) is possible")
     scale = np.sqrt(d) / spread
     T = np.eye(d + 1)
     T[:d, :d] *= scale
@@ -30,7 +32,7 @@ def null_vector(A: np.ndarray, unknowns: int, what: str) -> np.ndarray:
     """The right singular vector of the smallest singular value; refuses a rank-deficient system."""
     _, singular, Vt = np.linalg.svd(A)
     if len(singular) < unknowns - 1 or singular[unknowns - 2] <= 1e-10 * singular[0]:
-        raise ValueError(f"degenerate configuration for {what}: the points do not fix a unique solution")
+        raise InputError(f"degenerate configuration for {what}: the points do not fix a unique solution")
     return Vt[-1]
 
 
@@ -49,9 +51,9 @@ def homography_dlt(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(3, 3) homography ``target ~ H source`` from N >= 4 point pairs (N, 2), normalised DLT, ``H[2, 2] = 1``."""
     source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
     if source.shape != target.shape or source.ndim != 2 or source.shape[1] != 2:
-        raise ValueError(f"point pairs must be two (N, 2) arrays of one shape, got {source.shape}, {target.shape}")
+        raise InputError(f"point pairs must be two (N, 2) arrays of one shape, got {source.shape}, {target.shape}")
     if len(source) < 4:
-        raise ValueError(f"a homography needs at least 4 point pairs, got {len(source)}")
+        raise InputError(f"a homography needs at least 4 point pairs, got {len(source)}")
     Ts, Tt = normalising_transform(source), normalising_transform(target)
     s = homogeneous(source) @ Ts.T
     t = homogeneous(target) @ Tt.T

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
+from .errors import InputError
 from .grid import Volume
 
 
@@ -23,7 +24,7 @@ def render_voxels(volume: Volume, camera: Camera, *, background=(255, 255, 255),
         camera: a camera with an image size.
     """
     if camera.image_size is None:
-        raise ValueError("render_voxels needs a camera with an image size")
+        raise InputError("render_voxels needs a camera with an image size")
     width, height = camera.image_size
     image = np.empty((height, width, 3), np.uint8)
     image[:] = np.asarray(background, np.uint8)
@@ -89,10 +90,10 @@ def save_png(image: np.ndarray, path: str | Path) -> None:
 
     path = Path(path)
     if path.suffix.lower() != ".png":
-        raise ValueError(f"{path}: renders are written as .png")
+        raise InputError(f"{path}: renders are written as .png")
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
     if not ok:
-        raise ValueError(f"{path}: PNG encoding failed")
+        raise InputError(f"{path}: PNG encoding failed")
     descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
     with os.fdopen(descriptor, "wb") as f:
         f.write(data.tobytes())

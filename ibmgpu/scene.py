@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .camera import Camera
-from .errors import SceneFormatError
+from .errors import InputError, SceneFormatError
 from .io._common import SceneRecord
 from .io.calibration_json import FILE_NAME as CALIBRATION_FILE
 from .io.calibration_json import is_calibration_file, read_calibration
@@ -48,7 +48,7 @@ class Scene:
         views = list(views)
         for view in views:
             if not -len(self) <= view < len(self):
-                raise ValueError(f"view {view} does not exist: the scene has views 0..{len(self) - 1}")
+                raise InputError(f"view {view} does not exist: the scene has views 0..{len(self) - 1}")
         return Scene(
             [self.cameras[v] for v in views],
             self.images.subset(views),

@@ -23,6 +23,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from .errors import InputError
+
 Method = Literal["threshold", "chroma", "background"]
 METHODS = ("threshold", "chroma", "background")
 
@@ -30,7 +32,7 @@ METHODS = ("threshold", "chroma", "background")
 def _check_image(image: np.ndarray, what: str = "image") -> np.ndarray:
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"{what} must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
+        raise InputError(f"{what} must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
     return image
 
 
@@ -60,15 +62,15 @@ def threshold_silhouette(
     """
     image = _check_image(image)
     if not 0 <= threshold < 1:
-        raise ValueError(f"threshold must be in [0, 1), got {threshold}")
+        raise InputError(f"threshold must be in [0, 1), got {threshold}")
     if dilate < 0 or erode < 0:
-        raise ValueError(f"dilate and erode must be >= 0 pixels, got {dilate}, {erode}")
+        raise InputError(f"dilate and erode must be >= 0 pixels, got {dilate}, {erode}")
     if channel == "max":
         brightness = image.max(axis=2)
     elif channel == "gray":
         brightness = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     else:
-        raise ValueError(f"channel must be 'max' or 'gray', got {channel!r}")
+        raise InputError(f"channel must be 'max' or 'gray', got {channel!r}")
     mask = (brightness > threshold * 255).astype(np.uint8)
     if dilate:
         mask = cv2.dilate(mask, _disk(dilate))
@@ -97,7 +99,7 @@ def estimate_key_color(image: np.ndarray, *, border: int = 8, min_brightness: fl
     )
     bright = strips[strips.max(axis=1) > min_brightness * 255]
     if len(bright) == 0:
-        raise ValueError("cannot estimate the key colour: the image border is dark; pass key=(r, g, b)")
+        raise InputError("cannot estimate the key colour: the image border is dark; pass key=(r, g, b)")
     return np.median(bright, axis=0)
 
 
@@ -124,7 +126,7 @@ def chroma_key(
     image = _check_image(image)
     key = estimate_key_color(image) if key is None else np.asarray(key, dtype=np.float64)
     if key.shape != (3,) or key.sum() <= 0:
-        raise ValueError(f"key must be an (r, g, b) colour, got {key!r}")
+        raise InputError(f"key must be an (r, g, b) colour, got {key!r}")
     key_chroma = (key / key.sum()).astype(np.float32)
     distance = np.linalg.norm(chromaticity(image) - key_chroma, axis=2)
     mask = (distance > threshold) & (image.max(axis=2) >= min_brightness * 255)
@@ -185,9 +187,9 @@ class BackgroundModel:
         """
         stack = np.stack([_check_image(f, "background frame") for f in frames]).astype(np.float32)
         if len(stack) < 2:
-            raise ValueError("BackgroundModel.fit needs at least 2 background frames")
+            raise InputError("BackgroundModel.fit needs at least 2 background frames")
         if not 0.5 < detection_rate < 1:
-            raise ValueError(f"detection_rate must be in (0.5, 1), got {detection_rate}")
+            raise InputError(f"detection_rate must be in (0.5, 1), got {detection_rate}")
         statistics = cls._statistics(stack, min_spread)
         # thresholds from frames the statistics did not see (even frames fit, odd frames test): in-sample
         # distortions are smaller than those of new images, which would flag too much background
@@ -219,7 +221,7 @@ class BackgroundModel:
         """(H, W) bool object mask of an image of the same scene."""
         image = _check_image(image)
         if image.shape != self.mean.shape:
-            raise ValueError(f"image is {image.shape}, the background model {self.mean.shape}")
+            raise InputError(f"image is {image.shape}, the background model {self.mean.shape}")
         normalised_alpha, normalised_cd = self._normalised(
             image[None], self.mean, self.spread, self.brightness_spread, self.chroma_spread
         )
@@ -237,7 +239,7 @@ def compute_silhouettes(images: Sequence[np.ndarray], method: Method, *, backgro
         return [chroma_key(image, **options) for image in images]
     if method == "background":
         if background is None:
-            raise ValueError("method 'background' needs background frames (background=[...]) or a BackgroundModel")
+            raise InputError("method 'background' needs background frames (background=[...]) or a BackgroundModel")
         model = background if isinstance(background, BackgroundModel) else BackgroundModel.fit(background, **options)
         return [model.classify(image) for image in images]
-    raise ValueError(f"unknown silhouette method {method!r}; choose from {', '.join(METHODS)}")
+    raise InputError(f"unknown silhouette method {method!r}; choose from {', '.join(METHODS)}")

@@ -18,6 +18,7 @@ import numpy as np
 
 from . import backends
 from .camera import Camera
+from .errors import InputError
 from .io.images import to_grey
 from .kernels.numpy import sweep as _sweep
 from .memory import check_allocation, memory_budget
@@ -59,9 +60,9 @@ class DepthMap:
 def plane_depths(near: float, far: float, n_planes: int) -> np.ndarray:
     """(D,) depths from near to far, uniform in inverse depth."""
     if not (np.isfinite(near) and np.isfinite(far)) or near <= 0 or far <= near:
-        raise ValueError(f"the depth range must satisfy 0 < near < far, got near={near}, far={far}")
+        raise InputError(f"the depth range must satisfy 0 < near < far, got near={near}, far={far}")
     if n_planes < 2:
-        raise ValueError(f"at least 2 planes are needed, got {n_planes}")
+        raise InputError(f"at least 2 planes are needed, got {n_planes}")
     return 1.0 / np.linspace(1.0 / near, 1.0 / far, n_planes)
 
 
@@ -143,7 +144,7 @@ def semi_global_aggregation(volume: np.ndarray, p1: float, p2: float) -> np.ndar
     smooth depth map that fills untextured regions from their borders.
     """
     if not (p1 >= 0 and p2 >= p1):
-        raise ValueError(f"SGM needs 0 <= p1 <= p2, got p1={p1}, p2={p2}")
+        raise InputError(f"SGM needs 0 <= p1 <= p2, got p1={p1}, p2={p2}")
     C = np.asarray(volume, np.float32)
     finite = np.isfinite(C)
     C = np.where(finite, C, C[finite].max() if finite.any() else 0.0).astype(np.float32)
@@ -229,36 +230,36 @@ def plane_sweep(
     """
     n_views = len(cameras)
     if len(images) != n_views:
-        raise ValueError(f"{n_views} cameras but {len(images)} images")
+        raise InputError(f"{n_views} cameras but {len(images)} images")
     if not isinstance(ref, int | np.integer) or not 0 <= ref < n_views:
-        raise ValueError(f"ref must be a view index in 0..{n_views - 1}, got {ref!r}")
+        raise InputError(f"ref must be a view index in 0..{n_views - 1}, got {ref!r}")
     sources = [v for v in range(n_views) if v != ref] if sources is None else list(sources)
     if not sources or any(not 0 <= s < n_views or s == ref for s in sources):
-        raise ValueError(f"sources must be other view indices in 0..{n_views - 1}, got {sources}")
+        raise InputError(f"sources must be other view indices in 0..{n_views - 1}, got {sources}")
     if cost not in COST_CODES:
-        raise ValueError(f"cost must be one of {', '.join(COST_CODES)}, got {cost!r}")
+        raise InputError(f"cost must be one of {', '.join(COST_CODES)}, got {cost!r}")
     if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
-        raise ValueError(f"window must be an odd positive integer, got {window!r}")
+        raise InputError(f"window must be an odd positive integer, got {window!r}")
     if depths is None:
         if depth_range is None:
-            raise ValueError("give depths= or depth_range=(near, far)")
+            raise InputError("give depths= or depth_range=(near, far)")
         depths = plane_depths(float(depth_range[0]), float(depth_range[1]), int(n_planes))
     depths = np.asarray(depths, dtype=np.float64)
     if depths.ndim != 1 or len(depths) < 2 or not np.all(np.isfinite(depths)) or np.any(depths <= 0):
-        raise ValueError("depths must be at least 2 positive finite plane depths")
+        raise InputError("depths must be at least 2 positive finite plane depths")
     reference = cameras[ref]
     if reference.image_size is None:
-        raise ValueError("the reference camera needs its image size")
+        raise InputError("the reference camera needs its image size")
     ref_grey = to_grey(images[ref])
     width, height = reference.image_size
     if ref_grey.shape != (height, width):
-        raise ValueError(f"image {ref} is {ref_grey.shape[1]}x{ref_grey.shape[0]}, its camera {width}x{height}")
+        raise InputError(f"image {ref} is {ref_grey.shape[1]}x{ref_grey.shape[0]}, its camera {width}x{height}")
     source_grey = [to_grey(images[s]) for s in sources]
     if len({g.shape for g in source_grey}) > 1:
-        raise ValueError(f"the source views must share one image size, got {sorted({g.shape for g in source_grey})}")
+        raise InputError(f"the source views must share one image size, got {sorted({g.shape for g in source_grey})}")
     for s, grey in zip(sources, source_grey, strict=True):
         if cameras[s].image_size is not None and grey.shape != cameras[s].image_size[::-1]:
-            raise ValueError(f"image {s} does not match its camera's size {cameras[s].image_size}")
+            raise InputError(f"image {s} does not match its camera's size {cameras[s].image_size}")
     n_planes = len(depths)
     plane_bytes = height * width * 4
     name = backends.choose_backend(backend, device, "plane sweep")
@@ -267,7 +268,7 @@ def plane_sweep(
     if smoothness is not None:
         p1, p2 = (float(v) for v in smoothness)
         if not (np.isfinite(p1) and np.isfinite(p2) and 0 <= p1 <= p2):
-            raise ValueError(f"smoothness must be (p1, p2) with 0 <= p1 <= p2, got {smoothness}")
+            raise InputError(f"smoothness must be (p1, p2) with 0 <= p1 <= p2, got {smoothness}")
     volumes = 4 if smoothness is not None else 1 if keep_volume else 0  # the aggregation's working copies
     check_allocation(
         volumes * n_planes * plane_bytes + scratch_per_plane + 8 * plane_bytes,
@@ -321,7 +322,7 @@ def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.
     cameras = rectified_cameras(width, height, focal, baseline)
     disparities = np.asarray(disparities, dtype=np.float64)
     if np.any(disparities <= 0):
-        raise ValueError("disparities must be positive")
+        raise InputError("disparities must be positive")
     depths = focal * baseline / np.sort(disparities)[::-1]  # near (large disparity) to far
     result = plane_sweep(cameras, [left, right], ref=0, depths=depths, **options)
     return (focal * baseline / result.depth).astype(np.float32)
@@ -343,7 +344,7 @@ def fuse_depth_maps(
         is moved to the depth an agreeing map gives at its projection there and projected back into its own view.
     """
     if min_agree < 1 or min_agree > len(depth_maps) - 1:
-        raise ValueError(f"min_agree must be between 1 and {len(depth_maps) - 1} (the other maps), got {min_agree}")
+        raise InputError(f"min_agree must be between 1 and {len(depth_maps) - 1} (the other maps), got {min_agree}")
     kept_points, kept_colours, reprojection = [], [], []
     if min_confidence > 0:
         depth_maps = [_confident(m, min_confidence) for m in depth_maps]
@@ -375,7 +376,7 @@ def fuse_depth_maps(
         kept_colours.append(colours[keep])
         reprojection.append(np.nanmedian(distances[keep], axis=1) if keep.any() else np.zeros(0))
     if not kept_points or sum(len(p) for p in kept_points) == 0:
-        raise ValueError("no point is consistent across the depth maps: check the depth range and the views")
+        raise InputError("no point is consistent across the depth maps: check the depth range and the views")
     distances = np.concatenate(reprojection)
     return np.concatenate(kept_points), np.concatenate(kept_colours), float(np.median(distances))
 
@@ -390,7 +391,7 @@ def depth_range_of_box(camera: Camera, lo, hi, margin: float = 0.05) -> tuple[fl
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     _, depth = camera.project(corners)
     if np.any(depth <= 0):
-        raise ValueError("the box reaches behind the reference camera; give --depth-range explicitly")
+        raise InputError("the box reaches behind the reference camera; give --depth-range explicitly")
     span = depth.max() - depth.min()
     return max(depth.min() - margin * span, 1e-6 * depth.max()), depth.max() + margin * span
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera, look_at
+from .errors import InputError
 from .grid import Volume, VoxelGrid
 
 
@@ -124,7 +125,7 @@ def solid_by_name(name: str) -> Solid:
     """One of the standard test solids (:data:`SOLIDS`), in its default size and place."""
     solids = {"sphere": Sphere, "box": Box, "torus": Torus, "dented_box": DentedBox}
     if name not in solids:
-        raise ValueError(f"unknown solid {name!r}; choose from {', '.join(SOLIDS)}")
+        raise InputError(f"unknown solid {name!r}; choose from {', '.join(SOLIDS)}")
     return solids[name]()
 
 
@@ -158,7 +159,7 @@ def ring_cameras(
         width, height: image size; focal: in pixels (default: the solid of radius 1 fills ~ 2/3 of the width).
     """
     if n_views < 1:
-        raise ValueError(f"n_views must be >= 1, got {n_views}")
+        raise InputError(f"n_views must be >= 1, got {n_views}")
     focal = focal if focal is not None else 0.66 * width * radius / 2.0
     K = np.array([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]])
     target = np.asarray(target, dtype=np.float64)
@@ -240,7 +241,7 @@ def render(
     images, masks, depths = [], [], []
     for camera in cameras:
         if camera.image_size is None:
-            raise ValueError("render needs cameras with an image size")
+            raise InputError("render needs cameras with an image size")
         directions, depth_per_length = _pixel_rays(camera)
         lengths = sphere_trace(solid, camera.center, directions)
         hit = np.isfinite(lengths)
@@ -330,7 +331,7 @@ def surface_accuracy(volume: Volume, solid: Solid, *, fraction: float = 0.9) -> 
     """
     mesh = volume.to_mesh()
     if len(mesh.vertices) == 0:
-        raise ValueError("the volume is empty: no surface to measure")
+        raise InputError("the volume is empty: no surface to measure")
     distance = np.abs(solid.sdf(np.asarray(mesh.vertices)))
     return {
         "accuracy": float(np.quantile(distance, fraction)),
@@ -360,7 +361,7 @@ def chamfer_distance(volume: Volume, solid: Solid, *, spacing: float | None = No
 
     mesh = volume.to_mesh()
     if len(mesh.vertices) == 0:
-        raise ValueError("the volume is empty: no surface to measure")
+        raise InputError("the volume is empty: no surface to measure")
     vertices = np.asarray(mesh.vertices)
     truth = surface_samples(solid, spacing or volume.grid.voxel_size / 2)
     to_truth = float(np.abs(solid.sdf(vertices)).mean())

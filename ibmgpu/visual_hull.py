@@ -18,6 +18,7 @@ import numpy as np
 
 from . import backends
 from .camera import Camera, stack_projections
+from .errors import InputError
 from .grid import Volume, VoxelGrid
 from .memory import check_allocation
 
@@ -43,11 +44,11 @@ class HullOptions:
 
     def validate(self, n_views: int) -> None:
         if self.outside not in ("keep", "carve"):
-            raise ValueError(f"outside must be 'keep' or 'carve', got {self.outside!r}")
+            raise InputError(f"outside must be 'keep' or 'carve', got {self.outside!r}")
         if isinstance(self.min_views, bool) or not isinstance(self.min_views, int | np.integer):
-            raise ValueError(f"min_views must be an integer, got {self.min_views!r}")
+            raise InputError(f"min_views must be an integer, got {self.min_views!r}")
         if not 1 <= self.min_views <= n_views:
-            raise ValueError(f"min_views must be between 1 and the number of views ({n_views}), got {self.min_views}")
+            raise InputError(f"min_views must be between 1 and the number of views ({n_views}), got {self.min_views}")
 
     def kernel_arguments(self) -> dict:
         return {"carve_outside": self.outside == "carve", "min_views": int(self.min_views)}
@@ -81,29 +82,29 @@ def stack_silhouettes(cameras: Sequence[Camera], masks) -> np.ndarray:
         ValueError: counts differ, a mask has the wrong size, is empty or is all object, or the views differ in size.
     """
     if len(cameras) == 0:
-        raise ValueError("the visual hull needs at least one view")
+        raise InputError("the visual hull needs at least one view")
     if len(masks) != len(cameras):
-        raise ValueError(f"{len(cameras)} cameras but {len(masks)} masks")
+        raise InputError(f"{len(cameras)} cameras but {len(masks)} masks")
     sizes = {camera.image_size for camera in cameras}
     if None in sizes:
-        raise ValueError("every camera needs its image size (width, height)")
+        raise InputError("every camera needs its image size (width, height)")
     if len(sizes) > 1:
-        raise ValueError(f"all views must have one image size for the hull kernels, got {sorted(sizes)}")
+        raise InputError(f"all views must have one image size for the hull kernels, got {sorted(sizes)}")
     width, height = sizes.pop()
     check_allocation(len(cameras) * height * width, "silhouette stack")
     stack = np.empty((len(cameras), height, width), np.uint8)
     for view in range(len(cameras)):
         mask = np.asarray(masks[view])
         if mask.shape != (height, width):
-            raise ValueError(f"mask {view} has shape {mask.shape}, but its camera's image is {height}x{width}")
+            raise InputError(f"mask {view} has shape {mask.shape}, but its camera's image is {height}x{width}")
         stack[view] = mask != 0
         area = int(stack[view].sum())
         if area == 0:
-            raise ValueError(
+            raise InputError(
                 f"mask {view} is empty: the object is not seen there; fix the silhouettes or drop the view (--views)"
             )
         if area == mask.size:
-            raise ValueError(
+            raise InputError(
                 f"mask {view} is all object: it constrains nothing, which usually means a wrong "
                 "silhouette threshold; fix the silhouettes or drop the view (--views)"
             )
@@ -118,7 +119,7 @@ def check_box_is_seen(cameras: Sequence[Camera], grid: VoxelGrid) -> None:
         planes = camera.frustum_planes()
         if not np.any(np.all(corners @ planes[:, :3].T + planes[:, 3] < 0, axis=0)):
             return  # no frustum plane separates the box from this camera's view
-    raise ValueError(f"no camera sees the box {lo.tolist()} - {hi.tolist()}: check --bbox and the cameras")
+    raise InputError(f"no camera sees the box {lo.tolist()} - {hi.tolist()}: check --bbox and the cameras")
 
 
 def discriminating_order(silhouettes: np.ndarray) -> np.ndarray:
@@ -149,7 +150,7 @@ def _as_bool(occupancy: np.ndarray) -> np.ndarray:
 def _require_nonempty(occupancy_count: int, grid: VoxelGrid, options: HullOptions) -> None:
     if occupancy_count == 0:
         hint = " or outside='keep'" if options.outside == "carve" else ""
-        raise ValueError(
+        raise InputError(
             f"the visual hull is empty in the box {grid.bbox[0].tolist()} - {grid.bbox[1].tolist()}: the silhouettes "
             f"share no common volume there; check the cameras, the box, the masks, min_views={options.min_views}{hint}"
         )

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
-from ..errors import SceneFormatError
+from ..errors import InputError, SceneFormatError
 
 
 @dataclass
@@ -68,17 +68,17 @@ def check_writable(cameras, names, writer: str, *, skew: bool = True) -> None:
     """Refuse what a camera file cannot hold: a count mismatch, an unknown image size, a mirror-image camera
     (``cheirality = -1``: K, R, t files assume the scene in front), or skew when the format has none."""
     if len(cameras) != len(names):
-        raise ValueError(f"{writer}: {len(cameras)} cameras but {len(names)} names")
+        raise InputError(f"{writer}: {len(cameras)} cameras but {len(names)} names")
     for camera, name in zip(cameras, names, strict=True):
         if camera.image_size is None:
-            raise ValueError(f"{writer}: the camera for {name} has no image size")
+            raise InputError(f"{writer}: the camera for {name} has no image size")
         if camera.cheirality != 1:
-            raise ValueError(
+            raise InputError(
                 f"{writer}: the camera for {name} is a mirror-image calibration (cheirality -1), "
                 "which K, R, t files cannot hold"
             )
         if not skew and abs(camera.K[0, 1]) > 1e-12 * camera.K[0, 0]:
-            raise ValueError(f"{writer}: the camera for {name} has skew, which this format cannot hold")
+            raise InputError(f"{writer}: the camera for {name} has skew, which this format cannot hold")
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera
-from ..errors import SceneFormatError
+from ..errors import InputError, SceneFormatError
 from ._common import (
     SceneRecord,
     atomic_write_text,
@@ -46,7 +46,7 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     """(3, 3) rotation of a unit Hamilton quaternion (w, x, y, z); the input is normalised first."""
     norm = np.linalg.norm(q)
     if norm == 0:
-        raise ValueError("zero quaternion")
+        raise InputError("zero quaternion")
     w, x, y, z = q / norm
     return np.array(
         [

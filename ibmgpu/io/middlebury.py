@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from ..camera import Camera
-from ..errors import SceneFormatError
+from ..errors import InputError, SceneFormatError
 from ._common import SceneRecord, atomic_write_text, check_writable, fmt, make_camera, parse_floats, read_text
 from .images import image_size
 
@@ -74,7 +74,7 @@ def write_middlebury(par_file: str | Path, cameras: Sequence[Camera], names: Seq
     lines = [str(len(cameras))]
     for name, camera in zip(names, cameras, strict=True):
         if any(c.isspace() for c in name):
-            raise ValueError(f"write_middlebury: image name {name!r} contains white space, which the format forbids")
+            raise InputError(f"write_middlebury: image name {name!r} contains white space, which the format forbids")
         numbers = [*camera.K.ravel(), *camera.R.ravel(), *camera.t]
         lines.append(" ".join([name, *map(fmt, numbers)]))
     atomic_write_text(par_file, "\n".join(lines) + "\n")
