@@ -243,3 +243,85 @@ def compute_silhouettes(images: Sequence[np.ndarray], method: Method, *, backgro
         model = background if isinstance(background, BackgroundModel) else BackgroundModel.fit(background, **options)
         return [model.classify(image) for image in images]
     raise InputError(f"unknown silhouette method {method!r}; choose from {', '.join(METHODS)}")
+
+
+# A backdrop is "dark" when this share of the border's pixels is below the threshold method's level, and "one
+# colour" when the border's chromaticities stay within CHROMA_SPREAD of their median and that median is at least
+# CHROMA_SATURATION away from grey (1/3, 1/3, 1/3) (a grey or white backdrop cannot be keyed by chromaticity).
+DARK_BORDER_SHARE = 0.8
+CHROMA_SPREAD = 0.04
+CHROMA_SATURATION = 0.06
+# A mask with less object than this share of the image, or more than FULL_SHARE, carries no silhouette.
+EMPTY_SHARE, FULL_SHARE = 1e-4, 0.98
+
+
+def border_pixels(image: np.ndarray, border: int = 8) -> np.ndarray:
+    """(N, 3) uint8: the pixels of the image's four border strips ``border`` px wide."""
+    image = _check_image(image)
+    return np.concatenate(
+        [image[:border].reshape(-1, 3), image[-border:].reshape(-1, 3)]
+        + [image[border:-border, :border].reshape(-1, 3), image[border:-border, -border:].reshape(-1, 3)]
+    )
+
+
+def choose_method(images: Sequence[np.ndarray], *, level: float = 0.19) -> tuple[str, str]:
+    """Pick the silhouette method that fits the backdrop seen on the images' borders.
+
+    Dark borders (``DARK_BORDER_SHARE`` of their pixels below ``level``, the threshold method's brightness) mean a
+    black backdrop: "threshold". Borders of one saturated colour mean a coloured backdrop: "chroma". Anything
+    else cannot be separated without a model of the empty scene.
+
+    Args:
+        images: a few (H, W, 3) uint8 RGB views (the median view's statistics decide).
+
+    Returns:
+        (method, reason): the method and the evidence, for the user and the manifest.
+
+    Raises:
+        InputError: the backdrop is neither dark nor one colour (give masks or background frames).
+    """
+    dark, spread, saturation = [], [], []
+    for image in images:
+        pixels = border_pixels(image)
+        dark.append(float(np.mean(pixels.max(axis=1) < level * 255)))
+        bright = pixels[pixels.max(axis=1) >= level * 255]
+        if len(bright) < 16:
+            spread.append(np.inf)
+            saturation.append(0.0)
+            continue
+        chroma = chromaticity(bright[None])[0]
+        median = np.median(chroma, axis=0)
+        spread.append(float(np.median(np.linalg.norm(chroma - median, axis=1))))
+        saturation.append(float(np.linalg.norm(median - 1 / 3)))
+    dark_share, chroma_spread, chroma_saturation = (float(np.median(x)) for x in (dark, spread, saturation))
+    if dark_share >= DARK_BORDER_SHARE:
+        return "threshold", f"{dark_share:.0%} of the image borders are darker than {level:g} (a dark backdrop)"
+    if chroma_spread <= CHROMA_SPREAD and chroma_saturation >= CHROMA_SATURATION:
+        return "chroma", (
+            f"the image borders are one colour (chromaticity spread {chroma_spread:.3f}, "
+            f"{chroma_saturation:.3f} from grey: a coloured backdrop)"
+        )
+    raise InputError(
+        f"cannot choose a silhouette method: the image borders are neither dark ({dark_share:.0%} dark) nor one "
+        f"saturated colour (chromaticity spread {chroma_spread:.3f}, {chroma_saturation:.3f} from grey); give "
+        "masks in a masks/ folder, or frames of the empty scene (--silhouettes background --background DIR)"
+    )
+
+
+def check_plausible(masks: Sequence[np.ndarray], method: str, names: Sequence[str] | None = None) -> None:
+    """Refuse silhouettes that cannot be right: more than half of them empty or covering the whole frame.
+
+    Raises:
+        InputError: naming the method, the views and the alternatives.
+    """
+    shares = [float(np.count_nonzero(mask)) / np.asarray(mask).size for mask in masks]
+    bad = [v for v, share in enumerate(shares) if not EMPTY_SHARE <= share <= FULL_SHARE]
+    if 2 * len(bad) > len(masks):
+        label = [names[v] if names is not None else str(v) for v in bad[:5]]
+        kinds = "full frame" if np.median([shares[v] for v in bad]) > FULL_SHARE else "empty"
+        others = ", ".join(m for m in ("threshold", "chroma") if m != method)
+        raise InputError(
+            f"the {method!r} silhouettes of {len(bad)} of {len(masks)} views are {kinds} "
+            f"({', '.join(label)}{', ...' if len(bad) > 5 else ''}): this method does not fit these images; "
+            f"try --silhouettes {others} (or 'auto'), adjust its level, or give masks"
+        )

@@ -191,6 +191,89 @@ def _aggregate_path(C: np.ndarray, dy: int, dx: int, p1, p2) -> np.ndarray:
     return L
 
 
+@dataclass(frozen=True)
+class PlaneSweepOptions:
+    """How a plane sweep matches views.
+
+    Attributes:
+        n_planes: planes between near and far, uniform in inverse depth (when no explicit depths are given).
+        cost: "sssd", "ssad" or "sncc" (sum of 1 - NCC), averaged over the views that see a pixel's window.
+        window: odd window side w, pixels (at most the reference image's smaller side).
+        smoothness: (p1, p2) in cost units to take the winner of the semi-global aggregation of the volume
+            (:func:`semi_global_aggregation`; e.g. (0.2, 2.0) for sncc) instead of the raw costs, or None.
+        windows: how Warp and Taichi form the window sums: "running" (cost independent of w), "direct" (w^2
+            samples per pixel and source, every (plane, pixel) independent) or "auto" (direct on CUDA); the same
+            costs either way (``ibmgpu.kernels.numpy.sweep``).
+        keep_volume: return the (D, H, W) cost volume too (otherwise planes are reduced as they are computed:
+            memory is a few (H, W) images whatever the number of planes).
+    """
+
+    n_planes: int = 128
+    cost: Cost = "sncc"
+    window: int = 5
+    smoothness: tuple[float, float] | None = None
+    windows: str = "auto"
+    keep_volume: bool = False
+
+    def validate(self) -> None:
+        if isinstance(self.n_planes, bool) or not isinstance(self.n_planes, int | np.integer) or self.n_planes < 2:
+            raise InputError(f"n_planes must be an integer >= 2, got {self.n_planes!r}")
+        if self.cost not in COST_CODES:
+            raise InputError(f"cost must be one of {', '.join(COST_CODES)}, got {self.cost!r}")
+        window = self.window
+        if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
+            raise InputError(f"window must be an odd positive integer, got {window!r}")
+        if self.windows not in _sweep.WINDOW_METHODS:
+            raise InputError(f"windows must be one of {', '.join(_sweep.WINDOW_METHODS)}, got {self.windows!r}")
+        if self.smoothness is not None:
+            p1, p2 = (float(v) for v in self.smoothness)
+            if not (np.isfinite(p1) and np.isfinite(p2) and 0 <= p1 <= p2):
+                raise InputError(f"smoothness must be (p1, p2) with 0 <= p1 <= p2, got {self.smoothness}")
+
+
+@dataclass(frozen=True)
+class FusionOptions:
+    """When a depth-map point survives fusion (:func:`fuse_depth_maps`).
+
+    Attributes:
+        min_agree: other depth maps that must see the point at the depth they measured.
+        tolerance: relative depth agreement (0.002 = 0.2 % of the depth).
+        min_confidence: drop depths of lower confidence (0..1) before fusing.
+    """
+
+    min_agree: int = 2
+    tolerance: float = 0.002
+    min_confidence: float = 0.2
+
+    def validate(self, n_maps: int) -> None:
+        if isinstance(self.min_agree, bool) or not 1 <= self.min_agree <= max(n_maps - 1, 1):
+            raise InputError(f"min_agree must be between 1 and {n_maps - 1} (the other maps), got {self.min_agree}")
+        if not (np.isfinite(self.tolerance) and 0 < self.tolerance < 1):
+            raise InputError(f"tolerance must be a relative depth in (0, 1), got {self.tolerance}")
+        if not 0 <= self.min_confidence <= 1:
+            raise InputError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+
+
+PLANES_PER_PIXEL = 16  # planes 1/16 px apart along the epipolar lines: finer than any window match can resolve
+
+
+def epipolar_travel(reference: Camera, sources: Sequence[Camera], near: float, far: float) -> float:
+    """Largest distance (pixels) a reference pixel's match moves in any source as its depth goes from near to far
+    (over the reference image's corners and centre): the disparity range the planes sample."""
+    width, height = reference.image_size
+    pixels = np.array(
+        [[0, 0], [width - 1, 0], [0, height - 1], [width - 1, height - 1], [(width - 1) / 2, (height - 1) / 2]]
+    )
+    ends = [reference.backproject(pixels, np.full(len(pixels), depth)) for depth in (near, far)]
+    travel = 0.0
+    for source in sources:
+        (a, za), (b, zb) = source.project(ends[0]), source.project(ends[1])
+        seen = (za > 0) & (zb > 0)
+        if seen.any():
+            travel = max(travel, float(np.max(np.linalg.norm(a[seen] - b[seen], axis=1))))
+    return travel
+
+
 def plane_sweep(
     cameras: Sequence[Camera],
     images,
@@ -198,77 +281,77 @@ def plane_sweep(
     ref: int,
     depths: np.ndarray | None = None,
     depth_range: tuple[float, float] | None = None,
-    n_planes: int = 64,
-    cost: Cost = "sncc",
-    window: int = 5,
     sources: Sequence[int] | None = None,
     masks=None,
-    keep_volume: bool = False,
-    smoothness: tuple[float, float] | None = None,
-    windows: str = "auto",
     backend: str = "auto",
     device: str = "cpu",
+    **options,
 ) -> DepthMap:
     """Depth of view ``ref`` by a fronto-parallel plane sweep over the other views.
 
     Args:
-        cameras, images: V views (RGB or grey; sources may differ in size from the reference).
+        cameras, images: V views (RGB or grey; sources may differ in size from the reference). The reference's
+            size is its image's; a camera with an image size must agree with its image.
         ref: the reference view. sources: the views matched against it (default: all others).
         depths: (D,) plane depths; or ``depth_range=(near, far)`` with ``n_planes`` uniform in inverse depth.
-        cost: "sssd", "ssad" or "sncc" (sum of 1 - NCC), averaged over the views that see a pixel's window.
-        window: odd window side w (pixels). masks: optional; pixels outside the reference mask are NaN.
-        keep_volume: return the (D, H, W) cost volume too (otherwise planes are reduced as they are computed:
-            memory is a few (H, W) images whatever the number of planes).
-        smoothness: (p1, p2) to take the winner of the semi-global aggregation of the volume
-            (:func:`semi_global_aggregation`) instead of the raw costs; the volume is then kept (4 copies' memory).
-        windows: how Warp and Taichi form the window sums: "running" (cost independent of w), "direct" (w^2
-            samples per pixel and source, every (plane, pixel) independent) or "auto" (direct on CUDA); the same
-            costs either way (``ibmgpu.kernels.numpy.sweep``).
+            More planes than ``PLANES_PER_PIXEL`` per pixel of :func:`epipolar_travel` are refused (they cost time
+            and add nothing).
+        masks: optional; pixels outside the reference mask are NaN.
+        options: fields of :class:`PlaneSweepOptions` (``n_planes``, ``cost``, ``window``, ``smoothness``,
+            ``windows``, ``keep_volume``).
 
     Raises:
-        ValueError: a bad index, depth range, window or cost; MemoryBudgetError: the volume does not fit.
+        InputError: a bad index, depth range, window, cost or plane count; MemoryBudgetError: the volume does not
+        fit.
     """
+    options = PlaneSweepOptions(**options)
+    options.validate()
     n_views = len(cameras)
     if len(images) != n_views:
         raise InputError(f"{n_views} cameras but {len(images)} images")
-    if not isinstance(ref, int | np.integer) or not 0 <= ref < n_views:
+    if isinstance(ref, bool) or not isinstance(ref, int | np.integer) or not 0 <= ref < n_views:
         raise InputError(f"ref must be a view index in 0..{n_views - 1}, got {ref!r}")
     sources = [v for v in range(n_views) if v != ref] if sources is None else list(sources)
     if not sources or any(not 0 <= s < n_views or s == ref for s in sources):
         raise InputError(f"sources must be other view indices in 0..{n_views - 1}, got {sources}")
-    if cost not in COST_CODES:
-        raise InputError(f"cost must be one of {', '.join(COST_CODES)}, got {cost!r}")
-    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
-        raise InputError(f"window must be an odd positive integer, got {window!r}")
-    if depths is None:
-        if depth_range is None:
-            raise InputError("give depths= or depth_range=(near, far)")
-        depths = plane_depths(float(depth_range[0]), float(depth_range[1]), int(n_planes))
-    depths = np.asarray(depths, dtype=np.float64)
-    if depths.ndim != 1 or len(depths) < 2 or not np.all(np.isfinite(depths)) or np.any(depths <= 0):
-        raise InputError("depths must be at least 2 positive finite plane depths")
+    if len(set(sources)) != len(sources):
+        raise InputError(f"sources must not repeat a view, got {sources}")
+    ref_grey = to_grey(images[ref])
+    height, width = ref_grey.shape
     reference = cameras[ref]
     if reference.image_size is None:
-        raise InputError("the reference camera needs its image size")
-    ref_grey = to_grey(images[ref])
-    width, height = reference.image_size
-    if ref_grey.shape != (height, width):
-        raise InputError(f"image {ref} is {ref_grey.shape[1]}x{ref_grey.shape[0]}, its camera {width}x{height}")
+        reference = reference.with_image_size(width, height)
+    elif reference.image_size != (width, height):
+        raise InputError(f"image {ref} is {width}x{height}, its camera {reference.width}x{reference.height}")
+    if options.window > min(width, height):
+        raise InputError(f"window {options.window} is larger than the reference image ({width}x{height})")
     source_grey = [to_grey(images[s]) for s in sources]
     if len({g.shape for g in source_grey}) > 1:
         raise InputError(f"the source views must share one image size, got {sorted({g.shape for g in source_grey})}")
     for s, grey in zip(sources, source_grey, strict=True):
         if cameras[s].image_size is not None and grey.shape != cameras[s].image_size[::-1]:
-            raise InputError(f"image {s} does not match its camera's size {cameras[s].image_size}")
+            raise InputError(f"image {s} is {grey.shape[1]}x{grey.shape[0]}, its camera {cameras[s].image_size}")
+    if depths is None:
+        if depth_range is None:
+            raise InputError("give depths= or depth_range=(near, far)")
+        depths = plane_depths(float(depth_range[0]), float(depth_range[1]), int(options.n_planes))
+    depths = np.asarray(depths, dtype=np.float64)
+    if depths.ndim != 1 or len(depths) < 2 or not np.all(np.isfinite(depths)) or np.any(depths <= 0):
+        raise InputError("depths must be at least 2 positive finite plane depths")
+    travel = epipolar_travel(reference, [cameras[s] for s in sources], float(depths.min()), float(depths.max()))
+    useful = max(2, int(np.ceil(PLANES_PER_PIXEL * travel)))
+    if len(depths) > useful:
+        raise InputError(
+            f"{len(depths)} planes for a depth range over which a match moves at most {travel:.1f} px in the sources: "
+            f"more than {useful} planes ({PLANES_PER_PIXEL} per pixel) cost time and add nothing; use fewer planes"
+        )
+    cost, window, smoothness, windows = options.cost, options.window, options.smoothness, options.windows
+    keep_volume = options.keep_volume
     n_planes = len(depths)
     plane_bytes = height * width * 4
     name = backends.choose_backend(backend, device, "plane sweep")
     direct = _sweep.uses_direct_windows(windows, device) and name != "numpy"
     scratch_per_plane = _sweep.sweep_scratch_bytes(height, width, len(sources), COST_CODES[cost], direct)
-    if smoothness is not None:
-        p1, p2 = (float(v) for v in smoothness)
-        if not (np.isfinite(p1) and np.isfinite(p2) and 0 <= p1 <= p2):
-            raise InputError(f"smoothness must be (p1, p2) with 0 <= p1 <= p2, got {smoothness}")
     volumes = 4 if smoothness is not None else 1 if keep_volume else 0  # the aggregation's working copies
     check_allocation(
         volumes * n_planes * plane_bytes + scratch_per_plane + 8 * plane_bytes,
@@ -328,9 +411,7 @@ def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.
     return (focal * baseline / result.depth).astype(np.float32)
 
 
-def fuse_depth_maps(
-    depth_maps: Sequence[DepthMap], images, *, min_agree: int = 2, tolerance: float = 0.002, min_confidence: float = 0.0
-):
+def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, **options):
     """Fuse several reference views' depth maps into one coloured point cloud (geometric consistency).
 
     A point of one map (with confidence at least ``min_confidence``) is kept when at least ``min_agree`` other maps
@@ -338,13 +419,17 @@ def fuse_depth_maps(
 
     Args:
         depth_maps: maps of different reference views. images: all scene images (indexed by ``DepthMap.ref``).
+        options: fields of :class:`FusionOptions` (``min_agree``, ``tolerance``, ``min_confidence``).
 
     Returns:
         points (N, 3) float64, colours (N, 3) uint8, and the median reprojection distance (pixels): each kept point
         is moved to the depth an agreeing map gives at its projection there and projected back into its own view.
     """
-    if min_agree < 1 or min_agree > len(depth_maps) - 1:
-        raise InputError(f"min_agree must be between 1 and {len(depth_maps) - 1} (the other maps), got {min_agree}")
+    fusion = FusionOptions(**options)
+    fusion.validate(len(depth_maps))
+    if len(depth_maps) < 2:
+        raise InputError(f"fusion needs the depth maps of at least 2 views, got {len(depth_maps)}")
+    min_agree, tolerance, min_confidence = fusion.min_agree, fusion.tolerance, fusion.min_confidence
     kept_points, kept_colours, reprojection = [], [], []
     if min_confidence > 0:
         depth_maps = [_confident(m, min_confidence) for m in depth_maps]
@@ -398,17 +483,10 @@ def depth_range_of_box(camera: Camera, lo, hi, margin: float = 0.05) -> tuple[fl
 
 def write_pfm(path, image: np.ndarray) -> None:
     """Write a float32 (H, W) image as PFM (little-endian, bottom row first), atomically."""
-    import os
-    import tempfile
-    from pathlib import Path
+    from .outputs import write_bytes
 
-    path = Path(path)
     data = np.flipud(np.asarray(image, dtype="<f4"))
-    header = f"Pf\n{data.shape[1]} {data.shape[0]}\n-1.0\n".encode()
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".pfm")
-    with os.fdopen(descriptor, "wb") as f:
-        f.write(header + data.tobytes())
-    os.replace(temporary, path)
+    write_bytes(path, f"Pf\n{data.shape[1]} {data.shape[0]}\n-1.0\n".encode() + data.tobytes())
 
 
 def colour_depth(depth: np.ndarray) -> np.ndarray:

@@ -1,0 +1,158 @@
+"""Output files: one atomic writer for every file the toolkit writes, and the checks made before any work starts.
+
+Every output is written to a hidden temporary file in its destination folder and renamed over the destination
+when complete, so a reader sees either the old file or the new one, never half of one. The new file gets the mode
+a plain ``open(path, "w")`` would give it (the existing file's mode, else ``0o666`` less the umask), not the
+``0o600`` of a temporary file. Temporaries still open when the process is interrupted (an exception, SIGINT, or
+SIGTERM once :func:`install_signal_handlers` ran) are removed.
+
+:func:`check_outputs` refuses, before minutes of computation, an output whose folder is missing or not writable,
+that is an existing folder, that repeats another output, or that is one of the run's own inputs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import stat
+import sys
+import tempfile
+from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
+
+from .errors import InputError
+
+_open_temporaries: set[Path] = set()
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _new_file_mode(path: Path) -> int:
+    try:
+        return stat.S_IMODE(path.stat().st_mode)
+    except OSError:
+        return 0o666 & ~_umask()
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` to write to; on success it becomes ``path`` (mode of a plain write).
+
+    On any exception (or interrupt) the temporary file is removed and ``path`` is left as it was.
+
+    Example:
+        ``with atomic_path("mesh.ply") as temporary: mesh.export(temporary)``
+    """
+    path = Path(path)
+    descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
+    os.close(descriptor)
+    temporary = Path(name)
+    _open_temporaries.add(temporary)
+    try:
+        yield temporary
+        os.chmod(temporary, _new_file_mode(path))
+        os.replace(temporary, path)
+    finally:
+        _open_temporaries.discard(temporary)
+        temporary.unlink(missing_ok=True)
+
+
+def write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_path(path) as temporary:
+        temporary.write_bytes(data)
+
+
+def write_text(path: str | Path, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically."""
+    write_bytes(path, text.encode("utf-8"))
+
+
+def write_with(path: str | Path, writer: Callable[[Path], object]) -> None:
+    """Let ``writer(temporary_path)`` write the file (e.g. a library's export), then move it into place."""
+    with atomic_path(path) as temporary:
+        writer(temporary)
+
+
+def remove_temporaries() -> None:
+    """Delete every temporary file still being written (called on signals)."""
+    for temporary in list(_open_temporaries):
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        _open_temporaries.discard(temporary)
+
+
+def install_signal_handlers() -> None:
+    """Turn SIGTERM (and SIGHUP) into ``SystemExit(128 + signal)`` so ``finally`` blocks run and no temporary file
+    is left behind; SIGINT already raises KeyboardInterrupt. Call once, from the main thread (the CLI does)."""
+
+    def terminate(number, _frame):
+        remove_temporaries()
+        raise SystemExit(128 + number)
+
+    for name in ("SIGTERM", "SIGHUP"):
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), terminate)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+    except OSError:
+        return False
+
+
+def check_output(path: str | Path, allowed: Iterable[str], option: str = "--out") -> Path:
+    """Check one output file before any work: known extension, an existing writable folder, not a folder itself.
+
+    Raises:
+        InputError: naming ``option``, the path and the fix.
+    """
+    path = Path(path)
+    allowed = tuple(allowed)
+    if path.suffix.lower() not in allowed:
+        raise InputError(
+            f"{option} {path}: unknown extension {path.suffix or '(none)'!r}, expected one of {', '.join(allowed)}"
+        )
+    if path.is_dir():
+        raise InputError(f"{option} {path}: is a folder; give a file name inside it")
+    folder = path.parent
+    if not folder.is_dir():
+        raise InputError(f"{option} {path}: folder {folder} does not exist")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {path}: folder {folder} is not writable")
+    if path.exists() and not os.access(path, os.W_OK) and not os.access(folder, os.W_OK):
+        raise InputError(f"{option} {path}: the existing file cannot be replaced")
+    return path
+
+
+def check_outputs(outputs: dict[str, Path | None], inputs: Iterable[str | Path] = ()) -> None:
+    """Check several outputs (option name -> path, None = not asked for): each one valid (:func:`check_output` was
+    called on it), no two the same file, and none of them one of the run's ``inputs`` (images, masks, camera
+    files: writing there would destroy the data the run reads).
+
+    Raises:
+        InputError: naming the option and the clash.
+    """
+    given = [(option, Path(path)) for option, path in outputs.items() if path is not None]
+    for index, (option, path) in enumerate(given):
+        for other_option, other in given[:index]:
+            if _same_file(path, other):
+                raise InputError(f"{option} and {other_option} name the same file {path}")
+    input_paths = [Path(p) for p in inputs]
+    for option, path in given:
+        for source in input_paths:
+            if _same_file(path, source):
+                raise InputError(f"{option} {path} is one of this run's inputs; writing it would destroy the input")
+
+
+def report_write_error(verb: str, error: OSError) -> int:
+    """One line for a failed write (full disk, permissions changed meanwhile, ...); returns the exit status 1."""
+    where = f" {error.filename}" if error.filename else ""
+    print(f"ibmgpu {verb}: error: cannot write{where}: {error.strerror or error}", file=sys.stderr)
+    return 1
