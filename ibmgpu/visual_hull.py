@@ -291,7 +291,7 @@ def visual_hull_octree(
     seen = np.zeros(len(cells), np.int32)  # views that see every voxel of the cell (full there)
     inside: dict[int, np.ndarray] = {}
     tested = []
-    while size > 1:
+    while size > 1 and len(cells):  # a level may leave nothing to split: every cell inside or carved
         if progress is not None:
             progress(size, len(cells))
         check_allocation(len(cells) * (12 + 4 * active.shape[1] + 5) * 9, f"octree level of {len(cells)} cells")
@@ -303,13 +303,16 @@ def visual_hull_octree(
         cells = (cells[split][:, None, :] + _CHILD_OFFSETS[None] * size).reshape(-1, 3)
         active = np.repeat(active[split], 8, axis=0)
         seen = np.repeat(seen[split], 8)
-        if np.any(cells.max(axis=0) >= shape):  # children past the grid's end (grids not a multiple of the cell)
-            keep = np.all(cells < shape, axis=1)
+        keep = np.all(cells < shape, axis=1)  # children past the grid's end (grids not a multiple of the cell)
+        if not keep.all():
             cells, active, seen = cells[keep], active[keep], seen[keep]
-    if progress is not None:
-        progress(1, len(cells))
-    tested.append(len(cells))
-    kept = _as_bool(finest(views, cells, active, seen, conservative=conservative, **options.kernel_arguments()))
-    hull = OctreeHull(grid, inside, cells[kept], tested)
+    voxels = cells  # single voxels still ambiguous (none when the last level split nothing)
+    if len(voxels):
+        if progress is not None:
+            progress(1, len(voxels))
+        tested.append(len(voxels))
+        kept = _as_bool(finest(views, voxels, active, seen, conservative=conservative, **options.kernel_arguments()))
+        voxels = voxels[kept]
+    hull = OctreeHull(grid, inside, voxels, tested)
     _require_nonempty(hull.n_occupied, grid, options)
     return hull
