@@ -1,18 +1,22 @@
 """Command line: ``ibmgpu VERB SCENE [options] --out FILE`` (DESIGN.md).
 
-Verbs: ``hull`` (visual hull), ``demo`` (the bundled scene, reconstructed), ``info`` (versions, backends,
-devices), ``bench`` (the perf runner); further reconstruction verbs land with their pipelines. The output's
-extension picks the format. Errors in the input print one clear line and exit 2; outputs are never half-written.
+Verbs: ``hull``, ``color``, ``carve``, ``stereo``, ``graphcut`` (reconstructions of a scene folder), ``calibrate``
+(Zhang, from chessboards), ``demo`` (the bundled scene), ``info`` (versions, backends, devices), ``bench`` (the perf
+runner). Each verb parses, checks its outputs, calls one library function (:mod:`ibmgpu.pipelines`) and prints.
+The output's extension picks the format. Bad input prints one line and exits 2, before any work where it can be
+known then; an output is never half-written, never one of the run's inputs; Ctrl-C exits 130 with one line.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib.metadata
 import importlib.resources
+import os
 import platform
 import sys
-import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -20,10 +24,12 @@ import numpy as np
 from . import backends
 from .errors import BackendUnavailableError, InputError, MemoryBudgetError
 from .mesh import MESH_SUFFIXES
+from .outputs import check_output, check_outputs, install_signal_handlers, report_write_error
 
 DEMO_SCENE = "dinoSparseRing"
 # The published tight bounding box of the bundled dino (its README.txt).
 DEMO_BBOX = ((-0.061897, -0.018874, -0.057845), (0.010897, 0.068227, 0.015495))
+VOLUME_SUFFIXES = (".npz", *MESH_SUFFIXES)
 
 
 def bundled_scene_path(name: str = DEMO_SCENE) -> Path:
@@ -73,392 +79,270 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def parse_views(text: str | None, n_views: int) -> list[int] | None:
-    """``"0,3,5"`` or ``"0-7,9"`` -> view indices (checked against the scene)."""
-    if not text:
+def parse_views(text: str | None, n_views: int, option: str = "--views") -> list[int] | None:
+    """``"0,3,5"`` or ``"0-7,9"`` -> view indices (checked against the scene; ranges ascending, no repeats)."""
+    if text is None:
         return None
     views = []
     for part in text.split(","):
         try:
-            if "-" in part:
+            if "-" in part.strip().lstrip("-"):
                 first, last = (int(x) for x in part.split("-"))
+                if last < first:
+                    raise InputError(f"{option} {text!r}: the range {part} runs backwards; write {last}-{first}")
                 views.extend(range(first, last + 1))
             else:
                 views.append(int(part))
-        except ValueError:
-            raise InputError(f"--views must be a list like 0,3,5 or 0-7, got {text!r}") from None
+        except ValueError as error:
+            if isinstance(error, InputError):
+                raise
+            raise InputError(f"{option} must be a list like 0,3,5 or 0-7, got {text!r}") from None
     bad = [v for v in views if not 0 <= v < n_views]
     if bad:
-        raise InputError(f"--views {bad} do not exist: the scene has views 0..{n_views - 1}")
+        raise InputError(f"{option} {bad} do not exist: the scene has views 0..{n_views - 1}")
+    repeated = sorted({v for v in views if views.count(v) > 1})
+    if repeated:
+        raise InputError(f"{option} {text!r} names views {repeated} more than once")
     return views
 
 
-def scene_silhouettes(scene, method: str | None, background: str | None, progress: bool) -> list[np.ndarray]:
-    """The scene's masks, or silhouettes by ``method`` (default: the masks when present, else threshold)."""
-    from .io.images import folder_images, read_rgb
-    from .silhouettes import BackgroundModel, compute_silhouettes
+def silhouette_options(args: argparse.Namespace):
+    from .silhouettes import SilhouetteOptions
 
-    if method is None and scene.masks is not None:
-        return [np.asarray(scene.masks[v]) for v in range(len(scene))]
-    method = method or "threshold"
-    images = _progress(scene.images, progress, f"silhouettes ({method})")
-    if method == "background":
-        if background is None:
-            raise InputError("--silhouettes background needs --background FOLDER (frames of the empty scene)")
-        frames = folder_images(background)
-        if len(frames) < 2:
-            raise InputError(f"--background {background}: needs at least 2 images of the empty scene")
-        model = BackgroundModel.fit([read_rgb(path) for path in frames])
-        return compute_silhouettes(images, method, background=model)
-    return compute_silhouettes(images, method)
-
-
-def _progress(items, enabled: bool, description: str):
-    if not enabled:
-        return items
-    from tqdm import tqdm
-
-    return tqdm(items, desc=description, unit="view", leave=False)
-
-
-def scene_box(args, cameras, masks) -> tuple[np.ndarray, np.ndarray]:
-    from .grid import silhouette_box
-
-    if args.bbox is not None:
-        lo, hi = np.array(args.bbox[:3], dtype=float), np.array(args.bbox[3:], dtype=float)
-        if np.any(hi <= lo):
-            raise InputError(f"--bbox needs X0 Y0 Z0 X1 Y1 Z1 with X1 > X0 etc., got {args.bbox}")
-        return lo, hi
-    return silhouette_box(cameras, masks, margin=0.05)
-
-
-def write_volume_output(volume, path: Path, *, cameras=None, images=None, smooth: int = 0, points: bool = False) -> str:
-    """Write ``volume`` as ``.npz``, as coloured points (``points``: the voxel centres, PLY), or as a mesh whose
-    vertex colours come from the volume's own colours when it has them, else from the views when images are given."""
-    from .mesh import save_mesh, save_points, vertex_colors_from_views
-
-    suffix = path.suffix.lower()
-    if suffix == ".npz":
-        volume.save(path)
-        return f"{volume.n_occupied} voxels"
-    if points:
-        index = np.argwhere(volume.occupancy)
-        centres = volume.grid.origin + (index + 0.5) * volume.grid.voxel_size
-        save_points(centres, path, None if volume.colors is None else volume.colors[tuple(index.T)])
-        return f"{len(index)} coloured points"
-    mesh = volume.to_mesh(smooth_iterations=smooth)
-    colors = None
-    if volume.colors is not None:
-        colors = volume_colors_at(volume, np.asarray(mesh.vertices))
-    elif images is not None:
-        colors = vertex_colors_from_views(mesh, volume, cameras, images)
-    if colors is not None and len(colors):
-        mesh.visual.vertex_colors = np.hstack([colors, np.full((len(colors), 1), 255, np.uint8)])
-    save_mesh(mesh, path)
-    return f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}"
-
-
-def volume_colors_at(volume, points: np.ndarray) -> np.ndarray:
-    """(N, 3) uint8: the colour of the nearest coloured occupied voxel to each point."""
-    from scipy.spatial import cKDTree
-
-    coloured = volume.occupancy & (np.isfinite(volume.score) if volume.score is not None else True)
-    index = np.argwhere(coloured)
-    if len(index) == 0:
-        return np.full((len(points), 3), 160, np.uint8)
-    centres = volume.grid.origin + (index + 0.5) * volume.grid.voxel_size
-    _, nearest = cKDTree(centres).query(points)
-    return volume.colors[tuple(index[nearest].T)]
-
-
-def _check_output(path: Path, allowed: tuple[str, ...]) -> None:
-    if path.suffix.lower() not in allowed:
-        raise InputError(f"--out {path}: unknown extension, expected one of {', '.join(allowed)}")
-    if not path.parent.exists():
-        raise InputError(f"--out {path}: folder {path.parent} does not exist")
-
-
-def compute_hull(scene, args):
-    """Silhouettes -> box -> grid -> hull (dense or octree, per the hull options), reporting each step.
-
-    Returns the scene (restricted to ``--views``), its masks and the hull :class:`Volume`.
-    """
-    from .grid import VoxelGrid
-    from .visual_hull import visual_hull, visual_hull_octree
-
-    views = parse_views(args.views, len(scene))
-    if views is not None:
-        scene = scene.subset(views)
-    masks = scene_silhouettes(scene, args.silhouettes, args.background, not args.quiet)
-    lo, hi = scene_box(args, scene.cameras, masks)
-    grid = VoxelGrid.from_bbox(lo, hi, args.resolution)
-    print(f"{len(scene)} views, box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}, grid {grid.shape}")
-    options = dict(
-        backend=args.backend,
-        device=args.device,
-        conservative=args.conservative,
-        outside=args.outside,
-        min_views=args.min_views,
+    return SilhouetteOptions(
+        method=args.silhouettes,
+        level=args.silhouette_level,
+        dilate=args.dilate,
+        erode=args.erode,
+        key=None if args.key is None else tuple(args.key),
+        key_distance=args.key_distance,
+        background=args.background,
     )
-    hull_started = time.perf_counter()
-    if args.octree:
-        bar = None
-        if not args.quiet:
-            from tqdm import tqdm
-
-            bar = tqdm(desc="octree levels", unit="level", leave=False)
-
-        def progress(size, n_cells):
-            if bar is not None:
-                bar.set_postfix(cell=size, cells=n_cells)
-                bar.update(1)
-
-        octree = visual_hull_octree(scene.cameras, masks, grid, progress=progress, **options)
-        if bar is not None:
-            bar.close()
-        volume = octree.to_volume()
-        print(f"octree: cells tested per level {octree.cells_tested}")
-    else:
-        volume = visual_hull(scene.cameras, masks, grid, **options)
-    hull_seconds = time.perf_counter() - hull_started
-    vlo, vhi = volume.occupied_bbox()
-    backend = backends.choose_backend(args.backend, args.device)
-    print(
-        f"hull: {volume.n_occupied} voxels in {hull_seconds:.3f} s ({backend} on {args.device}); "
-        f"occupied box {np.round(vlo, 5).tolist()} - {np.round(vhi, 5).tolist()}"
-    )
-    return scene, masks, volume
 
 
-def run_hull(scene, args, outputs: list[Path]) -> None:
-    """The hull of a scene, written to each output."""
-    started = time.perf_counter()
-    scene, _, volume = compute_hull(scene, args)
-    for path in outputs:
-        colour = path.suffix.lower() in MESH_SUFFIXES and not args.no_color
-        summary = write_volume_output(
-            volume, path, cameras=scene.cameras, images=scene.images if colour else None, smooth=args.smooth
-        )
-        print(f"wrote {path} ({summary})")
-    print(f"total {time.perf_counter() - started:.2f} s")
-
-
-def run_photo(scene, args, out: Path) -> None:
-    """Silhouettes (optional) -> box -> grid -> voxel colouring or space carving -> outputs and a rendering."""
-    from .grid import VoxelGrid
-    from .photo import space_carving, voxel_coloring
-
-    views = parse_views(args.views, len(scene))
-    if views is not None:
-        scene = scene.subset(views)
-    started = time.perf_counter()
-    masks = None
-    if args.silhouettes is not None or scene.masks is not None:
-        masks = scene_silhouettes(scene, args.silhouettes, args.background, not args.quiet)
-    if masks is None and args.bbox is None:
-        from .grid import common_view_box
-
-        lo, hi = common_view_box(scene.cameras)
-    else:
-        lo, hi = scene_box(args, scene.cameras, masks)
-    grid = VoxelGrid.from_bbox(lo, hi, args.resolution)
-    print(
-        f"{len(scene)} views, box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}, grid {grid.shape}"
-        f"{', starting from the visual hull of the silhouettes' if masks is not None else ''}"
-    )
-    images = [scene.images[v] for v in range(len(scene))]
-    consistency = dict(
-        test=args.test, threshold=args.threshold, noise=args.noise, min_ncc=args.min_ncc, min_views=args.min_views
-    )
-    common = dict(masks=masks, backend=args.backend, device=args.device, **consistency)
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(desc=args.verb, unit="layer" if args.verb == "color" else "pass", leave=False)
-    if args.verb == "color":
-
-        def progress(layer, n_layers):
-            if bar is not None:
-                bar.total = n_layers
-                bar.update(1)
-
-        volume = voxel_coloring(scene.cameras, images, grid, progress=progress, **common)
-        summary = f"{volume.n_occupied} coloured voxels"
-    else:
-
-        def progress(round_index, direction, tested, carved):
-            if bar is not None:
-                bar.set_postfix(round=round_index, sweep=direction, tested=tested, carved=carved)
-                bar.update(1)
-
-        volume, report = space_carving(
-            scene.cameras, images, grid, max_rounds=args.max_rounds, progress=progress, **common
-        )
-        for round_index, direction, tested, carved in report.passes:
-            print(f"  round {round_index} sweep {direction}: tested {tested}, carved {carved}")
-        summary = f"photo hull {volume.n_occupied} voxels after {report.rounds} rounds ({report.carved} carved)"
-    if bar is not None:
-        bar.close()
-    print(f"{summary} in {time.perf_counter() - started:.2f} s")
-    print(f"wrote {out} ({write_volume_output(volume, out, smooth=args.smooth, points=args.points)})")
-    if args.render:
-        from .render import render_voxels, save_png
-
-        save_png(np.hstack([render_voxels(volume, scene.cameras[0]), images[0]]), args.render)
-        print(f"wrote {args.render} (the result from view 0, beside view 0's image)")
-
-
-def cmd_photo(args: argparse.Namespace) -> int:
+def load(args: argparse.Namespace):
+    """The scene of ``args.scene``, its loader's notes printed."""
     from .scene import load_scene
 
-    out = Path(args.out)
-    _check_output(out, (".npz", *MESH_SUFFIXES))
-    if args.points and out.suffix.lower() != ".ply":
-        raise InputError("--points writes a .ply point cloud")
-    if args.render:
-        _check_output(Path(args.render), (".png",))
-    run_photo(load_scene(args.scene), args, out)
+    scene = load_scene(args.scene, **({"allow_truncated": True} if args.allow_truncated else {}))
+    for note in getattr(scene, "notes", []):
+        print(f"scene: {note}")
+    return scene
+
+
+def log(message: str) -> None:
+    """Pipeline messages: warnings to stderr, the rest to stdout."""
+    print(message, file=sys.stderr if message.startswith("warning:") else sys.stdout)
+
+
+def hull_arguments(args: argparse.Namespace, scene) -> dict:
+    """Keyword arguments of :func:`ibmgpu.pipelines.scene_hull` from the parsed options."""
+    return dict(
+        resolution=args.resolution,
+        silhouettes=silhouette_options(args),
+        views=parse_views(args.views, len(scene)),
+        bbox=args.bbox,
+        backend=args.backend,
+        device=args.device,
+        progress=not args.quiet,
+        log=log,
+    )
+
+
+def hull_options(args: argparse.Namespace) -> dict:
+    return dict(conservative=args.conservative, outside=args.outside, min_views=args.min_views)
+
+
+def print_hull(run) -> None:
+    if run.cells_tested:
+        print(f"octree: cells tested per level {run.cells_tested}")
+    lo, hi = run.volume.occupied_bbox()
+    print(
+        f"hull: {run.volume.n_occupied} voxels in {run.seconds:.3f} s ({run.backend}); "
+        f"occupied box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}"
+    )
+
+
+def write_hull(run, outputs: list[Path], args: argparse.Namespace) -> None:
+    from .pipelines import write_volume
+
+    for path in outputs:
+        colour = path.suffix.lower() in MESH_SUFFIXES and not args.no_color
+        images = run.scene.images if colour else None
+        summary = write_volume(run.volume, path, cameras=run.scene.cameras, images=images, smooth=args.smooth)
+        print(f"wrote {path} ({summary})")
+
+
+def cmd_hull(args: argparse.Namespace) -> int:
+    from .pipelines import scene_files, scene_hull
+
+    out = check_output(args.out, VOLUME_SUFFIXES)
+    scene = load(args)
+    check_outputs({"--out": out}, scene_files(scene))
+    run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
+    print_hull(run)
+    write_hull(run, [out], args)
     return 0
 
 
-def nearest_views(cameras, ref: int, count: int) -> list[int]:
-    """The ``count`` views whose centres are nearest the reference's (the natural stereo partners on a ring)."""
-    centres = np.stack([camera.center for camera in cameras])
-    distance = np.linalg.norm(centres - centres[ref], axis=1)
-    distance[ref] = np.inf
-    return [int(v) for v in np.argsort(distance)[:count]]
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Reconstruct the bundled dinoSparseRing (its silhouette recipe) into a mesh and a grid."""
+    from .pipelines import scene_files, scene_hull
+
+    out_dir = Path(args.out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--out {out_dir}: is a file; demo writes a folder (dino_hull.ply, dino_hull.npz)")
+    existing = next(p for p in (out_dir, *out_dir.parents) if p.exists())
+    if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+        raise InputError(f"--out {out_dir}: {existing} is not a writable folder")
+    args.scene = args.scene or bundled_scene_path()
+    scene = load(args)
+    print(scene)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outputs = [
+        check_output(out_dir / "dino_hull.ply", MESH_SUFFIXES),
+        check_output(out_dir / "dino_hull.npz", (".npz",)),
+    ]
+    check_outputs({"--out (mesh)": outputs[0], "--out (grid)": outputs[1]}, scene_files(scene))
+    run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
+    print_hull(run)
+    write_hull(run, outputs, args)
+    if args.scene == bundled_scene_path():
+        print(f"published tight box of the dino: {list(DEMO_BBOX[0])} - {list(DEMO_BBOX[1])}")
+    return 0
+
+
+def cmd_photo(args: argparse.Namespace) -> int:
+    """Voxel colouring (``color``) or space carving (``carve``), then the outputs and a rendering."""
+    from .pipelines import scene_files, scene_photo, write_volume
+
+    out = check_output(args.out, VOLUME_SUFFIXES)
+    if args.points and out.suffix.lower() != ".ply":
+        raise InputError("--points writes a .ply point cloud")
+    render = check_output(args.render, (".png",), "--render") if args.render else None
+    scene = load(args)
+    check_outputs({"--out": out, "--render": render}, scene_files(scene))
+    run = scene_photo(
+        scene,
+        verb=args.verb,
+        max_rounds=args.max_rounds,
+        test=args.test,
+        threshold=args.threshold,
+        noise=args.noise,
+        min_ncc=args.min_ncc,
+        min_views=args.min_views,
+        **hull_arguments(args, scene),
+    )
+    if run.report is not None:
+        for round_index, direction, tested, carved in run.report.passes:
+            print(f"  round {round_index} sweep {direction}: tested {tested}, carved {carved}")
+    print(run.summary)
+    print(f"wrote {out} ({write_volume(run.volume, out, smooth=args.smooth, points=args.points)})")
+    if render is not None:
+        from .render import render_voxels, save_png
+
+        image = run.scene.images[0]
+        save_png(np.hstack([render_voxels(run.volume, run.scene.cameras[0]), image]), render)
+        print(f"wrote {render} (the result from view 0, beside view 0's image)")
+    return 0
 
 
 def cmd_stereo(args: argparse.Namespace) -> int:
     """Plane sweep for one reference view (depth map or its points), or fused points over all views."""
     from .mesh import save_points
+    from .pipelines import scene_files, scene_stereo
     from .render import save_png
-    from .scene import load_scene
-    from .stereo import colour_depth, depth_range_of_box, fuse_depth_maps, plane_sweep, write_pfm
+    from .stereo import colour_depth, write_pfm
 
-    out = Path(args.out)
-    allowed = (".ply",) if args.fuse else (".pfm", ".png", ".ply")
-    _check_output(out, allowed)
-    scene = load_scene(args.scene)
-    images = [scene.images[v] for v in range(len(scene))]
-    masks = None
-    if args.silhouettes is not None or scene.masks is not None:
-        masks = scene_silhouettes(scene, args.silhouettes, None, not args.quiet)
-
-    def depth_range(ref):
-        if args.depth_range is not None:
-            return tuple(args.depth_range)
-        if masks is None and args.bbox is None:
-            raise InputError("give --depth-range NEAR FAR (or --bbox, or silhouettes to bound the scene)")
-        lo, hi = scene_box(args, scene.cameras, masks)
-        return depth_range_of_box(scene.cameras[ref], lo, hi)
-
-    refs = list(range(len(scene))) if args.fuse else [args.ref]
-    if not args.fuse and not 0 <= args.ref < len(scene):
-        raise InputError(f"--ref {args.ref} does not exist: the scene has views 0..{len(scene) - 1}")
-    maps = []
-    started = time.perf_counter()
-    for ref in _progress(refs, not args.quiet and len(refs) > 1, "plane sweeps"):
-        sources = parse_views(args.sources, len(scene)) if args.sources else nearest_views(scene.cameras, ref, 2)
-        maps.append(
-            plane_sweep(
-                scene.cameras,
-                images,
-                ref=ref,
-                sources=sources,
-                depth_range=depth_range(ref),
-                n_planes=args.planes,
-                cost=args.cost,
-                window=args.window,
-                masks=masks,
-                smoothness=args.sgm,
-                backend=args.backend,
-                device=args.device,
-            )
-        )
-    print(
-        f"{len(maps)} depth map(s), {args.planes} planes, {args.cost} w{args.window}"
-        f"{f', SGM p1={args.sgm[0]} p2={args.sgm[1]}' if args.sgm else ''}, "
-        f"{time.perf_counter() - started:.2f} s"
-    )
+    out = check_output(args.out, (".ply",) if args.fuse else (".pfm", ".png", ".ply"))
+    scene = load(args)
+    check_outputs({"--out": out}, scene_files(scene))
+    views = parse_views(args.views, len(scene))
+    n_used = len(scene) if views is None else len(views)
+    sources = parse_views(args.sources, n_used, "--sources")
+    if not args.fuse and not 0 <= args.ref < n_used:
+        raise InputError(f"--ref {args.ref} does not exist: the views used are 0..{n_used - 1}")
+    fuse = None
     if args.fuse:
-        points, colours, reprojection = fuse_depth_maps(
-            maps, images, min_agree=args.min_agree, tolerance=args.tolerance, min_confidence=args.min_confidence
-        )
+        fuse = dict(min_agree=args.min_agree, tolerance=args.tolerance, min_confidence=args.min_confidence)
+    run = scene_stereo(
+        scene,
+        refs=None if args.fuse else [args.ref],
+        sources=sources,
+        views=views,
+        silhouettes=None if args.silhouettes is None else silhouette_options(args),
+        bbox=args.bbox,
+        depth_range=None if args.depth_range is None else tuple(args.depth_range),
+        fuse=fuse,
+        backend=args.backend,
+        device=args.device,
+        progress=not args.quiet,
+        log=log,
+        n_planes=args.planes,
+        cost=args.cost,
+        window=args.window,
+        smoothness=None if args.sgm is None else tuple(args.sgm),
+    )
+    sgm = f", SGM p1={args.sgm[0]} p2={args.sgm[1]}" if args.sgm else ""
+    print(f"{len(run.maps)} depth map(s), {args.planes} planes, {args.cost} w{args.window}{sgm}, {run.seconds:.2f} s")
+    if run.fused is not None:
+        points, colours, reprojection = run.fused
         save_points(points, out, colours)
         print(f"wrote {out} ({len(points)} fused points, median reprojection {reprojection:.3f} px)")
         return 0
-    depth_map = maps[0]
-    valid = np.isfinite(depth_map.depth)
+    depth_map = run.maps[0]
     if out.suffix.lower() == ".pfm":
         write_pfm(out, depth_map.depth)
     elif out.suffix.lower() == ".png":
         save_png(colour_depth(depth_map.depth), out)
     else:
-        points, colours = depth_map.points(images[args.ref])
+        points, colours = depth_map.points(run.images[depth_map.ref])
         save_points(points, out, colours)
-    print(f"wrote {out} ({valid.mean() * 100:.1f} % of pixels with a depth)")
+    print(f"wrote {out} ({np.isfinite(depth_map.depth).mean() * 100:.1f} % of pixels with a depth)")
     return 0
 
 
 def cmd_graphcut(args: argparse.Namespace) -> int:
     """Silhouettes -> visual hull -> volumetric graph cut (Vogiatzis et al.) -> mesh coloured from the views."""
-    from .graphcut import GRAPH_CUT_STAGES, GraphCutOptions, volumetric_graph_cut
-    from .scene import load_scene
+    from .pipelines import scene_files, scene_graphcut, write_volume
 
-    out = Path(args.out)
-    _check_output(out, (".npz", *MESH_SUFFIXES))
-    if args.render:
-        _check_output(Path(args.render), (".png",))
-    started = time.perf_counter()
-    scene, _, hull = compute_hull(load_scene(args.scene), args)
-    options = GraphCutOptions(
+    out = check_output(args.out, VOLUME_SUFFIXES)
+    render = check_output(args.render, (".png",), "--render") if args.render else None
+    scene = load(args)
+    check_outputs({"--out": out, "--render": render}, scene_files(scene))
+    hull_run, result = scene_graphcut(
+        scene,
+        hull=hull_options(args),
         offset=args.offset,
         balloon=args.balloon,
         sigma=args.sigma,
         max_angle_deg=args.max_angle,
         max_pair_angle_deg=args.pair_angle,
         connectivity=args.connectivity,
+        octree=args.octree,
+        **hull_arguments(args, scene),
     )
-    images = [scene.images[v] for v in range(len(scene))]
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(GRAPH_CUT_STAGES), desc="graph cut", unit="stage", leave=False)
-
-    def progress(stage: str) -> None:
-        if bar is not None:
-            bar.update(GRAPH_CUT_STAGES.index(stage) - bar.n)  # the stages before this one are done
-            bar.set_postfix_str(stage)
-
-    result = volumetric_graph_cut(
-        scene.cameras, images, hull, options, backend=args.backend, device=args.device, progress=progress
-    )
-    if bar is not None:
-        bar.close()
+    print_hull(hull_run)
     stages = ", ".join(f"{name} {seconds:.2f} s" for name, seconds in result.timings.items())
     print(
-        f"cut: {result.volume.n_occupied} voxels of the hull's {hull.n_occupied} (band {int(result.band.sum())}, "
-        f"inner surface {result.offset:.4g} deep); "
+        f"cut: {result.volume.n_occupied} voxels of the hull's {hull_run.volume.n_occupied} "
+        f"(band {int(result.band.sum())}, inner surface {result.offset:.4g} deep); "
         f"flow {result.flow:.6g} = cut {result.cut_value:.6g}; {stages}"
     )
     colour = out.suffix.lower() in MESH_SUFFIXES and not args.no_color
-    summary = write_volume_output(
-        result.volume, out, cameras=scene.cameras, images=images if colour else None, smooth=args.smooth
+    images = [hull_run.scene.images[v] for v in range(len(hull_run.scene))] if colour or render else None
+    summary = write_volume(
+        result.volume, out, cameras=hull_run.scene.cameras, images=images if colour else None, smooth=args.smooth
     )
-    print(f"wrote {out} ({summary}) in {time.perf_counter() - started:.2f} s")
-    if args.render:
+    print(f"wrote {out} ({summary})")
+    if render is not None:
         from .render import render_shaded, save_png
 
+        camera = hull_run.scene.cameras[0]
         save_png(
-            np.hstack(
-                [render_shaded(hull, scene.cameras[0]), render_shaded(result.volume, scene.cameras[0]), images[0]]
-            ),
-            args.render,
+            np.hstack([render_shaded(hull_run.volume, camera), render_shaded(result.volume, camera), images[0]]), render
         )
-        print(f"wrote {args.render} (view 0: the hull, the cut, the image)")
+        print(f"wrote {render} (view 0: the hull, the cut, the image)")
     return 0
 
 
@@ -493,7 +377,12 @@ def _detect_corners(paths: list[Path], columns: int, rows: int, quiet: bool) -> 
     from .io.images import read_rgb
 
     corners, missing = [], []
-    for path in _progress(paths, not quiet, "chessboard corners"):
+    from .pipelines import bar
+
+    progress = bar(not quiet, "chessboard corners", "view", len(paths))
+    for path in paths:
+        if progress is not None:
+            progress.update(1)
         found = find_chessboard(read_rgb(path), columns, rows)
         (missing.append(path.name) if found is None else corners.append(found))
     if missing:
@@ -524,12 +413,10 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from .io.calibration_json import write_calibration
     from .io.images import image_size
 
-    out = Path(args.out)
-    _check_output(out, (".json",))
-    if args.render:
-        _check_output(Path(args.render), (".png",))
-    if args.square <= 0:
-        raise InputError(f"--square must be positive, got {args.square}")
+    out = check_output(args.out, (".json",))
+    render = check_output(args.render, (".png",), "--render") if args.render else None
+    if not (np.isfinite(args.square) and args.square > 0):
+        raise InputError(f"--square must be a positive length, got {args.square}")
     columns, rows = _board_size(args.board)
     board = chessboard_points(columns, rows, args.square)
     if args.stereo:
@@ -543,7 +430,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         paths = _image_list(args.images)
     if len(paths) < 3:
         raise InputError(f"calibration needs at least 3 views of the board, got {len(paths)}")
-    sizes = {image_size(p) for p in paths + (right_paths if args.stereo else [])}
+    inputs = paths + (right_paths if args.stereo else [])
+    check_outputs({"--out": out, "--render": render}, inputs)
+    sizes = {image_size(p) for p in inputs}
     if len(sizes) > 1:
         raise InputError(f"the images have different sizes: {sorted(sizes)}")
     size = sizes.pop()
@@ -567,179 +456,293 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         f"cy {K[1, 2]:.3f}; dist {np.round(calibration.dist, 5).tolist()}"
     )
     print(f"wrote {out}")
-    if args.render:
+    if render is not None:
         worst = int(np.argmax([np.mean(np.sum(r**2, axis=1)) for r in calibration.residuals]))
         residual = calibration.residuals[worst]
         rms = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
-        _residual_picture(Path(args.render), paths[worst], left[worst], residual, rms)
-        print(f"wrote {args.render} (the worst view, {paths[worst].name})")
+        _residual_picture(render, paths[worst], left[worst], residual, rms)
+        print(f"wrote {render} (the worst view, {paths[worst].name})")
     return 0
 
 
-def cmd_hull(args: argparse.Namespace) -> int:
-    from .scene import load_scene
-
-    out = Path(args.out)
-    _check_output(out, (".npz", *MESH_SUFFIXES))
-    run_hull(load_scene(args.scene), args, [out])
-    return 0
-
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    """Reconstruct the bundled dinoSparseRing (threshold silhouettes, the Middlebury recipe) into a mesh and a grid."""
-    from .scene import load_scene
-
-    scene = load_scene(args.scene or bundled_scene_path())
-    out_dir = Path(args.out)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    print(scene)
-    run_hull(scene, args, [out_dir / "dino_hull.ply", out_dir / "dino_hull.npz"])
-    if args.scene is None:
-        print(f"published tight box of the dino: {list(DEMO_BBOX[0])} - {list(DEMO_BBOX[1])}")
-    return 0
-
-
-def cmd_bench(args: argparse.Namespace) -> int:
-    """Run the benchmarks in ``perf/`` (needs a source checkout)."""
+def cmd_bench(bench_args: list[str]) -> int:
+    """Run the benchmarks in ``perf/`` (needs a source checkout); every argument goes to ``perf/run.py``."""
     runner = Path(__file__).resolve().parent.parent / "perf" / "run.py"
     if not runner.is_file():
         raise FileNotFoundError(f"perf/run.py not found next to the package ({runner}); bench needs a source checkout")
     import runpy
 
-    sys.argv = [str(runner), *args.bench_args]
+    sys.argv = [str(runner), *bench_args]
     runpy.run_path(str(runner), run_name="__main__")
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ibmgpu", description=__doc__.splitlines()[0])
-    verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+def _defaults(options_class) -> dict:
+    """Field name -> default of an options dataclass (the CLI's defaults are the API's)."""
+    return {f.name: f.default for f in dataclasses.fields(options_class)}
 
-    def common(sub: argparse.ArgumentParser) -> None:
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .graphcut import GraphCutOptions
+    from .photo import ConsistencyOptions
+    from .silhouettes import SilhouetteOptions
+    from .stereo import FusionOptions, PlaneSweepOptions
+    from .visual_hull import HullOptions
+
+    formatter = argparse.ArgumentDefaultsHelpFormatter
+    parser = argparse.ArgumentParser(prog="ibmgpu", description=__doc__.splitlines()[0], formatter_class=formatter)
+    verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+    hull_defaults, photo_defaults = _defaults(HullOptions), _defaults(ConsistencyOptions)
+    sweep_defaults, fusion_defaults = _defaults(PlaneSweepOptions), _defaults(FusionOptions)
+    cut_defaults, silhouette_defaults = _defaults(GraphCutOptions), _defaults(SilhouetteOptions)
+
+    def verb(name: str, description: str) -> argparse.ArgumentParser:
+        sub = verbs.add_parser(name, help=description, description=description, formatter_class=formatter)
+        return sub
+
+    def scene_options(sub: argparse.ArgumentParser, *, grid: bool = True, scene_required: bool = True) -> None:
+        sub.add_argument(
+            "scene",
+            nargs=None if scene_required else "?",
+            default=None,
+            help="scene folder (Middlebury, Oxford, COLMAP, NeRF, ibmgpu cameras.json)",
+        )
         sub.add_argument("--backend", default="auto", choices=[*backends.BACKENDS, "auto"])
         sub.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-        sub.add_argument("--resolution", type=int, default=128, help="voxels along the longest side of the box")
+        if grid:
+            sub.add_argument(
+                "--resolution", type=_int_at_least(1), default=128, help="voxels along the longest side of the box"
+            )
         sub.add_argument(
             "--bbox",
-            type=float,
+            type=_finite,
             nargs=6,
             metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
             help="reconstruction box (default: from the silhouettes)",
         )
-        sub.add_argument("--views", help="views to use, e.g. 0,3,5 or 0-7")
+        sub.add_argument(
+            "--views",
+            help="views to use, e.g. 0,3,5 or 0-7 (default: all, or the scene's list of views "
+            "with good silhouettes for silhouette-based passes)",
+        )
+        sub.add_argument("--allow-truncated", action="store_true", help="decode truncated image files (with a warning)")
         sub.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    def hull_options(sub: argparse.ArgumentParser) -> None:
+    def silhouette_arguments(sub: argparse.ArgumentParser, methods: tuple[str, ...]) -> None:
+        group = sub.add_argument_group("silhouettes")
+        group.add_argument(
+            "--silhouettes",
+            choices=methods,
+            default=silhouette_defaults["method"],
+            help="auto: the scene's masks/, else chosen from the image borders (and printed)",
+        )
+        group.add_argument(
+            "--silhouette-level",
+            type=_finite,
+            default=silhouette_defaults["level"],
+            help="threshold method: brightness level 0..1",
+        )
+        group.add_argument(
+            "--dilate",
+            type=_int_at_least(0),
+            default=silhouette_defaults["dilate"],
+            help="threshold method: dilation, px",
+        )
+        group.add_argument(
+            "--erode", type=_int_at_least(0), default=silhouette_defaults["erode"], help="threshold method: erosion, px"
+        )
+        group.add_argument(
+            "--key",
+            type=_finite,
+            nargs=3,
+            metavar=("R", "G", "B"),
+            help="chroma method: backdrop colour 0..255 (default: from each image's border)",
+        )
+        group.add_argument(
+            "--key-distance",
+            type=_finite,
+            default=silhouette_defaults["key_distance"],
+            help="chroma method: chromaticity distance from the key that is object",
+        )
+        group.add_argument("--background", help="background method: folder of empty-scene frames")
+
+    def hull_arguments_of(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("--octree", action="store_true", help="octree (Szeliski 93) instead of the dense grid")
         sub.add_argument(
-            "--conservative", action="store_true", help="test whole voxel footprints (hull contains the object)"
+            "--conservative", action="store_true", help="test whole voxel footprints (the hull contains the object)"
         )
         sub.add_argument(
             "--outside",
             choices=["keep", "carve"],
-            default="keep",
+            default=hull_defaults["outside"],
             help="a voxel outside an image: that view says nothing (keep) or carves it",
         )
-        sub.add_argument("--min-views", type=int, default=1, help="keep voxels seen by at least K views")
         sub.add_argument(
-            "--silhouettes",
-            choices=["threshold", "chroma", "background"],
-            help="silhouette method (default: the scene's masks/, else threshold)",
+            "--min-views",
+            type=_int_at_least(1),
+            default=hull_defaults["min_views"],
+            help="keep voxels seen by at least K views",
         )
-        sub.add_argument("--background", help="folder of empty-scene frames for --silhouettes background")
-        sub.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the mesh")
+        silhouette_arguments(sub, ("auto", "masks", "threshold", "chroma", "background"))
+        sub.add_argument("--smooth", type=_int_at_least(0), default=0, help="Taubin smoothing iterations of the mesh")
         sub.add_argument("--no-color", action="store_true", help="mesh without vertex colours")
 
-    hull = verbs.add_parser("hull", help="visual hull of a scene")
-    hull.add_argument("scene", help="scene folder (Middlebury, Oxford, COLMAP, NeRF)")
-    common(hull)
-    hull_options(hull)
+    hull = verb("hull", "visual hull of a scene")
+    scene_options(hull)
+    hull_arguments_of(hull)
     hull.add_argument("--out", required=True, help="output: .npz grid, or .ply / .obj / .glb mesh")
     hull.set_defaults(run=cmd_hull)
 
-    for verb, description in (
+    for name, description in (
         ("color", "voxel colouring (Seitz & Dyer; cameras on one side of the volume)"),
         ("carve", "space carving to the photo hull (Kutulakos & Seitz)"),
     ):
-        photo = verbs.add_parser(verb, help=description)
-        photo.add_argument("scene", help="scene folder (Middlebury, Oxford, COLMAP, NeRF)")
-        common(photo)
+        photo = verb(name, description)
+        scene_options(photo)
+        silhouette_arguments(photo, ("auto", "masks", "threshold", "chroma", "background", "none"))
         photo.add_argument(
-            "--silhouettes",
-            choices=["threshold", "chroma", "background"],
-            help="silhouettes to start from (default: the scene's masks/, else none: the whole box)",
+            "--test", choices=["spread", "noise", "ncc"], default=photo_defaults["test"], help="consistency test"
         )
-        photo.add_argument("--background", help="folder of empty-scene frames for --silhouettes background")
-        photo.add_argument("--test", choices=["spread", "noise", "ncc"], default="spread", help="consistency test")
-        photo.add_argument("--min-ncc", type=float, default=0.4, help="correlation needed by --test ncc (-1..1)")
-        photo.add_argument("--threshold", type=float, default=18.0, help="colour spread allowed, levels 0..255")
-        photo.add_argument("--noise", type=float, default=3.0, help="image noise, levels (--test noise)")
-        photo.add_argument("--min-views", type=int, default=2, help="judge a voxel only when this many views see it")
-        photo.add_argument("--max-rounds", type=int, default=20, help="carving: rounds of six sweeps at most")
+        photo.add_argument(
+            "--min-ncc",
+            type=_finite,
+            default=photo_defaults["min_ncc"],
+            help="correlation needed by --test ncc (-1..1)",
+        )
+        photo.add_argument(
+            "--threshold",
+            type=_finite,
+            default=photo_defaults["threshold"],
+            help="colour spread allowed, levels 0..255",
+        )
+        photo.add_argument(
+            "--noise", type=_finite, default=photo_defaults["noise"], help="image noise, levels (--test noise)"
+        )
+        photo.add_argument(
+            "--min-views",
+            type=_int_at_least(1),
+            default=photo_defaults["min_views"],
+            help="judge a voxel only when this many views see it",
+        )
+        photo.add_argument(
+            "--max-rounds", type=_int_at_least(1), default=20, help="carving: rounds of six sweeps at most"
+        )
         photo.add_argument("--points", action="store_true", help="write the coloured voxels as PLY points")
-        photo.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of a mesh output")
+        photo.add_argument("--smooth", type=_int_at_least(0), default=0, help="Taubin smoothing iterations of a mesh")
         photo.add_argument("--render", help="also write a PNG of the result seen from view 0")
         photo.add_argument("--out", required=True, help="output: .npz grid with colors, .ply/.obj/.glb mesh or points")
         photo.set_defaults(run=cmd_photo)
 
-    stereo = verbs.add_parser("stereo", help="plane-sweep multi-baseline stereo (depth map, or --fuse all views)")
-    stereo.add_argument("scene", help="scene folder (Middlebury, Oxford, COLMAP, NeRF)")
-    common(stereo)
-    stereo.add_argument("--ref", type=int, default=0, help="reference view")
-    stereo.add_argument("--sources", help="source views (default: the two nearest cameras)")
+    stereo = verb("stereo", "plane-sweep multi-baseline stereo (depth map, or --fuse all views)")
+    scene_options(stereo, grid=False)
+    stereo.add_argument("--ref", type=int, default=0, help="reference view (an index into the views used)")
+    stereo.add_argument("--sources", help="source views, e.g. 1,2 (default: the two nearest cameras)")
     stereo.add_argument(
         "--depth-range",
-        type=float,
+        type=_finite,
         nargs=2,
         metavar=("NEAR", "FAR"),
         help="plane depths (default: the box from the silhouettes or --bbox)",
     )
-    stereo.add_argument("--planes", type=int, default=128, help="planes, uniform in inverse depth")
-    stereo.add_argument("--cost", choices=["sssd", "ssad", "sncc"], default="sncc")
-    stereo.add_argument("--window", type=int, default=9, help="odd window side, pixels")
-    stereo.add_argument("--silhouettes", choices=["threshold", "chroma"], help="mask the reference (and bound depth)")
+    stereo.add_argument(
+        "--planes", type=_int_at_least(2), default=sweep_defaults["n_planes"], help="planes, uniform in inverse depth"
+    )
+    stereo.add_argument("--cost", choices=["sssd", "ssad", "sncc"], default=sweep_defaults["cost"])
+    stereo.add_argument(
+        "--window", type=_int_at_least(1), default=sweep_defaults["window"], help="odd window side, pixels"
+    )
+    silhouette_arguments(stereo, ("auto", "masks", "threshold", "chroma", "background"))
+    stereo.set_defaults(silhouettes=None)  # none unless asked for (or the scene has masks)
     stereo.add_argument(
         "--sgm",
-        type=float,
+        type=_finite,
         nargs=2,
         metavar=("P1", "P2"),
         help="semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 for sncc)",
     )
     stereo.add_argument("--fuse", action="store_true", help="every view as reference, fused into coloured points")
-    stereo.add_argument("--min-agree", type=int, default=2, help="fusion: other depth maps that must agree")
-    stereo.add_argument("--tolerance", type=float, default=0.002, help="fusion: relative depth agreement")
-    stereo.add_argument("--min-confidence", type=float, default=0.2, help="fusion: drop less confident depths")
+    stereo.add_argument(
+        "--min-agree",
+        type=_int_at_least(1),
+        default=fusion_defaults["min_agree"],
+        help="fusion: other depth maps that must agree",
+    )
+    stereo.add_argument(
+        "--tolerance", type=_finite, default=fusion_defaults["tolerance"], help="fusion: relative depth agreement"
+    )
+    stereo.add_argument(
+        "--min-confidence",
+        type=_finite,
+        default=fusion_defaults["min_confidence"],
+        help="fusion: drop less confident depths",
+    )
     stereo.add_argument("--out", required=True, help="depth.pfm | depth.png (colour map) | points.ply")
     stereo.set_defaults(run=cmd_stereo)
 
-    graphcut = verbs.add_parser("graphcut", help="volumetric graph cut between the hull and an inner surface")
-    graphcut.add_argument("scene", help="scene folder (Middlebury, Oxford, COLMAP, NeRF)")
-    common(graphcut)
-    hull_options(graphcut)
+    graphcut = verb("graphcut", "volumetric graph cut between the hull and an inner surface")
+    scene_options(graphcut)
+    hull_arguments_of(graphcut)
     graphcut.add_argument(
         "--lambda",
         dest="balloon",
-        type=float,
-        default=50.0,
+        type=_finite,
+        default=cut_defaults["balloon"],
         help="ballooning per unit volume, lengths in units of the hull's size: blobs of radius > 2/lambda of it "
         "survive; 0: the minimal surface",
     )
     graphcut.add_argument(
         "--offset",
-        type=float,
+        type=_finite,
         help="depth of the inner surface below the hull (world units; default: a quarter of the hull's deepest voxel)",
     )
-    graphcut.add_argument("--sigma", type=float, default=0.5, help="NCC -> cost sharpness")
-    graphcut.add_argument("--max-angle", type=float, default=60.0, help="views within this angle of the hull normal")
-    graphcut.add_argument("--pair-angle", type=float, default=40.0, help="correlate views within this angle")
+    graphcut.add_argument("--sigma", type=_finite, default=cut_defaults["sigma"], help="NCC -> cost sharpness")
     graphcut.add_argument(
-        "--connectivity", type=int, choices=[6, 26], default=6, help="edges per voxel (26: Cauchy-Crofton weights)"
+        "--max-angle",
+        type=_finite,
+        default=cut_defaults["max_angle_deg"],
+        help="views within this angle of the hull normal, degrees",
+    )
+    graphcut.add_argument(
+        "--pair-angle",
+        type=_finite,
+        default=cut_defaults["max_pair_angle_deg"],
+        help="correlate views within this angle, degrees",
+    )
+    graphcut.add_argument(
+        "--connectivity",
+        type=int,
+        choices=[6, 26],
+        default=cut_defaults["connectivity"],
+        help="edges per voxel (26: Cauchy-Crofton weights)",
     )
     graphcut.add_argument("--render", help="also write a PNG: the hull and the cut seen from view 0, and its image")
     graphcut.add_argument("--out", required=True, help="output: .ply / .obj / .glb mesh or .npz grid")
     graphcut.set_defaults(run=cmd_graphcut)
 
-    calibrate = verbs.add_parser("calibrate", help="Zhang calibration from chessboard images (or --stereo pair)")
+    calibrate = verb("calibrate", "Zhang calibration from chessboard images (or --stereo pair)")
     calibrate.add_argument("images", nargs="*", help="chessboard images (files, glob patterns or a folder)")
     calibrate.add_argument("--board", default="9x6", help="inner corners, COLUMNSxROWS")
     calibrate.add_argument("--square", type=float, default=1.0, help="square side (the unit of the poses)")
@@ -749,29 +752,45 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_argument("--out", required=True, help="cameras.json (load_scene reads it)")
     calibrate.set_defaults(run=cmd_calibrate)
 
-    demo = verbs.add_parser("demo", help="reconstruct the bundled dinoSparseRing scene")
-    demo.add_argument("scene", nargs="?", default=None, help="another scene folder instead of the bundled one")
-    common(demo)
-    hull_options(demo)
+    demo = verb("demo", "reconstruct the bundled dinoSparseRing scene")
+    scene_options(demo, scene_required=False)
+    hull_arguments_of(demo)
     demo.add_argument("--out", default="out/demo", help="output folder (dino_hull.ply, dino_hull.npz)")
     demo.set_defaults(run=cmd_demo)
 
-    info = verbs.add_parser("info", help="versions, backends and devices found")
+    info = verb("info", "versions, backends and devices found")
     info.set_defaults(run=cmd_info)
 
-    bench = verbs.add_parser("bench", help="run perf/ benchmarks (arguments go to perf/run.py)")
-    bench.add_argument("bench_args", nargs=argparse.REMAINDER)
-    bench.set_defaults(run=cmd_bench)
+    bench = verb("bench", "run the perf/ benchmarks; every argument goes to perf/run.py (see its --help)")
+    bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of perf/run.py")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one verb; the exit status: 0 done, 1 a write failed or an internal error, 2 bad input, 130 interrupted."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    install_signal_handlers()
+    verb = argv[0] if argv else "?"
     try:
+        if verb == "bench":  # every argument, options included, belongs to perf/run.py
+            return cmd_bench(argv[1:])
+        args = build_parser().parse_args(argv)
         return args.run(args)
     except (InputError, BackendUnavailableError, MemoryBudgetError, FileNotFoundError) as error:
-        print(f"ibmgpu {args.verb}: error: {error}", file=sys.stderr)
+        print(f"ibmgpu {verb}: error: {error}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"ibmgpu {verb}: interrupted", file=sys.stderr)
+        return 130
+    except OSError as error:
+        return report_write_error(verb, error)
+    except Exception as error:  # a bug: keep the traceback for the report
+        traceback.print_exc()
+        print(
+            f"ibmgpu {verb}: internal error ({type(error).__name__}: {error}); please report it with the command",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,0 +1,502 @@
+"""Reconstruction pipelines on a loaded scene: the steps each CLI verb runs, as library functions.
+
+Each pipeline reads like its algorithm: choose the views, get silhouettes, bound the scene, build the grid, run
+the pass, check the result. Choices made automatically (silhouette method, views from the scene's own list, the
+box) are reported through ``log`` (the CLI prints them) and returned, so a run can be repeated with explicit
+options. Progress bars (tqdm, on stderr) appear when ``progress`` is true.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import backends
+from .errors import InputError
+from .grid import Volume, VoxelGrid
+from .scene import Scene
+from .silhouettes import SilhouetteOptions
+
+Log = Callable[[str], None]
+# A hull in a box drawn around the silhouettes fills a good share of it (the Middlebury rings: 25-40 %); one below
+# this share means silhouettes that disagree with each other or with the cameras.
+COLLAPSED_HULL_SHARE = 0.002
+
+
+def _quiet(_message: str) -> None:
+    pass
+
+
+def bar(enabled: bool, description: str, unit: str, total: int | None = None):
+    """A tqdm progress bar on stderr, or None when disabled."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(desc=description, unit=unit, total=total, leave=False)
+
+
+def select_views(scene: Scene, views: Sequence[int] | None, *, for_silhouettes: bool, log: Log = _quiet) -> Scene:
+    """The scene restricted to ``views``; without them, a silhouette-based pass uses the scene's own list of views
+    with good silhouettes (Middlebury ``*_good_silhouette_images.txt``) when it has one."""
+    if views is not None:
+        if len(views) == 0:
+            raise InputError("the view list is empty")
+        return scene.subset(views)
+    listed = getattr(scene, "silhouette_views", None)
+    if for_silhouettes and listed is not None and len(listed) < len(scene):
+        log(f"views: the {len(listed)} of {len(scene)} the scene lists as having good silhouettes ({listed})")
+        return scene.subset(listed)
+    return scene
+
+
+def scene_silhouettes(
+    scene: Scene, options: SilhouetteOptions, *, progress: bool = False, log: Log = _quiet
+) -> tuple[list[np.ndarray], str]:
+    """Masks for every view of ``scene`` and the method that made them.
+
+    "auto" takes the scene's masks when it has them, else the method its image borders call for
+    (:func:`ibmgpu.silhouettes.choose_method`, reported through ``log``). Implausible silhouettes (most of them
+    empty or full frame) are refused with the method that would fit.
+    """
+    from .io.images import folder_images, read_rgb
+    from .silhouettes import BackgroundModel, check_plausible, choose_method, compute_silhouettes
+
+    options.validate()
+    method = options.method
+    if method in ("auto", "masks") and scene.masks is not None:
+        log(f"silhouettes: the scene's masks/ folder ({len(scene)} masks)")
+        return [np.asarray(scene.masks[v]) for v in range(len(scene))], "masks"
+    if method == "masks":
+        raise InputError(f"the scene {scene.root} has no masks/ folder; choose a silhouette method instead")
+    if method == "auto":
+        sample = [scene.images[v] for v in np.linspace(0, len(scene) - 1, min(len(scene), 5)).astype(int)]
+        method, reason = choose_method(sample, level=options.level)
+        log(f"silhouettes: {method} (automatic: {reason})")
+    images = scene.images
+    if progress:
+        from tqdm import tqdm
+
+        images = tqdm(images, desc=f"silhouettes ({method})", unit="view", leave=False)
+    if method == "background":
+        frames = folder_images(options.background)
+        if len(frames) < 2:
+            raise InputError(f"background folder {options.background}: needs at least 2 images of the empty scene")
+        model = BackgroundModel.fit([read_rgb(path) for path in frames])
+        masks = compute_silhouettes(images, method, background=model)
+    else:
+        masks = compute_silhouettes(images, method, **options.method_arguments(method))
+    check_plausible(masks, method, scene.names)
+    return masks, method
+
+
+def reconstruction_box(cameras, masks, bbox: Sequence[float] | None, *, log: Log = _quiet):
+    """(lo, hi) world box: ``bbox`` (X0 Y0 Z0 X1 Y1 Z1) when given, else around the silhouettes' cones, else the
+    volume every camera sees."""
+    from .grid import common_view_box, silhouette_box
+
+    if bbox is not None:
+        values = np.asarray(bbox, dtype=np.float64)
+        if values.shape != (6,) or not np.all(np.isfinite(values)) or np.any(values[3:] <= values[:3]):
+            raise InputError(f"the box must be X0 Y0 Z0 X1 Y1 Z1 (finite, X1 > X0 etc.), got {list(bbox)}")
+        return values[:3], values[3:]
+    if masks is None:
+        lo, hi = common_view_box(cameras)
+        log("box: the volume every camera sees (no silhouettes)")
+        return lo, hi
+    return silhouette_box(cameras, masks, margin=0.05)
+
+
+@dataclass
+class HullRun:
+    """A visual hull computed from a scene, with what was chosen on the way.
+
+    Attributes:
+        scene: the scene restricted to the views used. masks: their (H, W) bool silhouettes.
+        method: silhouette method used. volume: the hull. seconds: time of the hull pass alone.
+        backend: the backend that ran. cells_tested: octree cells tested per level (octree only).
+    """
+
+    scene: Scene
+    masks: list[np.ndarray]
+    method: str
+    volume: Volume
+    seconds: float
+    backend: str
+    cells_tested: list[int] = field(default_factory=list)
+
+
+def scene_hull(
+    scene: Scene,
+    *,
+    resolution: int,
+    silhouettes: SilhouetteOptions,
+    views: Sequence[int] | None = None,
+    bbox: Sequence[float] | None = None,
+    octree: bool = False,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: bool = False,
+    log: Log = _quiet,
+    **hull_options,
+) -> HullRun:
+    """Views -> silhouettes -> box -> grid -> visual hull (dense or octree) -> a collapse check.
+
+    Args:
+        hull_options: fields of :class:`ibmgpu.visual_hull.HullOptions`.
+
+    Raises:
+        InputError: bad options, implausible silhouettes, or a hull that collapsed to almost nothing inside the box
+            drawn around the silhouettes (the silhouettes then disagree with each other or with the cameras).
+    """
+    from .visual_hull import visual_hull, visual_hull_octree
+
+    scene = select_views(scene, views, for_silhouettes=True, log=log)
+    masks, method = scene_silhouettes(scene, silhouettes, progress=progress, log=log)
+    lo, hi = reconstruction_box(scene.cameras, masks, bbox, log=log)
+    grid = VoxelGrid.from_bbox(lo, hi, resolution)
+    log(f"{len(scene)} views, box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}, grid {grid.shape}")
+    name = backends.choose_backend(backend, device, "visual_hull")
+    started = time.perf_counter()
+    cells: list[int] = []
+    if octree:
+        levels = bar(progress, "octree levels", "level")
+
+        def on_level(size, n_cells):
+            if levels is not None:
+                levels.set_postfix(cell=size, cells=n_cells)
+                levels.update(1)
+
+        result = visual_hull_octree(
+            scene.cameras, masks, grid, backend=name, device=device, progress=on_level, **hull_options
+        )
+        if levels is not None:
+            levels.close()
+        volume, cells = result.to_volume(), list(result.cells_tested)
+    else:
+        volume = visual_hull(scene.cameras, masks, grid, backend=name, device=device, **hull_options)
+    seconds = time.perf_counter() - started
+    share = volume.n_occupied / grid.n_voxels
+    if bbox is None and share < COLLAPSED_HULL_SHARE:
+        raise InputError(
+            f"the visual hull collapsed: {volume.n_occupied} voxels, {share:.2%} of the box around the silhouettes "
+            f"({method} silhouettes); they disagree with each other or with the cameras. Check them (another "
+            "--silhouettes method, its level, masks/), or drop the views whose silhouettes are wrong (--views)"
+        )
+    return HullRun(scene, masks, method, volume, seconds, name, cells)
+
+
+@dataclass
+class PhotoRun:
+    """Voxel colouring or space carving of a scene.
+
+    Attributes:
+        scene: the views used. volume: coloured voxels. summary: one line on the result. start: what carving started
+            from. report: the carving's :class:`ibmgpu.photo.CarvingReport` (None for colouring).
+        converged: False when carving stopped at ``max_rounds`` while still carving.
+    """
+
+    scene: Scene
+    volume: Volume
+    summary: str
+    start: str
+    report: object | None = None
+    converged: bool = True
+
+
+def scene_photo(
+    scene: Scene,
+    *,
+    verb: str,
+    resolution: int,
+    silhouettes: SilhouetteOptions,
+    views: Sequence[int] | None = None,
+    bbox: Sequence[float] | None = None,
+    max_rounds: int = 20,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: bool = False,
+    log: Log = _quiet,
+    **consistency,
+) -> PhotoRun:
+    """Views -> silhouettes -> box -> grid -> voxel colouring (``verb="color"``) or space carving (``"carve"``).
+
+    Silhouettes follow the same default as the hull ("auto"); ``SilhouetteOptions(method="none")`` starts from the
+    whole box instead.
+
+    Args:
+        consistency: fields of :class:`ibmgpu.photo.ConsistencyOptions`.
+    """
+    from .photo import ConsistencyOptions, space_carving, voxel_coloring
+
+    if verb not in ("color", "carve"):
+        raise InputError(f"verb must be 'color' or 'carve', got {verb!r}")
+    ConsistencyOptions(**consistency).validate()
+    use_silhouettes = silhouettes.method != "none"
+    scene = select_views(scene, views, for_silhouettes=use_silhouettes, log=log)
+    masks = scene_silhouettes(scene, silhouettes, progress=progress, log=log)[0] if use_silhouettes else None
+    lo, hi = reconstruction_box(scene.cameras, masks, bbox, log=log)
+    grid = VoxelGrid.from_bbox(lo, hi, resolution)
+    start = "the visual hull of the silhouettes" if masks is not None else "the whole box"
+    log(
+        f"{len(scene)} views, box {np.round(lo, 5).tolist()} - {np.round(hi, 5).tolist()}, grid {grid.shape}, "
+        f"starting from {start}"
+    )
+    images = [scene.images[v] for v in range(len(scene))]
+    common = dict(masks=masks, backend=backend, device=device, **consistency)
+    if verb == "color":
+        layers = bar(progress, "color", "layer")
+
+        def on_layer(layer, n_layers):
+            if layers is not None:
+                layers.total = n_layers
+                layers.update(1)
+
+        volume = voxel_coloring(scene.cameras, images, grid, progress=on_layer, **common)
+        if layers is not None:
+            layers.close()
+        return PhotoRun(scene, volume, f"{volume.n_occupied} coloured voxels", start)
+    passes = bar(progress, "carve", "pass")
+
+    def on_pass(round_index, direction, tested, carved):
+        if passes is not None:
+            passes.set_postfix(round=round_index, sweep=direction, tested=tested, carved=carved)
+            passes.update(1)
+
+    volume, report = space_carving(scene.cameras, images, grid, max_rounds=max_rounds, progress=on_pass, **common)
+    if passes is not None:
+        passes.close()
+    last_round = [entry for entry in report.passes if entry[0] == report.rounds]
+    converged = sum(entry[3] for entry in last_round) == 0
+    if not converged:
+        log(
+            f"warning: carving did not converge: round {report.rounds} (--max-rounds) still carved "
+            f"{sum(entry[3] for entry in last_round)} voxels; raise --max-rounds for the photo hull"
+        )
+    if report.tested == 0:
+        log(
+            f"warning: no voxel was tested in any sweep: no surface voxel is seen by {common.get('min_views', 2)} "
+            "views that are all on one side of its sweep plane; use more views around the object or a lower "
+            "--min-views"
+        )
+    summary = f"photo hull {volume.n_occupied} voxels after {report.rounds} rounds ({report.carved} carved)"
+    return PhotoRun(scene, volume, summary, start, report, converged)
+
+
+def nearest_views(cameras, ref: int, count: int) -> list[int]:
+    """The ``count`` views whose centres are nearest the reference's (the natural stereo partners on a ring)."""
+    centres = np.stack([camera.center for camera in cameras])
+    distance = np.linalg.norm(centres - centres[ref], axis=1)
+    distance[ref] = np.inf
+    return [int(v) for v in np.argsort(distance)[: min(count, len(cameras) - 1)]]
+
+
+@dataclass
+class StereoRun:
+    """Plane-sweep depth maps of a scene (one per reference view), and the fused points when asked for.
+
+    Attributes:
+        scene: the views used (indices below are into it). maps: :class:`ibmgpu.stereo.DepthMap` per reference.
+        images: the decoded views. seconds: sweep time. fused: (points (N, 3), colours (N, 3) uint8, median
+            reprojection px) or None.
+    """
+
+    scene: Scene
+    maps: list
+    images: list[np.ndarray]
+    seconds: float
+    fused: tuple | None = None
+
+
+def scene_stereo(
+    scene: Scene,
+    *,
+    refs: Sequence[int] | None = None,
+    sources: Sequence[int] | None = None,
+    views: Sequence[int] | None = None,
+    silhouettes: SilhouetteOptions | None = None,
+    bbox: Sequence[float] | None = None,
+    depth_range: tuple[float, float] | None = None,
+    fuse: dict | None = None,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: bool = False,
+    log: Log = _quiet,
+    **sweep_options,
+) -> StereoRun:
+    """Views -> (silhouettes) -> depth range -> a plane sweep per reference -> (fusion).
+
+    Args:
+        refs: reference views (indices into the views kept by ``views``; default: every view when fusing, else 0).
+        sources: source views for every reference (default: the two nearest cameras of each).
+        silhouettes: mask the references and bound the depth range by the silhouettes' box (None: no masks unless
+            the scene has them).
+        depth_range: (near, far) for every reference; default: the box's depths in each reference.
+        fuse: fields of :class:`ibmgpu.stereo.FusionOptions` to fuse the maps (None: no fusion).
+        sweep_options: fields of :class:`ibmgpu.stereo.PlaneSweepOptions`.
+    """
+    from .stereo import FusionOptions, PlaneSweepOptions, depth_range_of_box, fuse_depth_maps, plane_sweep
+
+    PlaneSweepOptions(**sweep_options).validate()
+    scene = select_views(scene, views, for_silhouettes=False, log=log)
+    if len(scene) < 2:
+        raise InputError(f"stereo needs at least 2 views, got {len(scene)}")
+    if fuse is not None:
+        FusionOptions(**fuse).validate(len(scene) if refs is None else len(refs))
+    masks = None
+    if silhouettes is not None or scene.masks is not None:
+        masks = scene_silhouettes(scene, silhouettes or SilhouetteOptions(), progress=progress, log=log)[0]
+    refs = list(range(len(scene))) if refs is None and fuse is not None else [0] if refs is None else list(refs)
+    for index in [*refs, *(sources or [])]:
+        if not 0 <= index < len(scene):
+            raise InputError(f"view {index} does not exist: the views used are 0..{len(scene) - 1}")
+    box = None
+    if depth_range is None:
+        if masks is None and bbox is None:
+            raise InputError("give a depth range (near, far), a box, or silhouettes to bound the scene")
+        box = reconstruction_box(scene.cameras, masks, bbox, log=log)
+    images = [scene.images[v] for v in range(len(scene))]
+    maps = []
+    started = time.perf_counter()
+    sweeps = bar(progress and len(refs) > 1, "plane sweeps", "view", len(refs))
+    for ref in refs:
+        partners = [s for s in sources if s != ref] if sources else nearest_views(scene.cameras, ref, 2)
+        near_far = depth_range if box is None else depth_range_of_box(scene.cameras[ref], *box)
+        maps.append(
+            plane_sweep(
+                scene.cameras,
+                images,
+                ref=ref,
+                sources=partners,
+                depth_range=near_far,
+                masks=masks,
+                backend=backend,
+                device=device,
+                **sweep_options,
+            )
+        )
+        if sweeps is not None:
+            sweeps.update(1)
+    if sweeps is not None:
+        sweeps.close()
+    run = StereoRun(scene, maps, images, time.perf_counter() - started)
+    if fuse is not None:
+        run.fused = fuse_depth_maps(maps, images, **fuse)
+    return run
+
+
+def scene_graphcut(
+    scene: Scene,
+    *,
+    resolution: int,
+    silhouettes: SilhouetteOptions,
+    hull: dict | None = None,
+    views: Sequence[int] | None = None,
+    bbox: Sequence[float] | None = None,
+    octree: bool = False,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: bool = False,
+    log: Log = _quiet,
+    **graphcut_options,
+):
+    """The visual hull (:func:`scene_hull`), then the volumetric graph cut (Vogiatzis et al.) inside it.
+
+    Args:
+        hull: fields of :class:`ibmgpu.visual_hull.HullOptions`. graphcut_options: fields of
+            :class:`ibmgpu.graphcut.GraphCutOptions`.
+
+    Returns:
+        (:class:`HullRun`, :class:`ibmgpu.graphcut.GraphCutResult`).
+    """
+    from .graphcut import GRAPH_CUT_STAGES, GraphCutOptions, volumetric_graph_cut
+
+    options = GraphCutOptions(**graphcut_options)
+    options.validate()
+    hull_run = scene_hull(
+        scene,
+        resolution=resolution,
+        silhouettes=silhouettes,
+        views=views,
+        bbox=bbox,
+        octree=octree,
+        backend=backend,
+        device=device,
+        progress=progress,
+        log=log,
+        **(hull or {}),
+    )
+    stages = bar(progress, "graph cut", "stage", len(GRAPH_CUT_STAGES))
+
+    def on_stage(stage: str) -> None:
+        if stages is not None:
+            stages.update(GRAPH_CUT_STAGES.index(stage) - stages.n)  # the stages before this one are done
+            stages.set_postfix_str(stage)
+
+    images = [hull_run.scene.images[v] for v in range(len(hull_run.scene))]
+    result = volumetric_graph_cut(
+        hull_run.scene.cameras, images, hull_run.volume, options, backend=backend, device=device, progress=on_stage
+    )
+    if stages is not None:
+        stages.close()
+    return hull_run, result
+
+
+def scene_files(scene: Scene) -> list:
+    """Every file a scene was read from: its images, masks and camera files (the outputs must not be these)."""
+    from pathlib import Path
+
+    files = list(scene.images.paths) + (list(scene.masks.paths) if scene.masks is not None else [])
+    root = Path(scene.root)
+    patterns = ("*_par.txt", "*_good_silhouette_images.txt", "*.mat", "viff.xml", "transforms.json", "cameras.json",
+                "cameras.txt", "images.txt", "points3D.txt", "sparse/**/*.txt")
+    for pattern in patterns:
+        files.extend(root.glob(pattern))
+    return files
+
+
+def write_volume(volume: Volume, path, *, cameras=None, images=None, smooth: int = 0, points: bool = False) -> str:
+    """Write ``volume`` as ``.npz``, as coloured points (``points``: the voxel centres, PLY), or as a mesh whose
+    vertex colours come from the volume's own colours when it has them, else from the views when images are given.
+
+    Returns:
+        a one-line summary of what was written.
+    """
+    from pathlib import Path
+
+    from .mesh import save_mesh, save_points, vertex_colors_from_views
+
+    path = Path(path)
+    if path.suffix.lower() == ".npz":
+        volume.save(path)
+        return f"{volume.n_occupied} voxels"
+    if points:
+        index = np.argwhere(volume.occupancy)
+        colours = None if volume.colors is None else volume.colors[tuple(index.T)]
+        save_points(volume.grid.index_to_world(index), path, colours)
+        return f"{len(index)} coloured points"
+    mesh = volume.to_mesh(smooth_iterations=smooth)
+    colours = None
+    if volume.colors is not None:
+        colours = volume_colors_at(volume, np.asarray(mesh.vertices))
+    elif images is not None:
+        colours = vertex_colors_from_views(mesh, volume, cameras, images)
+    if colours is not None and len(colours):
+        mesh.visual.vertex_colors = np.hstack([colours, np.full((len(colours), 1), 255, np.uint8)])
+    save_mesh(mesh, path)
+    return f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}"
+
+
+def volume_colors_at(volume: Volume, points: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8: the colour of the nearest coloured occupied voxel to each point (grey when none is)."""
+    from scipy.spatial import cKDTree
+
+    coloured = volume.occupancy & (np.isfinite(volume.score) if volume.score is not None else True)
+    index = np.argwhere(coloured)
+    if len(index) == 0:
+        return np.full((len(points), 3), 160, np.uint8)
+    _, nearest = cKDTree(volume.grid.index_to_world(index)).query(points)
+    return volume.colors[tuple(index[nearest].T)]
