@@ -6,6 +6,7 @@ C-ordered ``[i, j, k]``, and voxel (i, j, k) has centre ``origin + (np.array([i,
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from collections.abc import Sequence
@@ -17,6 +18,36 @@ import numpy as np
 from .camera import Camera, image_rectangle_planes
 from .errors import InputError
 from .memory import check_allocation
+
+
+def _real_scalar(value) -> int | float | None:
+    """``value`` as a Python int or float when it is one real number (a Python or NumPy scalar, or a 0-d array), else
+    None: bools, strings, None and sequences are not numbers here."""
+    if isinstance(value, str | bytes):
+        return None
+    array = np.asarray(value)
+    if array.shape != () or array.dtype.kind not in "iuf":
+        return None
+    return array.item()
+
+
+def _whole_number(value) -> int | None:
+    """``value`` as an int when it is a finite whole number (``8``, ``np.int32(8)``, ``8.0``), else None."""
+    number = _real_scalar(value)
+    if number is None or not np.isfinite(number) or number != int(number):
+        return None
+    return int(number)
+
+
+def _point(value, name: str) -> np.ndarray:
+    """(3,) float64 finite world point, or InputError naming ``name``."""
+    try:
+        point = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        point = None
+    if point is None or point.shape != (3,) or not np.all(np.isfinite(point)):
+        raise InputError(f"{name} must be 3 finite numbers (x, y, z in world units), got {value!r}")
+    return point
 
 
 @dataclass(frozen=True)
@@ -34,18 +65,19 @@ class VoxelGrid:
     shape: tuple[int, int, int]
 
     def __post_init__(self):
-        origin = np.asarray(self.origin, dtype=np.float64).reshape(-1)
-        if origin.shape != (3,) or not np.all(np.isfinite(origin)):
-            raise InputError(f"origin must be 3 finite numbers, got {self.origin!r}")
-        voxel_size = float(self.voxel_size)
-        if not np.isfinite(voxel_size) or voxel_size <= 0:
-            raise InputError(f"voxel_size must be a positive finite number, got {self.voxel_size!r}")
-        shape = tuple(int(n) for n in self.shape)
-        if len(shape) != 3 or any(n <= 0 for n in shape) or any(n != m for n, m in zip(shape, self.shape, strict=True)):
-            raise InputError(f"shape must be 3 positive integers, got {self.shape!r}")
+        origin = _point(self.origin, "origin")
+        voxel_size = _real_scalar(self.voxel_size)
+        if voxel_size is None or not np.isfinite(voxel_size) or voxel_size <= 0:
+            raise InputError(f"voxel_size must be a positive finite number (world units), got {self.voxel_size!r}")
+        try:
+            shape = tuple(_whole_number(n) for n in self.shape)
+        except TypeError:  # not a sequence
+            shape = ()
+        if len(shape) != 3 or any(n is None or n <= 0 for n in shape):
+            raise InputError(f"shape must be 3 positive integers (nx, ny, nz), got {self.shape!r}")
         origin.setflags(write=False)
         object.__setattr__(self, "origin", origin)
-        object.__setattr__(self, "voxel_size", voxel_size)
+        object.__setattr__(self, "voxel_size", float(voxel_size))
         object.__setattr__(self, "shape", shape)
 
     @classmethod
@@ -55,26 +87,38 @@ class VoxelGrid:
         The grid starts at ``lo``; along shorter sides it takes ``ceil(extent / voxel_size)`` voxels, so it covers
         the box (overshooting ``hi`` by less than one voxel).
         """
-        lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-        if lo.shape != (3,) or hi.shape != (3,) or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise InputError(f"bbox corners must be 3 finite numbers each, got {lo!r}, {hi!r}")
+        lo, hi = _point(lo, "the bbox corner lo"), _point(hi, "the bbox corner hi")
         if np.any(hi <= lo):
-            raise InputError(f"bbox must have hi > lo on every axis, got lo={lo.tolist()} hi={hi.tolist()}")
-        if int(resolution) != resolution or resolution < 1:
-            raise InputError(f"resolution must be a positive integer, got {resolution!r}")
-        extent = hi - lo
-        voxel_size = float(extent.max() / resolution)
-        shape = np.maximum(1, np.ceil(extent / voxel_size - 1e-9)).astype(int)
-        return cls(lo, voxel_size, tuple(shape))
+            raise InputError(
+                f"the bbox needs hi > lo on every axis (corners swapped?), got lo={lo.tolist()} hi={hi.tolist()}"
+            )
+        voxels = _whole_number(resolution)
+        if voxels is None or voxels < 1:
+            raise InputError(
+                f"resolution must be a positive integer (voxels along the box's longest side), got {resolution!r}"
+            )
+        with np.errstate(over="ignore"):
+            extent = hi - lo
+        if not np.all(np.isfinite(extent)):
+            raise InputError(f"the bbox {lo.tolist()} - {hi.tolist()} is too large for float64; rescale the scene")
+        voxel_size = float(extent.max() / voxels)
+        shape = tuple(max(1, math.ceil(side / voxel_size - 1e-9)) for side in extent)  # Python ints: no overflow
+        return cls(lo, voxel_size, shape)
 
     @property
     def n_voxels(self) -> int:
-        return int(np.prod(self.shape))
+        return math.prod(self.shape)
 
     @property
     def bbox(self) -> tuple[np.ndarray, np.ndarray]:
         """(lo, hi): the box the grid covers, world units."""
-        return self.origin.copy(), self.origin + np.array(self.shape) * self.voxel_size
+        return self.origin.copy(), self.from_index_space(self.shape)
+
+    def padded(self, voxels: int = 1) -> VoxelGrid:
+        """The grid grown by ``voxels`` voxels on every side (same voxel size; index i here is i + voxels there)."""
+        return VoxelGrid(
+            self.origin - voxels * self.voxel_size, self.voxel_size, tuple(n + 2 * voxels for n in self.shape)
+        )
 
     def centers(self) -> np.ndarray:
         """(nx, ny, nz, 3) float64 voxel centres (checked against the memory budget)."""
@@ -84,11 +128,20 @@ class VoxelGrid:
 
     def index_to_world(self, ijk) -> np.ndarray:
         """(N, 3) world centres of (N, 3) voxel indices (fractional indices allowed)."""
-        return self.origin + (np.asarray(ijk, dtype=np.float64) + 0.5) * self.voxel_size
+        return self.from_index_space(np.asarray(ijk, dtype=np.float64) + 0.5)
 
     def world_to_index(self, X) -> np.ndarray:
         """(N, 3) int64 index of the voxel holding each world point (may lie outside the grid)."""
-        return np.floor((np.asarray(X, dtype=np.float64) - self.origin) / self.voxel_size).astype(np.int64)
+        return np.floor(self.to_index_space(X)).astype(np.int64)
+
+    def from_index_space(self, p) -> np.ndarray:
+        """(N, 3) world points of (N, 3) *index-space* coordinates, the kernels' frame: voxel (i, j, k) spans
+        [i, i + 1] x [j, j + 1] x [k, k + 1] there (its centre at i + 0.5, ...), one unit per voxel."""
+        return self.origin + np.asarray(p, dtype=np.float64) * self.voxel_size
+
+    def to_index_space(self, X) -> np.ndarray:
+        """(N, 3) index-space coordinates (see :meth:`from_index_space`) of (N, 3) world points."""
+        return (np.asarray(X, dtype=np.float64) - self.origin) / self.voxel_size
 
     def __eq__(self, other) -> bool:
         return (
@@ -149,7 +202,7 @@ class Volume:
             if len(slices) == 0:
                 return None
             first[axis], last[axis] = slices[0], slices[-1]
-        return self.grid.origin + first * self.grid.voxel_size, self.grid.origin + (last + 1) * self.grid.voxel_size
+        return self.grid.from_index_space(first), self.grid.from_index_space(last + 1)
 
     def save(self, path: str | Path) -> None:
         """Write the ``.npz`` of DESIGN.md (``occupancy``, ``origin``, ``voxel_size``, optional ``colors``,
@@ -201,6 +254,26 @@ class Volume:
         from .mesh import occupancy_to_mesh
 
         return occupancy_to_mesh(self, **options)
+
+
+def require_grid(grid, name: str = "grid") -> VoxelGrid:
+    """``grid`` when it is a :class:`VoxelGrid`, else an InputError naming the argument ``name`` and the fix."""
+    if isinstance(grid, VoxelGrid):
+        return grid
+    hint = f"; pass {name}=volume.grid for a Volume's grid" if isinstance(grid, Volume) else ""
+    raise InputError(
+        f"{name} must be an ibmgpu.VoxelGrid, e.g. VoxelGrid.from_bbox(lo, hi, resolution), "
+        f"got {type(grid).__name__}{hint}"
+    )
+
+
+def require_volume(volume, name: str) -> Volume:
+    """``volume`` when it is a :class:`Volume`, else an InputError naming the argument ``name``."""
+    if isinstance(volume, Volume):
+        return volume
+    raise InputError(
+        f"{name} must be an ibmgpu.Volume (e.g. the result of ibmgpu.visual_hull), got {type(volume).__name__}"
+    )
 
 
 def _box_of_halfspaces(planes: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:

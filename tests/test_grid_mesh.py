@@ -23,9 +23,65 @@ def test_from_bbox_resolution_is_along_the_longest_side():
     assert grid.shape == (20, 10, 6) and grid.voxel_size == pytest.approx(0.1)
     lo, hi = grid.bbox
     assert np.all(hi >= np.array([2.0, 1.0, 0.55]) - 1e-12)
-    for bad in [((0, 0, 0), (1, 1, 0), 10), ((0, 0, 0), (1, 1, 1), 0), ((0, 0, np.nan), (1, 1, 1), 4)]:
-        with pytest.raises(ValueError):
-            VoxelGrid.from_bbox(*bad)
+    assert VoxelGrid.from_bbox((0, 0, 0), (1, 1, 1), np.int32(4)) == VoxelGrid.from_bbox((0, 0, 0), (1, 1, 1), 4.0)
+
+
+@pytest.mark.parametrize("resolution", [np.nan, np.inf, True, 0, -3, 2.5, "8", None, [8]])
+def test_from_bbox_refuses_a_bad_resolution(resolution):
+    with pytest.raises(ibmgpu.InputError, match=r"resolution must be a positive integer \(voxels along"):
+        VoxelGrid.from_bbox((0, 0, 0), (1, 1, 1), resolution)
+
+
+@pytest.mark.parametrize(
+    ("lo", "hi", "message"),
+    [
+        ((0, 0, np.nan), (1, 1, 1), "the bbox corner lo must be 3 finite numbers"),
+        ((0, 0, 0), (1, np.inf, 1), "the bbox corner hi must be 3 finite numbers"),
+        ((0, 0, 0), (1, 1), "the bbox corner hi must be 3 finite numbers"),
+        ("abc", (1, 1, 1), "the bbox corner lo must be 3 finite numbers"),
+        ((1, 1, 1), (0, 0, 0), r"hi > lo on every axis \(corners swapped\?\)"),
+        ((0, 0, 0), (1, 1, 0), "hi > lo on every axis"),
+        ((-1e308, 0, 0), (1e308, 1, 1), "too large for float64"),
+    ],
+)
+def test_from_bbox_refuses_bad_corners(lo, hi, message):
+    with pytest.raises(ibmgpu.InputError, match=message):
+        VoxelGrid.from_bbox(lo, hi, 8)
+
+
+@pytest.mark.parametrize(
+    ("origin", "voxel_size", "shape", "message"),
+    [
+        ((np.nan, 0, 0), 1.0, (2, 2, 2), "origin must be 3 finite numbers"),
+        ((0, np.inf, 0), 1.0, (2, 2, 2), "origin must be 3 finite numbers"),
+        (None, 1.0, (2, 2, 2), "origin must be 3 finite numbers"),
+        ((0, 0, 0), np.nan, (2, 2, 2), "voxel_size must be a positive finite number"),
+        ((0, 0, 0), np.inf, (2, 2, 2), "voxel_size must be a positive finite number"),
+        ((0, 0, 0), -0.1, (2, 2, 2), "voxel_size must be a positive finite number"),
+        ((0, 0, 0), "0.1", (2, 2, 2), "voxel_size must be a positive finite number"),
+        ((0, 0, 0), True, (2, 2, 2), "voxel_size must be a positive finite number"),
+        ((0, 0, 0), 1.0, (2, np.nan, 2), "shape must be 3 positive integers"),
+        ((0, 0, 0), 1.0, (2, True, 2), "shape must be 3 positive integers"),
+        ((0, 0, 0), 1.0, (2, 2.5, 2), "shape must be 3 positive integers"),
+        ((0, 0, 0), 1.0, 8, "shape must be 3 positive integers"),
+        ((0, 0, 0), 1.0, (2, 2), "shape must be 3 positive integers"),
+    ],
+)
+def test_voxel_grid_refuses_bad_fields(origin, voxel_size, shape, message):
+    with pytest.raises(ibmgpu.InputError, match=message):
+        VoxelGrid(origin, voxel_size, shape)
+
+
+def test_index_space_and_padding_follow_the_convention(rng):
+    grid = VoxelGrid((1.0, -2.0, 0.5), 0.25, (4, 5, 6))
+    ijk = rng.integers(0, grid.shape, size=(20, 3))
+    np.testing.assert_allclose(grid.index_to_world(ijk), grid.origin + (ijk + 0.5) * grid.voxel_size)
+    np.testing.assert_allclose(grid.to_index_space(grid.from_index_space(ijk + 0.25)), ijk + 0.25)
+    np.testing.assert_array_equal(grid.world_to_index(grid.index_to_world(ijk)), ijk)
+    np.testing.assert_allclose(grid.bbox[1], grid.from_index_space(grid.shape))
+    padded = grid.padded(2)
+    assert padded.shape == (8, 9, 10) and padded.voxel_size == grid.voxel_size
+    np.testing.assert_allclose(padded.index_to_world(ijk + 2), grid.index_to_world(ijk))
 
 
 def test_occupied_bbox_bounds_the_occupied_voxels(rng):
