@@ -23,12 +23,10 @@ import numpy as np
 from . import backends
 from .camera import Camera
 from .errors import InputError
-from .grid import Volume, VoxelGrid
-from .io.images import to_grey
+from .grid import Volume, VoxelGrid, require_volume
 from .kernels.numpy.graphcut import PATCH_RADIUS, neighbour_slices
 from .memory import check_allocation
-from .photo import stack_images
-from .visual_hull import index_projections
+from .views import check_box_is_seen, check_cameras, grey_image, index_projections, stack_images
 
 # bytes per voxel of the padded grid (distance, rho, three weights, masks) and per band voxel (PyMaxflow's node
 # and its six half-edges, ids, capacities): the budget check before anything is allocated
@@ -95,10 +93,10 @@ class GraphCutOptions:
 def view_arguments(cameras: Sequence[Camera], stack: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, ...]:
     """(Q, grey, centres, pixel_size) of the ``photo_consistency`` kernels on ``grid``: index projections (V, 3, 4),
     grey images (V, H, W), camera centres (V, 3) and one pixel at unit depth (V,), both in index units."""
-    h = grid.voxel_size
-    centres = np.array([(camera.center - grid.origin) / h for camera in cameras])
-    pixel_size = np.array([1.0 / (np.sqrt(camera.K[0, 0] * camera.K[1, 1]) * h) for camera in cameras])
-    return index_projections(cameras, grid), np.stack([to_grey(image) for image in stack]), centres, pixel_size
+    centres = grid.to_index_space(np.stack([camera.center for camera in cameras]))
+    pixel_size = np.array([1.0 / (np.sqrt(camera.K[0, 0] * camera.K[1, 1]) * grid.voxel_size) for camera in cameras])
+    grey = np.stack([grey_image(camera, stack[view], view) for view, camera in enumerate(cameras)])
+    return index_projections(cameras, grid), grey, centres, pixel_size
 
 
 @dataclass
@@ -293,16 +291,19 @@ def graph_cut_energy(
     Raises:
         ValueError: bad options, an empty hull, an offset as thick as the hull; MemoryBudgetError.
     """
+    cameras, hull = check_cameras(cameras, "the graph cut"), require_volume(hull, "hull")
+    if not isinstance(options, GraphCutOptions):
+        raise InputError(f"options must be an ibmgpu.GraphCutOptions, got {type(options).__name__}")
     options.validate(hull.grid)
     if hull.n_occupied == 0:
         raise InputError("the visual hull is empty: nothing to cut")
-    stack = stack_images(cameras, images)
-    check_allocation(
-        int(np.prod(np.add(hull.grid.shape, 2))) * GRID_BYTES_PER_VOXEL,
-        f"graph-cut energy arrays on a {'x'.join(map(str, hull.grid.shape))} grid",
-    )
+    stack = stack_images(cameras, images, what="the graph cut")
+    check_box_is_seen(cameras, hull.grid)
     h = hull.grid.voxel_size
-    grid = VoxelGrid(hull.grid.origin - h, h, tuple(n + 2 for n in hull.grid.shape))
+    grid = hull.grid.padded(1)  # the exterior is outside and every band voxel has its six edges
+    check_allocation(
+        grid.n_voxels * GRID_BYTES_PER_VOXEL, f"graph-cut energy arrays on a {'x'.join(map(str, hull.grid.shape))} grid"
+    )
     occupancy = np.pad(hull.occupancy, 1)
     name = backends.choose_backend(backend, device, "graph-cut setup")
     timings: dict[str, float] = {}

@@ -19,9 +19,9 @@ import numpy as np
 from . import backends
 from .camera import Camera
 from .errors import InputError
-from .grid import Volume, VoxelGrid
+from .grid import Volume, VoxelGrid, require_grid
 from .memory import check_allocation
-from .visual_hull import check_box_is_seen, index_projections, stack_silhouettes
+from .views import box_corners, check_box_is_seen, check_cameras, index_projections, stack_images, stack_silhouettes
 
 ConsistencyTest = Literal["spread", "noise", "ncc"]
 
@@ -101,30 +101,6 @@ class CarvingReport:
         return sum(entry[2] for entry in self.passes)
 
 
-def stack_images(cameras: Sequence[Camera], images) -> np.ndarray:
-    """(V, H, W, 3) uint8 images checked against their cameras (one size for all views)."""
-    if len(cameras) == 0:
-        raise InputError("photo-consistency needs at least one view")
-    if len(images) != len(cameras):
-        raise InputError(f"{len(cameras)} cameras but {len(images)} images")
-    sizes = {camera.image_size for camera in cameras}
-    if None in sizes:
-        raise InputError("every camera needs its image size (width, height)")
-    if len(sizes) > 1:
-        raise InputError(f"images of different sizes are not supported: the views have sizes {sorted(sizes)}")
-    width, height = sizes.pop()
-    check_allocation(len(cameras) * height * width * 4, "image stack and occlusion maps")
-    stack = np.empty((len(cameras), height, width, 3), np.uint8)
-    for view in range(len(cameras)):
-        image = np.asarray(images[view])
-        if image.shape != (height, width, 3) or image.dtype != np.uint8:
-            raise InputError(
-                f"image {view} is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) uint8 RGB"
-            )
-        stack[view] = image
-    return stack
-
-
 class _Sweeper:
     """The kernels of one backend bound to one run's views, and the layer step both algorithms share."""
 
@@ -137,7 +113,7 @@ class _Sweeper:
         stack = stack_images(cameras, images)
         background = np.zeros(stack.shape[:3], np.uint8)
         if masks is not None:  # background pixels explain nothing about the object: they never vote
-            background[:] = stack_silhouettes(cameras, masks) == 0
+            background[:] = stack_silhouettes(cameras, masks, what="photo-consistency") == 0
         self.views = resolve("upload_photo_views")(index_projections(cameras, grid), stack, background)
         self._reset, self._splat, self._ncc, self._consistency, self._mark = (
             resolve(op) for op in ("reset_occlusion", "splat_layer", "layer_ncc", "layer_consistency", "mark_occlusion")
@@ -173,8 +149,7 @@ def separating_direction(cameras: Sequence[Camera], grid: VoxelGrid) -> np.ndarr
     """
     from scipy.optimize import linprog
 
-    lo, hi = grid.bbox
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    corners = box_corners(*grid.bbox)
     centres = np.stack([camera.center for camera in cameras])
     # maximise the margin m: d.corner - b >= m, b - d.centre >= m, |d_i| <= 1
     n_rows = len(corners) + len(centres)
@@ -221,6 +196,7 @@ def voxel_coloring(
     Returns:
         A :class:`Volume` of the coloured voxels (occupancy) and their colours.
     """
+    cameras, grid = check_cameras(cameras, "voxel colouring"), require_grid(grid)
     options = ConsistencyOptions(**consistency)
     direction = separating_direction(cameras, grid)
     candidates = _initial_occupancy(cameras, masks, grid, backend, device)
@@ -322,6 +298,7 @@ def space_carving(
     Returns:
         (photo hull :class:`Volume` with colours, :class:`CarvingReport`).
     """
+    cameras, grid = check_cameras(cameras, "space carving"), require_grid(grid)
     options = ConsistencyOptions(**consistency)
     if initial is None:
         occupancy = _initial_occupancy(cameras, masks, grid, backend, device)
@@ -379,7 +356,7 @@ def _carving_pass(
     tested = carved = 0
     for index in indices:
         # cameras behind the sweep plane: below this slice's near face when sweeping forward, above its far face
-        near_face = grid.origin[axis] + (index if forward else index + 1) * grid.voxel_size
+        near_face = grid.from_index_space(np.full(3, index if forward else index + 1))[axis]
         behind = sweeper.centres[:, axis] < near_face if forward else sweeper.centres[:, axis] > near_face
         active = behind.astype(np.uint8)
         surface = slice_surface(occupancy, axis, index)

@@ -11,6 +11,7 @@ from . import backends
 from .camera import Camera, stack_projections
 from .errors import InputError
 from .memory import check_allocation
+from .views import check_cameras
 
 Backend = Literal["numpy", "warp", "taichi", "auto"]
 
@@ -34,10 +35,16 @@ def project_points(
         pixels (V, N, 2) ``(u, v)`` with pixel centres at integers, and depth (V, N) (camera-frame z);
         float64 from NumPy, float32 from Warp and Taichi.
     """
-    P = stack_projections(cameras) if not isinstance(cameras, np.ndarray) else np.asarray(cameras, dtype=np.float64)
-    if P.ndim != 3 or P.shape[1:] != (3, 4):
-        raise InputError(f"cameras must be a list of Camera or a (V, 3, 4) array, got shape {P.shape}")
-    X = np.ascontiguousarray(points, dtype=np.float64)
+    if isinstance(cameras, np.ndarray):
+        P = np.asarray(cameras, dtype=np.float64)
+        if P.ndim != 3 or P.shape[1:] != (3, 4):
+            raise InputError(f"cameras must be a list of Camera or a (V, 3, 4) array, got shape {P.shape}")
+    else:
+        P = stack_projections(check_cameras(cameras, "project_points", sized=False))
+    try:
+        X = np.ascontiguousarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"points must be an (N, 3) array of numbers, got {type(points).__name__}") from None
     if X.ndim != 2 or X.shape[1] != 3:
         raise InputError(f"points must have shape (N, 3), got {X.shape}")
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(X))):

@@ -17,10 +17,11 @@ from typing import Literal
 import numpy as np
 
 from . import backends
-from .camera import Camera, stack_projections
+from .camera import Camera
 from .errors import InputError
-from .grid import Volume, VoxelGrid
+from .grid import Volume, VoxelGrid, require_grid
 from .memory import check_allocation
+from .views import check_box_is_seen, check_cameras, index_projections, stack_silhouettes
 
 Outside = Literal["keep", "carve"]
 CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
@@ -54,15 +55,6 @@ class HullOptions:
         return {"carve_outside": self.outside == "carve", "min_views": int(self.min_views)}
 
 
-def index_projections(cameras: Sequence[Camera], grid: VoxelGrid) -> np.ndarray:
-    """(V, 3, 4) float64 ``Q = P @ T``: projection of voxel *index* coordinates (voxel (i, j, k) has its centre at
-    index point (i + 0.5, j + 0.5, k + 0.5)); the third row stays the depth."""
-    T = np.eye(4)
-    T[:3, :3] *= grid.voxel_size
-    T[:3, 3] = grid.origin
-    return stack_projections(cameras) @ T
-
-
 def summed_area_tables(silhouettes: np.ndarray) -> np.ndarray:
     """(V, H + 1, W + 1) int32: ``table[v, r, c]`` = object pixels of view v in rows < r and columns < c."""
     import cv2
@@ -73,53 +65,6 @@ def summed_area_tables(silhouettes: np.ndarray) -> np.ndarray:
     for view in range(views):
         tables[view] = cv2.integral(silhouettes[view], sdepth=cv2.CV_32S)
     return tables
-
-
-def stack_silhouettes(cameras: Sequence[Camera], masks) -> np.ndarray:
-    """Validate masks against their cameras and stack them as (V, H, W) uint8 (1 = object).
-
-    Raises:
-        ValueError: counts differ, a mask has the wrong size, is empty or is all object, or the views differ in size.
-    """
-    if len(cameras) == 0:
-        raise InputError("the visual hull needs at least one view")
-    if len(masks) != len(cameras):
-        raise InputError(f"{len(cameras)} cameras but {len(masks)} masks")
-    sizes = {camera.image_size for camera in cameras}
-    if None in sizes:
-        raise InputError("every camera needs its image size (width, height)")
-    if len(sizes) > 1:
-        raise InputError(f"all views must have one image size for the hull kernels, got {sorted(sizes)}")
-    width, height = sizes.pop()
-    check_allocation(len(cameras) * height * width, "silhouette stack")
-    stack = np.empty((len(cameras), height, width), np.uint8)
-    for view in range(len(cameras)):
-        mask = np.asarray(masks[view])
-        if mask.shape != (height, width):
-            raise InputError(f"mask {view} has shape {mask.shape}, but its camera's image is {height}x{width}")
-        stack[view] = mask != 0
-        area = int(stack[view].sum())
-        if area == 0:
-            raise InputError(
-                f"mask {view} is empty: the object is not seen there; fix the silhouettes or drop the view (--views)"
-            )
-        if area == mask.size:
-            raise InputError(
-                f"mask {view} is all object: it constrains nothing, which usually means a wrong "
-                "silhouette threshold; fix the silhouettes or drop the view (--views)"
-            )
-    return stack
-
-
-def check_box_is_seen(cameras: Sequence[Camera], grid: VoxelGrid) -> None:
-    """Raise ValueError when no camera's view frustum meets the grid's box."""
-    lo, hi = grid.bbox
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    for camera in cameras:
-        planes = camera.frustum_planes()
-        if not np.any(np.all(corners @ planes[:, :3].T + planes[:, 3] < 0, axis=0)):
-            return  # no frustum plane separates the box from this camera's view
-    raise InputError(f"no camera sees the box {lo.tolist()} - {hi.tolist()}: check --bbox and the cameras")
 
 
 def discriminating_order(silhouettes: np.ndarray) -> np.ndarray:
@@ -180,7 +125,8 @@ def visual_hull(
         A :class:`Volume` whose occupancy is the hull (C-ordered [i, j, k]).
 
     Raises:
-        ValueError: bad masks, options or box; an empty hull. MemoryBudgetError: the grid does not fit the budget.
+        InputError: bad cameras, masks, grid, options or box; an empty hull. MemoryBudgetError: the grid does not fit
+            the budget.
     """
     if octree:
         return visual_hull_octree(
@@ -193,6 +139,7 @@ def visual_hull(
             outside=outside,
             min_views=min_views,
         ).to_volume()
+    cameras, grid = check_cameras(cameras, "the visual hull"), require_grid(grid)
     options = HullOptions(conservative, outside, min_views)
     check_allocation(grid.n_voxels * 2, f"dense hull of {grid.shape} voxels")
     name, views = _prepare(cameras, masks, grid, options, backend, device, footprints=conservative)
@@ -277,6 +224,7 @@ def visual_hull_octree(
     Returns:
         An :class:`OctreeHull` (sparse; ``.to_volume()`` for a dense :class:`Volume`).
     """
+    cameras, grid = check_cameras(cameras, "the visual hull"), require_grid(grid)
     options = HullOptions(conservative, outside, min_views)
     name, views = _prepare(cameras, masks, grid, options, backend, device, footprints=True)
     classify = backends.resolve("classify_cells", name, device)

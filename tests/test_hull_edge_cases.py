@@ -161,3 +161,36 @@ def test_octree_of_a_box_inside_stops_at_the_top_level(cases):
     octree = ibmgpu.visual_hull_octree(case.cameras, case.masks, case.grid, backend="numpy")
     assert octree.cells_tested == [64] and len(octree.voxels) == 0
     assert octree.n_occupied == case.grid.n_voxels and octree.to_dense().all()
+
+
+@pytest.mark.parametrize("octree", [False, True], ids=["dense", "octree"])
+def test_hull_refuses_a_missing_grid_cameras_or_masks(cases, octree):
+    case = cases["box inside the silhouettes"]
+    for arguments, message in (
+        ((case.cameras, case.masks, None), "grid must be an ibmgpu.VoxelGrid, e.g. VoxelGrid.from_bbox"),
+        ((case.cameras, case.masks, ibmgpu.Volume(case.grid, np.ones(case.grid.shape, bool))), "grid=volume.grid"),
+        ((None, case.masks, case.grid), "the visual hull needs a sequence of ibmgpu.Camera, got NoneType"),
+        ((case.cameras, None, case.grid), "masks must be a sequence of one array per camera, got NoneType"),
+    ):
+        with pytest.raises(ibmgpu.InputError, match=message):
+            ibmgpu.visual_hull(*arguments, backend="numpy", octree=octree)
+
+
+def test_the_other_entry_points_refuse_a_missing_grid(cases):
+    case = cases["box inside the silhouettes"]
+    images = np.zeros((len(case.cameras), *case.masks.shape[1:], 3), np.uint8)
+    with pytest.raises(ibmgpu.InputError, match="grid must be an ibmgpu.VoxelGrid"):
+        ibmgpu.voxel_coloring(case.cameras, images, None, backend="numpy")
+    with pytest.raises(ibmgpu.InputError, match="grid must be an ibmgpu.VoxelGrid"):
+        ibmgpu.space_carving(case.cameras, images, None, backend="numpy")
+    with pytest.raises(ibmgpu.InputError, match="space carving needs a sequence of ibmgpu.Camera"):
+        ibmgpu.space_carving(None, images, case.grid, backend="numpy")
+    with pytest.raises(ibmgpu.InputError, match="hull must be an ibmgpu.Volume"):
+        ibmgpu.volumetric_graph_cut(case.cameras, images, case.grid, ibmgpu.GraphCutOptions(), backend="numpy")
+    hull = ibmgpu.Volume(case.grid, np.ones(case.grid.shape, bool))
+    with pytest.raises(ibmgpu.InputError, match="options must be an ibmgpu.GraphCutOptions, got NoneType"):
+        ibmgpu.volumetric_graph_cut(case.cameras, images, hull, None, backend="numpy")
+    with pytest.raises(ibmgpu.InputError, match="project_points needs a sequence of ibmgpu.Camera"):
+        ibmgpu.project_points(None, np.zeros((2, 3)), backend="numpy")
+    with pytest.raises(ibmgpu.InputError, match=r"points must be an \(N, 3\) array of numbers"):
+        ibmgpu.project_points(case.cameras, [["a", "b", "c"]], backend="numpy")
