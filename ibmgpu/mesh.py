@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .grid import Volume, VoxelGrid
+from .grid import Volume, VoxelGrid, require_grid
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
 
@@ -35,6 +35,7 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
     import trimesh
     from skimage.measure import marching_cubes
 
+    grid = require_grid(grid)
     values = np.asarray(values, dtype=np.float32)
     if values.shape != grid.shape:
         raise InputError(f"values must have the grid's shape {grid.shape}, got {values.shape}")
@@ -49,7 +50,7 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
     vertices, faces, normals, _ = marching_cubes(
         padded, level=level, gradient_direction="ascent", allow_degenerate=False
     )
-    vertices = grid.origin + (vertices - 1.0 + 0.5) * grid.voxel_size  # padded index -> voxel centre -> world
+    vertices = grid.index_to_world(vertices - 1.0)  # padded index -> the grid's voxel index -> world
     return trimesh.Trimesh(vertices, faces, vertex_normals=normals, process=False)
 
 
@@ -180,7 +181,7 @@ def vertex_colors_from_views(mesh, volume: Volume, cameras, images, *, candidate
         blocked = np.zeros(len(todo), bool)
         for s in range(3, n_steps):  # start 1.5 voxels out: clear of the vertex's own voxels
             points = vertices[todo] + direction * (s * step)
-            index = np.floor((points - grid.origin) / grid.voxel_size).astype(np.int64)
+            index = grid.world_to_index(points)
             valid = np.all((index >= 0) & (index < np.array(grid.shape)), axis=1)
             if not valid.any():
                 break

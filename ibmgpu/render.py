@@ -35,7 +35,7 @@ def render_voxels(volume: Volume, camera: Camera, *, background=(255, 255, 255),
     if len(indices) == 0:
         return image
     grid = volume.grid
-    centres = grid.origin + (indices + 0.5) * grid.voxel_size
+    centres = grid.index_to_world(indices)
     colours = (
         volume.colors[tuple(indices.T)] if volume.colors is not None else np.full((len(indices), 3), 160, np.uint8)
     )
@@ -72,7 +72,7 @@ def render_shaded(volume: Volume, camera: Camera, *, background=(255, 255, 255))
     index = np.argwhere(volume.occupancy)
     normals = -gradient[tuple(index.T)]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-9)
-    centres = volume.grid.origin + (index + 0.5) * volume.grid.voxel_size
+    centres = volume.grid.index_to_world(index)
     towards = camera.center - centres
     towards /= np.linalg.norm(towards, axis=1, keepdims=True)
     shade = 40 + 215 * np.clip(np.sum(normals * towards, axis=1), 0, 1)
