@@ -49,7 +49,10 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         ``with atomic_path("mesh.ply") as temporary: mesh.export(temporary)``
     """
     path = Path(path)
-    descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
+    try:
+        descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
+    except OSError as error:
+        raise OSError(error.errno, error.strerror, str(path)) from None
     os.close(descriptor)
     temporary = Path(name)
     _open_temporaries.add(temporary)
@@ -126,8 +129,6 @@ def check_output(path: str | Path, allowed: Iterable[str], option: str = "--out"
         raise InputError(f"{option} {path}: folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise InputError(f"{option} {path}: folder {folder} is not writable")
-    if path.exists() and not os.access(path, os.W_OK) and not os.access(folder, os.W_OK):
-        raise InputError(f"{option} {path}: the existing file cannot be replaced")
     return path
 
 

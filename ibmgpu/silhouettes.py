@@ -251,8 +251,9 @@ def compute_silhouettes(images: Sequence[np.ndarray], method: Method, *, backgro
 DARK_BORDER_SHARE = 0.8
 CHROMA_SPREAD = 0.04
 CHROMA_SATURATION = 0.06
-# A mask with less object than this share of the image, or more than FULL_SHARE, carries no silhouette.
-EMPTY_SHARE, FULL_SHARE = 1e-4, 0.98
+# A mask with less object than this share of the image, or more than FULL_SHARE, carries no silhouette; one that
+# covers more than BORDER_SHARE of the image border has taken the backdrop for object.
+EMPTY_SHARE, FULL_SHARE, BORDER_SHARE = 1e-4, 0.98, 0.5
 
 
 def border_pixels(image: np.ndarray, border: int = 8) -> np.ndarray:
@@ -309,19 +310,86 @@ def choose_method(images: Sequence[np.ndarray], *, level: float = 0.19) -> tuple
 
 
 def check_plausible(masks: Sequence[np.ndarray], method: str, names: Sequence[str] | None = None) -> None:
-    """Refuse silhouettes that cannot be right: more than half of them empty or covering the whole frame.
+    """Refuse silhouettes that cannot be right: in more than half of the views empty, the whole frame, or covering
+    more than ``BORDER_SHARE`` of the image border (the backdrop taken for object; an object may leave the frame
+    in some views, not in most).
 
     Raises:
         InputError: naming the method, the views and the alternatives.
     """
-    shares = [float(np.count_nonzero(mask)) / np.asarray(mask).size for mask in masks]
-    bad = [v for v, share in enumerate(shares) if not EMPTY_SHARE <= share <= FULL_SHARE]
-    if 2 * len(bad) > len(masks):
-        label = [names[v] if names is not None else str(v) for v in bad[:5]]
-        kinds = "full frame" if np.median([shares[v] for v in bad]) > FULL_SHARE else "empty"
-        others = ", ".join(m for m in ("threshold", "chroma") if m != method)
+    problems = []
+    for view, mask in enumerate(masks):
+        mask = np.asarray(mask, dtype=bool)
+        share = float(np.count_nonzero(mask)) / mask.size
+        edge = np.concatenate([mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1]]).mean()
+        if share < EMPTY_SHARE:
+            problems.append((view, "empty"))
+        elif share > FULL_SHARE or edge > BORDER_SHARE:
+            problems.append((view, "the backdrop taken for object"))
+    if 2 * len(problems) > len(masks):
+        label = [names[v] if names is not None else str(v) for v, _ in problems[:5]]
+        kinds = sorted({kind for _, kind in problems})
+        others = ", ".join(m for m in ("auto", "threshold", "chroma") if m != method)
         raise InputError(
-            f"the {method!r} silhouettes of {len(bad)} of {len(masks)} views are {kinds} "
-            f"({', '.join(label)}{', ...' if len(bad) > 5 else ''}): this method does not fit these images; "
-            f"try --silhouettes {others} (or 'auto'), adjust its level, or give masks"
+            f"the {method!r} silhouettes of {len(problems)} of {len(masks)} views are {' or '.join(kinds)} "
+            f"({', '.join(label)}{', ...' if len(problems) > 5 else ''}): this method does not fit these images; "
+            f"try --silhouettes {others}, adjust the method's level, or give masks"
         )
+
+
+@dataclass(frozen=True)
+class SilhouetteOptions:
+    """Where a pass gets its silhouettes.
+
+    Attributes:
+        method: "auto" (the scene's masks/ when present, else the method the image borders call for:
+            :func:`choose_method`), "masks" (the scene's, required), "threshold", "chroma", "background" (needs
+            ``background``), or "none" (no silhouettes: passes that can start from the whole box do).
+        level: the threshold method's brightness level (0..1; Middlebury's recipe 0.19).
+        dilate, erode: the threshold method's morphology, pixels (dilation first).
+        key: the chroma key's background colour (r, g, b) 0..255; None: estimated from each image's border.
+        key_distance: chromaticity distance from the key beyond which a pixel is object (0..~1.2).
+        background: folder of frames of the empty scene (method "background").
+    """
+
+    method: Literal["auto", "masks", "threshold", "chroma", "background", "none"] = "auto"
+    level: float = 0.19
+    dilate: int = 10
+    erode: int = 7
+    key: tuple[float, float, float] | None = None
+    key_distance: float = 0.12
+    background: str | None = None
+
+    def validate(self) -> None:
+        if self.method not in ("auto", "masks", "none", *METHODS):
+            raise InputError(
+                f"silhouette method must be auto, masks, none or one of {', '.join(METHODS)}, got {self.method!r}"
+            )
+        if not (np.isfinite(self.level) and 0 <= self.level < 1):
+            raise InputError(f"the silhouette level must be in [0, 1), got {self.level}")
+        for name in ("dilate", "erode"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value <= 1000:
+                raise InputError(f"{name} must be a whole number of pixels in 0..1000, got {value!r}")
+        if self.key is not None:
+            key = np.asarray(self.key, dtype=np.float64)
+            if (
+                key.shape != (3,)
+                or not np.all(np.isfinite(key))
+                or np.any(key < 0)
+                or np.any(key > 255)
+                or key.sum() <= 0
+            ):
+                raise InputError(f"the key must be an (r, g, b) colour with values 0..255, got {self.key}")
+        if not (np.isfinite(self.key_distance) and 0 < self.key_distance < 1.5):
+            raise InputError(f"the key distance must be in (0, 1.5), got {self.key_distance}")
+        if self.method == "background" and self.background is None:
+            raise InputError("silhouettes by 'background' need a folder of empty-scene frames (--background DIR)")
+
+    def method_arguments(self, method: str) -> dict:
+        """Keyword arguments of :func:`compute_silhouettes` for ``method`` ("threshold" or "chroma")."""
+        if method == "threshold":
+            return {"threshold": self.level, "dilate": self.dilate, "erode": self.erode}
+        if method == "chroma":
+            return {"key": self.key, "threshold": self.key_distance}
+        return {}
