@@ -51,8 +51,9 @@ def common_image_size(cameras: Sequence[Camera], what: str) -> tuple[int, int]:
     return sizes.pop()
 
 
-def _check_per_view(items, name: str, n_views: int) -> None:
-    """``items`` is a sequence (list, lazy sequence or stacked array) of one entry per view."""
+def check_per_view(items, name: str, n_views: int) -> None:
+    """Raise InputError unless ``items`` (named ``name``: "images", "masks") is a sequence (list, lazy sequence or
+    stacked array) of one entry per view."""
     if isinstance(items, str | bytes) or not (hasattr(items, "__len__") and hasattr(items, "__getitem__")):
         raise InputError(f"{name} must be a sequence of one array per camera, got {type(items).__name__}")
     if len(items) != n_views:
@@ -73,7 +74,7 @@ def stack_silhouettes(cameras, masks, *, what: str = "the visual hull") -> np.nd
             differ in size.
     """
     cameras = check_cameras(cameras, what)
-    _check_per_view(masks, "masks", len(cameras))
+    check_per_view(masks, "masks", len(cameras))
     width, height = common_image_size(cameras, what)
     check_allocation(len(cameras) * height * width, "silhouette stack")
     stack = np.empty((len(cameras), height, width), np.uint8)
@@ -107,7 +108,7 @@ def stack_images(cameras, images, *, what: str = "photo-consistency") -> np.ndar
         (V, H, W, 3) uint8.
     """
     cameras = check_cameras(cameras, what)
-    _check_per_view(images, "images", len(cameras))
+    check_per_view(images, "images", len(cameras))
     width, height = common_image_size(cameras, what)
     check_allocation(len(cameras) * height * width * 4, "image stack and occlusion maps")
     stack = np.empty((len(cameras), height, width, 3), np.uint8)

@@ -73,6 +73,8 @@ class TestImages:
         np.testing.assert_array_equal(stack, scene.images)
         with pytest.raises(ibmgpu.InputError, match="4 cameras but 2 images"):
             views.stack_images(scene.cameras, scene.images[:2])
+        with pytest.raises(ibmgpu.InputError, match="images must be a sequence of one array per camera, got str"):
+            views.check_per_view("images/", "images", 4)
         grey = [to_grey(image) for image in scene.images]
         with pytest.raises(ibmgpu.InputError, match=r"image 0 is float32 \(24, 32\); its camera needs \(24, 32, 3\)"):
             views.stack_images(scene.cameras, grey, what="the graph cut")
