@@ -10,39 +10,25 @@ NumPy arrays (and ``device=``) and returns NumPy arrays.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import functools
 import importlib
 import importlib.util
+import io
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
 
 from .errors import BackendUnavailableError, InputError
+from .kernels import contract
 
 BACKENDS = ("numpy", "warp", "taichi")
 ACCELERATED_BACKENDS = ("warp", "taichi")
 
-# operation -> module name inside each backend's kernel package (the same module and function names in all three)
-OPERATIONS: dict[str, str] = {
-    "project_points": "projection",
-    "upload_hull_views": "visual_hull",
-    "hull_dense": "visual_hull",
-    "hull_voxels": "visual_hull",
-    "classify_cells": "visual_hull",
-    "upload_photo_views": "photo",
-    "reset_occlusion": "photo",
-    "splat_layer": "photo",
-    "layer_consistency": "photo",
-    "layer_ncc": "photo",
-    "mark_occlusion": "photo",
-    "sweep_winner": "sweep",
-    "distance_pass": "graphcut",
-    "photo_consistency": "graphcut",
-    "edge_weights": "graphcut",
-    "score_hypotheses": "geometry",
-    "triangulate": "geometry",
-}
+# operation -> module name inside each backend's kernel package (the same module and function names in all three);
+# the operations, their modules and their parameters are stated once, in the kernel contract
+OPERATIONS: dict[str, str] = {name: operation.module for name, operation in contract.OPERATIONS.items()}
 
 # "auto" takes the first available backend of this order for the device. Measured, not guessed:
 # CPU: Taichi runs a kernel on all cores, Warp's CPU backend on one thread (KERNELS.md; perf/bench_projection.py
@@ -111,6 +97,7 @@ _taichi_arch: str | None = None
 def _taichi(kind: str):
     """Start (or switch) Taichi on 'cpu' or 'cuda'; the only place ``ti.init`` is called."""
     global _taichi_arch
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")  # its banner would go to stdout, the tool's output
     try:
         import taichi as ti
     except ImportError as error:
@@ -121,7 +108,8 @@ def _taichi(kind: str):
         ti.reset()
     arch = ti.cpu if kind == "cpu" else ti.cuda
     # fast_math off: CUDA's approximate division would move footprints off the reference's pixels
-    ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True, log_level=ti.WARN, fast_math=False)
+    with contextlib.redirect_stdout(io.StringIO()):  # ti.init prints "[Taichi] Starting on arch=..." to stdout
+        ti.init(arch=arch, default_fp=ti.f32, default_ip=ti.i32, offline_cache=True, log_level=ti.WARN, fast_math=False)
     actual = ti.lang.impl.current_cfg().arch
     if kind == "cuda" and actual != ti.cuda:  # Taichi silently falls back to the CPU
         ti.reset()
