@@ -14,12 +14,12 @@ import numpy as np
 
 from . import backends
 from .errors import InputError
+from .kernels.contract import MODEL_KINDS, TRIANGULATION_METHODS
 from .kernels.numpy.geometry import model_errors
 from .projective import homogeneous, homography_dlt, normalising_transform, null_vector
 
 Model = Literal["fundamental", "homography"]
 MINIMAL = {"fundamental": 8, "homography": 4}
-KIND = {"fundamental": 0, "homography": 1}
 
 
 def _check_pairs(x1, x2, minimum: int, what: str) -> tuple[np.ndarray, np.ndarray]:
@@ -105,7 +105,7 @@ def ransac(
         drawn += min(batch, max_iterations - drawn)
         if not models:
             continue
-        counts, costs = score(np.array(models), x1, x2, KIND[model], threshold)
+        counts, costs = score(np.array(models), x1, x2, MODEL_KINDS[model], threshold)
         i = int(np.lexsort((costs, -counts))[0])  # most inliers, then lowest cost
         if (counts[i], -costs[i]) > best_key:
             best, best_key = models[i], (int(counts[i]), -float(costs[i]))
@@ -113,13 +113,13 @@ def ransac(
             needed = _iterations_needed(ratio, size, confidence)
     if best is None or best_key[0] < size:
         raise InputError(f"RANSAC found no {model} supported by {size} correspondences: check the matches")
-    inliers = model_errors(best[None], x1, x2, KIND[model])[0] < threshold**2
+    inliers = model_errors(best[None], x1, x2, MODEL_KINDS[model])[0] < threshold**2
     for _ in range(10):  # refit on the inliers while the consensus grows
         try:
             refit = _fit(model, x1[inliers], x2[inliers])
         except ValueError:
             break  # the inliers alone are degenerate: keep the sample's model
-        grown = model_errors(refit[None], x1, x2, KIND[model])[0] < threshold**2
+        grown = model_errors(refit[None], x1, x2, MODEL_KINDS[model])[0] < threshold**2
         if grown.sum() < inliers.sum():
             break
         best, stable, inliers = refit, np.array_equal(grown, inliers), grown
@@ -127,7 +127,7 @@ def ransac(
             break
     if model == "homography":
         best = refine_homography(best, x1[inliers], x2[inliers])
-    errors = model_errors(best[None], x1, x2, KIND[model])[0]
+    errors = model_errors(best[None], x1, x2, MODEL_KINDS[model])[0]
     return RansacResult(best, inliers, drawn, errors)
 
 
@@ -213,7 +213,6 @@ def recover_pose(E: np.ndarray, x1, x2, K1: np.ndarray, K2: np.ndarray, *, backe
 
 
 Triangulation = Literal["linear", "midpoint", "nonlinear"]
-TRIANGULATION_METHODS = {"linear": 0, "midpoint": 1, "nonlinear": 2}
 
 
 def triangulate_points(

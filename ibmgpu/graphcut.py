@@ -24,7 +24,7 @@ from . import backends
 from .camera import Camera
 from .errors import InputError
 from .grid import Volume, VoxelGrid, require_volume
-from .kernels.numpy.graphcut import PATCH_RADIUS, neighbour_slices
+from .kernels.contract import GRAPHCUT_PATCH_RADIUS, neighbour_slices
 from .memory import check_allocation
 from .views import check_box_is_seen, check_cameras, grey_image, index_projections, stack_images
 
@@ -86,7 +86,7 @@ class GraphCutOptions:
         return (
             float(np.cos(np.radians(self.max_angle_deg))),
             float(np.cos(np.radians(self.max_pair_angle_deg))),
-            self.patch_voxels / (2 * PATCH_RADIUS),
+            self.patch_voxels / (2 * GRAPHCUT_PATCH_RADIUS),
         )
 
 

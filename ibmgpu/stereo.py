@@ -20,11 +20,21 @@ from . import backends
 from .camera import Camera
 from .errors import InputError
 from .io.images import to_grey
+from .kernels.contract import (
+    BEST,
+    COST_CODES,
+    LEFT,
+    LOWER,
+    RIGHT,
+    UPPER,
+    WINDOW_METHODS,
+    sweep_scratch_bytes,
+    uses_direct_windows,
+)
 from .kernels.numpy import sweep as _sweep
 from .memory import check_allocation, memory_budget
 
 Cost = Literal["sssd", "ssad", "sncc"]
-COST_CODES = {"sssd": 0, "ssad": 1, "sncc": 2}
 # scratch for the planes processed together (measured on an H100, running window sums, 256 planes: 256 MB = 6 planes
 # per chunk 0.143 s with Warp, 4 GB = 100 planes 0.212 s; the CPU is no faster with more)
 SWEEP_SCRATCH_BYTES = 256 << 20
@@ -103,8 +113,8 @@ def winner_depth(state: np.ndarray, index: np.ndarray, depths: np.ndarray) -> tu
     matched.
     """
     n_planes = len(depths)
-    best, lower, upper = state[_sweep.BEST], state[_sweep.LOWER], state[_sweep.UPPER]
-    second = np.minimum(state[_sweep.LEFT], state[_sweep.RIGHT])
+    best, lower, upper = state[BEST], state[LOWER], state[UPPER]
+    second = np.minimum(state[LEFT], state[RIGHT])
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         curvature = lower - 2 * best + upper  # not finite unless all three costs are
         interior = (index > 0) & (index < n_planes - 1) & np.isfinite(curvature) & (curvature > 0)
@@ -223,8 +233,8 @@ class PlaneSweepOptions:
         window = self.window
         if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
             raise InputError(f"window must be an odd positive integer, got {window!r}")
-        if self.windows not in _sweep.WINDOW_METHODS:
-            raise InputError(f"windows must be one of {', '.join(_sweep.WINDOW_METHODS)}, got {self.windows!r}")
+        if self.windows not in WINDOW_METHODS:
+            raise InputError(f"windows must be one of {', '.join(WINDOW_METHODS)}, got {self.windows!r}")
         if self.smoothness is not None:
             p1, p2 = (float(v) for v in self.smoothness)
             if not (np.isfinite(p1) and np.isfinite(p2) and 0 <= p1 <= p2):
@@ -350,8 +360,8 @@ def plane_sweep(
     n_planes = len(depths)
     plane_bytes = height * width * 4
     name = backends.choose_backend(backend, device, "plane sweep")
-    direct = _sweep.uses_direct_windows(windows, device) and name != "numpy"
-    scratch_per_plane = _sweep.sweep_scratch_bytes(height, width, len(sources), COST_CODES[cost], direct)
+    direct = uses_direct_windows(windows, device) and name != "numpy"
+    scratch_per_plane = sweep_scratch_bytes(height, width, len(sources), COST_CODES[cost], direct)
     volumes = 4 if smoothness is not None else 1 if keep_volume else 0  # the aggregation's working copies
     check_allocation(
         volumes * n_planes * plane_bytes + scratch_per_plane + 8 * plane_bytes,

@@ -20,11 +20,11 @@ from . import backends
 from .camera import Camera
 from .errors import InputError
 from .grid import Volume, VoxelGrid, require_grid
+from .kernels.contract import AMBIGUOUS, INSIDE
 from .memory import check_allocation
 from .views import check_box_is_seen, check_cameras, index_projections, stack_silhouettes
 
 Outside = Literal["keep", "carve"]
-CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
 
 
 @dataclass(frozen=True)

@@ -15,10 +15,13 @@ All three backends share this contract (module ``geometry``, same names and argu
   with C the centres and d the unit ray directions ``M^-1 (u, v, 1)``; 2, nonlinear: the linear solution then
   ``iterations`` Gauss-Newton steps on the reprojection error (a step whose normal matrix is singular is
   skipped). Returns (N, 3) float64, NaN for points seen in fewer than 2 views or whose system is singular
-  (``|det| <= 1e-12 trace^3`` for the 3 x 3 normal matrix).
+  (``|det| <= SINGULAR |trace|^3`` for the 3 x 3 normal matrix). The codes of ``kind`` and ``method`` and the
+  thresholds are in ``kernels/contract.py``.
 """
 
 import numpy as np
+
+from ..contract import AT_INFINITY, FUNDAMENTAL, LINEAR, MIDPOINT, NONLINEAR, SINGULAR
 
 
 def model_errors(models, x1, x2, kind):
@@ -27,7 +30,7 @@ def model_errors(models, x1, x2, kind):
     h1 = np.hstack([x1, np.ones((len(x1), 1))])
     h2 = np.hstack([x2, np.ones((len(x2), 1))])
     mapped = np.einsum("mij,nj->mni", models, h1)  # F x1 or H x1
-    if kind == 0:
+    if kind == FUNDAMENTAL:
         back = np.einsum("mji,nj->mni", models, h2)  # F^T x2
         numerator = np.einsum("mni,ni->mn", mapped, h2) ** 2
         denominator = mapped[..., 0] ** 2 + mapped[..., 1] ** 2 + back[..., 0] ** 2 + back[..., 1] ** 2
@@ -36,7 +39,7 @@ def model_errors(models, x1, x2, kind):
     with np.errstate(divide="ignore", invalid="ignore"):
         projected = mapped[..., :2] / mapped[..., 2:3]
         error = np.sum((projected - x2[None]) ** 2, axis=2)
-    return np.where(np.abs(mapped[..., 2]) > 1e-12, error, np.inf)
+    return np.where(np.abs(mapped[..., 2]) > AT_INFINITY, error, np.inf)
 
 
 def score_hypotheses(models, x1, x2, kind, threshold, *, device="cpu"):
@@ -48,7 +51,7 @@ def score_hypotheses(models, x1, x2, kind, threshold, *, device="cpu"):
 
 def _solvable(A, enough):
     trace = np.einsum("nii->n", A)
-    return enough & (np.abs(np.linalg.det(A)) > 1e-12 * np.abs(trace) ** 3)
+    return enough & (np.abs(np.linalg.det(A)) > SINGULAR * np.abs(trace) ** 3)
 
 
 def _solve(A, b, ok):
@@ -57,13 +60,13 @@ def _solve(A, b, ok):
     return out
 
 
-def triangulate(P, pixels, visible, method=0, iterations=10, *, device="cpu"):
+def triangulate(P, pixels, visible, method=LINEAR, iterations=10, *, device="cpu"):
     """(N, 3) triangulation of N points over the views where ``visible`` (module docstring)."""
     P = np.asarray(P, np.float64)
     pixels = np.asarray(pixels, np.float64)
     visible = np.asarray(visible).astype(bool)
     enough = visible.sum(axis=1) >= 2
-    if method == 1:
+    if method == MIDPOINT:
         M, p4 = P[:, :, :3], P[:, :, 3]
         centres = -np.linalg.solve(M, p4[..., None])[..., 0]  # (V, 3)
         homogeneous = np.concatenate([pixels, np.ones((*pixels.shape[:2], 1))], axis=2)
@@ -79,7 +82,7 @@ def triangulate(P, pixels, visible, method=0, iterations=10, *, device="cpu"):
     rows = rows / np.maximum(np.linalg.norm(rows, axis=2, keepdims=True), 1e-300) * weight[..., None]
     A = np.einsum("nki,nkj->nij", rows, rows)  # (N, 4, 4) normal matrix
     X = _solve(A[:, :3, :3], -A[:, :3, 3], _solvable(A[:, :3, :3], enough))
-    if method == 2:
+    if method == NONLINEAR:
         ok = np.isfinite(X).all(axis=1)
         for _ in range(iterations):
             h = np.einsum("vij,nj->nvi", P, np.hstack([np.where(ok[:, None], X, 0.0), np.ones((len(X), 1))]))

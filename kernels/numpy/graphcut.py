@@ -13,12 +13,13 @@ All three backends share this contract (module ``graphcut``, same names and argu
   ``distance`` (nx, ny, nz) float32, the distance inside the hull (one-sided at the grid border). A view is a
   candidate when its direction ``d_v`` (unit, from x to its centre ``centres[v]``, index coordinates) is within
   the angle of n, ``d_v . n > cos_max_angle``: the paper's visibility from the hull. The patch is the
-  (2 R + 1)^2 grid ``x + (a e1 + b e2) s``, a, b in -R..R (a slowest), on the tangent plane: ``e1`` the
-  normalised part of (1, 0, 0) (or (0, 1, 0) when |n_x| >= 0.9) orthogonal to n, ``e2 = n x e1``; ``s`` is one
-  pixel of the nearest candidate, ``min depth * pixel_size`` (``pixel_size`` (V,): index units per pixel at unit
-  depth), but at least ``min_spacing`` (a patch much smaller than a voxel, misplaced by up to half a voxel, would
-  not correlate even at the surface). A candidate's patch is valid when every sample projects in front and inside
-  ``[0, W - 1] x [0, H - 1]`` and its zero-mean bilinear samples of ``grey`` (V, H, W) have norm > ``FLAT``.
+  (2 R + 1)^2 grid ``x + (a e1 + b e2) s``, a, b in -R..R (R = ``GRAPHCUT_PATCH_RADIUS``, a slowest), on the
+  tangent plane: ``e1`` the normalised part of (1, 0, 0) (or (0, 1, 0) when |n_x| >= 0.9) orthogonal to n,
+  ``e2 = n x e1``; ``s`` is one pixel of the nearest candidate, ``min depth * pixel_size`` (``pixel_size`` (V,):
+  index units per pixel at unit depth), but at least ``min_spacing`` (a patch much smaller than a voxel, misplaced
+  by up to half a voxel, would not correlate even at the surface). A candidate's patch is valid when every sample
+  projects in front and inside ``[0, W - 1] x [0, H - 1]`` and its zero-mean bilinear samples of ``grey``
+  (V, H, W) have norm > ``GRAPHCUT_FLAT``.
   Each valid view in turn is a reference, its partners the other valid views within the pair angle of it
   (``d_v . d_ref > cos_pair_angle``: wide baselines do not correlate); the score is the best reference's mean
   NCC with its partners (the first best; robust to the views the hull wrongly calls visible, e.g. into a
@@ -31,9 +32,9 @@ All three backends share this contract (module ``graphcut``, same names and argu
 
 import numpy as np
 
-PATCH_RADIUS = 2  # patches are (2 R + 1)^2 = 25 samples (fixed: the GPU kernels keep a patch in registers)
+from ..contract import GRAPHCUT_FLAT, GRAPHCUT_PATCH_RADIUS, neighbour_slices
+
 VOXELS_PER_BLOCK = 8192  # the reference keeps (block, V, patch) samples
-FLAT = 1.0e-3  # a patch whose zero-mean samples have a smaller norm (grey levels) carries no correlation
 
 
 def distance_pass(f, axis, *, device="cpu"):
@@ -120,7 +121,7 @@ def _photo_consistency_block(
     depth = np.einsum("vc,nc->nv", Q[:, 2, :3], X) + Q[:, 2, 3]
     spacing = np.min(np.where(candidate & (depth > 0), depth * np.asarray(pixel_size)[None], np.inf), axis=1)
     spacing = np.where(np.isfinite(spacing), np.maximum(spacing, min_spacing), 0.0)
-    offsets = np.arange(-PATCH_RADIUS, PATCH_RADIUS + 1, dtype=np.float64)
+    offsets = np.arange(-GRAPHCUT_PATCH_RADIUS, GRAPHCUT_PATCH_RADIUS + 1, dtype=np.float64)
     a, b = (grid.ravel() for grid in np.meshgrid(offsets, offsets, indexing="ij"))  # (K,)
     points = X[:, None] + (a[None, :, None] * e1[:, None] + b[None, :, None] * e2[:, None]) * spacing[:, None, None]
     units = np.zeros((len(X), n_views, len(a)))
@@ -135,7 +136,7 @@ def _photo_consistency_block(
         samples = bilinear(grey[view], np.where(ok[:, None], u, 0.0), np.where(ok[:, None], v, 0.0))
         samples -= samples.mean(axis=1, keepdims=True)
         norm = np.linalg.norm(samples, axis=1)
-        valid[:, view] = ok & (norm > FLAT)
+        valid[:, view] = ok & (norm > GRAPHCUT_FLAT)
         units[:, view] = samples / np.where(norm > 0, norm, 1.0)[:, None]
     ncc = np.einsum("nvk,nwk->nvw", units, units)
     near = np.einsum("nvc,nwc->nvw", directions, directions) > cos_pair_angle
@@ -158,10 +159,3 @@ def edge_weights(rho, offsets, factors, *, device="cpu"):
         here, there = neighbour_slices(rho.shape, offset)
         weights[k][here] = factors[k] * (rho[here] + rho[there]) / 2
     return weights.astype(np.float32)
-
-
-def neighbour_slices(shape, offset):
-    """Slices (here, there) of an array of ``shape`` pairing each voxel p with p + offset, both on the grid."""
-    here = tuple(slice(max(0, -o), n - max(0, o)) for n, o in zip(shape, offset, strict=True))
-    there = tuple(slice(max(0, o), n - max(0, -o)) for n, o in zip(shape, offset, strict=True))
-    return here, there

@@ -32,7 +32,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-PATCH_RADIUS = 1  # NCC patches are (2 r + 1)^2 pixels: 3 x 3 (fixed: the GPU kernels keep a patch in registers)
+from ..contract import NO_OWNER, PHOTO_FLAT, PHOTO_PATCH_RADIUS
+
 _CORNERS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=np.float64)
 
 
@@ -61,7 +62,7 @@ def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
         images,
         background.copy(),
         np.full(shape, np.inf, np.float32),
-        np.full(shape, -1, np.int32),
+        np.full(shape, NO_OWNER, np.int32),
         background,
     )
 
@@ -134,7 +135,7 @@ def layer_ncc(views, voxels, active_views, *, device="cpu"):
     Q, images, occlusion, _, owner, _ = views
     n = len(voxels)
     height, width = images.shape[1:3]
-    radius = PATCH_RADIUS
+    radius = PHOTO_PATCH_RADIUS
     offsets = np.arange(-radius, radius + 1)
     total = np.zeros((n, (2 * radius + 1) ** 2 * 3))
     n_views = np.zeros(n, np.int64)
@@ -158,7 +159,7 @@ def layer_ncc(views, voxels, active_views, *, device="cpu"):
         patch = patch.reshape(n, -1).astype(np.float64)
         patch -= patch.mean(axis=1, keepdims=True)
         norm = np.linalg.norm(patch, axis=1)
-        use = visible & (norm > 1e-6)
+        use = visible & (norm > PHOTO_FLAT)
         total[use] += patch[use] / norm[use, None]
         n_views += use
     mean = total / np.maximum(n_views, 1)[:, None]
@@ -187,7 +188,7 @@ def layer_consistency(views, voxels, active_views, *, device="cpu"):
         index, rows, cols = _footprint_pixels(*footprints(Q[view], voxels, height, width))
         mine = (occlusion[view, rows, cols] == 0) & (owner[view, rows, cols] == index)
         index, rows, cols = index[mine], rows[mine], cols[mine]
-        depth[view, rows, cols], owner[view, rows, cols] = np.inf, -1
+        depth[view, rows, cols], owner[view, rows, cols] = np.inf, NO_OWNER
         sums = np.zeros((n, 3))
         np.add.at(sums, index, images[view, rows, cols].astype(np.float64))
         counts = np.bincount(index, minlength=n)

@@ -14,12 +14,13 @@ The computation is defined by the reference's three steps below; the operation a
 - ``plane_cost`` turns the window sums into one cost per pixel: a source counts at a pixel only when its whole
   (clipped) window is valid; the cost is the mean over counting sources of the per-window mean squared or absolute
   difference ("ssd", "sad") or of ``1 - NCC`` with zero-mean normalised cross-correlation ("ncc"; pixels whose
-  reference window is flat, variance < ``FLAT`` grey levels^2, get no NCC). No counting source: +inf.
+  reference window is flat, variance < ``SWEEP_FLAT`` grey levels^2, get no NCC). No counting source: +inf.
 - ``sweep_winner`` is the operation the backends provide: the three steps above for every plane of ``homographies``
   (D, S, 3, 3), in order, each plane's cost (H, W) folded at once into a winner-take-all reduction by
   ``winner_update``, so the (D, H, W) volume is only stored when ``keep_volume``. Returns the reduction ``state``
-  (7, H, W) float32 (rows ``BEST, LOWER, UPPER, LEFT, RIGHT``: the best cost, the costs of the planes before and
-  after the best, the best cost left and right off the best's neighbourhood; then two running minima), ``index``
+  (``N_STATE``, H, W) float32 (rows ``BEST, LOWER, UPPER, LEFT, RIGHT``: the best cost, the costs of the planes
+  before and after the best, the best cost left and right off the best's neighbourhood; then two running minima),
+  ``index``
   (H, W) int32 (the best plane, the first one on ties; 0 where every plane is +inf) and the volume or None.
 
 The NumPy reference keeps the steps apart; the compiled backends fuse them and keep every array on the device
@@ -27,14 +28,28 @@ between planes. They take one more keyword, ``windows``, the way they form the w
 the column running sums, then row running sums: the cost per pixel does not depend on w — what a CPU wants),
 "direct" (one thread per (plane, pixel) adds its w x w window's samples itself and writes the cost: w^2 samples
 per source, no scratch traffic, every thread independent — what a GPU wants), or "auto" (direct on CUDA,
-running on the CPU; ``uses_direct_windows``). Either way the costs go through the same reduction.
+running on the CPU; ``uses_direct_windows``). Either way the costs go through the same reduction. The cost codes,
+``SWEEP_FLAT``, the state's rows and the window methods are in ``kernels/contract.py``.
 """
 
 import numpy as np
 
-COSTS = {"ssd": 0, "sad": 1, "ncc": 2}
-TERMS = {0: 2, 1: 2, 2: 4}
-FLAT = 1e-2  # reference windows with less variance (grey levels^2) carry no NCC evidence
+from ..contract import (
+    BEST,
+    LEFT,
+    LOWER,
+    N_STATE,
+    NCC,
+    PREFIX,
+    PREVIOUS,
+    RIGHT,
+    SAD,
+    SSD,
+    SWEEP_FLAT,
+    TERMS,
+    UPPER,
+    uses_direct_windows,
+)
 
 
 def plane_terms(ref, sources, homographies, cost, *, device="cpu"):
@@ -59,9 +74,9 @@ def plane_terms(ref, sources, homographies, cost, *, device="cpu"):
         y = (1 - fv) * ((1 - fu) * image[v0, u0] + fu * image[v0, u0 + 1]) + fv * (
             (1 - fu) * image[v0 + 1, u0] + fu * image[v0 + 1, u0 + 1]
         )
-        if cost == 0:
+        if cost == SSD:
             rows = [(x - y) ** 2]
-        elif cost == 1:
+        elif cost == SAD:
             rows = [np.abs(x - y)]
         else:
             rows = [y, y * y, x * y]
@@ -90,14 +105,14 @@ def plane_cost(boxed_terms, ref_sums, cost, *, device="cpu"):
     boxed = boxed_terms.astype(np.float64)
     sum_x, sum_xx, count = (ref_sums[i].astype(np.float64) for i in range(3))
     full = boxed[:, -1] >= count - 0.5  # the whole (clipped) window is valid in that source
-    if cost in (0, 1):
+    if cost != NCC:
         per_source = boxed[:, 0] / count
     else:
         sum_y, sum_yy, sum_xy = boxed[:, 0], boxed[:, 1], boxed[:, 2]
         var_x = sum_xx - sum_x * sum_x / count
         var_y = sum_yy - sum_y * sum_y / count
         covariance = sum_xy - sum_x * sum_y / count
-        textured = (var_x > FLAT * count) & (var_y > FLAT * count)
+        textured = (var_x > SWEEP_FLAT * count) & (var_y > SWEEP_FLAT * count)
         ncc = covariance / np.sqrt(np.where(textured, var_x * var_y, 1.0))
         per_source = 1.0 - ncc
         full &= textured
@@ -106,28 +121,8 @@ def plane_cost(boxed_terms, ref_sums, cost, *, device="cpu"):
     return np.where(counting > 0, total / np.maximum(counting, 1), np.inf).astype(np.float32)
 
 
-WINDOW_METHODS = ("auto", "running", "direct")
-
-
-def uses_direct_windows(windows, device):
-    """Whether a compiled backend forms the window sums directly (module docstring) for ``windows`` on ``device``."""
-    if windows not in WINDOW_METHODS:
-        raise ValueError(f"windows must be one of {', '.join(WINDOW_METHODS)}, got {windows!r}")
-    return windows == "direct" or (windows == "auto" and str(device).startswith("cuda"))
-
-
-def sweep_scratch_bytes(height, width, n_sources, cost, direct):
-    """Device scratch per plane of a chunk: the costs (direct window sums), or the terms' column and row sums too."""
-    return height * width * 4 * (1 if direct else 1 + 2 * n_sources * TERMS[cost])
-
-
-# rows of the per-pixel reduction state: what the depth and confidence need, then two running minima
-BEST, LOWER, UPPER, LEFT, RIGHT, PREVIOUS, PREFIX = range(7)
-N_STATE = 7
-
-
 def new_winner_state(height, width):
-    """(7, H, W) float32 state (all +inf) and (H, W) int32 winner index for ``winner_update``."""
+    """(N_STATE, H, W) float32 state (all +inf) and (H, W) int32 winner index for ``winner_update``."""
     return np.full((N_STATE, height, width), np.inf, np.float32), np.zeros((height, width), np.int32)
 
 
@@ -154,8 +149,8 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
     """Winner-take-all over the planes of ``homographies`` (D, S, 3, 3): (state, index, volume or None).
 
     ``chunk`` planes are processed together by the compiled backends (their scratch memory is about
-    ``sweep_scratch_bytes``); the reference takes one plane at a time whatever it is, and has one way of forming
-    the window sums whatever ``windows`` says (it is checked, not used).
+    ``contract.sweep_scratch_bytes``); the reference takes one plane at a time whatever it is, and has one way of
+    forming the window sums whatever ``windows`` says (it is checked, not used).
     """
     uses_direct_windows(windows, device)
     height, width = ref.shape

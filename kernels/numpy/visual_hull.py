@@ -30,7 +30,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
+from ..contract import AMBIGUOUS, CARVED, INSIDE, VIEWS_PER_WORD, active_words
+
 _CHUNK = 1 << 18  # voxels per vectorised batch (bounds the reference's memory)
 
 
@@ -104,14 +105,16 @@ def _footprint_verdicts(Q, counts, corners_low, size, carve_outside):
 
 def view_bits(active: np.ndarray, view: int) -> np.ndarray:
     """(N,) bool: is ``view`` active in each row of ``active`` (N, W) uint32."""
-    return ((active[:, view // 32] >> np.uint32(view % 32)) & np.uint32(1)).astype(bool)
+    word, bit = divmod(view, VIEWS_PER_WORD)
+    return ((active[:, word] >> np.uint32(bit)) & np.uint32(1)).astype(bool)
 
 
 def all_views_active(n: int, n_views: int) -> np.ndarray:
     """(n, W) uint32 with the bits of views 0..n_views-1 set."""
-    words = np.zeros((n, (n_views + 31) // 32), np.uint32)
+    words = np.zeros((n, active_words(n_views)), np.uint32)
     for view in range(n_views):
-        words[:, view // 32] |= np.uint32(1) << np.uint32(view % 32)
+        word, bit = divmod(view, VIEWS_PER_WORD)
+        words[:, word] |= np.uint32(1) << np.uint32(bit)
     return words
 
 
@@ -189,7 +192,8 @@ def classify_cells(views, cells, cell_size, active, seen, *, carve_outside=False
             carves, full, neutral = _footprint_verdicts(Q[view], counts[view], low, float(cell_size), carve_outside)
             carved |= carves & tested
             settled = tested & (full | neutral)
-            active_out[part, view // 32] &= ~(settled.astype(np.uint32) << np.uint32(view % 32))
+            word, bit = divmod(view, VIEWS_PER_WORD)
+            active_out[part, word] &= ~(settled.astype(np.uint32) << np.uint32(bit))
             seen_out[part] += tested & full
         undecided = np.any(active_out[part] != 0, axis=1)
         status[part] = np.where(carved, CARVED, np.where(~undecided & (seen_out[part] >= min_views), INSIDE, AMBIGUOUS))
