@@ -1,6 +1,14 @@
-"""ti.func math shared by the Taichi kernels (projection, ...)."""
+"""ti.func math shared by the Taichi kernels (projection, ...), and NumPy -> Taichi ndarray copies."""
 
+import numpy as np
 import taichi as ti
+
+
+def to_device(array: np.ndarray, dtype):
+    """A Taichi ndarray of ``dtype`` holding a copy of ``array`` (resident on the GPU under CUDA)."""
+    field = ti.ndarray(dtype, array.shape)
+    field.from_numpy(np.ascontiguousarray(array))
+    return field
 
 
 @ti.func

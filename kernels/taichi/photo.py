@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from ._common import pixel_index, project, projected_bounds
+from ..contract import NO_OWNER, PHOTO_FLAT, PHOTO_PATCH_RADIUS, PHOTO_PATCH_SIDE, PHOTO_PATCH_VALUES
+from ._common import pixel_index, project, projected_bounds, to_device
 
 rect4 = ti.types.vector(4, ti.i32)
 
@@ -55,7 +56,7 @@ def layer_consistency_kernel(
                 view_count = 0
                 for r, c in ti.ndrange((rect[0], rect[2] + 1), (rect[1], rect[3] + 1)):
                     if occlusion[view, r, c] == 0 and owner[view, r, c] == n:
-                        owner[view, r, c] = -1  # read once: leave the buffers clean for the next layer
+                        owner[view, r, c] = NO_OWNER  # read once: leave the buffers clean for the next layer
                         depth[view, r, c] = ti.math.inf
                         view_sum += ti.math.ivec3(images[view, r, c, 0], images[view, r, c, 1], images[view, r, c, 2])
                         view_count += 1
@@ -127,8 +128,7 @@ def splat_owner_kernel(
                 ti.atomic_max(owner[view, r, c], n)  # ties: the highest index, as in the reference
 
 
-PATCH = 27  # a 3 x 3 RGB patch
-patch_vector = ti.types.vector(PATCH, ti.f32)
+patch_vector = ti.types.vector(PHOTO_PATCH_VALUES, ti.f32)  # RGB, pixel by pixel
 
 
 @ti.kernel
@@ -150,19 +150,21 @@ def layer_ncc_kernel(
         for view in range(Q.shape[0]):
             if active_views[view] != 0:
                 p = project(Q, view, X)
-                if p[2] > 0.0 and p[0] >= 0.5 and p[0] < width - 1.5 and p[1] >= 0.5 and p[1] < height - 1.5:
+                u_inside = p[0] >= PHOTO_PATCH_RADIUS - 0.5 and p[0] < width - PHOTO_PATCH_RADIUS - 0.5
+                v_inside = p[1] >= PHOTO_PATCH_RADIUS - 0.5 and p[1] < height - PHOTO_PATCH_RADIUS - 0.5
+                if p[2] > 0.0 and u_inside and v_inside:  # the whole patch inside the image
                     r = ti.cast(ti.floor(p[1] + 0.5), ti.i32)
                     c = ti.cast(ti.floor(p[0] + 0.5), ti.i32)
                     if occlusion[view, r, c] == 0:
                         patch = patch_vector(0.0)
-                        for index in ti.static(range(PATCH)):
+                        for index in ti.static(range(PHOTO_PATCH_VALUES)):
                             pixel = index // 3
-                            patch[index] = ti.cast(
-                                images[view, r + pixel // 3 - 1, c + pixel % 3 - 1, index % 3], ti.f32
-                            )
-                        patch -= patch.sum() / PATCH
+                            row = r + pixel // PHOTO_PATCH_SIDE - PHOTO_PATCH_RADIUS
+                            column = c + pixel % PHOTO_PATCH_SIDE - PHOTO_PATCH_RADIUS
+                            patch[index] = ti.cast(images[view, row, column, index % 3], ti.f32)
+                        patch -= patch.sum() / PHOTO_PATCH_VALUES
                         norm = patch.norm()
-                        if norm > 1.0e-6:
+                        if norm > PHOTO_FLAT:
                             total += patch / norm
                             used += 1
         score = 1.0
@@ -187,12 +189,6 @@ def mark_occlusion_kernel(
                 occlusion[view, r, c] = ti.u8(1)
 
 
-def _device_array(array: np.ndarray, dtype):
-    field = ti.ndarray(dtype, array.shape)
-    field.from_numpy(np.ascontiguousarray(array))
-    return field
-
-
 @dataclass
 class PhotoViews:
     """The views of one colouring / carving run (Taichi ndarrays on CUDA); the buffers are updated in place."""
@@ -214,13 +210,13 @@ def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
         np.ascontiguousarray(images),
         background.copy(),
         np.full(shape, np.inf, np.float32),  # cleared again by layer_consistency
-        np.full(shape, -1, np.int32),
+        np.full(shape, NO_OWNER, np.int32),
         np.ascontiguousarray(background),
     ]
     if device == "cpu":  # NumPy arrays are used in place on the CPU
         return PhotoViews(*arrays)
     dtypes = [ti.f32, ti.u8, ti.u8, ti.f32, ti.i32, ti.u8]
-    return PhotoViews(*(_device_array(array, dtype) for array, dtype in zip(arrays, dtypes, strict=True)))
+    return PhotoViews(*(to_device(array, dtype) for array, dtype in zip(arrays, dtypes, strict=True)))
 
 
 def reset_occlusion(views, *, device="cpu") -> None:

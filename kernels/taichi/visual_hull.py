@@ -9,10 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from ._common import pixel_index, project, projected_bounds, rect_count
-
-CARVES, FULL, NEUTRAL, SEES = 1, 2, 4, 8
-CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
+from ..contract import AMBIGUOUS, CARVED, CARVES, FULL, INSIDE, NEUTRAL, SEES, VIEWS_PER_WORD
+from ._common import pixel_index, project, projected_bounds, rect_count, to_device
 
 
 @ti.func
@@ -70,7 +68,8 @@ def is_active(active: ti.template(), row: ti.i32, view: ti.i32) -> ti.i32:
     """Bit ``view`` of row ``row`` of a view mask (N, W); every view is active when ``row`` < 0."""
     result = 1
     if row >= 0:
-        result = ti.cast((active[row, view // 32] >> ti.cast(view % 32, ti.u32)) & ti.u32(1), ti.i32)
+        word, bit = view // VIEWS_PER_WORD, view % VIEWS_PER_WORD
+        result = ti.cast((active[row, word] >> ti.cast(bit, ti.u32)) & ti.u32(1), ti.i32)
     return result
 
 
@@ -172,8 +171,8 @@ def classify_cells_kernel(
         for word in range(active.shape[1]):
             bits = active[n, word]
             remaining = ti.u32(0)
-            for bit in range(32):
-                view = word * 32 + bit
+            for bit in range(VIEWS_PER_WORD):
+                view = word * VIEWS_PER_WORD + bit
                 if view < Q.shape[0] and ((bits >> ti.cast(bit, ti.u32)) & ti.u32(1)) != 0 and carved == 0:
                     verdict = footprint_verdict(Q, counts, view, low, cell_size, carve_outside)
                     if verdict & CARVES:
@@ -194,12 +193,6 @@ def classify_cells_kernel(
         status[n] = ti.cast(result, ti.u8)
 
 
-def _device_array(array: np.ndarray, dtype):
-    field = ti.ndarray(dtype, array.shape)
-    field.from_numpy(np.ascontiguousarray(array))
-    return field
-
-
 @dataclass
 class HullViews:
     """The views of one hull computation (Taichi ndarrays: resident on the GPU under CUDA)."""
@@ -214,9 +207,9 @@ def upload_hull_views(Q, silhouettes, counts, *, device="cpu") -> HullViews:
     if device == "cpu":  # NumPy arrays are used in place on the CPU: no copy
         return HullViews(np.ascontiguousarray(Q, np.float32), silhouettes, counts)
     return HullViews(
-        _device_array(np.asarray(Q, np.float32), ti.f32),
-        _device_array(silhouettes, ti.u8),
-        _device_array(counts, ti.i32),
+        to_device(np.asarray(Q, np.float32), ti.f32),
+        to_device(silhouettes, ti.u8),
+        to_device(counts, ti.i32),
     )
 
 

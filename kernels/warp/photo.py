@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..contract import NO_OWNER, PHOTO_FLAT, PHOTO_PATCH_RADIUS, PHOTO_PATCH_SIDE, PHOTO_PATCH_VALUES
 from ._common import pixel_span, project, projected_bounds, to_device
 
 
@@ -57,7 +58,7 @@ def layer_consistency_kernel(
         for r in range(r0, r1 + 1):
             for c in range(c0, c1 + 1):
                 if occlusion[view, r, c] == wp.uint8(0) and owner[view, r, c] == n:
-                    owner[view, r, c] = -1  # read once: leave the buffers clean for the next layer
+                    owner[view, r, c] = NO_OWNER  # read once: leave the buffers clean for the next layer
                     depth[view, r, c] = wp.inf
                     view_sum = view_sum + wp.vec3i(
                         int(images[view, r, c, 0]), int(images[view, r, c, 1]), int(images[view, r, c, 2])
@@ -144,8 +145,7 @@ def splat_owner_kernel(
                 wp.atomic_max(owner, view, r, c, n)  # ties: the highest index, as in the reference
 
 
-PATCH = 27  # a 3 x 3 RGB patch
-patch_vector = wp.types.vector(length=PATCH, dtype=wp.float32)
+patch_vector = wp.types.vector(length=PHOTO_PATCH_VALUES, dtype=wp.float32)  # RGB, pixel by pixel
 
 
 @wp.kernel
@@ -162,6 +162,7 @@ def layer_ncc_kernel(
     n = wp.tid()
     height = float(images.shape[1])
     width = float(images.shape[2])
+    radius = float(PHOTO_PATCH_RADIUS)
     total = patch_vector()
     used = int(0)
     X = wp.vec3(float(voxels[n, 0]) + 0.5, float(voxels[n, 1]) + 0.5, float(voxels[n, 2]) + 0.5)
@@ -169,7 +170,9 @@ def layer_ncc_kernel(
         if active_views[view] == wp.uint8(0):
             continue
         p = project(Q, view, X)
-        if not (p[2] > 0.0 and p[0] >= 0.5 and p[0] < width - 1.5 and p[1] >= 0.5 and p[1] < height - 1.5):
+        u_inside = p[0] >= radius - 0.5 and p[0] < width - radius - 0.5
+        v_inside = p[1] >= radius - 0.5 and p[1] < height - radius - 0.5
+        if not (p[2] > 0.0 and u_inside and v_inside):  # the whole patch inside the image
             continue
         r = int(wp.floor(p[1] + 0.5))
         c = int(wp.floor(p[0] + 0.5))
@@ -177,18 +180,20 @@ def layer_ncc_kernel(
             continue
         patch = patch_vector()
         mean = float(0.0)
-        for index in range(PATCH):
+        for index in range(PHOTO_PATCH_VALUES):
             pixel = index // 3
-            value = float(images[view, r + pixel // 3 - 1, c + pixel % 3 - 1, index % 3])
+            row = r + pixel // PHOTO_PATCH_SIDE - PHOTO_PATCH_RADIUS
+            column = c + pixel % PHOTO_PATCH_SIDE - PHOTO_PATCH_RADIUS
+            value = float(images[view, row, column, index % 3])
             patch[index] = value
             mean += value
-        mean = mean / float(PATCH)
+        mean = mean / float(PHOTO_PATCH_VALUES)
         norm = float(0.0)
-        for index in range(PATCH):
+        for index in range(PHOTO_PATCH_VALUES):
             patch[index] = patch[index] - mean
             norm += patch[index] * patch[index]
         norm = wp.sqrt(norm)
-        if norm > 1.0e-6:
+        if norm > PHOTO_FLAT:
             total = total + patch / norm
             used += 1
     score = float(1.0)
@@ -240,7 +245,7 @@ def upload_photo_views(Q, images, background, *, device="cpu") -> PhotoViews:
         images_device,
         wp.clone(background_device),
         wp.full(shape, float("inf"), dtype=wp.float32, device=device),  # cleared again by layer_consistency
-        wp.full(shape, -1, dtype=wp.int32, device=device),
+        wp.full(shape, NO_OWNER, dtype=wp.int32, device=device),
         background_device,
     )
 

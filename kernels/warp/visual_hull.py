@@ -9,13 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..contract import AMBIGUOUS, CARVED, CARVES, FULL, INSIDE, NEUTRAL, SEES, VIEWS_PER_WORD
 from ._common import pixel_span, project, projected_bounds, rect_count, to_device
-
-CARVES = wp.constant(1)
-FULL = wp.constant(2)
-NEUTRAL = wp.constant(4)
-SEES = wp.constant(8)
-CARVED, INSIDE, AMBIGUOUS = 0, 1, 2
 
 
 @wp.func
@@ -88,7 +83,9 @@ def footprint_verdict(
 @wp.func
 def is_active(active: wp.array2d(dtype=wp.uint32), row: int, view: int) -> bool:
     """Bit ``view`` of row ``row`` of a view mask (N, W)."""
-    return ((active[row, view // 32] >> wp.uint32(view % 32)) & wp.uint32(1)) != wp.uint32(0)
+    word = view // VIEWS_PER_WORD
+    bit = view % VIEWS_PER_WORD
+    return ((active[row, word] >> wp.uint32(bit)) & wp.uint32(1)) != wp.uint32(0)
 
 
 @wp.func
@@ -191,8 +188,8 @@ def classify_cells_kernel(
     for word in range(active.shape[1]):
         bits = active[n, word]
         remaining = wp.uint32(0)
-        for bit in range(32):
-            view = word * 32 + bit
+        for bit in range(VIEWS_PER_WORD):
+            view = word * VIEWS_PER_WORD + bit
             if view < Q.shape[0] and ((bits >> wp.uint32(bit)) & wp.uint32(1)) != wp.uint32(0):
                 verdict = footprint_verdict(
                     Q,
