@@ -13,16 +13,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import harness  # noqa: E402
 import torch_peers  # noqa: E402
-from harness import (  # noqa: E402
-    Timing,
-    benchmark_arguments,
-    runnable_backends,
-    synchronize,
-    time_call,
-    torch_peer_runs,
-    write_results,
-)
 
 from ibmgpu import backends  # noqa: E402
 from ibmgpu.camera import look_at  # noqa: E402
@@ -58,13 +50,13 @@ def opencv_triangulation(P, pixels):
     return (X[:3] / X[3]).T
 
 
-def run(device: str, n_hypotheses: int, n_matches: int, n_points: int, repeats: int) -> list[Timing]:
+def run(device: str, n_hypotheses: int, n_matches: int, n_points: int, repeats: int) -> list[harness.Timing]:
     rng = np.random.default_rng(0)
     P, pixels = scene(max(n_matches, n_points), rng)
     models = rng.normal(size=(n_hypotheses, 3, 3))
     x1, x2 = pixels[:n_matches, 0], pixels[:n_matches, 1]
-    names = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
-    with_torch = torch_peer_runs(device)
+    names = (["numpy"] if device == "cpu" else []) + harness.runnable_backends(device)
+    with_torch = harness.torch_peer_runs(device)
     timings = []
     case = f"score {n_hypotheses} F hypotheses x {n_matches} matches"
     calls = {}
@@ -74,9 +66,11 @@ def run(device: str, n_hypotheses: int, n_matches: int, n_points: int, repeats: 
     if with_torch:
         calls["pytorch"] = (partial(torch_peers.score_hypotheses, models, x1, x2, 1.0, device), "torch")
     for name, (call, backend) in calls.items():
-        stats = time_call(call, repeats=repeats, sync=partial(synchronize, backend, device))
+        stats = harness.time_call(call, repeats=repeats, sync=partial(harness.synchronize, backend, device))
         timings.append(
-            Timing("geometry", case, name, device, n_hypotheses * n_matches, "test", **stats, extra=SCORING_MODEL)
+            harness.Timing(
+                "geometry", case, name, device, n_hypotheses * n_matches, "test", **stats, extra=SCORING_MODEL
+            )
         )
         print(f"{case:48s} {name:14s} {stats['median_s']:.4f} s", flush=True)
     points = pixels[:n_points]
@@ -85,25 +79,26 @@ def run(device: str, n_hypotheses: int, n_matches: int, n_points: int, repeats: 
         case = f"triangulate {n_points} points, 2 views, {label}"
         for name in names:
             call = partial(backends.resolve("triangulate", name, device), P, points, visible, method, 10)
-            stats = time_call(call, repeats=repeats, sync=partial(synchronize, name, device))
-            timings.append(Timing("geometry", case, f"ibmgpu-{name}", device, n_points, "point", **stats, extra=model))
+            stats = harness.time_call(call, repeats=repeats, sync=partial(harness.synchronize, name, device))
+            timings.append(
+                harness.Timing("geometry", case, f"ibmgpu-{name}", device, n_points, "point", **stats, extra=model)
+            )
             print(f"{case:48s} {name:8s} {stats['median_s']:.4f} s", flush=True)
         if device == "cpu" and method == 0:
-            stats = time_call(partial(opencv_triangulation, P, points), repeats=repeats)
-            timings.append(Timing("geometry", case, "opencv", device, n_points, "point", **stats, extra=model))
+            stats = harness.time_call(partial(opencv_triangulation, P, points), repeats=repeats)
+            timings.append(harness.Timing("geometry", case, "opencv", device, n_points, "point", **stats, extra=model))
         if with_torch and method == 0:
             call = partial(torch_peers.triangulate_linear, P, points, device)
-            stats = time_call(call, repeats=repeats, sync=partial(synchronize, "torch", device))
-            timings.append(Timing("geometry", case, "pytorch", device, n_points, "point", **stats, extra=model))
+            stats = harness.time_call(call, repeats=repeats, sync=partial(harness.synchronize, "torch", device))
+            timings.append(harness.Timing("geometry", case, "pytorch", device, n_points, "point", **stats, extra=model))
     return timings
 
 
 def main(argv=None) -> int:
-    parser = benchmark_arguments(__doc__)
-    args = parser.parse_args(argv)
+    args = harness.benchmark_arguments(__doc__).parse_args(argv)
     sizes = (256, 2_000, 20_000) if args.quick else (2_048, 20_000, 1_000_000)
     timings = run(args.device, *sizes, repeats=2 if args.quick else 5)
-    write_results("geometry", timings, args)
+    harness.write_results("geometry", timings, args)
     return 0
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+import harness  # noqa: E402
 
 from ibmgpu.graphcut import GraphCutOptions, graph_cut_energy, minimum_cut  # noqa: E402
 from ibmgpu.synthetic import SyntheticScene, render, ring_cameras, solid_by_name  # noqa: E402
@@ -122,10 +122,10 @@ def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str)
     return launch
 
 
-def run(device: str, sizes, reference_size: int, repeats: int) -> list[Timing]:
+def run(device: str, sizes, reference_size: int, repeats: int) -> list[harness.Timing]:
     scene = concave_scene(320, 240)
     images = list(scene.images)
-    implementations = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
+    implementations = (["numpy"] if device == "cpu" else []) + harness.runnable_backends(device)
     timings = []
     for resolution in sizes:
         hull = visual_hull(scene.cameras, scene.masks, scene.grid(resolution))
@@ -138,12 +138,12 @@ def run(device: str, sizes, reference_size: int, repeats: int) -> list[Timing]:
             if backend == "numpy" and resolution > reference_size:
                 continue  # the reference's O(n) per voxel distance pass: timed on the smallest size
             call = partial(graph_cut_energy, scene.cameras, images, hull, OPTIONS, backend=backend, device=device)
-            stats = time_call(
-                call, repeats=1 if backend == "numpy" else repeats, sync=partial(synchronize, backend, device)
+            stats = harness.time_call(
+                call, repeats=1 if backend == "numpy" else repeats, sync=partial(harness.synchronize, backend, device)
             )
             stages = call().timings
             timings.append(
-                Timing(
+                harness.Timing(
                     "graphcut",
                     f"setup {case}",
                     f"ibmgpu-{backend}",
@@ -161,9 +161,9 @@ def run(device: str, sizes, reference_size: int, repeats: int) -> list[Timing]:
             )
         if "warp" in implementations and device != "cpu":
             call = warp_kernel_only(scene, hull, OPTIONS, energy, device)
-            stats = time_call(call, repeats=repeats, sync=partial(synchronize, "warp", device))
+            stats = harness.time_call(call, repeats=repeats, sync=partial(harness.synchronize, "warp", device))
             timings.append(
-                Timing(
+                harness.Timing(
                     "graphcut",
                     f"setup {case}",
                     "ibmgpu-warp-kernel-only",
@@ -177,24 +177,19 @@ def run(device: str, sizes, reference_size: int, repeats: int) -> list[Timing]:
             print(f"setup {case:44s} warp kernels only {stats['median_s']:.4f} s", flush=True)
         if device == "cpu":
             solve = partial(minimum_cut, energy)
-            stats = time_call(solve, repeats=repeats)
-            timings.append(Timing("graphcut", f"max-flow {case}", "pymaxflow", "cpu", n_band, "band voxel", **stats))
+            stats = harness.time_call(solve, repeats=repeats)
+            timings.append(
+                harness.Timing("graphcut", f"max-flow {case}", "pymaxflow", "cpu", n_band, "band voxel", **stats)
+            )
             print(f"max-flow {case:41s} pymaxflow {stats['median_s']:.3f} s", flush=True)
     return timings
 
 
 def main(argv=None) -> int:
-    parser = benchmark_arguments(__doc__)
-    args = parser.parse_args(argv)
-    gpu = args.device != "cpu"
-    if args.quick:
-        sizes, reference_size = [32], 32
-    elif gpu:
-        sizes, reference_size = [128, 256], 0
-    else:
-        sizes, reference_size = [48, 96], 48
+    args = harness.benchmark_arguments(__doc__).parse_args(argv)
+    sizes, reference_size = harness.by_machine(args, quick=([32], 32), gpu=([128, 256], 0), cpu=([48, 96], 48))
     timings = run(args.device, sizes, reference_size, repeats=2 if args.quick else 3)
-    write_results("graphcut", timings, args)
+    harness.write_results("graphcut", timings, args)
     return 0
 
 

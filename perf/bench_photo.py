@@ -13,7 +13,7 @@ from functools import partial
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import Timing, benchmark_arguments, runnable_backends, synchronize, time_call, write_results  # noqa: E402
+import harness  # noqa: E402
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
@@ -31,9 +31,9 @@ def carving(scene, grid, backend, device):
     )
 
 
-def run(device: str, coloring_sizes, carving_sizes, repeats: int) -> list[Timing]:
+def run(device: str, coloring_sizes, carving_sizes, repeats: int) -> list[harness.Timing]:
     scene = make_scene("dented_box", 16, width=320, height=240, elevation_deg=40, shading=False, noise=2.0)
-    implementations = (["numpy"] if device == "cpu" else []) + runnable_backends(device)
+    implementations = (["numpy"] if device == "cpu" else []) + harness.runnable_backends(device)
     timings = []
     for algorithm, sizes in (("coloring", coloring_sizes), ("carving", carving_sizes)):
         for resolution in sizes:
@@ -44,11 +44,13 @@ def run(device: str, coloring_sizes, carving_sizes, repeats: int) -> list[Timing
                 call = partial(coloring if algorithm == "coloring" else carving, scene, grid, backend, device)
                 result = call()
                 tests = grid.n_voxels if algorithm == "coloring" else result[1].tested
-                stats = time_call(
-                    call, repeats=1 if backend == "numpy" else repeats, sync=partial(synchronize, backend, device)
+                stats = harness.time_call(
+                    call,
+                    repeats=1 if backend == "numpy" else repeats,
+                    sync=partial(harness.synchronize, backend, device),
                 )
                 case = f"{algorithm} {resolution} ({'x'.join(map(str, grid.shape))}), 16 views"
-                timings.append(Timing("photo", case, f"ibmgpu-{backend}", device, tests, "voxel test", **stats))
+                timings.append(harness.Timing("photo", case, f"ibmgpu-{backend}", device, tests, "voxel test", **stats))
                 print(
                     f"{case:36s} {backend:8s} {stats['median_s']:.3f} s  {tests / stats['median_s']:.3g} tests/s",
                     flush=True,
@@ -57,18 +59,13 @@ def run(device: str, coloring_sizes, carving_sizes, repeats: int) -> list[Timing
 
 
 def main(argv=None) -> int:
-    parser = benchmark_arguments(__doc__)
-    args = parser.parse_args(argv)
-    gpu = args.device != "cpu"
-    if args.quick:
-        coloring_sizes, carving_sizes = [32], [24]
-    elif gpu:
-        coloring_sizes, carving_sizes = [128, 196], [64, 128]
-    else:
-        coloring_sizes, carving_sizes = [64, 128], [32, 64]
+    args = harness.benchmark_arguments(__doc__).parse_args(argv)
+    coloring_sizes, carving_sizes = harness.by_machine(
+        args, quick=([32], [24]), gpu=([128, 196], [64, 128]), cpu=([64, 128], [32, 64])
+    )
     print(HISTORICAL)
     timings = run(args.device, coloring_sizes, carving_sizes, repeats=2 if args.quick else 3)
-    write_results("photo", timings, args)
+    harness.write_results("photo", timings, args)
     print(HISTORICAL)
     return 0
 

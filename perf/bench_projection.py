@@ -14,16 +14,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import harness  # noqa: E402
 import torch_peers  # noqa: E402
-from harness import (  # noqa: E402
-    Timing,
-    benchmark_arguments,
-    runnable_backends,
-    synchronize,
-    time_call,
-    torch_peer_runs,
-    write_results,
-)
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import ring_cameras  # noqa: E402
@@ -54,14 +46,14 @@ def implementations(device: str, cameras, P: np.ndarray, X: np.ndarray, with_ope
         if with_opencv:  # OpenCV takes ~15 s per call at 1e6 points x 36 views
             calls["opencv"] = (partial(opencv_peer, cameras, X), "numpy")
         calls["ibmgpu-numpy"] = (partial(ibmgpu.project_points, P, X, backend="numpy"), "numpy")
-    if torch_peer_runs(device):
+    if harness.torch_peer_runs(device):
         calls["pytorch"] = (partial(torch_peers.project_points, P, X, device), "torch")
-    for backend in runnable_backends(device):
+    for backend in harness.runnable_backends(device):
         calls[f"ibmgpu-{backend}"] = (partial(ibmgpu.project_points, P, X, backend=backend, device=device), backend)
     return calls
 
 
-def run(device: str, quick: bool) -> list[Timing]:
+def run(device: str, quick: bool) -> list[harness.Timing]:
     sizes = [(36, 100_000)] if quick else [(36, 100_000), (36, 1_000_000)]
     timings = []
     for views, points in sizes:
@@ -70,15 +62,16 @@ def run(device: str, quick: bool) -> list[Timing]:
         X = np.random.default_rng(0).uniform(-1, 1, (points, 3))
         case = f"{views} views x {points} points"
         for name, (call, backend) in implementations(device, cameras, P, X, points <= 100_000).items():
-            stats = time_call(call, repeats=3 if quick else 7, sync=partial(synchronize, backend, device))
-            timings.append(Timing("projection", case, name, device, views * points, "point·view", **stats))
+            stats = harness.time_call(
+                call, repeats=3 if quick else 7, sync=partial(harness.synchronize, backend, device)
+            )
+            timings.append(harness.Timing("projection", case, name, device, views * points, "point·view", **stats))
     return timings
 
 
 def main(argv=None) -> int:
-    parser = benchmark_arguments(__doc__)
-    args = parser.parse_args(argv)
-    write_results("projection", run(args.device, args.quick), args, cpu_baseline="numpy-by-hand")
+    args = harness.benchmark_arguments(__doc__).parse_args(argv)
+    harness.write_results("projection", run(args.device, args.quick), args, cpu_baseline="numpy-by-hand")
     return 0
 
 

@@ -15,16 +15,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import harness  # noqa: E402
 import torch_peers  # noqa: E402
-from harness import (  # noqa: E402
-    Timing,
-    benchmark_arguments,
-    runnable_backends,
-    synchronize,
-    time_call,
-    torch_peer_runs,
-    write_results,
-)
 
 from ibmgpu.io.images import to_grey  # noqa: E402
 from ibmgpu.stereo import disparity_sweep, plane_depths, plane_homographies, plane_sweep  # noqa: E402
@@ -50,15 +42,15 @@ def torch_sweep(cameras, images, ref, sources, depth_range, planes, device):
     return depths[index]
 
 
-def run(device: str, width: int, height: int, plane_counts, repeats: int) -> list[Timing]:
+def run(device: str, width: int, height: int, plane_counts, repeats: int) -> list[harness.Timing]:
     scene = make_scene("sphere", 24, width=width, height=height, radius=3.0, elevation_deg=20, shading=False)
     images = list(scene.images)
-    accelerated = runnable_backends(device)
+    accelerated = harness.runnable_backends(device)
     names = (["numpy"] if device == "cpu" else []) + accelerated
     # both ways of forming the window sums: the default of the device, and the other one
     other = "running" if device != "cpu" else "direct"
     names += [f"{name}-{other}" for name in accelerated]
-    with_torch = torch_peer_runs(device)
+    with_torch = harness.torch_peer_runs(device)
     timings = []
     for planes in plane_counts:
         samples = width * height * planes * 4
@@ -81,18 +73,18 @@ def run(device: str, width: int, height: int, plane_counts, repeats: int) -> lis
                 backend=backend,
                 device=device,
             )
-            stats = time_call(
-                call, repeats=1 if name == "numpy" else repeats, sync=partial(synchronize, backend, device)
+            stats = harness.time_call(
+                call, repeats=1 if name == "numpy" else repeats, sync=partial(harness.synchronize, backend, device)
             )
-            timings.append(Timing("sweep", case, f"ibmgpu-{name}", device, samples, "sample", **stats))
+            timings.append(harness.Timing("sweep", case, f"ibmgpu-{name}", device, samples, "sample", **stats))
             print(
                 f"{case:44s} {name:8s} {stats['median_s']:.3f} s  {samples / stats['median_s']:.3g} samples/s",
                 flush=True,
             )
         if with_torch and (device != "cpu" or planes <= 32):
             call = partial(torch_sweep, scene.cameras, images, 0, [1, 2, 22, 23], (2.3, 3.2), planes, device)
-            stats = time_call(call, repeats=repeats, sync=partial(synchronize, "torch", device))
-            timings.append(Timing("sweep", case, "pytorch", device, samples, "sample", **stats))
+            stats = harness.time_call(call, repeats=repeats, sync=partial(harness.synchronize, "torch", device))
+            timings.append(harness.Timing("sweep", case, "pytorch", device, samples, "sample", **stats))
             print(f"{case:44s} pytorch  {stats['median_s']:.3f} s  {samples / stats['median_s']:.3g} samples/s")
     if device == "cpu":  # two rectified views: the pair a user would hand to OpenCV
         left, right = images[0], images[1]
@@ -105,21 +97,18 @@ def run(device: str, width: int, height: int, plane_counts, repeats: int) -> lis
                 partial(disparity_sweep, left, right, np.arange(1, 65.0), cost="sncc", window=5, backend="taichi"),
             ),
         ):
-            stats = time_call(call, repeats=repeats)
-            timings.append(Timing("sweep", case, name, device, samples, "sample", **stats))
+            stats = harness.time_call(call, repeats=repeats)
+            timings.append(harness.Timing("sweep", case, name, device, samples, "sample", **stats))
     return timings
 
 
 def main(argv=None) -> int:
-    parser = benchmark_arguments(__doc__)
-    args = parser.parse_args(argv)
-    gpu = args.device != "cpu"
-    if args.quick:
-        width, height, planes = 160, 120, [8]
-    else:
-        width, height, planes = 640, 480, ([64, 256] if gpu else [32, 64])
+    args = harness.benchmark_arguments(__doc__).parse_args(argv)
+    width, height, planes = harness.by_machine(
+        args, quick=(160, 120, [8]), gpu=(640, 480, [64, 256]), cpu=(640, 480, [32, 64])
+    )
     timings = run(args.device, width, height, planes, repeats=2 if args.quick else 3)
-    write_results("sweep", timings, args)
+    harness.write_results("sweep", timings, args)
     return 0
 
 

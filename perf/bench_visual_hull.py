@@ -14,16 +14,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import harness  # noqa: E402
 import torch_peers  # noqa: E402
-from harness import (  # noqa: E402
-    Timing,
-    benchmark_arguments,
-    runnable_backends,
-    synchronize,
-    time_call,
-    torch_peer_runs,
-    write_results,
-)
 
 import ibmgpu  # noqa: E402
 from ibmgpu.synthetic import make_scene  # noqa: E402
@@ -116,12 +108,12 @@ def have_open3d() -> bool:
     return True
 
 
-def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> list[Timing]:
+def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> list[harness.Timing]:
     cameras, masks, (lo, hi) = load_views(scene)
     views = len(cameras)
     timings = []
-    accelerated = runnable_backends(device)
-    with_torch = torch_peer_runs(device)
+    accelerated = harness.runnable_backends(device)
+    with_torch = harness.torch_peer_runs(device)
     P = np.stack([camera.P for camera in cameras])
     for kind, sizes in (("dense", dense_sizes), ("octree", octree_sizes)):
         for resolution in sizes:
@@ -157,19 +149,23 @@ def run(device: str, scene: str, dense_sizes, octree_sizes, repeats: int) -> lis
                     )
             for name, (call, backend) in calls.items():
                 slow = name in ("ibmgpu-numpy", "open3d", "numpy-by-hand") or (name == "pytorch" and device == "cpu")
-                stats = time_call(call, repeats=1 if slow else repeats, sync=partial(synchronize, backend, device))
+                stats = harness.time_call(
+                    call, repeats=1 if slow else repeats, sync=partial(harness.synchronize, backend, device)
+                )
                 extra = {}
                 if name.startswith("ibmgpu") and kind == "octree" and "kernel" not in name:
                     extra["cells_tested"] = call().cells_tested
                 timings.append(
-                    Timing("visual_hull", case, name, device, grid.n_voxels * views, "voxel·view", **stats, extra=extra)
+                    harness.Timing(
+                        "visual_hull", case, name, device, grid.n_voxels * views, "voxel·view", **stats, extra=extra
+                    )
                 )
                 print(f"{case:40s} {name:16s} {stats['median_s']:.4f} s", flush=True)
     return timings
 
 
 def main(argv=None) -> int:
-    parser = benchmark_arguments(__doc__)
+    parser = harness.benchmark_arguments(__doc__)
     parser.add_argument("--scene", choices=["synthetic", "oxford"], default="synthetic")
     parser.add_argument("--dense", default=None, help="dense resolutions, e.g. 128,256")
     parser.add_argument("--octree", default=None, help="octree resolutions, e.g. 256,512")
@@ -184,7 +180,7 @@ def main(argv=None) -> int:
         [int(n) for n in octree.split(",")],
         repeats=3 if args.quick else 5,
     )
-    write_results(f"visual_hull-{args.scene}", timings, args, cpu_baseline="numpy-by-hand")
+    harness.write_results(f"visual_hull-{args.scene}", timings, args, cpu_baseline="numpy-by-hand")
     return 0
 
 

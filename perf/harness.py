@@ -198,3 +198,8 @@ def write_results(family: str, timings: list[Timing], args, cpu_baseline: str = 
     print(header)
     print(table)
     return path
+
+
+def by_machine(args, *, quick, gpu, cpu):
+    """The sizes of a run: ``quick`` with ``--quick``, else ``gpu`` on a CUDA device, else ``cpu``."""
+    return quick if args.quick else gpu if args.device != "cpu" else cpu
