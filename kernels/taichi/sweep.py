@@ -12,12 +12,9 @@ the device.
 import numpy as np
 import taichi as ti
 
-from ..numpy.sweep import uses_direct_windows
-from ._common import bilinear
+from ..contract import BEST, LEFT, LOWER, N_STATE, NCC, PREFIX, PREVIOUS, RIGHT, SAD, SSD, SWEEP_FLAT, UPPER, sweep_plan
+from ._common import bilinear, to_device
 
-FLAT = 1.0e-2
-N_STATE = 7
-BEST, LOWER, UPPER, LEFT, RIGHT, PREVIOUS, PREFIX = range(N_STATE)
 vec2d = ti.types.vector(2, ti.f64)
 vec4d = ti.types.vector(4, ti.f64)
 
@@ -38,9 +35,9 @@ def pixel_terms(
         if su >= 0.0 and su <= source_width - 1 and sv >= 0.0 and sv <= source_height - 1:
             y = bilinear(sources, s, su, sv)
             x = ref[v, u]
-            if cost == 0:
+            if cost == SSD:
                 terms = ti.math.vec4((x - y) * (x - y), 1.0, 0.0, 0.0)
-            elif cost == 1:
+            elif cost == SAD:
                 terms = ti.math.vec4(ti.abs(x - y), 1.0, 0.0, 0.0)
             else:
                 terms = ti.math.vec4(y, y * y, x * y, 1.0)
@@ -118,13 +115,13 @@ def source_cost(terms, n_terms, sums, cost) -> ti.math.vec2:
     count = sums[2]
     result = vec2d(0.0)
     if terms[n_terms - 1] >= count - 0.5:
-        if cost < 2:
+        if cost != NCC:
             result = vec2d(1.0, terms[0] / count)
         else:
             var_x = sums[1] - sums[0] * sums[0] / count
             var_y = terms[1] - terms[0] * terms[0] / count
             covariance = terms[2] - sums[0] * terms[0] / count
-            if var_x > FLAT * count and var_y > FLAT * count:
+            if var_x > SWEEP_FLAT * count and var_y > SWEEP_FLAT * count:
                 result = vec2d(1.0, 1.0 - covariance / ti.sqrt(var_x * var_y))
     return result
 
@@ -233,24 +230,15 @@ def winner_fold_kernel(
         index[v, u] = winner
 
 
-def _device_array(array, dtype):
-    out = ti.ndarray(dtype, array.shape)
-    out.from_numpy(np.ascontiguousarray(array))
-    return out
-
-
 def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
-    height, width = ref.shape
-    n_planes, n_sources = homographies.shape[:2]
-    n_terms = 4 if cost == 2 else 2
-    radius = window // 2
-    direct = uses_direct_windows(windows, device)
-    chunk = max(1, min(int(chunk), n_planes))
+    height, width, n_planes, n_sources, n_terms, radius, direct, chunk = sweep_plan(
+        ref, homographies, cost, window, chunk, windows, device
+    )
     ref = np.ascontiguousarray(ref, np.float32)
-    ref_device = _device_array(ref, ti.f32)
-    sources_device = _device_array(sources, ti.f32)
-    homographies_device = _device_array(np.asarray(homographies, np.float32), ti.f32)
-    reference_images = _device_array(np.stack([ref, ref * ref, np.ones_like(ref)]), ti.f32)
+    ref_device = to_device(ref, ti.f32)
+    sources_device = to_device(sources, ti.f32)
+    homographies_device = to_device(np.asarray(homographies, np.float32), ti.f32)
+    reference_images = to_device(np.stack([ref, ref * ref, np.ones_like(ref)]), ti.f32)
     rows = ti.ndarray(ti.f32, (3, height, width))
     ref_sums = ti.ndarray(ti.f32, (3, height, width))
     window_pass_kernel(reference_images, 3, radius, 0, rows)

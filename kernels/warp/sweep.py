@@ -12,12 +12,11 @@ samples its window and writes the cost. Then one thread per pixel folds the chun
 import numpy as np
 import warp as wp
 
-from ..numpy.sweep import uses_direct_windows
+from .. import contract
+from ..contract import BEST, LEFT, LOWER, N_STATE, NCC, PREFIX, PREVIOUS, RIGHT, SAD, SSD, UPPER, sweep_plan
 from ._common import bilinear, to_device
 
-FLAT = wp.constant(wp.float64(1.0e-2))
-N_STATE = 7
-BEST, LOWER, UPPER, LEFT, RIGHT, PREVIOUS, PREFIX = range(N_STATE)
+SWEEP_FLAT = wp.constant(wp.float64(contract.SWEEP_FLAT))  # compared in float64
 
 
 @wp.func
@@ -47,9 +46,9 @@ def pixel_terms(
         return wp.vec4(0.0)
     y = bilinear(sources, s, su, sv)
     x = ref[v, u]
-    if cost == 0:
+    if cost == SSD:
         return wp.vec4((x - y) * (x - y), 1.0, 0.0, 0.0)
-    if cost == 1:
+    if cost == SAD:
         return wp.vec4(wp.abs(x - y), 1.0, 0.0, 0.0)
     return wp.vec4(y, y * y, x * y, 1.0)
 
@@ -121,12 +120,12 @@ def source_cost(terms: wp.vec4d, n_terms: int, sums: wp.vec3d, cost: int) -> wp.
     count = sums[2]
     if terms[n_terms - 1] < count - wp.float64(0.5):
         return wp.vec2d()
-    if cost < 2:
+    if cost != NCC:
         return wp.vec2d(wp.float64(1.0), terms[0] / count)
     var_x = sums[1] - sums[0] * sums[0] / count
     var_y = terms[1] - terms[0] * terms[0] / count
     covariance = terms[2] - sums[0] * terms[0] / count
-    if var_x > FLAT * count and var_y > FLAT * count:
+    if var_x > SWEEP_FLAT * count and var_y > SWEEP_FLAT * count:
         return wp.vec2d(wp.float64(1.0), wp.float64(1.0) - covariance / wp.sqrt(var_x * var_y))
     return wp.vec2d()
 
@@ -264,12 +263,9 @@ def window_sums(images, radius, device):
 
 
 def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
-    height, width = ref.shape
-    n_planes, n_sources = homographies.shape[:2]
-    n_terms = 4 if cost == 2 else 2
-    radius = window // 2
-    direct = uses_direct_windows(windows, device)
-    chunk = max(1, min(int(chunk), n_planes))
+    height, width, n_planes, n_sources, n_terms, radius, direct, chunk = sweep_plan(
+        ref, homographies, cost, window, chunk, windows, device
+    )
     ref = np.ascontiguousarray(ref, np.float32)
     ref_device = to_device(ref, wp.float32, device)
     sources_device = to_device(sources, wp.float32, device)
