@@ -5,7 +5,8 @@ a fundamental matrix's entries span many orders of magnitude in pixel coordinate
 import numpy as np
 import taichi as ti
 
-BLOCK = 256  # correspondences per iteration: partial counts are summed by atomics
+from ..contract import AT_INFINITY, FUNDAMENTAL, LINEAR, MIDPOINT, NONLINEAR, SCORE_BLOCK, SINGULAR
+
 vec3d = ti.types.vector(3, ti.f64)
 vec4d = ti.types.vector(4, ti.f64)
 mat3d = ti.types.matrix(3, 3, ti.f64)
@@ -19,13 +20,13 @@ def model_error(models: ti.template(), m, u1, v1, u2, v2, kind) -> ti.f64:
     h2 = vec3d(u2, v2, 1.0)
     mapped = M @ h1
     error = ti.f64(ti.math.inf)
-    if kind == 0:
+    if kind == FUNDAMENTAL:
         back = M.transpose() @ h2
         numerator = mapped.dot(h2) ** 2
         denominator = mapped[0] ** 2 + mapped[1] ** 2 + back[0] ** 2 + back[1] ** 2
         if denominator > 0.0:
             error = numerator / denominator
-    elif ti.abs(mapped[2]) > 1.0e-12:
+    elif ti.abs(mapped[2]) > AT_INFINITY:
         du = mapped[0] / mapped[2] - u2
         dv = mapped[1] / mapped[2] - v2
         error = du * du + dv * dv
@@ -43,10 +44,10 @@ def score_kernel(
     costs: ti.types.ndarray(dtype=ti.f64, ndim=1),
 ):
     n_points = x1.shape[0]
-    for m, block in ti.ndrange(models.shape[0], (n_points + BLOCK - 1) // BLOCK):
+    for m, block in ti.ndrange(models.shape[0], (n_points + SCORE_BLOCK - 1) // SCORE_BLOCK):
         count = 0
         cost = ti.f64(0.0)
-        for n in range(block * BLOCK, ti.min(block * BLOCK + BLOCK, n_points)):
+        for n in range(block * SCORE_BLOCK, ti.min(block * SCORE_BLOCK + SCORE_BLOCK, n_points)):
             error = model_error(models, m, x1[n, 0], x1[n, 1], x2[n, 0], x2[n, 1], kind)
             if error < limit:
                 count += 1
@@ -58,7 +59,7 @@ def score_kernel(
 @ti.func
 def solvable(A) -> ti.i32:
     trace = A.trace()
-    return ti.abs(A.determinant()) > 1.0e-12 * ti.abs(trace * trace * trace)
+    return ti.abs(A.determinant()) > SINGULAR * ti.abs(trace * trace * trace)
 
 
 @ti.func
@@ -119,10 +120,10 @@ def triangulate_kernel(
                 seen += 1
         X = vec3d(ti.math.nan, ti.math.nan, ti.math.nan)
         if seen >= 2:
-            found = midpoint_point(P, pixels, visible, n) if method == 1 else linear_point(P, pixels, visible, n)
+            found = midpoint_point(P, pixels, visible, n) if method == MIDPOINT else linear_point(P, pixels, visible, n)
             if found[3] != 0.0:
                 X = vec3d(found[0], found[1], found[2])
-                if method == 2:
+                if method == NONLINEAR:
                     for _ in range(iterations):
                         JtJ = mat3d(0.0)
                         Jtr = vec3d(0.0)
@@ -160,7 +161,7 @@ def score_hypotheses(models, x1, x2, kind, threshold, *, device="cpu"):
     return counts, costs
 
 
-def triangulate(P, pixels, visible, method=0, iterations=10, *, device="cpu"):
+def triangulate(P, pixels, visible, method=LINEAR, iterations=10, *, device="cpu"):
     out = np.empty((len(pixels), 3), np.float64)
     if len(pixels):
         triangulate_kernel(

@@ -8,14 +8,10 @@ photo-consistency runs one iteration per voxel with its 5 x 5 patch in registers
 import numpy as np
 import taichi as ti
 
+from ..contract import FAR_DISTANCE, GRAPHCUT_FLAT, GRAPHCUT_PATCH_RADIUS, GRAPHCUT_PATCH_SAMPLES, GRAPHCUT_PATCH_SIDE
 from ._common import bilinear, project
 
-PATCH_RADIUS = 2
-PATCH_SIDE = 2 * PATCH_RADIUS + 1
-PATCH = PATCH_SIDE * PATCH_SIDE
-FLAT = 1.0e-3
-BIG = 1.0e30  # larger than any squared distance: "nothing on this line yet"
-patch_vector = ti.types.vector(PATCH, ti.f32)
+patch_vector = ti.types.vector(GRAPHCUT_PATCH_SAMPLES, ti.f32)
 
 
 @ti.func
@@ -45,7 +41,7 @@ def distance_pass_kernel(
         k = -1  # index of the rightmost parabola of the lower envelope
         for q in range(length):
             fq = f[line_voxel(axis, a, b, q)]
-            if fq < BIG:
+            if fq < FAR_DISTANCE:
                 if k < 0:
                     k = 0
                     vertices[line, 0] = q
@@ -105,9 +101,9 @@ def unit_patch(Q: ti.template(), images: ti.template(), view, X, e1, e2, spacing
     height, width = ti.cast(images.shape[1], ti.f32), ti.cast(images.shape[2], ti.f32)
     samples = patch_vector(0.0)
     inside = True
-    for index in ti.static(range(PATCH)):
-        a = index // PATCH_SIDE - PATCH_RADIUS
-        b = index % PATCH_SIDE - PATCH_RADIUS
+    for index in ti.static(range(GRAPHCUT_PATCH_SAMPLES)):
+        a = index // GRAPHCUT_PATCH_SIDE - GRAPHCUT_PATCH_RADIUS
+        b = index % GRAPHCUT_PATCH_SIDE - GRAPHCUT_PATCH_RADIUS
         p = project(Q, view, X + (a * e1 + b * e2) * spacing)
         if p[2] > 0.0 and p[0] >= 0.0 and p[0] <= width - 1.0 and p[1] >= 0.0 and p[1] <= height - 1.0:
             samples[index] = bilinear(images, view, p[0], p[1])
@@ -115,9 +111,9 @@ def unit_patch(Q: ti.template(), images: ti.template(), view, X, e1, e2, spacing
             inside = False
     result = patch_vector(0.0)
     if inside:
-        samples -= samples.sum() / PATCH
+        samples -= samples.sum() / GRAPHCUT_PATCH_SAMPLES
         norm = samples.norm()
-        if norm > FLAT:
+        if norm > GRAPHCUT_FLAT:
             result = samples / norm
     return result
 
@@ -206,7 +202,7 @@ def distance_pass(f, axis, *, device="cpu"):
     f = np.ascontiguousarray(f, np.float32)
     others = [n for a, n in enumerate(f.shape) if a != axis]
     length = f.shape[axis]
-    source = f  # +inf (and anything >= BIG) is "nothing here"
+    source = f  # +inf (and anything >= FAR_DISTANCE) is "nothing here"
     vertices = np.empty((others[0] * others[1], length), np.int32)
     bounds = np.empty((others[0] * others[1], length + 1), np.float32)
     out = np.empty(f.shape, np.float32)

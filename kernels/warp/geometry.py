@@ -5,16 +5,20 @@ a fundamental matrix's entries span many orders of magnitude in pixel coordinate
 import numpy as np
 import warp as wp
 
+from .. import contract
+from ..contract import FUNDAMENTAL, LINEAR, MIDPOINT, NONLINEAR, SCORE_BLOCK
 from ._common import to_device
 
-BLOCK = 256  # correspondences per thread: partial counts are summed by atomics
+# compared in float64
+AT_INFINITY = wp.constant(wp.float64(contract.AT_INFINITY))
+SINGULAR = wp.constant(wp.float64(contract.SINGULAR))
 
 
 @wp.func
 def model_error(M: wp.mat33d, x1: wp.vec2d, x2: wp.vec2d, kind: int) -> wp.float64:
     h1 = wp.vec3d(x1[0], x1[1], wp.float64(1.0))
     mapped = M * h1
-    if kind == 0:
+    if kind == FUNDAMENTAL:
         h2 = wp.vec3d(x2[0], x2[1], wp.float64(1.0))
         back = wp.transpose(M) * h2
         numerator = wp.dot(mapped, h2) * wp.dot(mapped, h2)
@@ -22,7 +26,7 @@ def model_error(M: wp.mat33d, x1: wp.vec2d, x2: wp.vec2d, kind: int) -> wp.float
         if denominator > wp.float64(0.0):
             return numerator / denominator
         return wp.float64(wp.inf)
-    if wp.abs(mapped[2]) <= wp.float64(1.0e-12):
+    if wp.abs(mapped[2]) <= AT_INFINITY:
         return wp.float64(wp.inf)
     du = mapped[0] / mapped[2] - x2[0]
     dv = mapped[1] / mapped[2] - x2[1]
@@ -43,8 +47,8 @@ def score_kernel(
     M = models[m]
     count = int(0)
     cost = wp.float64(0.0)
-    start = block * BLOCK
-    for n in range(start, wp.min(start + BLOCK, x1.shape[0])):
+    start = block * SCORE_BLOCK
+    for n in range(start, wp.min(start + SCORE_BLOCK, x1.shape[0])):
         error = model_error(M, x1[n], x2[n], kind)
         if error < limit:
             count += 1
@@ -56,7 +60,7 @@ def score_kernel(
 @wp.func
 def solvable(A: wp.mat33d) -> int:
     trace = A[0, 0] + A[1, 1] + A[2, 2]
-    if wp.abs(wp.determinant(A)) > wp.float64(1.0e-12) * wp.abs(trace * trace * trace):
+    if wp.abs(wp.determinant(A)) > SINGULAR * wp.abs(trace * trace * trace):
         return 1
     return 0
 
@@ -140,14 +144,14 @@ def triangulate_kernel(
     if seen < 2:
         return
     found = wp.vec4d()
-    if method == 1:
+    if method == MIDPOINT:
         found = midpoint_point(P, pixels, visible, n)
     else:
         found = linear_point(P, pixels, visible, n)
     if found[3] == wp.float64(0.0):
         return
     X = wp.vec3d(found[0], found[1], found[2])
-    if method == 2:
+    if method == NONLINEAR:
         for _ in range(iterations):
             JtJ = wp.mat33d()
             Jtr = wp.vec3d()
@@ -176,7 +180,7 @@ def score_hypotheses(models, x1, x2, kind, threshold, *, device="cpu"):
     if n_models and n:
         wp.launch(
             score_kernel,
-            dim=(n_models, (n + BLOCK - 1) // BLOCK),
+            dim=(n_models, (n + SCORE_BLOCK - 1) // SCORE_BLOCK),
             inputs=[
                 wp.array(np.ascontiguousarray(models, np.float64), dtype=wp.mat33d, device=device),
                 wp.array(np.ascontiguousarray(x1, np.float64), dtype=wp.vec2d, device=device),
@@ -190,7 +194,7 @@ def score_hypotheses(models, x1, x2, kind, threshold, *, device="cpu"):
     return counts.numpy(), costs.numpy()
 
 
-def triangulate(P, pixels, visible, method=0, iterations=10, *, device="cpu"):
+def triangulate(P, pixels, visible, method=LINEAR, iterations=10, *, device="cpu"):
     out = wp.empty(len(pixels), dtype=wp.vec3d, device=device)
     if len(pixels):
         wp.launch(

@@ -8,14 +8,10 @@ photo-consistency runs one thread per voxel with its 5 x 5 patch in registers.
 import numpy as np
 import warp as wp
 
+from ..contract import FAR_DISTANCE, GRAPHCUT_FLAT, GRAPHCUT_PATCH_RADIUS, GRAPHCUT_PATCH_SAMPLES, GRAPHCUT_PATCH_SIDE
 from ._common import bilinear, project, to_device
 
-PATCH_RADIUS = 2
-PATCH_SIDE = 2 * PATCH_RADIUS + 1
-PATCH = PATCH_SIDE * PATCH_SIDE
-FLAT = wp.constant(1.0e-3)
-BIG = wp.constant(1.0e30)  # larger than any squared distance: "nothing on this line yet"
-patch_vector = wp.types.vector(length=PATCH, dtype=wp.float32)
+patch_vector = wp.types.vector(length=GRAPHCUT_PATCH_SAMPLES, dtype=wp.float32)
 
 
 @wp.func
@@ -48,7 +44,7 @@ def distance_pass_kernel(
     k = int(-1)  # index of the rightmost parabola of the lower envelope
     for q in range(length):
         fq = value_at(f, line_voxel(axis, a, b, q))
-        if fq >= BIG:
+        if fq >= FAR_DISTANCE:
             continue
         if k < 0:
             k = 0
@@ -119,21 +115,21 @@ def unit_patch(
     width = float(grey.shape[2])
     samples = patch_vector()
     mean = float(0.0)
-    for index in range(PATCH):
-        a = float(index // PATCH_SIDE - PATCH_RADIUS)
-        b = float(index % PATCH_SIDE - PATCH_RADIUS)
+    for index in range(GRAPHCUT_PATCH_SAMPLES):
+        a = float(index // GRAPHCUT_PATCH_SIDE - GRAPHCUT_PATCH_RADIUS)
+        b = float(index % GRAPHCUT_PATCH_SIDE - GRAPHCUT_PATCH_RADIUS)
         p = project(Q, view, X + (a * e1 + b * e2) * spacing)
         if not (p[2] > 0.0 and p[0] >= 0.0 and p[0] <= width - 1.0 and p[1] >= 0.0 and p[1] <= height - 1.0):
             return patch_vector()
         samples[index] = bilinear(grey, view, p[0], p[1])
         mean += samples[index]
-    mean = mean / float(PATCH)
+    mean = mean / float(GRAPHCUT_PATCH_SAMPLES)
     norm = float(0.0)
-    for index in range(PATCH):
+    for index in range(GRAPHCUT_PATCH_SAMPLES):
         samples[index] = samples[index] - mean
         norm += samples[index] * samples[index]
     norm = wp.sqrt(norm)
-    if norm <= FLAT:
+    if norm <= GRAPHCUT_FLAT:
         return patch_vector()
     return samples / norm
 
@@ -223,7 +219,7 @@ def distance_pass(f, axis, *, device="cpu"):
     f = np.ascontiguousarray(f, np.float32)
     others = [n for a, n in enumerate(f.shape) if a != axis]
     length = f.shape[axis]
-    source = to_device(f, wp.float32, device)  # +inf (and anything >= BIG) is "nothing here"
+    source = to_device(f, wp.float32, device)  # +inf (and anything >= FAR_DISTANCE) is "nothing here"
     vertices = wp.empty((others[0] * others[1], length), dtype=wp.int32, device=device)
     bounds = wp.empty((others[0] * others[1], length + 1), dtype=wp.float32, device=device)
     out = wp.empty(f.shape, dtype=wp.float32, device=device)
