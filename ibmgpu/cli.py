@@ -142,11 +142,15 @@ def hull_arguments(args: argparse.Namespace, scene) -> dict:
         silhouettes=silhouette_options(args),
         views=parse_views(args.views, len(scene)),
         bbox=args.bbox,
-        backend=args.backend,
-        device=args.device,
-        progress=not args.quiet,
-        log=log,
+        execution=execution(args),
     )
+
+
+def execution(args: argparse.Namespace):
+    """The :class:`ibmgpu.pipelines.Execution` of the parsed ``--backend``, ``--device``, ``--quiet``."""
+    from .pipelines import Execution
+
+    return Execution(backend=args.backend, device=args.device, progress=not args.quiet, log=log)
 
 
 def hull_options(args: argparse.Namespace) -> dict:
@@ -274,10 +278,7 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         bbox=args.bbox,
         depth_range=None if args.depth_range is None else tuple(args.depth_range),
         fuse=fuse,
-        backend=args.backend,
-        device=args.device,
-        progress=not args.quiet,
-        log=log,
+        execution=execution(args),
         n_planes=args.planes,
         cost=args.cost,
         window=args.window,
@@ -505,6 +506,23 @@ def _finite(text: str) -> float:
     return value
 
 
+def add_options(parser, *rows: tuple) -> None:
+    """Add options from rows ``(flag, kind, default, help)``: ``kind`` is a parser of the value (e.g.
+    :func:`_finite`), ``bool`` for a flag, or a tuple of the allowed choices; ``flag`` may be ``"--lambda=balloon"``
+    to store under another name; a row may end with a ``nargs`` count and its ``metavar`` names."""
+    for flag, kind, default, text, *shape in rows:
+        flag, _, dest = flag.partition("=")
+        extra = {"dest": dest} if dest else {}
+        if shape:
+            extra.update(nargs=shape[0], metavar=shape[1])
+        if kind is bool:
+            parser.add_argument(flag, action="store_true", help=text, **extra)
+        elif isinstance(kind, tuple):
+            parser.add_argument(flag, choices=kind, type=type(kind[0]), default=default, help=text, **extra)
+        else:
+            parser.add_argument(flag, type=kind, default=default, help=text, **extra)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .graphcut import GraphCutOptions
     from .photo import ConsistencyOptions
@@ -515,255 +533,160 @@ def build_parser() -> argparse.ArgumentParser:
     formatter = argparse.ArgumentDefaultsHelpFormatter
     parser = argparse.ArgumentParser(prog="ibmgpu", description=__doc__.splitlines()[0], formatter_class=formatter)
     verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
-    hull_defaults, photo_defaults = _defaults(HullOptions), _defaults(ConsistencyOptions)
-    sweep_defaults, fusion_defaults = _defaults(PlaneSweepOptions), _defaults(FusionOptions)
-    cut_defaults, silhouette_defaults = _defaults(GraphCutOptions), _defaults(SilhouetteOptions)
+    hull, photo = _defaults(HullOptions), _defaults(ConsistencyOptions)
+    sweep, fusion = _defaults(PlaneSweepOptions), _defaults(FusionOptions)
+    cut, silhouette = _defaults(GraphCutOptions), _defaults(SilhouetteOptions)
+    positive, whole = _int_at_least(1), _int_at_least(0)
+    methods = ("auto", "masks", "threshold", "chroma", "background")
 
-    def verb(name: str, description: str) -> argparse.ArgumentParser:
+    def verb(name: str, description: str, run) -> argparse.ArgumentParser:
         sub = verbs.add_parser(name, help=description, description=description, formatter_class=formatter)
+        sub.set_defaults(run=run)
         return sub
 
     def scene_options(sub: argparse.ArgumentParser, *, grid: bool = True, scene_required: bool = True) -> None:
         sub.add_argument(
-            "scene",
-            nargs=None if scene_required else "?",
-            default=None,
+            "scene", nargs=None if scene_required else "?", default=None,
             help="scene folder (Middlebury, Oxford, COLMAP, NeRF, ibmgpu cameras.json)",
-        )
-        sub.add_argument("--backend", default="auto", choices=[*backends.BACKENDS, "auto"])
-        sub.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-        if grid:
-            sub.add_argument(
-                "--resolution", type=_int_at_least(1), default=128, help="voxels along the longest side of the box"
-            )
-        sub.add_argument(
-            "--bbox",
-            type=_finite,
-            nargs=6,
-            metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
-            help="reconstruction box (default: from the silhouettes)",
-        )
-        sub.add_argument(
-            "--views",
-            help="views to use, e.g. 0,3,5 or 0-7 (default: all, or the scene's list of views "
-            "with good silhouettes for silhouette-based passes)",
-        )
-        sub.add_argument("--allow-truncated", action="store_true", help="decode truncated image files (with a warning)")
-        sub.add_argument("--quiet", action="store_true", help="no progress bars")
+        )  # fmt: skip
+        add_options(
+            sub,
+            ("--backend", (*backends.BACKENDS, "auto"), "auto", "kernel backend (auto: the fastest measured here)"),
+            ("--device", str, "cpu", "cpu, cuda or cuda:N"),
+            *([("--resolution", positive, 128, "voxels along the longest side of the box")] if grid else []),
+            ("--bbox", _finite, None, "reconstruction box (default: from the silhouettes)", 6,
+             ("X0", "Y0", "Z0", "X1", "Y1", "Z1")),
+            ("--views", str, None, "views to use, e.g. 0,3,5 or 0-7 (default: all, or for silhouette-based passes "
+             "the scene's list of views with good silhouettes)"),
+            ("--allow-truncated", bool, False, "decode truncated image files (with a warning)"),
+            ("--quiet", bool, False, "no progress bars"),
+        )  # fmt: skip
 
-    def silhouette_arguments(sub: argparse.ArgumentParser, methods: tuple[str, ...]) -> None:
-        group = sub.add_argument_group("silhouettes")
-        group.add_argument(
-            "--silhouettes",
-            choices=methods,
-            default=silhouette_defaults["method"],
-            help="auto: the scene's masks/, else chosen from the image borders (and printed)",
-        )
-        group.add_argument(
-            "--silhouette-level",
-            type=_finite,
-            default=silhouette_defaults["level"],
-            help="threshold method: brightness level 0..1",
-        )
-        group.add_argument(
-            "--dilate",
-            type=_int_at_least(0),
-            default=silhouette_defaults["dilate"],
-            help="threshold method: dilation, px",
-        )
-        group.add_argument(
-            "--erode", type=_int_at_least(0), default=silhouette_defaults["erode"], help="threshold method: erosion, px"
-        )
-        group.add_argument(
-            "--key",
-            type=_finite,
-            nargs=3,
-            metavar=("R", "G", "B"),
-            help="chroma method: backdrop colour 0..255 (default: from each image's border)",
-        )
-        group.add_argument(
-            "--key-distance",
-            type=_finite,
-            default=silhouette_defaults["key_distance"],
-            help="chroma method: chromaticity distance from the key that is object",
-        )
-        group.add_argument("--background", help="background method: folder of empty-scene frames")
+    def silhouette_options(sub: argparse.ArgumentParser, choices: tuple[str, ...] = methods) -> None:
+        add_options(
+            sub.add_argument_group("silhouettes"),
+            ("--silhouettes", choices, silhouette["method"],
+             "auto: the scene's masks/, else the method the image borders call for (printed)"),
+            ("--silhouette-level", _finite, silhouette["level"], "threshold method: brightness level 0..1"),
+            ("--dilate", whole, silhouette["dilate"], "threshold method: dilation, px"),
+            ("--erode", whole, silhouette["erode"], "threshold method: erosion, px"),
+            ("--key", _finite, None, "chroma method: backdrop colour 0..255 (default: from each image's border)", 3,
+             ("R", "G", "B")),
+            ("--key-distance", _finite, silhouette["key_distance"], "chroma method: chromaticity distance from the key "
+             "beyond which a pixel is object"),
+            ("--background", str, None, "background method: folder of empty-scene frames"),
+        )  # fmt: skip
 
-    def hull_arguments_of(sub: argparse.ArgumentParser) -> None:
-        sub.add_argument("--octree", action="store_true", help="octree (Szeliski 93) instead of the dense grid")
-        sub.add_argument(
-            "--conservative", action="store_true", help="test whole voxel footprints (the hull contains the object)"
-        )
-        sub.add_argument(
-            "--outside",
-            choices=["keep", "carve"],
-            default=hull_defaults["outside"],
-            help="a voxel outside an image: that view says nothing (keep) or carves it",
-        )
-        sub.add_argument(
-            "--min-views",
-            type=_int_at_least(1),
-            default=hull_defaults["min_views"],
-            help="keep voxels seen by at least K views",
-        )
-        silhouette_arguments(sub, ("auto", "masks", "threshold", "chroma", "background"))
-        sub.add_argument("--smooth", type=_int_at_least(0), default=0, help="Taubin smoothing iterations of the mesh")
-        sub.add_argument("--no-color", action="store_true", help="mesh without vertex colours")
+    def hull_options(sub: argparse.ArgumentParser) -> None:
+        add_options(
+            sub,
+            ("--octree", bool, False, "octree (Szeliski 93) instead of the dense grid"),
+            ("--conservative", bool, False, "test whole voxel footprints (the hull contains the object)"),
+            ("--outside", ("keep", "carve"), hull["outside"], "a voxel outside an image: that view says nothing "
+             "(keep) or carves it"),
+            ("--min-views", positive, hull["min_views"], "keep voxels seen by at least K views"),
+            ("--smooth", whole, 0, "Taubin smoothing iterations of the mesh"),
+            ("--no-color", bool, False, "mesh without vertex colours"),
+        )  # fmt: skip
+        silhouette_options(sub)
 
-    hull = verb("hull", "visual hull of a scene")
-    scene_options(hull)
-    hull_arguments_of(hull)
-    hull.add_argument("--out", required=True, help="output: .npz grid, or .ply / .obj / .glb mesh")
-    hull.set_defaults(run=cmd_hull)
+    volume_out = "output: .npz grid, or .ply / .obj / .glb mesh"
+    sub = verb("hull", "visual hull of a scene", cmd_hull)
+    scene_options(sub)
+    hull_options(sub)
+    sub.add_argument("--out", required=True, help=volume_out)
 
     for name, description in (
         ("color", "voxel colouring (Seitz & Dyer; cameras on one side of the volume)"),
         ("carve", "space carving to the photo hull (Kutulakos & Seitz)"),
     ):
-        photo = verb(name, description)
-        scene_options(photo)
-        silhouette_arguments(photo, ("auto", "masks", "threshold", "chroma", "background", "none"))
-        photo.add_argument(
-            "--test", choices=["spread", "noise", "ncc"], default=photo_defaults["test"], help="consistency test"
+        sub = verb(name, description, cmd_photo)
+        scene_options(sub)
+        silhouette_options(sub, (*methods, "none"))
+        add_options(
+            sub,
+            ("--test", ("spread", "noise", "ncc"), photo["test"], "consistency test"),
+            ("--threshold", _finite, photo["threshold"], "colour spread allowed, levels 0..255"),
+            ("--noise", _finite, photo["noise"], "image noise, levels (--test noise)"),
+            ("--min-ncc", _finite, photo["min_ncc"], "correlation needed by --test ncc (-1..1)"),
+            ("--min-views", positive, photo["min_views"], "judge a voxel only when this many views see it"),
+            ("--max-rounds", positive, 20, "carving: rounds of six sweeps at most"),
+            ("--points", bool, False, "write the coloured voxels as PLY points"),
+            ("--smooth", whole, 0, "Taubin smoothing iterations of a mesh"),
+            ("--render", str, None, "also write a PNG of the result seen from view 0"),
+            ("--out", str, None, "output: .npz grid with colours, .ply / .obj / .glb mesh, or .ply points"),
         )
-        photo.add_argument(
-            "--min-ncc",
-            type=_finite,
-            default=photo_defaults["min_ncc"],
-            help="correlation needed by --test ncc (-1..1)",
-        )
-        photo.add_argument(
-            "--threshold",
-            type=_finite,
-            default=photo_defaults["threshold"],
-            help="colour spread allowed, levels 0..255",
-        )
-        photo.add_argument(
-            "--noise", type=_finite, default=photo_defaults["noise"], help="image noise, levels (--test noise)"
-        )
-        photo.add_argument(
-            "--min-views",
-            type=_int_at_least(1),
-            default=photo_defaults["min_views"],
-            help="judge a voxel only when this many views see it",
-        )
-        photo.add_argument(
-            "--max-rounds", type=_int_at_least(1), default=20, help="carving: rounds of six sweeps at most"
-        )
-        photo.add_argument("--points", action="store_true", help="write the coloured voxels as PLY points")
-        photo.add_argument("--smooth", type=_int_at_least(0), default=0, help="Taubin smoothing iterations of a mesh")
-        photo.add_argument("--render", help="also write a PNG of the result seen from view 0")
-        photo.add_argument("--out", required=True, help="output: .npz grid with colors, .ply/.obj/.glb mesh or points")
-        photo.set_defaults(run=cmd_photo)
+        sub.set_defaults(out=None)
 
-    stereo = verb("stereo", "plane-sweep multi-baseline stereo (depth map, or --fuse all views)")
-    scene_options(stereo, grid=False)
-    stereo.add_argument("--ref", type=int, default=0, help="reference view (an index into the views used)")
-    stereo.add_argument("--sources", help="source views, e.g. 1,2 (default: the two nearest cameras)")
-    stereo.add_argument(
-        "--depth-range",
-        type=_finite,
-        nargs=2,
-        metavar=("NEAR", "FAR"),
-        help="plane depths (default: the box from the silhouettes or --bbox)",
-    )
-    stereo.add_argument(
-        "--planes", type=_int_at_least(2), default=sweep_defaults["n_planes"], help="planes, uniform in inverse depth"
-    )
-    stereo.add_argument("--cost", choices=["sssd", "ssad", "sncc"], default=sweep_defaults["cost"])
-    stereo.add_argument(
-        "--window", type=_int_at_least(1), default=sweep_defaults["window"], help="odd window side, pixels"
-    )
-    silhouette_arguments(stereo, ("auto", "masks", "threshold", "chroma", "background"))
-    stereo.set_defaults(silhouettes=None)  # none unless asked for (or the scene has masks)
-    stereo.add_argument(
-        "--sgm",
-        type=_finite,
-        nargs=2,
-        metavar=("P1", "P2"),
-        help="semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 for sncc)",
-    )
-    stereo.add_argument("--fuse", action="store_true", help="every view as reference, fused into coloured points")
-    stereo.add_argument(
-        "--min-agree",
-        type=_int_at_least(1),
-        default=fusion_defaults["min_agree"],
-        help="fusion: other depth maps that must agree",
-    )
-    stereo.add_argument(
-        "--tolerance", type=_finite, default=fusion_defaults["tolerance"], help="fusion: relative depth agreement"
-    )
-    stereo.add_argument(
-        "--min-confidence",
-        type=_finite,
-        default=fusion_defaults["min_confidence"],
-        help="fusion: drop less confident depths",
-    )
-    stereo.add_argument("--out", required=True, help="depth.pfm | depth.png (colour map) | points.ply")
-    stereo.set_defaults(run=cmd_stereo)
+    sub = verb("stereo", "plane-sweep multi-baseline stereo (depth map, or --fuse all views)", cmd_stereo)
+    scene_options(sub, grid=False)
+    silhouette_options(sub)
+    sub.set_defaults(silhouettes=None)  # none unless asked for (or the scene has masks)
+    add_options(
+        sub,
+        ("--ref", int, 0, "reference view (an index into the views used)"),
+        ("--sources", str, None, "source views, e.g. 1,2 (default: the two nearest cameras)"),
+        ("--depth-range", _finite, None, "plane depths (default: the box from the silhouettes or --bbox)", 2,
+         ("NEAR", "FAR")),
+        ("--planes", _int_at_least(2), sweep["n_planes"], "planes, uniform in inverse depth"),
+        ("--cost", ("sssd", "ssad", "sncc"), sweep["cost"], "matching cost"),
+        ("--window", positive, sweep["window"], "odd window side, pixels"),
+        ("--sgm", _finite, None, "semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 for sncc)",
+         2, ("P1", "P2")),
+        ("--fuse", bool, False, "every view as reference, fused into coloured points"),
+        ("--min-agree", positive, fusion["min_agree"], "fusion: other depth maps that must agree"),
+        ("--tolerance", _finite, fusion["tolerance"], "fusion: relative depth agreement"),
+        ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths"),
+        ("--out", str, None, "depth.pfm | depth.png (colour map) | points.ply"),
+    )  # fmt: skip
 
-    graphcut = verb("graphcut", "volumetric graph cut between the hull and an inner surface")
-    scene_options(graphcut)
-    hull_arguments_of(graphcut)
-    graphcut.add_argument(
-        "--lambda",
-        dest="balloon",
-        type=_finite,
-        default=cut_defaults["balloon"],
-        help="ballooning per unit volume, lengths in units of the hull's size: blobs of radius > 2/lambda of it "
-        "survive; 0: the minimal surface",
-    )
-    graphcut.add_argument(
-        "--offset",
-        type=_finite,
-        help="depth of the inner surface below the hull (world units; default: a quarter of the hull's deepest voxel)",
-    )
-    graphcut.add_argument("--sigma", type=_finite, default=cut_defaults["sigma"], help="NCC -> cost sharpness")
-    graphcut.add_argument(
-        "--max-angle",
-        type=_finite,
-        default=cut_defaults["max_angle_deg"],
-        help="views within this angle of the hull normal, degrees",
-    )
-    graphcut.add_argument(
-        "--pair-angle",
-        type=_finite,
-        default=cut_defaults["max_pair_angle_deg"],
-        help="correlate views within this angle, degrees",
-    )
-    graphcut.add_argument(
-        "--connectivity",
-        type=int,
-        choices=[6, 26],
-        default=cut_defaults["connectivity"],
-        help="edges per voxel (26: Cauchy-Crofton weights)",
-    )
-    graphcut.add_argument("--render", help="also write a PNG: the hull and the cut seen from view 0, and its image")
-    graphcut.add_argument("--out", required=True, help="output: .ply / .obj / .glb mesh or .npz grid")
-    graphcut.set_defaults(run=cmd_graphcut)
+    sub = verb("graphcut", "volumetric graph cut between the hull and an inner surface", cmd_graphcut)
+    scene_options(sub)
+    hull_options(sub)
+    add_options(
+        sub,
+        ("--lambda=balloon", _finite, cut["balloon"], "ballooning per unit volume, lengths in units of the hull's "
+         "size: blobs of radius > 2/lambda of it survive; 0: the minimal surface"),
+        ("--offset", _finite, None, "depth of the inner surface below the hull (world units; default: a quarter of "
+         "the hull's deepest voxel)"),
+        ("--sigma", _finite, cut["sigma"], "NCC -> cost sharpness"),
+        ("--max-angle", _finite, cut["max_angle_deg"], "views within this angle of the hull normal, degrees"),
+        ("--pair-angle", _finite, cut["max_pair_angle_deg"], "correlate views within this angle, degrees"),
+        ("--connectivity", (6, 26), cut["connectivity"], "edges per voxel (26: Cauchy-Crofton weights)"),
+        ("--render", str, None, "also write a PNG: the hull and the cut seen from view 0, and its image"),
+        ("--out", str, None, volume_out),
+    )  # fmt: skip
 
-    calibrate = verb("calibrate", "Zhang calibration from chessboard images (or --stereo pair)")
-    calibrate.add_argument("images", nargs="*", help="chessboard images (files, glob patterns or a folder)")
-    calibrate.add_argument("--board", default="9x6", help="inner corners, COLUMNSxROWS")
-    calibrate.add_argument("--square", type=float, default=1.0, help="square side (the unit of the poses)")
-    calibrate.add_argument("--stereo", nargs=2, metavar=("LEFT", "RIGHT"), help="calibrate a pair: two image sets")
-    calibrate.add_argument("--render", help="also write a PNG of the worst view's corners and residuals")
-    calibrate.add_argument("--quiet", action="store_true", help="no progress bars")
-    calibrate.add_argument("--out", required=True, help="cameras.json (load_scene reads it)")
-    calibrate.set_defaults(run=cmd_calibrate)
+    sub = verb("calibrate", "Zhang calibration from chessboard images (or --stereo pair)", cmd_calibrate)
+    sub.add_argument("images", nargs="*", help="chessboard images (files, glob patterns or a folder)")
+    add_options(
+        sub,
+        ("--board", str, "9x6", "inner corners, COLUMNSxROWS"),
+        ("--square", float, 1.0, "square side (the unit of the poses)"),
+        ("--stereo", str, None, "calibrate a pair: two image sets", 2, ("LEFT", "RIGHT")),
+        ("--render", str, None, "also write a PNG of the worst view's corners and residuals"),
+        ("--quiet", bool, False, "no progress bars"),
+        ("--out", str, None, "cameras.json (load_scene reads it)"),
+    )
 
-    demo = verb("demo", "reconstruct the bundled dinoSparseRing scene")
-    scene_options(demo, scene_required=False)
-    hull_arguments_of(demo)
-    demo.add_argument("--out", default="out/demo", help="output folder (dino_hull.ply, dino_hull.npz)")
-    demo.set_defaults(run=cmd_demo)
+    sub = verb("demo", "reconstruct the bundled dinoSparseRing scene", cmd_demo)
+    scene_options(sub, scene_required=False)
+    hull_options(sub)
+    sub.add_argument("--out", default="out/demo", help="output folder (dino_hull.ply, dino_hull.npz)")
 
-    info = verb("info", "versions, backends and devices found")
-    info.set_defaults(run=cmd_info)
-
-    bench = verb("bench", "run the perf/ benchmarks; every argument goes to perf/run.py (see its --help)")
-    bench.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of perf/run.py")
+    verb("info", "versions, backends and devices found", cmd_info)
+    sub = verb("bench", "run the perf/ benchmarks; every argument goes to perf/run.py (see its --help)", None)
+    sub.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of perf/run.py")
+    for name in ("hull", "color", "carve", "stereo", "graphcut", "calibrate"):
+        _require_out(verbs.choices[name])
     return parser
+
+
+def _require_out(sub: argparse.ArgumentParser) -> None:
+    """Make the verb's ``--out`` required (the option tables give every option a default)."""
+    for action in sub._actions:
+        if "--out" in action.option_strings:
+            action.required = True
 
 
 def main(argv: list[str] | None = None) -> int:

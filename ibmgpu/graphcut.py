@@ -47,7 +47,7 @@ class GraphCutOptions:
         balloon: lambda >= 0, the reward per unit volume, with lengths measured in units of the hull's size (the
             longest side of its occupied box), so it does not depend on the scene's scale or the resolution:
             against the area term a blob of radius r (same unit) with rho ~ 1 survives when r > 2 / lambda;
-            0 gives the minimal surface.
+            0 gives the minimal surface. Default 50: keeps the thin parts of the Middlebury rings.
         sigma: sharpness of the NCC -> rho map (smaller: only near-perfect agreement is cheap).
         max_angle_deg: a view sees a voxel when the direction to it is within this angle of the hull normal.
         max_pair_angle_deg: a voxel's score correlates its most frontal view with the views within this angle of
@@ -58,15 +58,18 @@ class GraphCutOptions:
     """
 
     offset: float | None = None
-    balloon: float = 0.0
+    balloon: float = 50.0
     sigma: float = 0.5
     max_angle_deg: float = 60.0
     max_pair_angle_deg: float = 40.0
     patch_voxels: float = 2.0
     connectivity: int = 6
 
-    def validate(self, grid: VoxelGrid) -> None:
-        if self.offset is not None and (not np.isfinite(self.offset) or self.offset < grid.voxel_size):
+    def validate(self, grid: VoxelGrid | None = None) -> None:
+        """Raise InputError for a bad field; ``offset`` is checked against the voxel size when ``grid`` is given."""
+        if self.offset is not None and not np.isfinite(self.offset):
+            raise InputError(f"offset must be a finite depth, got {self.offset}")
+        if self.offset is not None and grid is not None and self.offset < grid.voxel_size:
             raise InputError(f"offset must be at least one voxel ({grid.voxel_size:.4g}), got {self.offset}")
         if not np.isfinite(self.balloon) or self.balloon < 0:
             raise InputError(f"the ballooning term lambda must be >= 0, got {self.balloon}")

@@ -30,6 +30,25 @@ def _quiet(_message: str) -> None:
     pass
 
 
+@dataclass(frozen=True)
+class Execution:
+    """Where and how a pipeline runs.
+
+    Attributes:
+        backend, device: for every kernel the pipeline calls (see :mod:`ibmgpu.backends`).
+        progress: show tqdm progress bars (on stderr). log: receives the pipeline's messages and automatic choices
+            (the CLI prints them; warnings start with "warning:").
+    """
+
+    backend: str = "auto"
+    device: str = "cpu"
+    progress: bool = False
+    log: Log = _quiet
+
+
+DEFAULT_EXECUTION = Execution()
+
+
 def bar(enabled: bool, description: str, unit: str, total: int | None = None):
     """A tqdm progress bar on stderr, or None when disabled."""
     if not enabled:
@@ -137,10 +156,7 @@ def scene_hull(
     views: Sequence[int] | None = None,
     bbox: Sequence[float] | None = None,
     octree: bool = False,
-    backend: str = "auto",
-    device: str = "cpu",
-    progress: bool = False,
-    log: Log = _quiet,
+    execution: Execution = DEFAULT_EXECUTION,
     **hull_options,
 ) -> HullRun:
     """Views -> silhouettes -> box -> grid -> visual hull (dense or octree) -> a collapse check.
@@ -154,6 +170,7 @@ def scene_hull(
     """
     from .visual_hull import visual_hull, visual_hull_octree
 
+    backend, device, progress, log = execution.backend, execution.device, execution.progress, execution.log
     scene = select_views(scene, views, for_silhouettes=True, log=log)
     masks, method = scene_silhouettes(scene, silhouettes, progress=progress, log=log)
     lo, hi = reconstruction_box(scene.cameras, masks, bbox, log=log)
@@ -216,10 +233,7 @@ def scene_photo(
     views: Sequence[int] | None = None,
     bbox: Sequence[float] | None = None,
     max_rounds: int = 20,
-    backend: str = "auto",
-    device: str = "cpu",
-    progress: bool = False,
-    log: Log = _quiet,
+    execution: Execution = DEFAULT_EXECUTION,
     **consistency,
 ) -> PhotoRun:
     """Views -> silhouettes -> box -> grid -> voxel colouring (``verb="color"``) or space carving (``"carve"``).
@@ -232,6 +246,7 @@ def scene_photo(
     """
     from .photo import ConsistencyOptions, space_carving, voxel_coloring
 
+    backend, device, progress, log = execution.backend, execution.device, execution.progress, execution.log
     if verb not in ("color", "carve"):
         raise InputError(f"verb must be 'color' or 'carve', got {verb!r}")
     ConsistencyOptions(**consistency).validate()
@@ -321,10 +336,7 @@ def scene_stereo(
     bbox: Sequence[float] | None = None,
     depth_range: tuple[float, float] | None = None,
     fuse: dict | None = None,
-    backend: str = "auto",
-    device: str = "cpu",
-    progress: bool = False,
-    log: Log = _quiet,
+    execution: Execution = DEFAULT_EXECUTION,
     **sweep_options,
 ) -> StereoRun:
     """Views -> (silhouettes) -> depth range -> a plane sweep per reference -> (fusion).
@@ -340,6 +352,7 @@ def scene_stereo(
     """
     from .stereo import FusionOptions, PlaneSweepOptions, depth_range_of_box, fuse_depth_maps, plane_sweep
 
+    backend, device, progress, log = execution.backend, execution.device, execution.progress, execution.log
     PlaneSweepOptions(**sweep_options).validate()
     scene = select_views(scene, views, for_silhouettes=False, log=log)
     if len(scene) < 2:
@@ -397,10 +410,7 @@ def scene_graphcut(
     views: Sequence[int] | None = None,
     bbox: Sequence[float] | None = None,
     octree: bool = False,
-    backend: str = "auto",
-    device: str = "cpu",
-    progress: bool = False,
-    log: Log = _quiet,
+    execution: Execution = DEFAULT_EXECUTION,
     **graphcut_options,
 ):
     """The visual hull (:func:`scene_hull`), then the volumetric graph cut (Vogiatzis et al.) inside it.
@@ -414,6 +424,7 @@ def scene_graphcut(
     """
     from .graphcut import GRAPH_CUT_STAGES, GraphCutOptions, volumetric_graph_cut
 
+    backend, device, progress = execution.backend, execution.device, execution.progress
     options = GraphCutOptions(**graphcut_options)
     options.validate()
     hull_run = scene_hull(
@@ -423,10 +434,7 @@ def scene_graphcut(
         views=views,
         bbox=bbox,
         octree=octree,
-        backend=backend,
-        device=device,
-        progress=progress,
-        log=log,
+        execution=execution,
         **(hull or {}),
     )
     stages = bar(progress, "graph cut", "stage", len(GRAPH_CUT_STAGES))
@@ -451,8 +459,18 @@ def scene_files(scene: Scene) -> list:
 
     files = list(scene.images.paths) + (list(scene.masks.paths) if scene.masks is not None else [])
     root = Path(scene.root)
-    patterns = ("*_par.txt", "*_good_silhouette_images.txt", "*.mat", "viff.xml", "transforms.json", "cameras.json",
-                "cameras.txt", "images.txt", "points3D.txt", "sparse/**/*.txt")
+    patterns = (
+        "*_par.txt",
+        "*_good_silhouette_images.txt",
+        "*.mat",
+        "viff.xml",
+        "transforms.json",
+        "cameras.json",
+        "cameras.txt",
+        "images.txt",
+        "points3D.txt",
+        "sparse/**/*.txt",
+    )
     for pattern in patterns:
         files.extend(root.glob(pattern))
     return files
