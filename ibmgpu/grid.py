@@ -7,8 +7,6 @@ C-ordered ``[i, j, k]``, and voxel (i, j, k) has centre ``origin + (np.array([i,
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +16,7 @@ import numpy as np
 from .camera import Camera, image_rectangle_planes
 from .errors import InputError
 from .memory import check_allocation
+from .outputs import write_with
 
 
 def _real_scalar(value) -> int | float | None:
@@ -217,15 +216,12 @@ class Volume:
             arrays["colors"] = self.colors
         if self.score is not None:
             arrays["score"] = self.score.astype(np.float32)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(descriptor, "wb") as f:
+
+        def write(temporary: Path) -> None:
+            with open(temporary, "wb") as f:
                 np.savez_compressed(f, **arrays)
-            os.replace(temporary, path)
-        except BaseException:
-            Path(temporary).unlink(missing_ok=True)
-            raise
+
+        write_with(path, write)
 
     @classmethod
     def load(cls, path: str | Path) -> Volume:

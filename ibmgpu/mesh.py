@@ -7,14 +7,13 @@ backends would add code without a measurable gain.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
 from .grid import Volume, VoxelGrid, require_grid
+from .outputs import write_with
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
 
@@ -71,25 +70,13 @@ def occupancy_to_mesh(volume: Volume, *, smooth_iterations: int = 0):
     return mesh
 
 
-def _atomic_export(export, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix)
-    os.close(descriptor)
-    try:
-        export(temporary)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
 def save_mesh(mesh, path: str | Path) -> None:
     """Write a mesh; the suffix picks the format (.ply, .obj, .glb). Written to a temporary name, then renamed."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise InputError(f"mesh file {path}: unknown format {suffix!r}, expected one of {', '.join(MESH_SUFFIXES)}")
-    _atomic_export(lambda name: mesh.export(name, file_type=suffix[1:]), path)
+    write_with(path, lambda name: mesh.export(name, file_type=suffix[1:]))
 
 
 def save_points(points, path: str | Path, colors=None) -> None:
@@ -113,7 +100,7 @@ def save_points(points, path: str | Path, colors=None) -> None:
             raise InputError(f"colors must be uint8 of shape {points.shape}, got {colors.dtype} {colors.shape}")
         colors = np.hstack([colors, np.full((len(colors), 1), 255, np.uint8)])
     cloud = trimesh.PointCloud(points, colors=colors)
-    _atomic_export(lambda name: cloud.export(name, file_type="ply"), path)
+    write_with(path, lambda name: cloud.export(name, file_type="ply"))
 
 
 def render_mask(mesh, camera) -> np.ndarray:

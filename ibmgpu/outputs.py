@@ -49,6 +49,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         ``with atomic_path("mesh.ply") as temporary: mesh.export(temporary)``
     """
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     try:
         descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
     except OSError as error:

@@ -83,10 +83,9 @@ def render_shaded(volume: Volume, camera: Camera, *, background=(255, 255, 255))
 
 def save_png(image: np.ndarray, path: str | Path) -> None:
     """Write an RGB image as PNG, atomically."""
-    import os
-    import tempfile
-
     import cv2
+
+    from .outputs import write_bytes
 
     path = Path(path)
     if path.suffix.lower() != ".png":
@@ -94,7 +93,4 @@ def save_png(image: np.ndarray, path: str | Path) -> None:
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
     if not ok:
         raise InputError(f"{path}: PNG encoding failed")
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    with os.fdopen(descriptor, "wb") as f:
-        f.write(data.tobytes())
-    os.replace(temporary, path)
+    write_bytes(path, data.tobytes())
