@@ -20,6 +20,8 @@ from ibmgpu.calibration import (
 from ibmgpu.camera import look_at
 from ibmgpu.projective import homography_dlt
 
+from .tolerances import tolerance
+
 
 @pytest.fixture(scope="module")
 def chessboards(shared_data):
@@ -33,30 +35,51 @@ def chessboards(shared_data):
     return chessboard_points(9, 6), views
 
 
-def test_zhang_matches_opencv_on_the_left_set(chessboards):
+@pytest.fixture(scope="module")
+def opencv_calibration(chessboards):
+    """The peer on the same corners: cv2.calibrateCamera per side (rms, K, dist) and cv2.stereoCalibrate with
+    those intrinsics fixed (rms, R, T); ~0.15 s in all."""
+    board, views = chessboards
+    objects = [board.astype(np.float32)] * 13
+    corners = {side: [v.astype(np.float32) for v in views[side]] for side in ("left", "right")}
+    single = {side: cv2.calibrateCamera(objects, corners[side], (640, 480), None, None)[:3] for side in corners}
+    (_, K1, d1), (_, K2, d2) = single["left"], single["right"]
+    rms, *_, R, T, _, _ = cv2.stereoCalibrate(
+        objects, corners["left"], corners["right"], K1, d1, K2, d2, (640, 480), flags=cv2.CALIB_FIX_INTRINSIC
+    )
+    return single, (rms, R, T.ravel())
+
+
+def _focal_and_centre(K):
+    return K[[0, 1, 0, 1], [0, 1, 2, 2]]
+
+
+def test_zhang_matches_opencv_on_the_left_set(chessboards, opencv_calibration):
     board, views = chessboards
     ours = calibrate_planar(board, views["left"], (640, 480))
-    rms, K, dist, _, _ = cv2.calibrateCamera(
-        [board.astype(np.float32)] * 13, [v.astype(np.float32) for v in views["left"]], (640, 480), None, None
-    )
-    print(
-        f"RMS ours {ours.rms:.5f} OpenCV {rms:.5f}; fx fy cx cy ours {np.round(ours.K[[0, 1, 0, 1], [0, 1, 2, 2]], 3)}"
-    )
-    assert abs(ours.rms - rms) < 0.02 and abs(ours.rms - 0.409) < 0.02
-    for ours_value, theirs in zip(ours.K[[0, 1, 0, 1], [0, 1, 2, 2]], K[[0, 1, 0, 1], [0, 1, 2, 2]], strict=True):
-        assert ours_value == pytest.approx(theirs, rel=0.005)
-    np.testing.assert_allclose(ours.dist, dist.ravel(), atol=1e-3)
+    rms, K, dist = opencv_calibration[0]["left"]
+    print(f"RMS ours {ours.rms:.8f} OpenCV {rms:.8f}; fx fy cx cy ours {_focal_and_centre(ours.K)}")
+    np.testing.assert_allclose(ours.rms, rms, **tolerance("reprojection_rms", "float64"))
+    np.testing.assert_allclose(_focal_and_centre(ours.K), _focal_and_centre(K), **tolerance("intrinsics", "float64"))
+    np.testing.assert_allclose(ours.dist, dist.ravel(), **tolerance("distortion", "float64"))
+    # and the published facts (README): RMS ~ 0.409 px, fx fy cx cy ~ 536.07 536.02 342.37 235.54 (as printed)
+    assert abs(ours.rms - 0.409) < 0.0005
+    np.testing.assert_allclose(_focal_and_centre(ours.K), [536.07, 536.02, 342.37, 235.54], atol=0.005)
     assert len(ours.residuals) == 13 and ours.residuals[0].shape == (54, 2)
 
 
-def test_stereo_baseline(chessboards):
+def test_stereo_baseline(chessboards, opencv_calibration):
     board, views = chessboards
     pair = calibrate_stereo(board, views["left"], views["right"], (640, 480))
-    expected = np.array([-3.344, 0.042, 0.053])
-    print(f"T {pair.t}, rms {pair.rms:.4f}, right rms {pair.right.rms:.4f}")
-    assert np.linalg.norm(pair.t - expected) <= 0.01 * np.linalg.norm(expected)
-    assert abs(pair.right.rms - 0.459) < 0.02
-    assert np.allclose(pair.R @ pair.R.T, np.eye(3), atol=1e-9)
+    (right_rms, _, _), (rms, R, T) = opencv_calibration[0]["right"], opencv_calibration[1]
+    print(f"T ours {pair.t} OpenCV {T}; pair RMS ours {pair.rms:.8f} OpenCV {rms:.8f}; right RMS {pair.right.rms:.6f}")
+    np.testing.assert_allclose(pair.t, T, **tolerance("stereo_translation", "float64"))
+    np.testing.assert_allclose(pair.R, R, **tolerance("stereo_rotation", "float64"))
+    np.testing.assert_allclose(pair.rms, rms, **tolerance("reprojection_rms", "float64"))
+    np.testing.assert_allclose(pair.right.rms, right_rms, **tolerance("reprojection_rms", "float64"))
+    # the published facts (README): T ~ (-3.344, 0.042, 0.053) squares, right RMS ~ 0.459 px (as printed)
+    np.testing.assert_allclose(pair.t, [-3.344, 0.042, 0.053], atol=0.0005)
+    assert abs(pair.right.rms - 0.459) < 0.0005
 
 
 def _synthetic_camera(rng):
@@ -92,21 +115,29 @@ def test_lens_model_and_rotations_match_opencv(rng):
     dist = np.array([-0.25, 0.08, 0.002, -0.001, 0.01])
     X = rng.uniform(-1, 1, size=(50, 3))
     theirs, _ = cv2.projectPoints(X, cv2.Rodrigues(R)[0], t, K, dist)
-    np.testing.assert_allclose(project(K, dist, R, t, X), theirs.reshape(-1, 2), atol=1e-6)
+    np.testing.assert_allclose(project(K, dist, R, t, X), theirs.reshape(-1, 2), **tolerance("pixels", "float64"))
     pixels = project(K, dist, R, t, X)
-    undistorted = cv2.undistortPoints(pixels.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
-    np.testing.assert_allclose(undistort_points(pixels, K, dist), undistorted, atol=1e-3)
+    # OpenCV's default stops after 5 fixed-point steps (1e-4 px off here): run it to convergence, like ours
+    converged = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+    undistorted = cv2.undistortPoints(pixels.reshape(-1, 1, 2), K, dist, P=K, criteria=converged).reshape(-1, 2)
+    np.testing.assert_allclose(undistort_points(pixels, K, dist), undistorted, **tolerance("pixels", "float64"))
     for _ in range(20):
         w = rng.normal(size=3)
         w *= rng.uniform(0, np.pi) / np.linalg.norm(w)
-        np.testing.assert_allclose(rotation_from_vector(w), cv2.Rodrigues(w)[0], atol=1e-12)
-        np.testing.assert_allclose(vector_from_rotation(rotation_from_vector(w)), w, atol=1e-9)
+        np.testing.assert_allclose(rotation_from_vector(w), cv2.Rodrigues(w)[0], **tolerance("rotation", "float64"))
+        np.testing.assert_allclose(
+            vector_from_rotation(rotation_from_vector(w)), w, **tolerance("rotation_vector", "float64")
+        )
     assert np.allclose(distort(np.zeros((1, 2)), dist), 0)
     from ibmgpu.calibration import undistort_image
 
     checker = (np.indices((480, 640)).sum(axis=0) // 40 % 2 * 255).astype(np.uint8)
     ours, theirs = undistort_image(checker, K, dist), cv2.undistort(checker, K, dist)
-    assert np.abs(ours.astype(int) - theirs.astype(int)).max() <= 8  # interpolation rounding at the edges
+    difference = np.abs(ours.astype(int) - theirs.astype(int))
+    print(f"undistorted image: max difference {difference.max()}, {np.mean(difference > 1):.4f} of pixels above 1")
+    # bilinear weights rounded differently (OpenCV's fixed-point maps) move a level or two, up to 8 on the
+    # 0 -> 255 edges; off the edges the images agree (measured 2.1 % of pixels above one level)
+    assert difference.max() <= 8 and np.mean(difference > 1) < 0.05
 
 
 class TestBadInput:
@@ -129,7 +160,8 @@ class TestBadInput:
         assert find_chessboard(np.zeros((480, 640), np.uint8), 9, 6) is None
 
 
-def test_calibrate_verb_writes_a_scene_load_scene_reads(shared_data, tmp_path, capsys):
+def test_calibrate_verb_writes_a_scene_load_scene_reads(shared_data, opencv_calibration, tmp_path, capsys):
+    import re
     import shutil
 
     import ibmgpu
@@ -152,10 +184,15 @@ def test_calibrate_verb_writes_a_scene_load_scene_reads(shared_data, tmp_path, c
         )
         == 0
     )
-    assert "RMS 0.4087 px" in capsys.readouterr().out
+    rms, K, _ = opencv_calibration[0]["left"]
+    printed = re.search(r"RMS (\d+\.\d+) px", capsys.readouterr().out)
+    assert printed is not None, "the verb prints the calibration's RMS"
+    assert abs(float(printed.group(1)) - rms) <= 0.5e-4  # the verb prints 4 decimals
     scene = ibmgpu.load_scene(tmp_path)
     assert scene.format == "ibmgpu-cameras" and len(scene) == 13 and scene.images[0].shape == (480, 640, 3)
-    assert scene.cameras[0].K[0, 0] == pytest.approx(536.07, abs=0.01)
+    np.testing.assert_allclose(
+        _focal_and_centre(scene.cameras[0].K), _focal_and_centre(K), **tolerance("intrinsics", "float64")
+    )
     assert cv2.imread(str(tmp_path / "r.png")).shape == (480, 640, 3)
     stereo = tmp_path / "stereo.json"
     arguments = ["calibrate", "--stereo", str(tmp_path / "left*.jpg"), str(tmp_path / "right*.jpg"), "--quiet"]
