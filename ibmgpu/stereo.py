@@ -19,7 +19,6 @@ import numpy as np
 from . import backends
 from .camera import Camera
 from .errors import InputError
-from .io.images import to_grey
 from .kernels.contract import (
     BEST,
     COST_CODES,
@@ -33,6 +32,7 @@ from .kernels.contract import (
 )
 from .kernels.numpy import sweep as _sweep
 from .memory import check_allocation, memory_budget
+from .views import box_corners, check_cameras, check_per_view, grey_image
 
 Cost = Literal["sssd", "ssad", "sncc"]
 # scratch for the planes processed together (measured on an H100, running window sums, 256 planes: 256 MB = 6 planes
@@ -316,9 +316,9 @@ def plane_sweep(
     """
     options = PlaneSweepOptions(**options)
     options.validate()
+    cameras = check_cameras(cameras, "the plane sweep", sized=False)
     n_views = len(cameras)
-    if len(images) != n_views:
-        raise InputError(f"{n_views} cameras but {len(images)} images")
+    check_per_view(images, "images", n_views)
     if isinstance(ref, bool) or not isinstance(ref, int | np.integer) or not 0 <= ref < n_views:
         raise InputError(f"ref must be a view index in 0..{n_views - 1}, got {ref!r}")
     sources = [v for v in range(n_views) if v != ref] if sources is None else list(sources)
@@ -326,21 +326,14 @@ def plane_sweep(
         raise InputError(f"sources must be other view indices in 0..{n_views - 1}, got {sources}")
     if len(set(sources)) != len(sources):
         raise InputError(f"sources must not repeat a view, got {sources}")
-    ref_grey = to_grey(images[ref])
+    ref_grey = grey_image(cameras[ref], images[ref], ref)
     height, width = ref_grey.shape
-    reference = cameras[ref]
-    if reference.image_size is None:
-        reference = reference.with_image_size(width, height)
-    elif reference.image_size != (width, height):
-        raise InputError(f"image {ref} is {width}x{height}, its camera {reference.width}x{reference.height}")
+    reference = cameras[ref] if cameras[ref].image_size is not None else cameras[ref].with_image_size(width, height)
     if options.window > min(width, height):
         raise InputError(f"window {options.window} is larger than the reference image ({width}x{height})")
-    source_grey = [to_grey(images[s]) for s in sources]
+    source_grey = [grey_image(cameras[s], images[s], s) for s in sources]
     if len({g.shape for g in source_grey}) > 1:
         raise InputError(f"the source views must share one image size, got {sorted({g.shape for g in source_grey})}")
-    for s, grey in zip(sources, source_grey, strict=True):
-        if cameras[s].image_size is not None and grey.shape != cameras[s].image_size[::-1]:
-            raise InputError(f"image {s} is {grey.shape[1]}x{grey.shape[0]}, its camera {cameras[s].image_size}")
     if depths is None:
         if depth_range is None:
             raise InputError("give depths= or depth_range=(near, far)")
@@ -483,8 +476,7 @@ def _confident(depth_map: DepthMap, min_confidence: float) -> DepthMap:
 
 def depth_range_of_box(camera: Camera, lo, hi, margin: float = 0.05) -> tuple[float, float]:
     """(near, far) depths of a world box's corners in a camera, widened by ``margin`` of the span."""
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    _, depth = camera.project(corners)
+    _, depth = camera.project(box_corners(lo, hi))
     if np.any(depth <= 0):
         raise InputError("the box reaches behind the reference camera; give --depth-range explicitly")
     span = depth.max() - depth.min()
