@@ -18,6 +18,9 @@ from ibmgpu.stereo import (
 )
 from ibmgpu.synthetic import make_scene
 
+from .test_real_data import BOXES
+from .tolerances import tolerance
+
 
 @pytest.fixture(scope="module")
 def textured():
@@ -45,12 +48,18 @@ def test_kernels_match_the_reference(backend_device, textured, cost, windows):
     state, index, volume = sweep(ref_grey, sources, homographies, code, 5, 3, True, windows=windows)
     finite = np.isfinite(ref_volume)
     assert np.array_equal(finite, np.isfinite(volume))
-    # float32 window sums (sum y^2 ~ 1.6e6 for 5x5): low-contrast windows lose ~1e-2 of 1 - NCC to cancellation
-    np.testing.assert_allclose(volume[finite], ref_volume[finite], rtol=1e-3, atol=1e-2)
+    # what the comparisons leave out must stay small where it matters: the sphere (12 % of the image; SNCC has no
+    # cost on the flat black background). Inside it, away from the limb, every plane has a cost, and the winner
+    # is clear of the runner-up on >= 85 % of the pixels (measured SNCC 88 %, SSSD / SSAD 99.6-100 %)
+    inner = cv2.erode(textured.masks[0].astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    assert finite[:, inner].all() and inner.mean() > 0.08
+    np.testing.assert_allclose(volume[finite], ref_volume[finite], **tolerance("sweep_cost", "float32"))
     # the reduction: same winner wherever the best two planes differ by more than the float32 noise
     ordered = np.sort(ref_volume, axis=0)
     with np.errstate(invalid="ignore"):  # inf - inf where no plane matched
         clear = np.isfinite(ordered[0]) & (ordered[1] - ordered[0] > 0.05)
+    print(f"winner compared on {clear[inner].mean():.4f} of the sphere's inner pixels")
+    assert clear[inner].mean() >= 0.85
     assert np.array_equal(index[clear], ref_index[clear])
     assert_reduction_of(volume, state, index)
     print(f"{backend} on {device}: worst volume difference {np.abs(volume[finite] - ref_volume[finite]).max():.2e}")
@@ -69,7 +78,7 @@ def test_sub_plane_refinement_follows_uneven_planes(true_plane):
     winner, fraction = int(round(true_plane)), true_plane - round(true_plane)
     neighbour = winner + (1 if fraction > 0 else -1)
     expected = 1 / (inverse[winner] + abs(fraction) * (inverse[neighbour] - inverse[winner]))
-    np.testing.assert_allclose(depth, expected, rtol=1e-5)
+    np.testing.assert_allclose(depth, expected, **tolerance("depth", "float32"))
 
 
 def assert_reduction_of(volume, state, index):
@@ -143,24 +152,35 @@ def _bad(disparity, truth):
     return float(np.mean((~np.isfinite(disparity) | (np.abs(disparity - truth) > 1))[known]))
 
 
+def _sgbm_rate(L, R, truth, max_disparity):
+    """The peer: OpenCV's semi-global block matching (5 x 5 blocks, Hirschmueller's 8 paths) on the same pair,
+    scored like ours (pixels it leaves without a disparity count as bad); ~50 ms."""
+    grey_l, grey_r = (cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in (L, R))
+    sgbm = cv2.StereoSGBM_create(
+        0, 16 * int(np.ceil((max_disparity + 1) / 16)), 5, P1=8 * 25, P2=32 * 25, mode=cv2.STEREO_SGBM_MODE_HH
+    )
+    disparity = sgbm.compute(grey_l, grey_r).astype(float) / 16
+    return _bad(np.where(disparity > 0, disparity, np.nan), truth)
+
+
 @pytest.mark.parametrize("name", ["tsukuba", "teddy"])
 def test_middlebury_pairs_against_sgbm(shared_data, name):
+    """Winner-take-all over a window, no smoothness term, against SGBM (a smoothness term over 8 paths) on the
+    ground truth. Teddy's slanted, textured planes favour SNCC: it beats SGBM there. Tsukuba's large untextured
+    regions need smoothness: a local matcher stays within 1.6 x SGBM's rate (measured 15.9 % against 10.5 %);
+    test_semi_global_aggregation_closes_the_gap_to_sgbm adds the smoothness term."""
     L, R, truth, max_disparity = _pair(shared_data, name)
     rates = {}
     for cost in ("sssd", "ssad", "sncc"):
         for window in (5, 9):
             disparity = disparity_sweep(L, R, np.arange(1, max_disparity + 1.0), cost=cost, window=window)
             rates[f"{cost} w{window}"] = _bad(disparity, truth)
-    grey_l, grey_r = (cv2.cvtColor(image, cv2.COLOR_RGB2GRAY) for image in (L, R))
-    sgbm = cv2.StereoSGBM_create(
-        0, 16 * int(np.ceil((max_disparity + 1) / 16)), 5, P1=8 * 25, P2=32 * 25, mode=cv2.STEREO_SGBM_MODE_HH
-    )
-    sgbm_disparity = sgbm.compute(grey_l, grey_r).astype(float) / 16
-    rates["opencv sgbm"] = _bad(np.where(sgbm_disparity > 0, sgbm_disparity, np.nan), truth)
+    rates["opencv sgbm"] = sgbm = _sgbm_rate(L, R, truth, max_disparity)
     print(name, {k: round(100 * v, 1) for k, v in rates.items()})
-    assert rates["sncc w9"] < 0.35
     if name == "teddy":
-        assert rates["sncc w9"] < rates["opencv sgbm"]  # the target: SNCC beats SGBM on teddy
+        assert rates["sncc w9"] < sgbm
+    else:
+        assert rates["sncc w9"] <= 1.6 * sgbm
 
 
 @pytest.mark.parametrize("name", ["tsukuba", "teddy"])
@@ -183,8 +203,9 @@ def test_semi_global_aggregation_closes_the_gap_to_sgbm(shared_data, name):
     )
     np.testing.assert_array_equal(option.depth, depth)  # the pipeline's option is the same computation
     assert option.volume is None
+    rates["opencv sgbm"] = sgbm = _sgbm_rate(L, R, truth, max_disparity)
     print(name, {k: round(100 * v, 1) for k, v in rates.items()})
-    sgbm = {"tsukuba": 0.105, "teddy": 0.296}[name]  # measured in test_middlebury_pairs_against_sgbm
+    # as good as SGBM to half a percentage point (measured tsukuba 10.4 % against 10.5 %, teddy 19.3 % against 29.6 %)
     assert rates["sncc w5 + sgm"] < rates["sncc w5"] and rates["sncc w5 + sgm"] <= sgbm + 0.005
 
 
@@ -192,7 +213,8 @@ def test_semi_global_aggregation_is_exact_in_its_limits(rng):
     from ibmgpu.stereo import semi_global_aggregation
 
     volume = rng.random((6, 9, 11)).astype(np.float32)
-    np.testing.assert_allclose(semi_global_aggregation(volume, 0.0, 0.0), 8 * volume, atol=1e-5)  # no smoothness
+    no_smoothness = semi_global_aggregation(volume, 0.0, 0.0)
+    np.testing.assert_allclose(no_smoothness, 8 * volume, **tolerance("aggregated_cost", "float32"))
     # a fronto-parallel plane under heavy noise: winner-take-all fails, the aggregation finds it
     planes = np.abs(np.arange(10) - 4)[:, None, None] * 0.1
     noisy = (planes + rng.normal(scale=0.3, size=(10, 40, 40))).astype(np.float32)
@@ -206,6 +228,8 @@ def test_semi_global_aggregation_is_exact_in_its_limits(rng):
 
 @pytest.mark.parametrize("name", ["dinoSparseRing", "templeSparseRing"])
 def test_fused_ring_points_lie_in_the_hull(shared_data, name):
+    """Fused points from six neighbouring views lie in the conservative hull and in the published tight box, and
+    cover most of that box."""
     scene = ibmgpu.load_scene(shared_data / name)
     masks = [threshold_silhouette(image) for image in scene.images]
     lo, hi = ibmgpu.silhouette_box(scene.cameras, masks, margin=0.02)
@@ -238,6 +262,15 @@ def test_fused_ring_points_lie_in_the_hull(shared_data, name):
         f"{reprojection:.3f} px"
     )
     assert inside.mean() >= 0.95 and reprojection < 1.0 and colours.shape == points.shape
+    # the published tight box (README.txt), grown by 1 % of its size for points on its faces (measured 99.99 % /
+    # 99.93 % inside); six consecutive views (a third of the ring) see most of the object: the points' extent
+    # (0.1 % .. 99.9 % quantiles) spans >= 75 % of the box on every axis (measured >= 80 % / 91 %)
+    true_lo, true_hi = (np.array(corner) for corner in BOXES[name])
+    size = true_hi - true_lo
+    in_box = np.all((points >= true_lo - 0.01 * size) & (points <= true_hi + 0.01 * size), axis=1)
+    span = (np.quantile(points, 0.999, axis=0) - np.quantile(points, 0.001, axis=0)) / size
+    print(f"{name}: {in_box.mean():.5f} inside the published box; extent {np.round(span, 3)} of its size")
+    assert in_box.mean() >= 0.99 and np.all(span >= 0.75)
 
 
 def test_online_reduction_equals_the_volume_reduction(rng):
@@ -251,6 +284,8 @@ def test_online_reduction_equals_the_volume_reduction(rng):
     depth, best, confidence = refine_winner(volume, depths)
     index = np.argmin(volume, axis=0)
     assert np.isnan(depth[0, 0]) and index[1, 1] == 3
+    inverse = 1 / depths
+    expected_depth, expected_confidence = np.full((7, 9), np.nan), np.zeros((7, 9))  # (0, 0): NaN, 0
     for r in range(7):
         for c in range(9):
             if r == 0 and c == 0:
@@ -258,15 +293,16 @@ def test_online_reduction_equals_the_volume_reduction(rng):
             i = index[r, c]
             masked = volume[:, r, c].copy()
             masked[max(i - 1, 0) : i + 2] = np.inf
-            expected_confidence = 1 - volume[i, r, c] / masked.min() if masked.min() > 0 else 0.0
-            assert confidence[r, c] == pytest.approx(np.clip(expected_confidence, 0, 1), abs=1e-6)
-            inverse = 1 / depths
+            value = 1 - volume[i, r, c] / masked.min() if masked.min() > 0 else 0.0
+            expected_confidence[r, c] = np.clip(value, 0, 1)
             offset = 0.0
             if 0 < i < 11:
                 lo, mid, hi = volume[i - 1, r, c], volume[i, r, c], volume[i + 1, r, c]
                 curvature = lo - 2 * mid + hi
                 offset = np.clip(0.5 * (lo - hi) / curvature, -0.5, 0.5) if curvature > 0 else 0.0
-            assert depth[r, c] == pytest.approx(1 / (inverse[i] + offset * (inverse[1] - inverse[0])), rel=1e-5)
+            expected_depth[r, c] = 1 / (inverse[i] + offset * (inverse[1] - inverse[0]))
+    np.testing.assert_allclose(confidence, expected_confidence, **tolerance("confidence", "float32"))
+    np.testing.assert_allclose(depth, expected_depth, **tolerance("depth", "float32"))  # NaN at (0, 0) in both
 
 
 class TestBadInput:
@@ -284,13 +320,17 @@ class TestBadInput:
             plane_sweep(cameras, images, ref=0, depth_range=(1, 2), cost="census")
         smaller = images.copy()
         smaller[3] = smaller[3][:-4]
-        with pytest.raises(ValueError, match="share one image size"):
+        with pytest.raises(ValueError, match="image 3 is 120x86, its camera 120x90"):
             plane_sweep(cameras, smaller, ref=0, depth_range=(1, 2))
         ibmgpu.set_memory_budget(2_000_000)  # two views at 120x90: the scratch fits, a 64-plane volume does not
         try:
             options = dict(ref=0, sources=[1, 23], depth_range=(2.4, 3.1), n_planes=64)
             with pytest.raises(ibmgpu.MemoryBudgetError, match="plane sweep of 64 planes x 120x90 .volume kept"):
                 plane_sweep(cameras, images, keep_volume=True, **options)
-            assert np.isfinite(plane_sweep(cameras, images, **options).depth).any()  # reduced on the fly
+            on_the_fly = plane_sweep(cameras, images, **options)  # reduced plane by plane: fits
         finally:
             ibmgpu.set_memory_budget(None)
+        # the same result as without a budget (the sphere's 12 % of the image has depths; SNCC none on the black)
+        unlimited = plane_sweep(cameras, images, **options)
+        np.testing.assert_array_equal(on_the_fly.depth, unlimited.depth)
+        assert np.isfinite(unlimited.depth).mean() > 0.1
