@@ -4,14 +4,32 @@ import importlib
 
 import numpy as np
 import pytest
-from scipy.ndimage import binary_dilation
+from scipy.ndimage import binary_dilation, binary_erosion
 
 import ibmgpu
 from ibmgpu import backends
 from ibmgpu.silhouettes import threshold_silhouette
-from ibmgpu.synthetic import make_scene, ring_cameras, surface_accuracy, texture
+from ibmgpu.synthetic import chamfer_distance, make_scene, ring_cameras, surface_accuracy, texture
+
+from .test_real_data import BOXES
+from .tolerances import tolerance
 
 visual_hull_module = importlib.import_module("ibmgpu.visual_hull")
+NEAR = np.ones((3, 3, 3), bool)  # a voxel's 26-neighbourhood and itself
+
+
+def true_shell(scene, grid, *, visible_only=False):
+    """The true solid's voxelisation's outer layer (voxels of the solid with a 6-neighbour outside it); with
+    ``visible_only``, without the bottom face (outward normal z < -0.5) that a ring above the object never sees."""
+    solid = scene.solid.occupancy(grid)
+    shell = solid & ~binary_erosion(solid, border_value=0)
+    if visible_only:
+        shell &= scene.solid.normal(grid.centers())[..., 2] >= -0.5
+    return shell
+
+
+def iou(a, b):
+    return (a & b).sum() / (a | b).sum()
 
 
 @pytest.fixture(scope="module")
@@ -50,9 +68,12 @@ def test_layer_kernels_match_the_reference(backend_device, dented):
     same = (n_pixels == reference[2]) & (n_views == reference[3])
     print(f"{backend} on {device}: {same.mean():.4f} of voxels gather the same pixels")
     assert same.mean() >= 0.99  # float32 footprints may differ from float64 on a pixel boundary
+    # most of the layer projects onto background and gathers nothing: the statistics are compared on enough
+    # voxels that gather pixels (measured 26 % of the layer)
+    assert (reference[2] > 0).mean() > 0.2
     # float32 sums of per-view means (0..255) against float64: 1e-2 levels, far below one colour level
-    np.testing.assert_allclose(mean[same], reference[0][same], atol=1e-2)
-    np.testing.assert_allclose(spread[same], reference[1][same], atol=1e-2)
+    np.testing.assert_allclose(mean[same], reference[0][same], **tolerance("colour", "float32"))
+    np.testing.assert_allclose(spread[same], reference[1][same], **tolerance("colour", "float32"))
 
 
 def test_ncc_kernel_matches_the_reference(backend_device, dented):
@@ -73,14 +94,28 @@ def test_ncc_kernel_matches_the_reference(backend_device, dented):
     (ncc, n_views), (reference, reference_views) = results[backend], results["numpy"]
     same = np.asarray(n_views) == reference_views
     assert same.mean() >= 0.99 and (reference_views >= 2).mean() > 0.5
-    np.testing.assert_allclose(np.asarray(ncc)[same], reference[same], atol=1e-4)
+    np.testing.assert_allclose(np.asarray(ncc)[same], reference[same], **tolerance("ncc", "float32"))
 
 
 def test_ncc_carving_stays_inside_the_hull_and_carves(dented):
+    """NCC carving moves the hull toward the true solid: closer in IoU and Chamfer distance, and every voxel of
+    the true surface keeps a voxel within one voxel (measured at 24^3: IoU 0.757 -> 0.786, Chamfer 0.036 ->
+    0.028 world units = 0.69 voxel, 5.4 % of the solid's voxels lost, none of the surface beyond one voxel)."""
     grid = dented.grid(24)
-    hull = ibmgpu.visual_hull(dented.cameras, dented.masks, grid).occupancy
+    hull = ibmgpu.visual_hull(dented.cameras, dented.masks, grid)
     carved, _ = ibmgpu.space_carving(dented.cameras, dented.images, grid, masks=dented.masks, test="ncc", max_rounds=3)
-    assert not np.any(carved.occupancy & ~hull) and carved.n_occupied < hull.sum()
+    truth = dented.solid.occupancy(grid)
+    ious = iou(hull.occupancy, truth), iou(carved.occupancy, truth)
+    chamfers = chamfer_distance(hull, dented.solid)["chamfer"], chamfer_distance(carved, dented.solid)["chamfer"]
+    lost = (truth & ~carved.occupancy).sum() / truth.sum()
+    surface_kept = binary_dilation(carved.occupancy, NEAR)[true_shell(dented, grid)].mean()
+    print(
+        f"IoU with the solid: hull {ious[0]:.3f} carved {ious[1]:.3f}; Chamfer hull {chamfers[0]:.4f} carved "
+        f"{chamfers[1]:.4f} (voxel {grid.voxel_size:.3f}); solid lost {lost:.4f}; surface kept {surface_kept:.4f}"
+    )
+    assert not np.any(carved.occupancy & ~hull.occupancy)
+    assert ious[1] >= ious[0] + 0.02 and chamfers[1] <= 0.85 * chamfers[0] and chamfers[1] < 0.75 * grid.voxel_size
+    assert lost < 0.08 and surface_kept >= 0.99
 
 
 @pytest.mark.parametrize("algorithm", ["carving", "coloring"])
@@ -134,8 +169,15 @@ def test_space_carving_recovers_the_concavity(dented):
     )
     assert dent_left < 0.1
     assert truth_lost < 0.03
-    assert carved_accuracy["mean"] < 0.7 * hull_accuracy["mean"]
-    surface = np.argwhere(occupancy & np.isfinite(carved.score))
+    # mean distance of the carved surface to the true one: well under a voxel (measured 0.6), and under the hull's
+    assert carved_accuracy["mean"] < 0.7 * hull_accuracy["mean"] and carved_accuracy["mean"] < 0.75 * grid.voxel_size
+    coloured = occupancy & np.isfinite(carved.score)
+    # the colours are compared on the coloured voxels only: they must cover the surface the cameras see (every
+    # true surface voxel but the bottom face's has a coloured voxel within one voxel; measured 0.999)
+    covered = binary_dilation(coloured, NEAR)[true_shell(dented, grid, visible_only=True)].mean()
+    print(f"visible true surface within one voxel of a coloured voxel: {covered:.4f}")
+    assert covered >= 0.98
+    surface = np.argwhere(coloured)
     centres = grid.origin + (surface + 0.5) * grid.voxel_size
     error = np.abs(carved.colors[tuple(surface.T)].astype(float) - 255 * texture(centres)).mean(axis=1)
     assert np.median(error) < 15
@@ -146,8 +188,12 @@ def test_voxel_coloring_colours_the_surface(dented):
     volume = ibmgpu.voxel_coloring(dented.cameras, dented.images, grid, masks=dented.masks)
     centres = grid.origin + (np.argwhere(volume.occupancy) + 0.5) * grid.voxel_size
     distance = dented.solid.sdf(centres) / grid.voxel_size
-    assert volume.n_occupied > 1000
     assert np.quantile(np.abs(distance), 0.9) < 1.0  # a shell on the true surface, the dent included
+    # and the whole surface the cameras see: every true surface voxel but the bottom face's has a kept voxel
+    # within one voxel (measured 0.997)
+    covered = binary_dilation(volume.occupancy, NEAR)[true_shell(dented, grid, visible_only=True)].mean()
+    print(f"{volume.n_occupied} voxels; visible true surface within one voxel of one: {covered:.4f}")
+    assert covered >= 0.98
     error = np.abs(volume.colors[volume.occupancy].astype(float) - 255 * texture(centres)).mean(axis=1)
     assert np.median(error) < 15
 
@@ -163,9 +209,26 @@ def test_carving_real_rings_stays_inside_the_hull(shared_data, name):
     carved, report = ibmgpu.space_carving(scene.cameras, scene.images, grid, masks=masks, max_rounds=3, threshold=45)
     print(f"{name}: hull {hull.n_occupied} voxels, carved to {carved.n_occupied} in {len(report.passes)} passes")
     assert not np.any(carved.occupancy & ~hull.occupancy)
-    assert 0.3 * hull.n_occupied < carved.n_occupied < hull.n_occupied
+    # carving keeps the object: the carved volume still reaches every face of the published tight box to within
+    # 1.5 voxels (measured: at most 1.04 voxels inside, on dinoSparseRing's +x face)
+    lo, hi = carved.occupied_bbox()
+    true_lo, true_hi = (np.array(corner) for corner in BOXES[name])
+    overshoot = np.concatenate([true_lo - lo, hi - true_hi]) / grid.voxel_size
+    print(f"{name}: carved box overshoots the tight box by {np.round(overshoot, 2)} voxels (-x -y -z +x +y +z)")
+    assert np.all(overshoot >= -1.5)
+    # colours: on the voxels that got one (those seen by enough views), which must be most of the carved
+    # surface (measured 75 % / 83 %; the rest is seen by too few views); their mean is the photographed object's
+    # mean colour to 10 levels per channel (measured within 5; a channel swap is off by ~60 on the temple)
     coloured = np.isfinite(carved.score) & carved.occupancy
-    assert coloured.sum() > 0.2 * carved.n_occupied and carved.colors[coloured].mean() > 20
+    surface = carved.occupancy & ~binary_erosion(carved.occupancy, border_value=0)
+    photographed = np.concatenate([image[mask] for image, mask in zip(scene.images, masks, strict=True)]).mean(axis=0)
+    voxel_mean = carved.colors[coloured].mean(axis=0)
+    print(
+        f"{name}: {coloured[surface].mean():.3f} of the surface coloured; mean colour {np.round(voxel_mean, 1)}, "
+        f"photographed {np.round(photographed, 1)}"
+    )
+    assert coloured[surface].mean() >= 0.6
+    np.testing.assert_allclose(voxel_mean, photographed, atol=10)
 
 
 class TestBadInput:
