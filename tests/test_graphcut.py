@@ -3,12 +3,16 @@
 import numpy as np
 import pytest
 import scipy.ndimage
+from scipy.ndimage import binary_dilation, binary_erosion
 
 import ibmgpu
 from ibmgpu import backends
 from ibmgpu.graphcut import GraphCutOptions, inside_distance, neighbourhood, view_arguments, volumetric_graph_cut
 from ibmgpu.synthetic import SyntheticScene, chamfer_distance, render, ring_cameras, solid_by_name
 from ibmgpu.visual_hull import visual_hull
+
+from .test_real_data import BOXES
+from .tolerances import tolerance
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +37,7 @@ def test_distance_pass_is_the_euclidean_transform(backend_device):
     occupancy[7:12, 9:14, 1:6] = False  # a pocket
     distance = inside_distance(occupancy, backend=backend, device=device)
     expected = scipy.ndimage.distance_transform_edt(np.pad(occupancy, 1))[1:-1, 1:-1, 1:-1]
-    np.testing.assert_allclose(distance, expected, rtol=1e-6)
+    np.testing.assert_allclose(distance, expected, **tolerance("distance", "float32"))
     empty_line = np.full((4, 5, 6), np.inf, np.float32)
     assert np.isinf(backends.resolve("distance_pass", backend, device)(empty_line, 2)).all()
 
@@ -51,12 +55,12 @@ def test_energy_kernels_match_the_reference(backend_device, concave):
     # a view sits on the angle or image-border test only by float32 rounding: allow a few such voxels
     same = used == ref_used
     assert same.mean() > 0.999
-    np.testing.assert_allclose(score[same], ref_score[same], atol=2e-3)
+    np.testing.assert_allclose(score[same], ref_score[same], **tolerance("photo_score", "float32"))
     rho = np.random.default_rng(3).random(grid.shape).astype(np.float32)
     offsets, factors = neighbourhood(26)
     weights = backends.resolve("edge_weights", backend, device)(rho, offsets, factors)
     expected = backends.resolve("edge_weights", "numpy", "cpu")(rho, offsets, factors)
-    np.testing.assert_allclose(weights, expected, rtol=1e-6)
+    np.testing.assert_allclose(weights, expected, **tolerance("edge_weights", "float32"))
     print(f"{backend} on {device}: {len(voxels)} voxels, views agree on {same.mean():.5f}")
 
 
@@ -66,11 +70,11 @@ def test_crofton_weights_measure_area_in_every_direction():
     (measured -7 % .. +2.3 %); 6-connectivity (Vogiatzis et al.'s weights) spans 4/3 pi to 4/3 pi sqrt 3."""
     normals = np.random.default_rng(5).normal(size=(2000, 3))
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    for connectivity, tolerance in ((26, 0.08), (6, 0.34)):
+    for connectivity, bound in ((26, 0.08), (6, 0.34)):
         offsets, factors = neighbourhood(connectivity)
         per_area = np.abs(normals @ offsets.T) @ factors / (2 * np.pi)
         print(f"{connectivity}-connected: cost / area / 2 pi in [{per_area.min():.3f}, {per_area.max():.3f}]")
-        assert np.all(np.abs(per_area - 1) < tolerance)
+        assert np.all(np.abs(per_area - 1) < bound)
     assert neighbourhood(6)[1] == pytest.approx(np.full(3, 4 / 3 * np.pi), rel=1e-3)
 
 
@@ -85,10 +89,21 @@ def test_cut_beats_the_hull_on_the_concave_scene(concave, connectivity):
     print(
         f"Chamfer: cut {ours['chamfer']:.4f}, hull {theirs['chamfer']:.4f} ({ours['chamfer'] / theirs['chamfer']:.2f})"
     )
-    assert ours["chamfer"] <= 0.5 * theirs["chamfer"]
+    # against the truth: Chamfer under 0.75 voxel (measured 0.60 / 0.54), IoU with the solid's voxelisation
+    # >= 0.9 (hull 0.78, cut 0.92 / 0.93), and every voxel of the true surface keeps a voxel within one voxel
+    # (measured 0.999 / 0.994)
+    assert ours["chamfer"] <= 0.5 * theirs["chamfer"] and ours["chamfer"] < 0.75 * hull.grid.voxel_size
+    occupancy, truth = result.volume.occupancy, scene.solid.occupancy(hull.grid)
+    iou = (occupancy & truth).sum() / (occupancy | truth).sum()
+    shell = truth & ~binary_erosion(truth, border_value=0)
+    surface_kept = binary_dilation(occupancy, np.ones((3, 3, 3), bool))[shell].mean()
     dent = scene.solid.dent_occupancy(hull.grid)
-    print(f"dent: {int((dent & result.volume.occupancy).sum())} of its {int(dent.sum())} voxels left")
-    assert (dent & result.volume.occupancy).sum() < 0.5 * dent.sum()  # most of the concavity no silhouette shows
+    print(
+        f"IoU with the solid {iou:.4f}; true surface kept within a voxel {surface_kept:.4f}; dent: "
+        f"{int((dent & occupancy).sum())} of its {int(dent.sum())} voxels left"
+    )
+    assert iou >= 0.9 and surface_kept >= 0.99
+    assert (dent & occupancy).sum() < 0.5 * dent.sum()  # most of the concavity no silhouette shows
     mesh = result.volume.to_mesh()
     assert mesh.is_watertight
 
@@ -134,6 +149,7 @@ class TestBadInput:
 
 @pytest.mark.parametrize("name", ["dinoSparseRing", "templeSparseRing"])
 def test_real_rings_give_closed_surfaces_inside_the_hull(shared_data, name):
+    from ibmgpu.mesh import render_mask
     from ibmgpu.silhouettes import threshold_silhouette
 
     scene = ibmgpu.load_scene(shared_data / name)
@@ -150,4 +166,21 @@ def test_real_rings_give_closed_surfaces_inside_the_hull(shared_data, name):
     )
     assert result.flow == pytest.approx(result.cut_value, rel=1e-9)
     assert not np.any(result.volume.occupancy & ~hull.occupancy)
-    assert mesh.is_watertight and 0.3 < share < 1.0  # carved, not collapsed
+    assert mesh.is_watertight
+    # the truth: the cut still reaches every face of the published tight box. A minimal surface cuts off thin
+    # parts that lie wholly inside the band (the dino's +z tip, <= 2 voxels thick: 4.55 voxels lost there,
+    # 0.55 for the hull), so the bound is 5 voxels; the temple's faces are all within 0.2 voxel
+    cut_lo, cut_hi = result.volume.occupied_bbox()
+    true_lo, true_hi = (np.array(corner) for corner in BOXES[name])
+    overshoot = np.concatenate([true_lo - cut_lo, cut_hi - true_hi]) / hull.grid.voxel_size
+    # and its outline is the photographs' silhouettes (the README's recipe): median IoU of the rendered cut with
+    # them >= 0.8 (measured dino 0.91, temple 0.86; the hull reaches >= 0.95, test_visual_hull)
+    ious = []
+    for camera, mask in zip(scene.cameras, masks, strict=True):
+        rendered = render_mask(mesh, camera)
+        ious.append((rendered & mask).sum() / (rendered | mask).sum())
+    print(
+        f"{name}: overshoot of the tight box {np.round(overshoot, 2)} voxels; silhouette IoU median "
+        f"{np.median(ious):.3f}, lowest {np.min(ious):.3f}"
+    )
+    assert np.all(overshoot >= -5.0) and np.median(ious) >= 0.8
