@@ -20,6 +20,8 @@ from ibmgpu.geometry import (
     triangulate_points,
 )
 
+from .tolerances import tolerance
+
 K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
 
 
@@ -53,7 +55,7 @@ def test_kernels_match_the_reference(backend_device, rng):
         counts, costs = backends.resolve("score_hypotheses", backend, device)(models, x1, x2, kind, 2.0)
         ref_counts, ref_costs = backends.resolve("score_hypotheses", "numpy", "cpu")(models, x1, x2, kind, 2.0)
         assert np.array_equal(counts, ref_counts)
-        np.testing.assert_allclose(costs, ref_costs, rtol=1e-9)
+        np.testing.assert_allclose(costs, ref_costs, **tolerance("sampson_cost", "float64"))
     x1, x2, _, poses, X = _two_views(rng, outliers=0.0)  # outliers triangulate far away, where GN is chaotic
     R1, t1, R2, t2 = poses
     P = np.stack([K @ np.hstack([R, t[:, None]]) for R, t in ((R1, t1), (R2, t2))])
@@ -63,8 +65,10 @@ def test_kernels_match_the_reference(backend_device, rng):
     for method in (0, 1, 2):  # linear, midpoint, nonlinear
         out = backends.resolve("triangulate", backend, device)(P, pixels, visible, method, 10)
         ref = backends.resolve("triangulate", "numpy", "cpu")(P, pixels, visible, method, 10)
-        assert np.array_equal(np.isnan(out), np.isnan(ref)) and np.isnan(out[::7]).all()
-        np.testing.assert_allclose(out[~np.isnan(ref)], ref[~np.isnan(ref)], atol=1e-9)
+        # NaN exactly where a point is seen once (every 7th): the comparison leaves out only those
+        assert np.array_equal(np.isnan(ref).any(axis=1), visible.sum(axis=1) < 2)
+        assert np.array_equal(np.isnan(out), np.isnan(ref))
+        np.testing.assert_allclose(out[~np.isnan(ref)], ref[~np.isnan(ref)], **tolerance("points", "float64"))
 
 
 def test_fundamental_with_outliers_next_to_opencv(rng):
@@ -164,7 +168,7 @@ def test_ring_cameras_give_consistent_epipolar_geometry(shared_data, name):
         np.testing.assert_allclose(recovered.t, camera.t, atol=1e-5)
     a, b = scene.cameras[0], scene.cameras[3]
     F = fundamental_from_projections(a.P, b.P)
-    X = np.random.default_rng(1).uniform(-0.05, 0.05, size=(100, 3)) + np.mean([a.center, b.center], axis=0) * 0.0
+    X = np.random.default_rng(1).uniform(-0.05, 0.05, size=(100, 3))  # around the object at the origin
     x1, _ = a.project(X)
     x2, _ = b.project(X)
     residual = np.abs(np.sum(np.hstack([x2, np.ones((100, 1))]) * (np.hstack([x1, np.ones((100, 1))]) @ F.T), axis=1))

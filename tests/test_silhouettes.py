@@ -58,7 +58,8 @@ def test_background_model_detects_object_and_ignores_shadows():
     assert mask[truth].mean() > 0.99
     assert mask[shadow].mean() < 0.05
     assert mask[~truth & ~shadow].mean() < 0.01
-    assert compute_silhouettes([image], "background", background=frames)[0].sum() == pytest.approx(mask.sum(), rel=0.05)
+    # the dispatcher fits the same model (same frames, same defaults): the same mask
+    np.testing.assert_array_equal(compute_silhouettes([image], "background", background=frames)[0], mask)
     with pytest.raises(ValueError, match="at least 2 background frames"):
         BackgroundModel.fit(frames[:1])
     with pytest.raises(ValueError, match="needs background frames"):
