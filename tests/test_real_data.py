@@ -5,6 +5,8 @@ import pytest
 
 import ibmgpu
 
+from .tolerances import tolerance
+
 BOXES = {  # tight bounding boxes published in each dataset's README.txt
     "dinoSparseRing": ((-0.061897, -0.018874, -0.057845), (0.010897, 0.068227, 0.015495)),
     "templeSparseRing": ((-0.073568, 0.021728, -0.012445), (0.028855, 0.181892, 0.062736)),
@@ -24,7 +26,8 @@ def test_middlebury_rings(shared_data, name):
     for camera, line in zip(scene.cameras, lines, strict=True):
         values = np.array(line.split()[1:], dtype=np.float64)
         K, R, t = values[:9].reshape(3, 3), values[9:18].reshape(3, 3), values[18:]
-        np.testing.assert_allclose(camera.P, K @ np.hstack([R, t[:, None]]), rtol=0, atol=1e-12 * np.abs(K).max())
+        expected = K @ np.hstack([R, t[:, None]])
+        np.testing.assert_allclose(camera.P, expected, **tolerance("projection_matrix", "float64"))
         np.testing.assert_allclose(camera.R @ camera.R.T, np.eye(3), atol=1e-5)
         assert np.linalg.det(camera.R) == pytest.approx(1.0, abs=1e-5)
         assert camera.image_size == (640, 480)
@@ -64,8 +67,22 @@ def test_oxford_xml_and_mat_agree_up_to_scale(shared_data):
 
 
 def test_oxford_published_bounds_project_inside_images(shared_data):
+    """The README's bounds of the Oxford dinosaur hold the object seen in the photographs: its centre projects
+    into every image, and the chroma-keyed silhouette lies inside the projection of the bounds' box (every third
+    view, >= 97 % of its pixels: the bounds are approximate; measured >= 98.8 %, median 99.9 %)."""
+    from ibmgpu.silhouettes import chroma_key
+
     scene = ibmgpu.load_scene(shared_data / "oxford_dinosaur")
     lo, hi = np.array([-0.042, -0.079, -0.72]), np.array([0.038, 0.022, -0.538])
-    for camera in scene.cameras:
+    inside = []
+    for view, camera in enumerate(scene.cameras):
         (u, v), depth = camera.project((lo + hi) / 2)
         assert depth > 0 and 0 <= u < 720 and 0 <= v < 576
+        if view % 3 == 0:
+            pixels, depths = camera.project(box_corners(lo, hi))
+            assert np.all(depths > 0)
+            rows, columns = np.nonzero(chroma_key(scene.images[view]))
+            low, high = pixels.min(axis=0), pixels.max(axis=0)
+            inside.append(np.mean((columns >= low[0]) & (columns <= high[0]) & (rows >= low[1]) & (rows <= high[1])))
+    print(f"silhouette pixels inside the projected bounds: lowest {min(inside):.4f}, median {np.median(inside):.4f}")
+    assert min(inside) >= 0.97
