@@ -208,7 +208,8 @@ class PlaneSweepOptions:
     Attributes:
         n_planes: planes between near and far, uniform in inverse depth (when no explicit depths are given).
         cost: "sssd", "ssad" or "sncc" (sum of 1 - NCC), averaged over the views that see a pixel's window.
-        window: odd window side w, pixels (at most the reference image's smaller side).
+        window: odd window side w, pixels (at most the reference image's smaller side). Default 9: on the
+            untextured Middlebury dino 5 leaves speckle over most of the object, 9 a coherent map.
         smoothness: (p1, p2) in cost units to take the winner of the semi-global aggregation of the volume
             (:func:`semi_global_aggregation`; e.g. (0.2, 2.0) for sncc) instead of the raw costs, or None.
         windows: how Warp and Taichi form the window sums: "running" (cost independent of w), "direct" (w^2
@@ -220,7 +221,7 @@ class PlaneSweepOptions:
 
     n_planes: int = 128
     cost: Cost = "sncc"
-    window: int = 5
+    window: int = 9
     smoothness: tuple[float, float] | None = None
     windows: str = "auto"
     keep_volume: bool = False
