@@ -21,6 +21,10 @@ from .errors import InputError
 _ROTATION_TOL = (
     1e-4  # |R^T R - I|, |det R - 1| allowed: Middlebury files print R to ~1e-6 orthonormality; kept as given
 )
+# K is homogeneous (any positive multiple is the same camera) and is normalised to K[2, 2] = 1; a K[2, 2] below this
+# share of K's largest entry would turn rounding noise into focal lengths (K[2, 2] = 1e-30 gives f ~ 1e33): refused.
+_MIN_K22_SHARE = 1e-9
+_MAX_ASPECT = 100.0  # fy / fx (and fx / fy) beyond this is a mistyped K, not a lens: real pixels are within ~2
 
 
 def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
@@ -30,6 +34,33 @@ def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise InputError(f"{name} contains NaN or infinity: {array.tolist()}")
     return array
+
+
+def _normalised_intrinsics(K: np.ndarray) -> np.ndarray:
+    """K divided by K[2, 2], after checking it is a pinhole intrinsic matrix: upper triangular, last row (0, 0, c)
+    with c > 0 and not negligible next to K's other entries, finite positive focal lengths of a sane aspect."""
+    scale = float(np.abs(K).max())
+    if np.any(np.abs(np.tril(K, -1)) > 1e-12 * max(1.0, scale)):
+        raise InputError(f"K must be upper triangular with last row (0, 0, 1) (OpenCV convention), got {K.tolist()}")
+    if not K[2, 2] > 0:
+        raise InputError(f"K[2, 2] must be positive (normally 1), got {float(K[2, 2])!r}: K = {K.tolist()}")
+    with np.errstate(over="ignore"):  # an overflow shows as inf: refused below
+        normalised = K / K[2, 2]
+    if K[2, 2] < _MIN_K22_SHARE * scale:
+        raise InputError(
+            f"K[2, 2] = {float(K[2, 2])!r} is negligible next to K's largest entry {scale!r} (the focal length "
+            f"would be {normalised[0, 0]:.3g} pixels): K's last row must be (0, 0, 1); check the file's layout"
+        )
+    K = normalised
+    fx, fy = float(K[0, 0]), float(K[1, 1])
+    if not (np.isfinite(fx) and np.isfinite(fy) and fx > 0 and fy > 0):
+        raise InputError(f"K must have positive focal lengths, got fx = {fx!r}, fy = {fy!r}: K = {K.tolist()}")
+    if abs(np.log(fy) - np.log(fx)) > np.log(_MAX_ASPECT):
+        raise InputError(
+            f"K's focal lengths fx = {fx!r}, fy = {fy!r} differ by more than {_MAX_ASPECT:g} times; real pixels are "
+            "nearly square: check K"
+        )
+    return K
 
 
 def rq_decompose(M: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -57,7 +88,8 @@ class Camera:
     """A calibrated pinhole camera.
 
     Attributes:
-        K: (3, 3) float64 intrinsics, upper triangular, positive focal lengths, ``K[2, 2] = 1``.
+        K: (3, 3) float64 intrinsics, upper triangular, positive focal lengths, ``K[2, 2] = 1``; a K given with
+            another positive ``K[2, 2]`` is divided by it (refused when it is negligible: see ``_MIN_K22_SHARE``).
         R: (3, 3) float64 world-to-camera rotation, det +1.
         t: (3,) float64 world-to-camera translation (world units).
         width, height: image size in pixels, or None when unknown (needed by :meth:`frustum_planes`).
@@ -77,11 +109,7 @@ class Camera:
         K = _as_matrix("K", self.K, (3, 3))
         R = _as_matrix("R", self.R, (3, 3))
         t = _as_matrix("t", np.ravel(self.t) if np.ndim(self.t) == 2 else self.t, (3,))
-        if np.any(np.abs(np.tril(K, -1)) > 1e-12 * max(1.0, np.abs(K).max())):
-            raise InputError(f"K must be upper triangular (OpenCV convention), got {K.tolist()}")
-        if K[2, 2] == 0 or K[0, 0] / K[2, 2] <= 0 or K[1, 1] / K[2, 2] <= 0:
-            raise InputError(f"K must have positive focal lengths and K[2, 2] != 0, got {K.tolist()}")
-        K = K / K[2, 2]
+        K = _normalised_intrinsics(K)
         with np.errstate(over="ignore", invalid="ignore"):  # a huge R overflows to inf: refused just below
             orthogonality = np.abs(R.T @ R - np.eye(3)).max()
         if not orthogonality <= _ROTATION_TOL or abs(np.linalg.det(R) - 1.0) > _ROTATION_TOL:
@@ -98,7 +126,8 @@ class Camera:
         for name, value in (("K", K), ("R", R), ("t", t)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
-        P = self.cheirality * (K @ np.hstack([R, t[:, None]]))
+        with np.errstate(over="ignore", invalid="ignore"):  # refused just below
+            P = self.cheirality * (K @ np.hstack([R, t[:, None]]))
         if not np.all(np.isfinite(P)):
             raise InputError(f"K [R | t] overflows float64 (t = {t.tolist()}): rescale the scene")
         P.setflags(write=False)

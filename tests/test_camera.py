@@ -135,3 +135,36 @@ def test_from_P_refuses_rank_deficient_and_nonfinite():
         Camera.from_P(np.full((3, 4), np.inf))
     with pytest.raises(ValueError, match="positive integer"):
         Camera(np.eye(3), np.eye(3), np.zeros(3), width=0, height=10)
+
+
+@pytest.mark.parametrize(
+    ("K", "message"),
+    [
+        (
+            [[1000.0, 0, 320], [0, 1000, 240], [0, 0, 1e-30]],
+            r"K\[2, 2\] = 1e-30 is negligible .* focal length would be 1e\+33",
+        ),
+        ([[1000.0, 0, 320], [0, 1000, 240], [0, 0, -1]], r"K\[2, 2\] must be positive \(normally 1\), got -1\.0"),
+        ([[-1000.0, 0, 320], [0, -1000, 240], [0, 0, -1]], r"K\[2, 2\] must be positive"),
+        ([[1000.0, 0, 320], [0, 1000, 240], [0, 0, 0]], r"K\[2, 2\] must be positive"),
+        ([[1000.0, 0, 320], [0, 1000, 240], [1e-3, 0, 1]], "upper triangular with last row"),
+        ([[1000.0, 0, 320], [0, 1e-6, 240], [0, 0, 1]], r"fx = 1000\.0, fy = 1e-06 differ by more than 100 times"),
+        ([[1e-300, 0, 0], [0, 1, 0], [0, 0, 1]], "differ by more than 100 times"),
+        ([[1000.0, 0, 320], [0, 0, 240], [0, 0, 1]], r"positive focal lengths, got fx = 1000\.0, fy = 0\.0"),
+    ],
+    ids=["tiny-K22", "negative-K22", "negated-K", "zero-K22", "last-row", "aspect", "aspect-overflow", "zero-fy"],
+)
+def test_implausible_intrinsics_are_refused_naming_the_value(K, message):
+    from ibmgpu import InputError
+
+    with pytest.raises(InputError, match=message):
+        Camera(np.array(K), np.eye(3), np.zeros(3))
+
+
+def test_K_is_normalised_by_a_positive_K22():
+    K = np.array([[1000.0, 0, 320], [0, 1000, 240], [0, 0, 1]])
+    camera = Camera(2.5 * K, np.eye(3), np.zeros(3))
+    np.testing.assert_array_equal(camera.K, K)
+    assert Camera(K * 1e-20, np.eye(3), np.zeros(3)).K[0, 0] == pytest.approx(1000.0)  # scale alone is not refused
+    with pytest.raises(ValueError, match="negligible"):
+        Camera.from_P(np.hstack([np.diag([1000.0, 1000.0, 1e-8]), np.ones((3, 1))]))
