@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from .camera import Camera
@@ -12,7 +12,7 @@ from .io._common import SceneRecord
 from .io.calibration_json import FILE_NAME as CALIBRATION_FILE
 from .io.calibration_json import is_calibration_file, read_calibration
 from .io.colmap import find_colmap_model, read_colmap
-from .io.images import LazyImages, image_size, read_mask, read_rgb
+from .io.images import LazyImages, check_complete, image_size, read_mask, read_rgb
 from .io.middlebury import read_middlebury
 from .io.nerf import read_nerf
 from .io.oxford import read_projection_mat, read_viff_xml
@@ -30,7 +30,11 @@ class Scene:
         masks: V masks, each (H, W) bool (True = object), or None when the scene has none.
         names: V image names (relative to the image folder).
         root: the scene folder.
-        format: "middlebury", "oxford-xml", "oxford-mat", "colmap" or "nerf".
+        format: "middlebury", "oxford-xml", "oxford-mat", "colmap", "nerf" or "ibmgpu-cameras".
+        notes: choices made while loading that the user should see (how images were paired with cameras, a
+            silhouette list found, truncated files used), one sentence each.
+        silhouette_views: indices into the views (ascending) that the scene lists as giving good silhouettes
+            (Middlebury ``*_good_silhouette_images.txt``), or None when it lists none.
     """
 
     cameras: list[Camera]
@@ -39,16 +43,23 @@ class Scene:
     names: list[str]
     root: Path
     format: str
+    notes: list[str] = field(default_factory=list)
+    silhouette_views: list[int] | None = None
 
     def __len__(self) -> int:
         return len(self.cameras)
 
     def subset(self, views: Sequence[int]) -> Scene:
-        """The scene restricted to the given view indices (order kept as given)."""
+        """The scene restricted to the given view indices (order kept as given); ``silhouette_views`` follows,
+        renumbered, without the views left out."""
         views = list(views)
         for view in views:
             if not -len(self) <= view < len(self):
                 raise InputError(f"view {view} does not exist: the scene has views 0..{len(self) - 1}")
+        silhouette_views = None
+        if self.silhouette_views is not None:
+            listed = set(self.silhouette_views)
+            silhouette_views = [new for new, view in enumerate(views) if view % len(self) in listed]
         return Scene(
             [self.cameras[v] for v in views],
             self.images.subset(views),
@@ -56,6 +67,8 @@ class Scene:
             [self.names[v] for v in views],
             self.root,
             self.format,
+            list(self.notes),
+            silhouette_views,
         )
 
     def __repr__(self) -> str:
@@ -114,7 +127,8 @@ def _mask_paths(folder: Path, record: SceneRecord, image_root: Path) -> list[Pat
         return None
     paths = []
     for name, image_path, camera in zip(record.names, record.image_paths, record.cameras, strict=True):
-        relative = image_path.relative_to(image_root) if image_path.is_relative_to(image_root) else Path(name)
+        # an image outside the scene folder (an absolute name) has its mask under its file name alone
+        relative = image_path.relative_to(image_root) if image_path.is_relative_to(image_root) else image_path.name
         candidates = [mask_dir / relative, (mask_dir / relative).with_suffix(".png")]
         path = next((c for c in candidates if c.is_file()), None)
         if path is None:
@@ -132,20 +146,32 @@ def _mask_paths(folder: Path, record: SceneRecord, image_root: Path) -> list[Pat
     return paths
 
 
-def load_scene(path: str | Path, *, camera_file: str | None = None) -> Scene:
+def _check_files_complete(paths: Sequence[Path], allow_truncated: bool) -> list[str]:
+    """Notes on the truncated files among ``paths`` (allowed), or a SceneFormatError for the first one."""
+    truncated = [path.name for path in paths if check_complete(path, allow_truncated=allow_truncated)]
+    if not truncated:
+        return []
+    shown = ", ".join(truncated[:5]) + (f" and {len(truncated) - 5} more" if len(truncated) > 5 else "")
+    return [f"{len(truncated)} truncated image file(s) used as they are (allow_truncated=True): {shown}"]
+
+
+def load_scene(path: str | Path, *, camera_file: str | None = None, allow_truncated: bool = False) -> Scene:
     """Load a calibrated scene folder, detecting its format by content.
 
     Args:
         path: the scene folder (or a camera file inside it).
         camera_file: pick one camera file in the folder when several formats are present (e.g. ``"viff.xml"``
             next to ``dino_Ps.mat``); by default a ``.mat`` wins over ``viff.xml`` for its precision.
+        allow_truncated: use truncated PNG / JPEG files (decoded as far as they go, with a warning) instead of
+            refusing them.
 
     Returns:
         A :class:`Scene`; images (and masks from an optional ``masks/`` folder: same names, non-zero = object)
-        load lazily; every file's existence and size is checked now.
+        load lazily; every file's existence, size and completeness is checked now, and its size again at decode.
 
     Raises:
-        SceneFormatError: an unknown layout or any malformed or missing file, naming it (and the line).
+        SceneFormatError: an unknown layout or any malformed, missing, truncated or wrongly sized file, naming it
+            (and the line).
     """
     folder = Path(path)
     if folder.is_file():
@@ -155,7 +181,15 @@ def load_scene(path: str | Path, *, camera_file: str | None = None) -> Scene:
     format_name, record = _detect(folder, camera_file)
     image_root = folder / "images" if format_name == "colmap" else folder
     masks = _mask_paths(folder, record, image_root)
-    transforms = record.image_transforms or None
-    images = LazyImages(record.image_paths, read_rgb, transforms)
-    mask_images = None if masks is None else LazyImages(masks, read_mask, record.mask_transforms or None)
-    return Scene(record.cameras, images, mask_images, record.names, folder, format_name)
+    notes = list(record.notes)
+    notes += _check_files_complete(record.image_paths + (masks or []), allow_truncated)
+    sizes = [camera.image_size for camera in record.cameras]
+    images = LazyImages(
+        record.image_paths, read_rgb, record.image_transforms or None, sizes=sizes, allow_truncated=allow_truncated
+    )
+    mask_images = None
+    if masks is not None:
+        mask_images = LazyImages(
+            masks, read_mask, record.mask_transforms or None, sizes=sizes, allow_truncated=allow_truncated
+        )
+    return Scene(record.cameras, images, mask_images, record.names, folder, format_name, notes, record.silhouette_views)

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import re
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -12,6 +14,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError, SceneFormatError
+from .images import image_size
 
 
 @dataclass
@@ -24,6 +27,8 @@ class SceneRecord:
         image_paths: one file per view.
         image_transforms: per-view callables applied to decoded images (undistortion), or None.
         mask_transforms: the same for masks (nearest-neighbour), or None.
+        notes: choices the reader made that the user should see (e.g. how images were paired with matrices).
+        silhouette_views: indices of the views the scene lists as giving good silhouettes, or None.
     """
 
     names: list[str]
@@ -31,6 +36,8 @@ class SceneRecord:
     image_paths: list[Path]
     image_transforms: list[Callable | None] = field(default_factory=list)
     mask_transforms: list[Callable | None] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    silhouette_views: list[int] | None = None
 
 
 def read_text(path: Path) -> str:
@@ -45,6 +52,15 @@ def read_text(path: Path) -> str:
         raise SceneFormatError(f"cannot read file ({error.strerror})", path) from None
 
 
+def read_json(path: Path) -> tuple[str, object]:
+    """(text, parsed content) of a JSON camera file, or a SceneFormatError naming the file and the line."""
+    text = read_text(path)
+    try:
+        return text, json.loads(text)
+    except json.JSONDecodeError as error:
+        raise SceneFormatError(f"not valid JSON ({error.msg})", path, error.lineno) from None
+
+
 def parse_floats(tokens: list[str], path: Path, line: int, what: str) -> np.ndarray:
     """Tokens to a finite float64 array, or a SceneFormatError naming the file, the line and the token."""
     try:
@@ -56,12 +72,69 @@ def parse_floats(tokens: list[str], path: Path, line: int, what: str) -> np.ndar
     return values
 
 
-def make_camera(K, R, t, width: int, height: int, path: Path, line: int | None) -> Camera:
+def camera_image_size(
+    path: Path, source: Path, line: int | None, *, declared: tuple[int, int] | None = None, where: str = ""
+) -> tuple[int, int]:
+    """(width, height) of an image a camera file names, from its header; with ``declared`` (the size the camera
+    file gives), an image of another size is refused with both sizes. Errors name the image, the camera file and
+    its line (``where`` prefixes the message, e.g. "frame 3: ")."""
+    try:
+        size = image_size(path)
+    except SceneFormatError as error:
+        raise SceneFormatError(f"{where}{error} (named here)", source, line) from None
+    if declared is not None and size != tuple(declared):
+        raise SceneFormatError(
+            f"{where}image {path} is {size[0]}x{size[1]} but its camera is {declared[0]}x{declared[1]}: "
+            "give the camera the image's size or use the image the camera was calibrated with",
+            source,
+            line,
+        )
+    return size
+
+
+class UniqueViews:
+    """Refuses an image name (or id) a camera file lists twice, naming both places: each view appears once."""
+
+    def __init__(self, source: Path, what: str = "image", fix: str = "list each view once"):
+        self.source, self.what, self.fix, self._seen = source, what, fix, {}
+
+    def add(self, key, shown: str, line: int | None, place: str | None = None) -> None:
+        """Record ``key`` (shown as ``shown``) at ``line`` / ``place`` (e.g. "frame 3"), or raise if seen."""
+        place = place or (f"line {line}" if line is not None else "earlier")
+        if key in self._seen:
+            raise SceneFormatError(
+                f"{self.what} {shown} appears twice (first at {self._seen[key]}, again at {place}): {self.fix}",
+                self.source,
+                line,
+            )
+        self._seen[key] = place
+
+
+def path_key(path: Path) -> str:
+    """A key under which two spellings of one file (``./a.png``, ``a.png``) compare equal."""
+    return os.path.normcase(os.path.normpath(str(path)))
+
+
+def json_key_lines(text: str, key: str, count: int) -> list[int | None]:
+    """The 1-based line of each ``"key":`` in a JSON text, when it occurs exactly ``count`` times (one per entry
+    of a list), else ``count`` Nones: line numbers for messages about JSON list entries."""
+    starts = [match.start() for match in re.finditer(rf'"{re.escape(key)}"\s*:', text)]
+    if len(starts) != count:
+        return [None] * count
+    lines, line, previous = [], 1, 0
+    for start in starts:
+        line += text.count("\n", previous, start)
+        lines.append(line)
+        previous = start
+    return lines
+
+
+def make_camera(K, R, t, width: int, height: int, path: Path, line: int | None, *, where: str = "") -> Camera:
     """A Camera, with any validation failure re-raised as a SceneFormatError naming the file and line."""
     try:
         return Camera(K, R, t, width=width, height=height)
     except ValueError as error:
-        raise SceneFormatError(str(error), path, line) from None
+        raise SceneFormatError(f"{where}{error}", path, line) from None
 
 
 def check_writable(cameras, names, writer: str, *, skew: bool = True) -> None:

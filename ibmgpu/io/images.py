@@ -1,13 +1,21 @@
-"""Image files: cheap size reads from headers, and a lazy sequence of images or masks.
+"""Image files: cheap size reads from headers, completeness checks, and a lazy sequence of images or masks.
 
 Scenes load images lazily: a 1 000-image scene at 12 Mpixel is ~36 GB of RGB, more than a workstation holds,
 while most passes touch a subset (``--views``) or stream views one at a time. So ``load_scene`` only reads
-each file's header (size, existence: errors surface at load time, naming the file) and decodes on access.
+each file's header and ending (size, existence, truncation: errors surface at load time, naming the file) and
+decodes on access.
+
+Files are read by Python and decoded from memory (``cv2.imdecode``), never opened by OpenCV by name: OpenCV
+crashes on paths that are not valid UTF-8. A JPEG without its end-of-image marker ``FF D9`` or a PNG without its
+``IEND`` chunk is truncated (libjpeg would decode it with a warning on stderr): refused unless the caller passes
+``allow_truncated=True``, which decodes what the file holds (the missing end is grey or absent) and warns once.
 """
 
 from __future__ import annotations
 
 import struct
+import warnings
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -17,35 +25,152 @@ import numpy as np
 from ..errors import SceneFormatError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".pnm", ".bmp", ".tif", ".tiff")
+TRUNCATED_FIX = "copy the file again, or load the scene with allow_truncated=True to use what it holds"
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_END = struct.pack(">I4sI", 0, b"IEND", zlib.crc32(b"IEND"))
+_JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
+_JPEG_SIZE_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame segments
+_PART, _LARGEST_PART = 1 << 16, 1 << 24  # bytes read from a file's start or end for its header or ending
+_warned_truncated: set[str] = set()
 
 
-def _png_size(head: bytes) -> tuple[int, int] | None:
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
-        return struct.unpack(">II", head[16:24])
+def _png_size(data) -> tuple[int, int] | None:
+    if len(data) >= 24 and data[:8] == _PNG_SIGNATURE and data[12:16] == b"IHDR":
+        return struct.unpack(">II", data[16:24])
     return None
 
 
-def _jpeg_size(path: Path) -> tuple[int, int] | None:
-    with open(path, "rb") as f:
-        if f.read(2) != b"\xff\xd8":
-            return None
-        while True:
-            marker = f.read(2)
-            if len(marker) < 2 or marker[0] != 0xFF:
+def _png_complete(data: bytes) -> bool:
+    """Whether the chunks run whole up to ``IEND`` (other data may follow)."""
+    if data.endswith(_PNG_END):
+        return True
+    position = 8
+    while position + 8 <= len(data):
+        length, kind = struct.unpack(">I4s", data[position : position + 8])
+        position += 12 + length
+        if position > len(data):
+            return False
+        if kind == b"IEND":
+            return True
+    return False
+
+
+def _jpeg_markers(data):
+    """Yield (marker, payload offset, payload length) of a JPEG's segments in order, skipping entropy-coded data,
+    until ``EOI`` (yielded) or a byte where a marker should be but is not (a truncated or corrupt stream)."""
+    position, end = 2, len(data)
+    while position + 2 <= end:
+        if data[position] != 0xFF:
+            return
+        marker = data[position + 1]
+        if marker == 0xFF:  # a fill byte before a marker
+            position += 1
+            continue
+        position += 2
+        if marker == 0xD9 or marker == 0x01 or 0xD0 <= marker <= 0xD8:  # no length field
+            yield marker, position, 0
+            if marker == 0xD9:
+                return
+            continue
+        if position + 2 > end:
+            return
+        (length,) = struct.unpack(">H", data[position : position + 2])
+        if length < 2:
+            return
+        yield marker, position + 2, length - 2
+        position += length
+        if marker == 0xDA:  # a scan: its data runs to the first FF not followed by 00 (stuffing) or a restart
+            while True:
+                position = data.find(b"\xff", position)
+                if position < 0 or position + 1 >= end:
+                    return
+                following = data[position + 1]
+                if following != 0 and not 0xD0 <= following <= 0xD7:
+                    break
+                position += 2
+
+
+def _jpeg_size(data) -> tuple[int, int] | None:
+    for marker, offset, length in _jpeg_markers(data):
+        if marker in _JPEG_SIZE_MARKERS:
+            if length < 5 or offset + 5 > len(data):
                 return None
-            if marker[1] in (0xD8, 0x01) or 0xD0 <= marker[1] <= 0xD7:
-                continue
-            length_bytes = f.read(2)
-            if len(length_bytes) < 2:
-                return None
-            (length,) = struct.unpack(">H", length_bytes)
-            if 0xC0 <= marker[1] <= 0xCF and marker[1] not in (0xC4, 0xC8, 0xCC):
-                data = f.read(5)
-                if len(data) < 5:
-                    return None
-                height, width = struct.unpack(">HH", data[1:5])
-                return width, height
-            f.seek(length - 2, 1)
+            height, width = struct.unpack(">HH", data[offset + 1 : offset + 5])
+            return width, height
+    return None
+
+
+def _jpeg_complete(data: bytes) -> bool:
+    """Whether the stream reaches ``EOI``: at the very end before any zero padding (the usual case), or earlier
+    with other data after it (e.g. a phone's motion-photo video)."""
+    return data.rstrip(b"\0").endswith(_JPEG_END) or any(marker == 0xD9 for marker, _, _ in _jpeg_markers(data))
+
+
+def _header_size(data) -> tuple[int, int] | None:
+    if data[:8] == _PNG_SIGNATURE:
+        return _png_size(data)
+    if data[:2] == _JPEG_START:
+        return _jpeg_size(data)
+    return None
+
+
+def _truncation(data: bytes) -> tuple[str, bytes] | None:
+    """(why the file is truncated, the end marker that lets a decoder finish), or None: complete or not a PNG or
+    JPEG (whose decoders refuse a truncated file by themselves)."""
+    if data[:8] == _PNG_SIGNATURE and not _png_complete(data):
+        return "truncated PNG: the file ends before its IEND chunk", _PNG_END
+    if data[:2] == _JPEG_START and not _jpeg_complete(data):
+        return "truncated JPEG: the file ends before its end-of-image marker FF D9", _JPEG_END
+    return None
+
+
+def _read(path: Path, what: str, part: int | None = None) -> bytes:
+    """The file's bytes, or only its first ``part`` (> 0) or last ``-part`` (< 0) bytes; a SceneFormatError
+    naming the file when it cannot be read. (Plain reads, not mmap: a file cut meanwhile reads short, not SIGBUS.)"""
+    try:
+        with open(path, "rb") as f:
+            if part is None:
+                return f.read()
+            if part < 0:
+                f.seek(max(0, f.seek(0, 2) + part))
+            return f.read(abs(part))
+    except FileNotFoundError:
+        raise SceneFormatError(f"{what} file not found", path) from None
+    except IsADirectoryError:
+        raise SceneFormatError(f"{what} file not found (a folder has this name)", path) from None
+    except OSError as error:
+        raise SceneFormatError(f"cannot read {what} file ({error.strerror})", path) from None
+
+
+def _refuse_or_warn(path: Path, reason: str, allow_truncated: bool) -> None:
+    if not allow_truncated:
+        raise SceneFormatError(f"{reason}; {TRUNCATED_FIX}", path)
+    if str(path) not in _warned_truncated:
+        _warned_truncated.add(str(path))
+        warnings.warn(f"{path}: {reason}; decoding what it holds (allow_truncated=True)", UserWarning, stacklevel=2)
+
+
+def check_complete(path: str | Path, *, allow_truncated: bool = False, what: str = "image") -> bool:
+    """Whether a PNG or JPEG file is truncated, reading its first and last bytes (and the whole file only when its
+    end is not the usual one).
+
+    Returns:
+        True when truncated and ``allow_truncated`` (it warns once), False when complete or another format.
+
+    Raises:
+        SceneFormatError: the file is missing, or truncated and not allowed, naming it and the fix.
+    """
+    path = Path(path)
+    head, tail = _read(path, what, 8), _read(path, what, -_PART)
+    if head[:2] == _JPEG_START and tail.rstrip(b"\0").endswith(_JPEG_END):
+        return False
+    if head[:8] == _PNG_SIGNATURE and tail.endswith(_PNG_END):
+        return False
+    found = _truncation(_read(path, what)) if head[:2] == _JPEG_START or head[:8] == _PNG_SIGNATURE else None
+    if found is not None:
+        _refuse_or_warn(path, found[0], allow_truncated)
+    return found is not None
 
 
 def to_grey(image: np.ndarray) -> np.ndarray:
@@ -73,22 +198,44 @@ def image_size(path: str | Path) -> tuple[int, int]:
     path = Path(path)
     if not path.is_file():
         raise SceneFormatError("image file not found", path)
-    with open(path, "rb") as f:
-        head = f.read(24)
-    size = _png_size(head) or (_jpeg_size(path) if head[:2] == b"\xff\xd8" else None)
+    size, part = None, _PART
+    while size is None and part:  # a JPEG's frame header usually lies in its first 64 kB, behind EXIF
+        head = _read(path, "image", part)
+        size = _header_size(head)
+        part = 16 * part if len(head) == part and part < _LARGEST_PART else 0
     if size is None:
-        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            raise SceneFormatError("not a readable image", path)
+        image = _decode(path, allow_truncated=False, what="image")
         size = (image.shape[1], image.shape[0])
     return int(size[0]), int(size[1])
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
+def _decode(path: Path, *, allow_truncated: bool, what: str) -> np.ndarray:
+    """The file decoded as it is stored (no EXIF rotation), after the truncation check; its size must be the
+    header's."""
+    path = Path(path)
+    data = _read(path, what)
+    found = _truncation(data)
+    if found is not None:
+        _refuse_or_warn(path, found[0], allow_truncated)
+        data += found[1]  # lets the decoder finish instead of failing on the missing end
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    except cv2.error:
+        image = None
+    if image is None or image.size == 0:
+        detail = f" ({found[0]})" if found else ""
+        raise SceneFormatError(f"not a readable {what}{detail}", path)
+    size = _header_size(data)
+    if size is not None and size != (image.shape[1], image.shape[0]):
+        raise SceneFormatError(
+            f"the header says {size[0]}x{size[1]} but the {what} decodes to {image.shape[1]}x{image.shape[0]}", path
+        )
+    return image
+
+
+def read_rgb(path: str | Path, *, allow_truncated: bool = False) -> np.ndarray:
     """(H, W, 3) uint8 RGB image (grey images are replicated, alpha dropped, 16-bit scaled to 8-bit)."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise SceneFormatError("not a readable image", path)
+    image = _decode(path, allow_truncated=allow_truncated, what="image")
     if image.dtype == np.uint16:
         image = (image >> 8).astype(np.uint8)
     if image.ndim == 2:
@@ -98,11 +245,9 @@ def read_rgb(path: str | Path) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])
 
 
-def read_mask(path: str | Path) -> np.ndarray:
+def read_mask(path: str | Path, *, allow_truncated: bool = False) -> np.ndarray:
     """(H, W) bool mask: non-zero (in any channel) is object."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise SceneFormatError("not a readable mask image", path)
+    image = _decode(path, allow_truncated=allow_truncated, what="mask image")
     return image.any(axis=2) if image.ndim == 3 else image != 0
 
 
@@ -110,23 +255,32 @@ class LazyImages(Sequence):
     """A read-only sequence of images decoded on access.
 
     ``images[i]`` decodes file i (then applies ``transform``, e.g. undistortion); ``images[a:b]`` is a lazy
-    sub-sequence; ``images.stack()`` decodes all into one array. Sizes were checked at construction.
+    sub-sequence; ``images.stack()`` decodes all into one array.
 
     Args:
         paths: one file per view.
-        reader: file -> array, e.g. :func:`read_rgb` (H, W, 3) uint8 or :func:`read_mask` (H, W) bool.
+        reader: ``reader(path, allow_truncated=...)`` -> array, e.g. :func:`read_rgb` (H, W, 3) uint8 or
+            :func:`read_mask` (H, W) bool.
         transforms: optional per-view callables applied after decoding (None = identity).
+        sizes: optional per-view (width, height) the files had when the scene was loaded: a file that decodes to
+            another size (changed since) raises SceneFormatError instead of reaching the kernels.
+        allow_truncated: passed to ``reader``.
     """
 
     def __init__(
         self,
         paths: Sequence[Path],
-        reader: Callable[[Path], np.ndarray],
+        reader: Callable[..., np.ndarray],
         transforms: Sequence[Callable[[np.ndarray], np.ndarray] | None] | None = None,
+        *,
+        sizes: Sequence[tuple[int, int] | None] | None = None,
+        allow_truncated: bool = False,
     ):
         self.paths = [Path(p) for p in paths]
         self._reader = reader
         self._transforms = list(transforms) if transforms is not None else [None] * len(self.paths)
+        self._sizes = list(sizes) if sizes is not None else [None] * len(self.paths)
+        self.allow_truncated = allow_truncated
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -135,13 +289,26 @@ class LazyImages(Sequence):
         if isinstance(index, slice):
             return self.subset(range(len(self))[index])
         path = self.paths[index]
-        image = self._reader(path)
+        image = self._reader(path, allow_truncated=self.allow_truncated)
+        expected = self._sizes[index]
+        if expected is not None and (image.shape[1], image.shape[0]) != tuple(expected):
+            raise SceneFormatError(
+                f"decodes to {image.shape[1]}x{image.shape[0]} but was {expected[0]}x{expected[1]} when the scene "
+                "was loaded (the file changed since): load the scene again",
+                path,
+            )
         transform = self._transforms[index]
         return image if transform is None else transform(image)
 
     def subset(self, indices: Sequence[int]) -> LazyImages:
         """The views at ``indices``, still lazy."""
-        return LazyImages([self.paths[i] for i in indices], self._reader, [self._transforms[i] for i in indices])
+        return LazyImages(
+            [self.paths[i] for i in indices],
+            self._reader,
+            [self._transforms[i] for i in indices],
+            sizes=[self._sizes[i] for i in indices],
+            allow_truncated=self.allow_truncated,
+        )
 
     def stack(self) -> np.ndarray:
         """All views decoded into one (V, H, W[, 3]) array (they must share one size)."""
