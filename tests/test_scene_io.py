@@ -233,7 +233,7 @@ def test_bad_colmap_and_nerf_files(tmp_path):
     nerf = tmp_path / "n"
     nerf.mkdir()
     (nerf / "transforms.json").write_text("{not json")
-    with pytest.raises(SceneFormatError, match=r"transforms\.json: not valid JSON"):
+    with pytest.raises(SceneFormatError, match=r"transforms\.json:1: not valid JSON"):
         ibmgpu.load_scene(nerf)
     (nerf / "transforms.json").write_text(json.dumps({"frames": [{"file_path": "x.png", "transform_matrix": 1}]}))
     with pytest.raises(SceneFormatError, match=r"frame 0: .*x\.png: image file not found"):

@@ -21,8 +21,18 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, make_camera, read_text, undistortion_transforms
-from .images import image_size
+from ._common import (
+    SceneRecord,
+    UniqueViews,
+    atomic_write_text,
+    camera_image_size,
+    json_key_lines,
+    make_camera,
+    path_key,
+    read_json,
+    read_text,
+    undistortion_transforms,
+)
 
 FORMAT = "ibmgpu-cameras"
 FILE_NAME = "cameras.json"
@@ -86,37 +96,47 @@ def read_calibration(path) -> SceneRecord:
     """The views of a cameras.json (left then right for a pair) as a scene record.
 
     Raises:
-        SceneFormatError: not JSON, a missing or malformed field, a missing image or one of another size.
+        SceneFormatError: not JSON, a missing or malformed field, an image listed twice, missing or of another size.
     """
     path = Path(path)
-    try:
-        content = json.loads(read_text(path))
-    except json.JSONDecodeError as error:
-        raise SceneFormatError(f"not valid JSON ({error.msg})", path, error.lineno) from None
+    text, content = read_json(path)
     if not isinstance(content, dict) or content.get("format") != FORMAT:
         raise SceneFormatError(f'not an {FORMAT} file (missing "format": "{FORMAT}")', path)
-    blocks = [content["left"], content["right"]] if "left" in content else [content]
+    blocks = [content.get("left"), content.get("right")] if "left" in content else [content]
+    views = [block.get("views") if isinstance(block, dict) else None for block in blocks]
+    views = [entries if isinstance(entries, list) else [] for entries in views]
+    count = sum(map(len, views))
+    in_text_order = len(blocks) == 1 or text.find('"left"') < text.find('"right"')
+    lines = iter(json_key_lines(text, "image", count) if in_text_order else [None] * count)
     record = SceneRecord([], [], [], [], [])
+    unique = UniqueViews(path, "image")
     for number, block in enumerate(blocks):
         where = ("left", "right")[number] if len(blocks) == 2 else "camera"
-        if not isinstance(block, dict) or not isinstance(block.get("views"), list) or not block["views"]:
+        if not views[number]:
             raise SceneFormatError(f'{where}: expected a non-empty list "views"', path)
         K = _array(block, "K", (3, 3), path, where)
         dist = _array(block, "dist", None, path, where).ravel()
         if len(dist) not in (4, 5):
             raise SceneFormatError(f'{where}: "dist" must hold k1 k2 p1 p2 [k3], got {len(dist)} numbers', path)
-        width, height = (int(v) for v in _array(block, "image_size", (2,), path, where))
-        for index, view in enumerate(block["views"]):
-            label = f"{where} view {index}"
+        size = _array(block, "image_size", (2,), path, where)
+        if np.any(size <= 0) or np.any(size != np.round(size)):
+            raise SceneFormatError(f'{where}: "image_size" must be two whole numbers > 0, got {size.tolist()}', path)
+        width, height = (int(v) for v in size)
+        for index, view in enumerate(views[number]):
+            label, line = f"{where} view {index}", next(lines)
             if not isinstance(view, dict) or not isinstance(view.get("image"), str):
-                raise SceneFormatError(f'{label}: expected an object with "image"', path)
-            image_path = (path.parent / view["image"]).resolve()
-            if image_size(image_path) != (width, height):
-                raise SceneFormatError(f"{label}: image {view['image']} is not {width}x{height}", path)
+                raise SceneFormatError(f'{label}: expected an object with "image"', path, line)
+            try:
+                image_path = (path.parent / view["image"]).resolve()
+            except (OSError, ValueError, RuntimeError) as error:  # a NUL byte, a symbolic-link loop
+                message = f"{label}: image {view['image']!r} is not a usable path ({error})"
+                raise SceneFormatError(message, path, line) from None
+            unique.add(path_key(image_path), view["image"], line, label + (f" (line {line})" if line else ""))
+            camera_image_size(image_path, path, line, declared=(width, height), where=f"{label}: ")
             R = _array(view, "R", (3, 3), path, label)
             t = _array(view, "t", (3,), path, label)
             record.names.append(view["image"])
-            record.cameras.append(make_camera(K, R, t, width, height, path, None))
+            record.cameras.append(make_camera(K, R, t, width, height, path, line, where=f"{label}: "))
             record.image_paths.append(image_path)
             image_transform, mask_transform = undistortion_transforms(K, dist, width, height)
             record.image_transforms.append(image_transform)

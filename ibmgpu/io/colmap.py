@@ -3,6 +3,9 @@
 Conventions converted on the way in and out:
 - COLMAP puts the top-left pixel *centre* at (0.5, 0.5); ibmgpu at (0, 0): ``cx_ours = cx_colmap - 0.5``.
 - ``images.txt`` stores world-to-camera ``QW QX QY QZ TX TY TZ`` (Hamilton quaternion), the same R, t as ours.
+  It holds two lines per image: the pose line, then the POINTS2D line (``X Y POINT3D_ID`` triples, possibly empty);
+  a pose line where a POINTS2D line belongs is refused (read as COLMAP does, it would drop every other image).
+  A ``# Number of images: N`` (``cameras``) header, as COLMAP writes, must match the entries.
 - Distortion (SIMPLE_RADIAL, RADIAL, OPENCV) is undone when images and masks are decoded: the scene's cameras are
   pinhole with the same K, so every kernel sees ideal perspective images of the original size.
   Supported models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV; others raise with the list.
@@ -11,6 +14,7 @@ The writer writes PINHOLE cameras (our cameras are pinhole; undistorted images g
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,15 +24,18 @@ from ..camera import Camera
 from ..errors import InputError, SceneFormatError
 from ._common import (
     SceneRecord,
+    UniqueViews,
     atomic_write_text,
+    camera_image_size,
     check_writable,
     fmt,
     make_camera,
     parse_floats,
+    path_key,
     read_text,
     undistortion_transforms,
 )
-from .images import image_size
+from .images import IMAGE_SUFFIXES
 
 PIXEL_CENTRE_OFFSET = 0.5  # COLMAP pixel coordinate of the top-left pixel centre
 
@@ -78,10 +85,20 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def _content_lines(path: Path):
-    for number, text in enumerate(read_text(path).splitlines(), 1):
-        if text.strip() and not text.lstrip().startswith("#"):
-            yield number, text
+_COUNT_HEADER = re.compile(r"#\s*Number of (cameras|images)\s*:\s*(\d+)")
+
+
+def _check_count(lines: list[str], what: str, found: int, path: Path) -> None:
+    """Refuse a ``# Number of <what>: N`` header that disagrees with the ``found`` entries."""
+    for number, text in enumerate(lines, 1):
+        match = _COUNT_HEADER.match(text.strip())
+        if match and match.group(1) == what and int(match.group(2)) != found:
+            raise SceneFormatError(
+                f"the header announces {match.group(2)} {what} but the file holds {found} "
+                f"({'truncated or lines commented out' if found < int(match.group(2)) else 'miscounted'})",
+                path,
+                number,
+            )
 
 
 def find_colmap_model(folder: Path) -> Path | None:
@@ -93,8 +110,11 @@ def find_colmap_model(folder: Path) -> Path | None:
 
 
 def _read_cameras(path: Path) -> dict[int, tuple]:
-    intrinsics = {}
-    for number, text in _content_lines(path):
+    intrinsics, lines = {}, read_text(path).splitlines()
+    unique = UniqueViews(path, "camera id", "give each camera its own id")
+    for number, text in enumerate(lines, 1):
+        if not text.strip() or text.lstrip().startswith("#"):
+            continue
         tokens = text.split()
         if len(tokens) < 4:
             raise SceneFormatError("expected CAMERA_ID MODEL WIDTH HEIGHT PARAMS...", path, number)
@@ -112,14 +132,83 @@ def _read_cameras(path: Path) -> dict[int, tuple]:
             raise SceneFormatError("CAMERA_ID, WIDTH and HEIGHT must be integers", path, number) from None
         if width <= 0 or height <= 0:
             raise SceneFormatError(f"image size must be positive, got {width}x{height}", path, number)
-        if camera_id in intrinsics:
-            raise SceneFormatError(f"camera id {camera_id} appears twice", path, number)
+        unique.add(camera_id, str(camera_id), number)
         fx, fy, cx, cy, distortion = unpack(parse_floats(tokens[4:], path, number, f"{model} parameters"))
         K = np.array([[fx, 0, cx - PIXEL_CENTRE_OFFSET], [0, fy, cy - PIXEL_CENTRE_OFFSET], [0, 0, 1]])
         intrinsics[camera_id] = (K, np.array(distortion, dtype=np.float64), width, height, number)
     if not intrinsics:
         raise SceneFormatError("no cameras in file", path)
+    _check_count(lines, "cameras", len(intrinsics), path)
     return intrinsics
+
+
+def _is_pose_line(tokens: list[str], intrinsics: dict) -> bool:
+    """Whether tokens read as ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` of a known camera and image file."""
+    if len(tokens) < 10 or not tokens[-1].lower().endswith(IMAGE_SUFFIXES):
+        return False
+    try:
+        int(tokens[0]), [float(token) for token in tokens[1:8]]
+        return int(tokens[8]) in intrinsics
+    except ValueError:
+        return False
+
+
+def _check_points_line(text: str, path: Path, number: int, pose_number: int, intrinsics: dict) -> None:
+    """Refuse a line that is not the POINTS2D line (``X Y POINT3D_ID`` triples, or empty) of the pose above."""
+    tokens = text.split()
+    if _is_pose_line(tokens, intrinsics):
+        raise SceneFormatError(
+            f"this is the pose line of image {' '.join(tokens[9:])}, but the POINTS2D line of the image on line "
+            f"{pose_number} belongs here: images.txt holds two lines per image, the pose line then its 2D points "
+            "(X Y POINT3D_ID triples, an empty line when there are none); add an empty line after each pose line",
+            path,
+            number,
+        )
+    valid = len(tokens) % 3 == 0
+    if valid and tokens:
+        try:
+            ids = np.array(tokens, dtype=np.float64).reshape(-1, 3)[:, 2]
+            valid = bool(np.all(ids == np.round(ids)))
+        except ValueError:
+            valid = False
+    if not valid:
+        raise SceneFormatError(
+            f"expected the POINTS2D line of the image on line {pose_number} (X Y POINT3D_ID triples, or an empty "
+            f"line), got {len(tokens)} fields: {text.strip()[:60]!r}",
+            path,
+            number,
+        )
+
+
+def _read_image_lines(path: Path, intrinsics: dict) -> list[tuple[int, list[str]]]:
+    """(line number, tokens) of each pose line of images.txt, checked: ids, names, the POINTS2D line after it."""
+    lines = read_text(path).splitlines()
+    entries, index = [], 0
+    ids, names = UniqueViews(path, "IMAGE_ID"), UniqueViews(path, "image name")
+    while index < len(lines):
+        number, text = index + 1, lines[index]
+        index += 1
+        if not text.strip() or text.lstrip().startswith("#"):
+            continue
+        tokens = text.split()
+        if len(tokens) < 10:
+            raise SceneFormatError(
+                f"expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {len(tokens)} fields", path, number
+            )
+        try:
+            image_id, _ = int(tokens[0]), int(tokens[8])
+        except ValueError:
+            raise SceneFormatError("IMAGE_ID and CAMERA_ID must be integers", path, number) from None
+        ids.add(image_id, str(image_id), number)
+        names.add(path_key(Path(" ".join(tokens[9:]))), " ".join(tokens[9:]), number)
+        entries.append((number, tokens))
+        if index < len(lines):  # the last pose line may end the file without its (empty) POINTS2D line
+            _check_points_line(lines[index], path, index + 1, number, intrinsics)
+        index += 1
+    if not entries:
+        raise SceneFormatError("no images in file", path)
+    _check_count(lines, "images", len(entries), path)
+    return entries
 
 
 def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> SceneRecord:
@@ -139,29 +228,7 @@ def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> S
     image_dir = Path(image_dir)
     cameras_file, images_file = model_dir / "cameras.txt", model_dir / "images.txt"
     intrinsics = _read_cameras(cameras_file)
-    # As COLMAP reads it: a non-empty, non-comment line is a pose; the line right after it holds its 2D points
-    # (possibly empty) and is skipped.
-    raw = read_text(images_file).splitlines()
-    entries, number = [], 0
-    while number < len(raw):
-        text = raw[number]
-        number += 1
-        if not text.strip() or text.lstrip().startswith("#"):
-            continue
-        tokens = text.split()
-        if len(tokens) < 10:
-            raise SceneFormatError(
-                f"expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {len(tokens)} fields", images_file, number
-            )
-        try:
-            int(tokens[0]), int(tokens[8])
-        except ValueError:
-            raise SceneFormatError("IMAGE_ID and CAMERA_ID must be integers", images_file, number) from None
-        entries.append((number, tokens))
-        number += 1  # the POINTS2D line
-    if not entries:
-        raise SceneFormatError("no images in file", images_file)
-    entries.sort(key=lambda entry: int(entry[1][0]))
+    entries = sorted(_read_image_lines(images_file, intrinsics), key=lambda entry: int(entry[1][0]))
     names, cameras, paths, image_transforms, mask_transforms = [], [], [], [], []
     for number, tokens in entries:
         pose = parse_floats(tokens[1:8], images_file, number, "pose")
@@ -175,14 +242,7 @@ def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> S
         except ValueError as error:
             raise SceneFormatError(str(error), images_file, number) from None
         path = image_dir / name
-        try:
-            size = image_size(path)
-        except SceneFormatError as error:
-            raise SceneFormatError(f"{error} (named on this line)", images_file, number) from None
-        if size != (width, height):
-            raise SceneFormatError(
-                f"image {path} is {size[0]}x{size[1]} but camera {camera_id} says {width}x{height}", images_file, number
-            )
+        camera_image_size(path, images_file, number, declared=(width, height), where=f"camera {camera_id}: ")
         cameras.append(make_camera(K, R, pose[4:], width, height, images_file, number))
         names.append(name)
         paths.append(path)
@@ -196,10 +256,16 @@ def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequen
     """Write ``cameras.txt`` (one PINHOLE camera per view), ``images.txt`` and an empty ``points3D.txt``."""
     check_writable(cameras, names, "write_colmap", skew=False)
     model_dir = Path(model_dir)
-    camera_lines = ["# Camera list with one line of data per camera:", "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
+    camera_lines = [
+        "# Camera list with one line of data per camera:",
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
+        f"# Number of cameras: {len(cameras)}",
+    ]
     image_lines = [
         "# Image list with two lines of data per image:",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+        "#   POINTS2D[] as (X, Y, POINT3D_ID)",
+        f"# Number of images: {len(cameras)}, mean observations per image: 0",
     ]
     for index, (camera, name) in enumerate(zip(cameras, names, strict=True), 1):
         K = camera.K

@@ -21,18 +21,30 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import SceneFormatError
-from ._common import SceneRecord, atomic_write_text, check_writable, make_camera, read_text, undistortion_transforms
-from .images import image_size
+from ._common import (
+    SceneRecord,
+    UniqueViews,
+    atomic_write_text,
+    camera_image_size,
+    check_writable,
+    json_key_lines,
+    make_camera,
+    path_key,
+    read_json,
+    undistortion_transforms,
+)
 
 PIXEL_CENTRE_OFFSET = 0.5
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y", "k1", "k2", "p1", "p2")
 
 
-def _resolve_image(folder: Path, file_path, json_file: Path, frame: int) -> Path:
+def _resolve_image(folder: Path, file_path, json_file: Path, frame: int, line: int | None) -> Path:
     """The image a frame's ``file_path`` names (the Blender sets omit the extension)."""
     if not isinstance(file_path, str) or not file_path.strip():
-        raise SceneFormatError(f"frame {frame}: file_path must be a non-empty string, got {file_path!r}", json_file)
+        raise SceneFormatError(
+            f"frame {frame}: file_path must be a non-empty string, got {file_path!r}", json_file, line
+        )
     path = folder / file_path
     if path.is_file():
         return path
@@ -43,84 +55,88 @@ def _resolve_image(folder: Path, file_path, json_file: Path, frame: int) -> Path
     return path
 
 
-def _number(value, key: str, path: Path, frame: int | None) -> float:
+def _number(value, key: str, path: Path, frame: int | None, line: int | None = None) -> float:
     where = f"frame {frame}: " if frame is not None else ""
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise SceneFormatError(f"{where}{key} must be a finite number, got {value!r}", path)
+        raise SceneFormatError(f"{where}{key} must be a finite number, got {value!r}", path, line)
     return float(value)
+
+
+def _pixels(value, key: str, path: Path, frame: int, line: int | None) -> int:
+    number = _number(value, key, path, frame, line)
+    if number <= 0 or not number.is_integer():
+        raise SceneFormatError(f"frame {frame}: {key} must be a whole number of pixels > 0, got {value!r}", path, line)
+    return int(number)
 
 
 def read_nerf(json_file: str | Path) -> SceneRecord:
     """Read a ``transforms.json``; ``file_path`` entries are relative to its folder.
 
     Raises:
-        SceneFormatError: invalid JSON, a missing key, a non-rigid transform, a fisheye model, a missing image.
+        SceneFormatError: invalid JSON, a missing key, a non-rigid transform, a fisheye model, an image listed
+            twice, missing or of another size than w, h say.
     """
     json_file = Path(json_file)
-    try:
-        data = json.loads(read_text(json_file))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise SceneFormatError(f"not valid JSON ({error})", json_file) from None
+    text, data = read_json(json_file)
     if not isinstance(data, dict) or not isinstance(data.get("frames"), list) or not data["frames"]:
         raise SceneFormatError("expected an object with a non-empty list 'frames'", json_file)
     model = data.get("camera_model", "OPENCV")
     if model not in ("OPENCV", "PINHOLE"):
         raise SceneFormatError(f"camera_model {model!r} is not supported (OPENCV, PINHOLE)", json_file)
     shared = {key: data[key] for key in INTRINSIC_KEYS if key in data}
-    names, cameras, paths, image_transforms, mask_transforms = [], [], [], [], []
-    for index, frame in enumerate(data["frames"]):
+    lines = json_key_lines(text, "file_path", len(data["frames"]))
+    record = SceneRecord([], [], [], [], [])
+    unique = UniqueViews(json_file, "image")
+    for index, (frame, line) in enumerate(zip(data["frames"], lines, strict=True)):
         if not isinstance(frame, dict) or "file_path" not in frame or "transform_matrix" not in frame:
-            raise SceneFormatError(f"frame {index} needs 'file_path' and 'transform_matrix'", json_file)
+            raise SceneFormatError(f"frame {index} needs 'file_path' and 'transform_matrix'", json_file, line)
         intrinsics = {**shared, **{key: frame[key] for key in INTRINSIC_KEYS if key in frame}}
-        path = _resolve_image(json_file.parent, frame["file_path"], json_file, index)
-        try:
-            actual_size = image_size(path)
-        except SceneFormatError as error:
-            raise SceneFormatError(f"frame {index}: {error}", json_file) from None
-        width = int(_number(intrinsics.get("w", actual_size[0]), "w", json_file, index))
-        height = int(_number(intrinsics.get("h", actual_size[1]), "h", json_file, index))
-        if (width, height) != actual_size:
-            raise SceneFormatError(
-                f"frame {index}: {path.name} is {actual_size[0]}x{actual_size[1]} but w, h say {width}x{height}",
-                json_file,
-            )
+
+        def number(key, default=None, frame=index, line=line, intrinsics=intrinsics):
+            return _number(intrinsics.get(key, default), key, json_file, frame, line)
+
+        path = _resolve_image(json_file.parent, frame["file_path"], json_file, index, line)
+        name = (path.relative_to(json_file.parent) if path.is_relative_to(json_file.parent) else path).as_posix()
+        unique.add(path_key(path), name, line, f"frame {index}" + (f" (line {line})" if line else ""))
+        where = f"frame {index}: "
+        actual = camera_image_size(path, json_file, line, where=where)
+        width = _pixels(intrinsics.get("w", actual[0]), "w", json_file, index, line)
+        height = _pixels(intrinsics.get("h", actual[1]), "h", json_file, index, line)
+        camera_image_size(path, json_file, line, declared=(width, height), where=where)
         if "fl_x" in intrinsics:
-            fx = _number(intrinsics["fl_x"], "fl_x", json_file, index)
+            fx = number("fl_x")
         elif "camera_angle_x" in intrinsics:
-            fx = 0.5 * width / math.tan(0.5 * _number(intrinsics["camera_angle_x"], "camera_angle_x", json_file, index))
+            fx = 0.5 * width / math.tan(0.5 * number("camera_angle_x"))
         else:
-            raise SceneFormatError(f"frame {index}: no focal length (fl_x or camera_angle_x)", json_file)
+            raise SceneFormatError(f"frame {index}: no focal length (fl_x or camera_angle_x)", json_file, line)
         if "fl_y" in intrinsics:
-            fy = _number(intrinsics["fl_y"], "fl_y", json_file, index)
+            fy = number("fl_y")
         elif "camera_angle_y" in intrinsics:
-            fy = (
-                0.5 * height / math.tan(0.5 * _number(intrinsics["camera_angle_y"], "camera_angle_y", json_file, index))
-            )
+            fy = 0.5 * height / math.tan(0.5 * number("camera_angle_y"))
         else:
             fy = fx
-        cx = _number(intrinsics.get("cx", width / 2), "cx", json_file, index) - PIXEL_CENTRE_OFFSET
-        cy = _number(intrinsics.get("cy", height / 2), "cy", json_file, index) - PIXEL_CENTRE_OFFSET
+        cx = number("cx", width / 2) - PIXEL_CENTRE_OFFSET
+        cy = number("cy", height / 2) - PIXEL_CENTRE_OFFSET
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         c2w = np.asarray(frame["transform_matrix"], dtype=object)
         if c2w.shape not in ((4, 4), (3, 4)):
-            raise SceneFormatError(f"frame {index}: transform_matrix must be 4x4 or 3x4, got {c2w.shape}", json_file)
+            raise SceneFormatError(
+                f"frame {index}: transform_matrix must be 4x4 or 3x4, got {c2w.shape}", json_file, line
+            )
         c2w_gl = np.eye(4)
-        c2w_gl[:3] = [[_number(v, "transform_matrix", json_file, index) for v in row] for row in c2w[:3]]
+        c2w_gl[:3] = [[_number(v, "transform_matrix", json_file, index, line) for v in row] for row in c2w[:3]]
         c2w_cv = c2w_gl @ OPENGL_TO_OPENCV
         R = c2w_cv[:3, :3].T
         t = -R @ c2w_cv[:3, 3]
-        try:
-            camera = make_camera(K, R, t, width, height, json_file, None)
-        except SceneFormatError as error:
-            raise SceneFormatError(f"frame {index}: {error}") from None
-        distortion = [_number(intrinsics.get(key, 0.0), key, json_file, index) for key in ("k1", "k2", "p1", "p2")]
+        camera = make_camera(K, R, t, width, height, json_file, line, where=where)
+        distortion = [number(key, 0.0) for key in ("k1", "k2", "p1", "p2")]
         image_transform, mask_transform = undistortion_transforms(K, distortion, width, height)
-        names.append(path.relative_to(json_file.parent).as_posix())
-        cameras.append(camera)
-        paths.append(path)
-        image_transforms.append(image_transform)
-        mask_transforms.append(mask_transform)
-    return SceneRecord(names, cameras, paths, image_transforms, mask_transforms)
+        record.names.append(name)
+        record.cameras.append(camera)
+        record.image_paths.append(path)
+        record.image_transforms.append(image_transform)
+        record.mask_transforms.append(mask_transform)
+    return record
 
 
 def write_nerf(json_file: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
