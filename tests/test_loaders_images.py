@@ -64,7 +64,10 @@ def test_scenes_in_a_folder_whose_name_is_not_utf8_load_and_decode(tmp_path):
     write_oxford(sources / "oxford-mat", cameras, xml=False)
     write_cameras_json(sources / "calibration", cameras, NAMES)
     parent = os.fsdecode(os.fsencode(str(tmp_path)) + b"/sc\xe9ne")  # Latin-1 "scène": not valid UTF-8
-    shutil.copytree(sources, parent)
+    try:
+        shutil.copytree(sources, parent)
+    except OSError as error:  # e.g. macOS file systems accept UTF-8 names only
+        pytest.skip(f"this file system refuses a non-UTF-8 name: {error}")
     folders = sorted(os.path.join(parent, name) for name in os.listdir(parent))
     result = subprocess.run([sys.executable, "-c", LOAD_ALL, *folders], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, f"exit {result.returncode}: {result.stderr[-2000:]}"
