@@ -124,7 +124,7 @@ def load(args: argparse.Namespace):
     """The scene of ``args.scene``, its loader's notes printed."""
     from .scene import load_scene
 
-    scene = load_scene(args.scene, **({"allow_truncated": True} if args.allow_truncated else {}))
+    scene = load_scene(args.scene, allow_truncated=args.allow_truncated)
     for note in getattr(scene, "notes", []):
         print(f"scene: {note}")
     return scene
@@ -693,6 +693,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run one verb; the exit status: 0 done, 1 a write failed or an internal error, 2 bad input, 130 interrupted."""
     argv = sys.argv[1:] if argv is None else list(argv)
     install_signal_handlers()
+    if hasattr(sys.stdout, "reconfigure"):  # paths that are not valid UTF-8 print escaped instead of failing
+        sys.stdout.reconfigure(errors="backslashreplace")
     verb = argv[0] if argv else "?"
     try:
         if verb == "bench":  # every argument, options included, belongs to perf/run.py

@@ -290,14 +290,15 @@ class SyntheticScene:
         import cv2
 
         from .io.middlebury import write_middlebury
+        from .outputs import write_bytes
 
         folder = Path(folder)
         (folder / "masks").mkdir(parents=True, exist_ok=True) if masks else folder.mkdir(parents=True, exist_ok=True)
         names = [f"view{index:03d}.png" for index in range(len(self.cameras))]
         for name, image, mask in zip(names, self.views.images, self.views.masks, strict=True):
-            cv2.imwrite(str(folder / name), image[:, :, ::-1])
+            write_bytes(folder / name, cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))[1].tobytes())
             if masks:
-                cv2.imwrite(str(folder / "masks" / name), mask.astype(np.uint8) * 255)
+                write_bytes(folder / "masks" / name, cv2.imencode(".png", mask.astype(np.uint8) * 255)[1].tobytes())
         write_middlebury(folder / "synthetic_par.txt", self.cameras, names)
         return folder
 

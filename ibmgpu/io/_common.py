@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -152,20 +151,6 @@ def check_writable(cameras, names, writer: str, *, skew: bool = True) -> None:
             )
         if not skew and abs(camera.K[0, 1]) > 1e-12 * camera.K[0, 0]:
             raise InputError(f"{writer}: the camera for {name} has skew, which this format cannot hold")
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Write a text file via a temporary name in the same folder and a rename: never half-written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w") as f:
-            f.write(text)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
 
 
 def fmt(value: float) -> str:

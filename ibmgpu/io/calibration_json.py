@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import SceneFormatError
+from ..outputs import write_text
 from ._common import (
     SceneRecord,
     UniqueViews,
-    atomic_write_text,
     camera_image_size,
     json_key_lines,
     make_camera,
@@ -69,7 +69,7 @@ def write_calibration(path, calibration, image_paths, board: dict, *, right_imag
         content["right"] = _camera_block(calibration.right, right_image_paths, folder)
         content.update(R=np.asarray(calibration.R).tolist(), t=np.asarray(calibration.t).tolist())
         content["rms"] = float(calibration.rms)
-    atomic_write_text(path, json.dumps(content, indent=1))
+    write_text(path, json.dumps(content, indent=1))
 
 
 def is_calibration_file(path: Path) -> bool:

@@ -22,10 +22,10 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import InputError, SceneFormatError
+from ..outputs import write_text
 from ._common import (
     SceneRecord,
     UniqueViews,
-    atomic_write_text,
     camera_image_size,
     check_writable,
     fmt,
@@ -274,6 +274,6 @@ def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequen
         pose = [*rotation_to_quaternion(camera.R), *camera.t]
         image_lines.append(" ".join([str(index), *map(fmt, pose), str(index), name]))
         image_lines.append("")
-    atomic_write_text(model_dir / "cameras.txt", "\n".join(camera_lines) + "\n")
-    atomic_write_text(model_dir / "images.txt", "\n".join(image_lines) + "\n")
-    atomic_write_text(model_dir / "points3D.txt", "# 3D point list (empty: written by ibmgpu)\n")
+    write_text(model_dir / "cameras.txt", "\n".join(camera_lines) + "\n")
+    write_text(model_dir / "images.txt", "\n".join(image_lines) + "\n")
+    write_text(model_dir / "points3D.txt", "# 3D point list (empty: written by ibmgpu)\n")

@@ -12,10 +12,10 @@ from pathlib import Path
 
 from ..camera import Camera
 from ..errors import InputError, SceneFormatError
+from ..outputs import write_text
 from ._common import (
     SceneRecord,
     UniqueViews,
-    atomic_write_text,
     camera_image_size,
     check_writable,
     fmt,
@@ -126,4 +126,4 @@ def write_middlebury(par_file: str | Path, cameras: Sequence[Camera], names: Seq
             raise InputError(f"write_middlebury: image name {name!r} contains white space, which the format forbids")
         numbers = [*camera.K.ravel(), *camera.R.ravel(), *camera.t]
         lines.append(" ".join([name, *map(fmt, numbers)]))
-    atomic_write_text(par_file, "\n".join(lines) + "\n")
+    write_text(par_file, "\n".join(lines) + "\n")

@@ -21,10 +21,10 @@ import numpy as np
 
 from ..camera import Camera
 from ..errors import SceneFormatError
+from ..outputs import write_text
 from ._common import (
     SceneRecord,
     UniqueViews,
-    atomic_write_text,
     camera_image_size,
     check_writable,
     json_key_lines,
@@ -160,4 +160,4 @@ def write_nerf(json_file: str | Path, cameras: Sequence[Camera], names: Sequence
                 "transform_matrix": c2w_gl.tolist(),
             }
         )
-    atomic_write_text(json_file, json.dumps({"camera_model": "OPENCV", "frames": frames}, indent=2) + "\n")
+    write_text(json_file, json.dumps({"camera_model": "OPENCV", "frames": frames}, indent=2) + "\n")
