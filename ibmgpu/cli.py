@@ -153,8 +153,19 @@ def execution(args: argparse.Namespace):
     return Execution(backend=args.backend, device=args.device, progress=not args.quiet, log=log)
 
 
+def options_from(args: argparse.Namespace, options_class) -> dict:
+    """The parsed values of an options dataclass's fields (each option's ``dest`` is the field's name)."""
+    return {
+        field.name: getattr(args, field.name)
+        for field in dataclasses.fields(options_class)
+        if hasattr(args, field.name)
+    }
+
+
 def hull_options(args: argparse.Namespace) -> dict:
-    return dict(conservative=args.conservative, outside=args.outside, min_views=args.min_views)
+    from .visual_hull import HullOptions
+
+    return options_from(args, HullOptions)
 
 
 def print_hull(run) -> None:
@@ -218,6 +229,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_photo(args: argparse.Namespace) -> int:
     """Voxel colouring (``color``) or space carving (``carve``), then the outputs and a rendering."""
+    from .photo import ConsistencyOptions
     from .pipelines import scene_files, scene_photo, write_volume
 
     out = check_output(args.out, VOLUME_SUFFIXES)
@@ -227,16 +239,9 @@ def cmd_photo(args: argparse.Namespace) -> int:
     scene = load(args)
     check_outputs({"--out": out, "--render": render}, scene_files(scene))
     run = scene_photo(
-        scene,
-        verb=args.verb,
-        max_rounds=args.max_rounds,
-        test=args.test,
-        threshold=args.threshold,
-        noise=args.noise,
-        min_ncc=args.min_ncc,
-        min_views=args.min_views,
+        scene, verb=args.verb, max_rounds=args.max_rounds, **options_from(args, ConsistencyOptions),
         **hull_arguments(args, scene),
-    )
+    )  # fmt: skip
     if run.report is not None:
         for round_index, direction, tested, carved in run.report.passes:
             print(f"  round {round_index} sweep {direction}: tested {tested}, carved {carved}")
@@ -256,7 +261,7 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     from .mesh import save_points
     from .pipelines import scene_files, scene_stereo
     from .render import save_png
-    from .stereo import colour_depth, write_pfm
+    from .stereo import FusionOptions, PlaneSweepOptions, colour_depth, write_pfm
 
     out = check_output(args.out, (".ply",) if args.fuse else (".pfm", ".png", ".ply"))
     scene = load(args)
@@ -266,9 +271,7 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     sources = parse_views(args.sources, n_used, "--sources")
     if not args.fuse and not 0 <= args.ref < n_used:
         raise InputError(f"--ref {args.ref} does not exist: the views used are 0..{n_used - 1}")
-    fuse = None
-    if args.fuse:
-        fuse = dict(min_agree=args.min_agree, tolerance=args.tolerance, min_confidence=args.min_confidence)
+    fuse = options_from(args, FusionOptions) if args.fuse else None
     run = scene_stereo(
         scene,
         refs=None if args.fuse else [args.ref],
@@ -279,13 +282,10 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         depth_range=None if args.depth_range is None else tuple(args.depth_range),
         fuse=fuse,
         execution=execution(args),
-        n_planes=args.planes,
-        cost=args.cost,
-        window=args.window,
-        smoothness=None if args.sgm is None else tuple(args.sgm),
+        **options_from(args, PlaneSweepOptions),
     )
-    sgm = f", SGM p1={args.sgm[0]} p2={args.sgm[1]}" if args.sgm else ""
-    print(f"{len(run.maps)} depth map(s), {args.planes} planes, {args.cost} w{args.window}{sgm}, {run.seconds:.2f} s")
+    sgm = f", SGM p1={args.smoothness[0]} p2={args.smoothness[1]}" if args.smoothness else ""
+    print(f"{len(run.maps)} depth map(s), {args.n_planes} planes, {args.cost} w{args.window}{sgm}, {run.seconds:.2f} s")
     if run.fused is not None:
         points, colours, reprojection = run.fused
         save_points(points, out, colours)
@@ -305,24 +305,17 @@ def cmd_stereo(args: argparse.Namespace) -> int:
 
 def cmd_graphcut(args: argparse.Namespace) -> int:
     """Silhouettes -> visual hull -> volumetric graph cut (Vogiatzis et al.) -> mesh coloured from the views."""
-    from .pipelines import scene_files, scene_graphcut, write_volume
+    from .graphcut import GraphCutOptions
+    from .pipelines import scene_files, scene_graphcut, scene_hull, write_volume
 
     out = check_output(args.out, VOLUME_SUFFIXES)
     render = check_output(args.render, (".png",), "--render") if args.render else None
     scene = load(args)
     check_outputs({"--out": out, "--render": render}, scene_files(scene))
-    hull_run, result = scene_graphcut(
-        scene,
-        hull=hull_options(args),
-        offset=args.offset,
-        balloon=args.balloon,
-        sigma=args.sigma,
-        max_angle_deg=args.max_angle,
-        max_pair_angle_deg=args.pair_angle,
-        connectivity=args.connectivity,
-        octree=args.octree,
-        **hull_arguments(args, scene),
-    )
+    options = GraphCutOptions(**options_from(args, GraphCutOptions))
+    options.validate()  # before the hull: a bad option is known now
+    hull_run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
+    result = scene_graphcut(hull_run, options, execution=execution(args))
     print_hull(hull_run)
     stages = ", ".join(f"{name} {seconds:.2f} s" for name, seconds in result.timings.items())
     print(
@@ -628,10 +621,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("--sources", str, None, "source views, e.g. 1,2 (default: the two nearest cameras)"),
         ("--depth-range", _finite, None, "plane depths (default: the box from the silhouettes or --bbox)", 2,
          ("NEAR", "FAR")),
-        ("--planes", _int_at_least(2), sweep["n_planes"], "planes, uniform in inverse depth"),
+        ("--planes=n_planes", _int_at_least(2), sweep["n_planes"], "planes, uniform in inverse depth"),
         ("--cost", ("sssd", "ssad", "sncc"), sweep["cost"], "matching cost"),
         ("--window", positive, sweep["window"], "odd window side, pixels"),
-        ("--sgm", _finite, None, "semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 for sncc)",
+        ("--sgm=smoothness", _finite, None, "semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 "
+         "for sncc)",
          2, ("P1", "P2")),
         ("--fuse", bool, False, "every view as reference, fused into coloured points"),
         ("--min-agree", positive, fusion["min_agree"], "fusion: other depth maps that must agree"),
@@ -650,8 +644,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("--offset", _finite, None, "depth of the inner surface below the hull (world units; default: a quarter of "
          "the hull's deepest voxel)"),
         ("--sigma", _finite, cut["sigma"], "NCC -> cost sharpness"),
-        ("--max-angle", _finite, cut["max_angle_deg"], "views within this angle of the hull normal, degrees"),
-        ("--pair-angle", _finite, cut["max_pair_angle_deg"], "correlate views within this angle, degrees"),
+        ("--max-angle=max_angle_deg", _finite, cut["max_angle_deg"], "views within this angle of the hull normal, °"),
+        ("--pair-angle=max_pair_angle_deg", _finite, cut["max_pair_angle_deg"], "correlate views within this angle, °"),
         ("--connectivity", (6, 26), cut["connectivity"], "edges per voxel (26: Cauchy-Crofton weights)"),
         ("--render", str, None, "also write a PNG: the hull and the cut seen from view 0, and its image"),
         ("--out", str, None, volume_out),

@@ -343,28 +343,22 @@ def graph_cut_energy(
 
 
 def volumetric_graph_cut(
-    cameras: Sequence[Camera],
-    images,
-    hull: Volume,
-    options: GraphCutOptions,
-    *,
-    backend: str = "auto",
-    device: str = "cpu",
-    progress: Callable[[str], None] | None = None,
+    cameras: Sequence[Camera], images, hull: Volume, options: GraphCutOptions, **setup
 ) -> GraphCutResult:
-    """The minimum-energy solid between the hull and its inner offset surface.
+    """The minimum-energy solid between the hull and its inner offset surface: :func:`graph_cut_energy`, then
+    :func:`minimum_cut`.
 
     Args:
         cameras, images: V calibrated RGB views (one size). hull: the visual hull (e.g. :func:`visual_hull`).
-        options: see :class:`GraphCutOptions`. progress: called with each stage's name
-            (:data:`GRAPH_CUT_STAGES`) as it starts.
+        options: see :class:`GraphCutOptions`. setup: ``backend``, ``device`` and ``progress`` (called with each
+            stage's name, :data:`GRAPH_CUT_STAGES`, as it starts), as for :func:`graph_cut_energy`.
 
     Raises:
         ValueError: bad options, an empty hull, an offset as thick as the hull; MemoryBudgetError.
     """
-    energy = graph_cut_energy(cameras, images, hull, options, backend=backend, device=device, progress=progress)
+    energy = graph_cut_energy(cameras, images, hull, options, **setup)
     timings = dict(energy.timings)
-    with _Stages(progress, timings)("max-flow"):
+    with _Stages(setup.get("progress"), timings)("max-flow"):
         inside, flow = minimum_cut(energy)
     cut_value = cut_energy(inside, energy.weights, energy.offsets, energy.band, energy.balloon_per_voxel)
     crop = (slice(1, -1),) * 3

@@ -401,56 +401,33 @@ def scene_stereo(
     return run
 
 
-def scene_graphcut(
-    scene: Scene,
-    *,
-    resolution: int,
-    silhouettes: SilhouetteOptions,
-    hull: dict | None = None,
-    views: Sequence[int] | None = None,
-    bbox: Sequence[float] | None = None,
-    octree: bool = False,
-    execution: Execution = DEFAULT_EXECUTION,
-    **graphcut_options,
-):
-    """The visual hull (:func:`scene_hull`), then the volumetric graph cut (Vogiatzis et al.) inside it.
+def scene_graphcut(hull_run: HullRun, options, *, execution: Execution = DEFAULT_EXECUTION):
+    """The volumetric graph cut (Vogiatzis et al.) inside a scene's visual hull (from :func:`scene_hull`).
 
     Args:
-        hull: fields of :class:`ibmgpu.visual_hull.HullOptions`. graphcut_options: fields of
-            :class:`ibmgpu.graphcut.GraphCutOptions`.
+        hull_run: the hull and the views it came from. options: :class:`ibmgpu.graphcut.GraphCutOptions`.
 
     Returns:
-        (:class:`HullRun`, :class:`ibmgpu.graphcut.GraphCutResult`).
+        :class:`ibmgpu.graphcut.GraphCutResult`.
     """
-    from .graphcut import GRAPH_CUT_STAGES, GraphCutOptions, volumetric_graph_cut
+    from .graphcut import GRAPH_CUT_STAGES, volumetric_graph_cut
 
-    backend, device, progress = execution.backend, execution.device, execution.progress
-    options = GraphCutOptions(**graphcut_options)
-    options.validate()
-    hull_run = scene_hull(
-        scene,
-        resolution=resolution,
-        silhouettes=silhouettes,
-        views=views,
-        bbox=bbox,
-        octree=octree,
-        execution=execution,
-        **(hull or {}),
-    )
-    stages = bar(progress, "graph cut", "stage", len(GRAPH_CUT_STAGES))
+    stages = bar(execution.progress, "graph cut", "stage", len(GRAPH_CUT_STAGES))
 
     def on_stage(stage: str) -> None:
         if stages is not None:
             stages.update(GRAPH_CUT_STAGES.index(stage) - stages.n)  # the stages before this one are done
             stages.set_postfix_str(stage)
 
-    images = [hull_run.scene.images[v] for v in range(len(hull_run.scene))]
+    scene = hull_run.scene
+    images = [scene.images[v] for v in range(len(scene))]
     result = volumetric_graph_cut(
-        hull_run.scene.cameras, images, hull_run.volume, options, backend=backend, device=device, progress=on_stage
-    )
+        scene.cameras, images, hull_run.volume, options, backend=execution.backend, device=execution.device,
+        progress=on_stage,
+    )  # fmt: skip
     if stages is not None:
         stages.close()
-    return hull_run, result
+    return result
 
 
 def scene_files(scene: Scene) -> list:

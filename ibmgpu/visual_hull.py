@@ -205,27 +205,20 @@ def top_cell_size(shape: tuple[int, int, int], top_cells: int = 4) -> int:
 
 
 def visual_hull_octree(
-    cameras: Sequence[Camera],
-    masks,
-    grid: VoxelGrid,
-    *,
-    backend: str = "auto",
-    device: str = "cpu",
-    conservative: bool = False,
-    outside: Outside = "keep",
-    min_views: int = 1,
-    progress=None,
-) -> OctreeHull:
+    cameras: Sequence[Camera], masks, grid: VoxelGrid, *, progress=None, backend: str = "auto", device: str = "cpu",
+    **options,
+) -> OctreeHull:  # fmt: skip
     """The visual hull by octree subdivision (Szeliski 1993); the result equals :func:`visual_hull`'s dense one.
 
     Args:
+        cameras, masks, grid, backend, device: as for :func:`visual_hull`. options: fields of :class:`HullOptions`.
         progress: optional callable ``progress(level_cell_size, n_cells)`` called before each level.
 
     Returns:
         An :class:`OctreeHull` (sparse; ``.to_volume()`` for a dense :class:`Volume`).
     """
     cameras, grid = check_cameras(cameras, "the visual hull"), require_grid(grid)
-    options = HullOptions(conservative, outside, min_views)
+    options = HullOptions(**options)
     name, views = _prepare(cameras, masks, grid, options, backend, device, footprints=True)
     classify = backends.resolve("classify_cells", name, device)
     finest = backends.resolve("hull_voxels", name, device)
@@ -259,7 +252,9 @@ def visual_hull_octree(
         if progress is not None:
             progress(1, len(voxels))
         tested.append(len(voxels))
-        kept = _as_bool(finest(views, voxels, active, seen, conservative=conservative, **options.kernel_arguments()))
+        kept = _as_bool(
+            finest(views, voxels, active, seen, conservative=options.conservative, **options.kernel_arguments())
+        )
         voxels = voxels[kept]
     hull = OctreeHull(grid, inside, voxels, tested)
     _require_nonempty(hull.n_occupied, grid, options)

@@ -222,54 +222,28 @@ def test_stdout_holds_only_the_tools_output(sphere, tmp_path):
     assert "[Taichi]" not in out and out.splitlines()[-1].startswith("wrote ")
 
 
+def hull_of(folder, out, *options) -> int:
+    """``ibmgpu hull FOLDER --resolution 16 --out OUT --quiet OPTIONS`` in-process: the exit status."""
+    return main(["hull", str(folder), "--resolution", "16", "--out", str(out), "--quiet", *options])
+
+
 def test_default_silhouettes_fit_the_backdrop(shared_data, tmp_path, capsys):
     """The Oxford dinosaur is on a blue backdrop: the automatic choice is the chroma key, and its hull matches the
     bounds the data's README gives for chroma-keyed silhouettes (within 2 voxels of a 16-voxel grid)."""
     out = tmp_path / "h.npz"
-    assert (
-        main(
-            [
-                "hull",
-                str(shared_data / "oxford_dinosaur"),
-                "--resolution",
-                "16",
-                "--out",
-                str(out),
-                "--quiet",
-                "--backend",
-                "taichi",
-            ]
-        )
-        == 0
-    )
+    assert hull_of(shared_data / "oxford_dinosaur", out) == 0
     assert "silhouettes: chroma (automatic" in capsys.readouterr().out
     volume = ibmgpu.Volume.load(out)
     lo, hi = volume.occupied_bbox()
     published = np.array([[-0.042, -0.079, -0.72], [0.038, 0.022, -0.538]])
     assert np.all(np.abs(np.stack([lo, hi]) - published) <= 2 * volume.grid.voxel_size), (lo, hi)
     # threshold silhouettes cannot work there: refused with the method that fits
-    assert (
-        main(
-            [
-                "hull",
-                str(shared_data / "oxford_dinosaur"),
-                "--resolution",
-                "16",
-                "--silhouettes",
-                "threshold",
-                "--out",
-                str(out.with_name("t.npz")),
-                "--quiet",
-            ]
-        )
-        == 2
-    )
+    assert hull_of(shared_data / "oxford_dinosaur", tmp_path / "t.npz", "--silhouettes", "threshold") == 2
     err = capsys.readouterr().err
-    assert "chroma" in err and not out.with_name("t.npz").exists()
+    assert "chroma" in err and not (tmp_path / "t.npz").exists()
 
 
 def test_the_good_silhouette_list_is_used(shared_data, tmp_path, capsys):
-    out = tmp_path / "h.npz"
-    assert main(["hull", str(shared_data / "dinoSparseRing"), "--resolution", "24", "--out", str(out), "--quiet"]) == 0
+    assert hull_of(shared_data / "dinoSparseRing", tmp_path / "h.npz") == 0
     printed = capsys.readouterr().out
     assert "good silhouettes" in printed and "15 views" in printed

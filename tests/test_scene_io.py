@@ -26,12 +26,17 @@ def assert_same_cameras(loaded, cameras):
         assert a.image_size == b.image_size
 
 
+def written_scene(folder, writer, file_name: str, cameras, names):
+    """Blank images for ``names`` in ``folder``, the cameras written by ``writer`` to ``file_name``, loaded back."""
+    write_blank_images(folder, names, cameras)
+    writer(folder / file_name, cameras, names)
+    return ibmgpu.load_scene(folder)
+
+
 def test_middlebury_round_trip_is_exact(tmp_path):
     cameras = make_cameras()
     names = [f"im{i}.png" for i in range(len(cameras))]
-    write_blank_images(tmp_path, names, cameras)
-    write_middlebury(tmp_path / "x_par.txt", cameras, names)
-    scene = ibmgpu.load_scene(tmp_path)
+    scene = written_scene(tmp_path, write_middlebury, "x_par.txt", cameras, names)
     assert scene.format == "middlebury" and scene.names == names and scene.masks is None
     for a, b in zip(scene.cameras, cameras, strict=True):
         assert np.array_equal(a.P, b.P)
@@ -89,9 +94,7 @@ def test_colmap_distortion_is_undone_on_load(tmp_path):
 def test_nerf_round_trip_and_conventions(tmp_path):
     cameras = make_cameras()
     names = [f"train/r_{i}.png" for i in range(len(cameras))]
-    write_blank_images(tmp_path, names, cameras)
-    write_nerf(tmp_path / "transforms.json", cameras, names)
-    scene = ibmgpu.load_scene(tmp_path)
+    scene = written_scene(tmp_path, write_nerf, "transforms.json", cameras, names)
     assert scene.format == "nerf"
     assert_same_cameras(scene.cameras, cameras)
     # by hand: an OpenGL camera at (0, 0, 5) with identity rotation looks down -z, y up

@@ -13,17 +13,7 @@ from pathlib import Path
 from ..camera import Camera
 from ..errors import InputError, SceneFormatError
 from ..outputs import write_text
-from ._common import (
-    SceneRecord,
-    UniqueViews,
-    camera_image_size,
-    check_writable,
-    fmt,
-    make_camera,
-    parse_floats,
-    path_key,
-    read_text,
-)
+from . import _common as common
 
 FIELDS_PER_LINE = 22  # name + 9 K + 9 R + 3 t
 PAR_SUFFIX = "_par.txt"
@@ -31,10 +21,10 @@ SILHOUETTE_SUFFIX = "_good_silhouette_images.txt"
 
 
 def _content_lines(path: Path) -> list[tuple[int, str]]:
-    return [(number, text) for number, text in enumerate(read_text(path).splitlines(), 1) if text.strip()]
+    return [(number, text) for number, text in enumerate(common.read_text(path).splitlines(), 1) if text.strip()]
 
 
-def read_middlebury(par_file: str | Path) -> SceneRecord:
+def read_middlebury(par_file: str | Path) -> common.SceneRecord:
     """Read a ``*_par.txt``; images are looked up beside it, and so is its good-silhouette list.
 
     Raises:
@@ -64,22 +54,22 @@ def read_middlebury(par_file: str | Path) -> SceneRecord:
             last,
         )
     names, cameras, paths = [], [], []
-    unique = UniqueViews(par_file, "image name")
+    unique = common.UniqueViews(par_file, "image name")
     for number, text in records:
         tokens = text.split()
         if len(tokens) != FIELDS_PER_LINE:
             raise SceneFormatError(
                 f"expected {FIELDS_PER_LINE} fields (name, 9 K, 9 R, 3 t), got {len(tokens)}", par_file, number
             )
-        values = parse_floats(tokens[1:], par_file, number, "camera parameters")
+        values = common.parse_floats(tokens[1:], par_file, number, "camera parameters")
         image_path = par_file.parent / tokens[0]
-        unique.add(path_key(image_path), tokens[0], number)
-        width, height = camera_image_size(image_path, par_file, number)
+        unique.add(common.path_key(image_path), tokens[0], number)
+        width, height = common.camera_image_size(image_path, par_file, number)
         K, R, t = values[:9].reshape(3, 3), values[9:18].reshape(3, 3), values[18:]
-        cameras.append(make_camera(K, R, t, width, height, par_file, number))
+        cameras.append(common.make_camera(K, R, t, width, height, par_file, number))
         names.append(tokens[0])
         paths.append(image_path)
-    record = SceneRecord(names, cameras, paths)
+    record = common.SceneRecord(names, cameras, paths)
     stem = par_file.name[: -len(PAR_SUFFIX)] if par_file.name.endswith(PAR_SUFFIX) else par_file.stem
     silhouette_file = par_file.with_name(stem + SILHOUETTE_SUFFIX)
     if silhouette_file.is_file():
@@ -99,13 +89,13 @@ def read_silhouette_list(path: Path, image_paths: Sequence[Path]) -> list[int]:
     Raises:
         SceneFormatError: an empty list, a line that is not one name, a name not in the par file or listed twice.
     """
-    index = {path_key(p): i for i, p in enumerate(image_paths)}
-    views, unique = [], UniqueViews(path, "image name")
+    index = {common.path_key(p): i for i, p in enumerate(image_paths)}
+    views, unique = [], common.UniqueViews(path, "image name")
     for number, text in _content_lines(path):
         if len(text.split()) != 1:
             raise SceneFormatError(f"expected one image name per line, got {text.strip()!r}", path, number)
         name = text.strip()
-        key = path_key(path.parent / name)
+        key = common.path_key(path.parent / name)
         if key not in index:
             raise SceneFormatError(
                 f"{name} is not an image of the par file: list only images it names, or remove this line", path, number
@@ -119,11 +109,11 @@ def read_silhouette_list(path: Path, image_paths: Sequence[Path]) -> list[int]:
 
 def write_middlebury(par_file: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
     """Write cameras as a ``*_par.txt`` (full float64 precision), atomically."""
-    check_writable(cameras, names, "write_middlebury")
+    common.check_writable(cameras, names, "write_middlebury")
     lines = [str(len(cameras))]
     for name, camera in zip(names, cameras, strict=True):
         if any(c.isspace() for c in name):
             raise InputError(f"write_middlebury: image name {name!r} contains white space, which the format forbids")
         numbers = [*camera.K.ravel(), *camera.R.ravel(), *camera.t]
-        lines.append(" ".join([name, *map(fmt, numbers)]))
+        lines.append(" ".join([name, *map(common.fmt, numbers)]))
     write_text(par_file, "\n".join(lines) + "\n")
