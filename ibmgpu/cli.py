@@ -13,6 +13,7 @@ import argparse
 import dataclasses
 import importlib.metadata
 import importlib.resources
+import inspect
 import os
 import platform
 import sys
@@ -518,7 +519,7 @@ def add_options(parser, *rows: tuple) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from .graphcut import GraphCutOptions
-    from .photo import ConsistencyOptions
+    from .photo import ConsistencyOptions, space_carving
     from .silhouettes import SilhouetteOptions
     from .stereo import FusionOptions, PlaneSweepOptions
     from .visual_hull import HullOptions
@@ -530,6 +531,7 @@ def build_parser() -> argparse.ArgumentParser:
     sweep, fusion = _defaults(PlaneSweepOptions), _defaults(FusionOptions)
     cut, silhouette = _defaults(GraphCutOptions), _defaults(SilhouetteOptions)
     positive, whole = _int_at_least(1), _int_at_least(0)
+    max_rounds = inspect.signature(space_carving).parameters["max_rounds"].default
     methods = ("auto", "masks", "threshold", "chroma", "background")
 
     def verb(name: str, description: str, run) -> argparse.ArgumentParser:
@@ -603,7 +605,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("--noise", _finite, photo["noise"], "image noise, levels (--test noise)"),
             ("--min-ncc", _finite, photo["min_ncc"], "correlation needed by --test ncc (-1..1)"),
             ("--min-views", positive, photo["min_views"], "judge a voxel only when this many views see it"),
-            ("--max-rounds", positive, 20, "carving: rounds of six sweeps at most"),
+            ("--max-rounds", positive, max_rounds, "carving: rounds of six sweeps at most"),
             ("--points", bool, False, "write the coloured voxels as PLY points"),
             ("--smooth", whole, 0, "Taubin smoothing iterations of a mesh"),
             ("--render", str, None, "also write a PNG of the result seen from view 0"),
