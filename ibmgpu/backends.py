@@ -98,6 +98,7 @@ def _taichi(kind: str):
     """Start (or switch) Taichi on 'cpu' or 'cuda'; the only place ``ti.init`` is called."""
     global _taichi_arch
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "false")  # its banner would go to stdout, the tool's output
+    os.environ.setdefault("TI_ENABLE_PYBUF", "0")  # no "Graphical python shell detected" when stdout is wrapped
     try:
         import taichi as ti
     except ImportError as error:

@@ -10,12 +10,14 @@ known then; an output is never half-written, never one of the run's inputs; Ctrl
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import importlib.metadata
 import importlib.resources
 import inspect
 import os
 import platform
+import re
 import sys
 import traceback
 from pathlib import Path
@@ -25,12 +27,15 @@ import numpy as np
 from . import backends
 from .errors import BackendUnavailableError, InputError, MemoryBudgetError
 from .mesh import MESH_SUFFIXES
-from .outputs import check_output, check_outputs, install_signal_handlers, report_write_error
+from .outputs import WriteError, check_output, check_outputs, install_signal_handlers, report_write_error
 
 DEMO_SCENE = "dinoSparseRing"
 # The published tight bounding box of the bundled dino (its README.txt).
 DEMO_BBOX = ((-0.061897, -0.018874, -0.057845), (0.010897, 0.068227, 0.015495))
 VOLUME_SUFFIXES = (".npz", *MESH_SUFFIXES)
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+MAX_BOARD = 100  # inner corners along one side of a chessboard
+MAX_SMOOTHING = 1000  # Taubin iterations: more takes hours and shrinks the mesh (Taubin is not volume-preserving)
 
 
 def bundled_scene_path(name: str = DEMO_SCENE) -> Path:
@@ -84,26 +89,23 @@ def parse_views(text: str | None, n_views: int, option: str = "--views") -> list
     """``"0,3,5"`` or ``"0-7,9"`` -> view indices (checked against the scene; ranges ascending, no repeats)."""
     if text is None:
         return None
-    views = []
+    views: list[int] = []
     for part in text.split(","):
         try:
-            if "-" in part.strip().lstrip("-"):
-                first, last = (int(x) for x in part.split("-"))
-                if last < first:
-                    raise InputError(f"{option} {text!r}: the range {part} runs backwards; write {last}-{first}")
-                views.extend(range(first, last + 1))
-            else:
-                views.append(int(part))
-        except ValueError as error:
-            if isinstance(error, InputError):
-                raise
+            first, _, last = part.strip().partition("-") if not part.strip().startswith("-") else (part, "", "")
+            first, last = int(first), int(last or first)
+        except ValueError:
             raise InputError(f"{option} must be a list like 0,3,5 or 0-7, got {text!r}") from None
-    bad = [v for v in views if not 0 <= v < n_views]
-    if bad:
-        raise InputError(f"{option} {bad} do not exist: the scene has views 0..{n_views - 1}")
+        if last < first:
+            raise InputError(f"{option} {text!r}: the range {part} runs backwards; write {last}-{first}")
+        if first < 0 or last >= n_views:  # checked before the range is expanded: 0-100000000 is one bad range
+            raise InputError(f"{option} {part.strip()} does not exist: the scene has views 0..{n_views - 1}")
+        views.extend(range(first, last + 1))
     repeated = sorted({v for v in views if views.count(v) > 1})
     if repeated:
-        raise InputError(f"{option} {text!r} names views {repeated} more than once")
+        raise InputError(
+            f"{option} {text!r} names views {repeated[:5]}{'...' if len(repeated) > 5 else ''} more than once"
+        )
     return views
 
 
@@ -122,13 +124,23 @@ def silhouette_options(args: argparse.Namespace):
 
 
 def load(args: argparse.Namespace):
-    """The scene of ``args.scene``, its loader's notes printed."""
+    """The scene of ``args.scene``, its loader's notes printed (the backend and device are checked first)."""
     from .scene import load_scene
 
+    backends.choose_backend(args.backend, args.device)
     scene = load_scene(args.scene, allow_truncated=args.allow_truncated)
     for note in getattr(scene, "notes", []):
         print(f"scene: {note}")
     return scene
+
+
+def run_inputs(args: argparse.Namespace, scene) -> list[Path]:
+    """Every file the run reads: the scene's (images, masks, camera files) and ``--background`` frames."""
+    from .io.images import folder_images
+    from .pipelines import scene_files
+
+    background = getattr(args, "background", None)
+    return scene_files(scene) + (folder_images(background) if background else [])
 
 
 def log(message: str) -> None:
@@ -190,11 +202,11 @@ def write_hull(run, outputs: list[Path], args: argparse.Namespace) -> None:
 
 
 def cmd_hull(args: argparse.Namespace) -> int:
-    from .pipelines import scene_files, scene_hull
+    from .pipelines import scene_hull
 
     out = check_output(args.out, VOLUME_SUFFIXES)
     scene = load(args)
-    check_outputs({"--out": out}, scene_files(scene))
+    check_outputs({"--out": out}, run_inputs(args, scene))
     run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
     print_hull(run)
     write_hull(run, [out], args)
@@ -203,7 +215,7 @@ def cmd_hull(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """Reconstruct the bundled dinoSparseRing (its silhouette recipe) into a mesh and a grid."""
-    from .pipelines import scene_files, scene_hull
+    from .pipelines import scene_hull
 
     out_dir = Path(args.out)
     if out_dir.exists() and not out_dir.is_dir():
@@ -214,15 +226,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     args.scene = args.scene or bundled_scene_path()
     scene = load(args)
     print(scene)
+    created = [p for p in (out_dir, *out_dir.parents) if not p.exists()]
     out_dir.mkdir(parents=True, exist_ok=True)
-    outputs = [
-        check_output(out_dir / "dino_hull.ply", MESH_SUFFIXES),
-        check_output(out_dir / "dino_hull.npz", (".npz",)),
-    ]
-    check_outputs({"--out (mesh)": outputs[0], "--out (grid)": outputs[1]}, scene_files(scene))
-    run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
-    print_hull(run)
-    write_hull(run, outputs, args)
+    try:
+        outputs = [
+            check_output(out_dir / "dino_hull.ply", MESH_SUFFIXES),
+            check_output(out_dir / "dino_hull.npz", (".npz",)),
+        ]
+        check_outputs({"--out (mesh)": outputs[0], "--out (grid)": outputs[1]}, run_inputs(args, scene))
+        run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
+        print_hull(run)
+        write_hull(run, outputs, args)
+    except BaseException:
+        for folder in created:  # leave no empty folders behind (innermost first)
+            with contextlib.suppress(OSError):
+                folder.rmdir()
+        raise
     if args.scene == bundled_scene_path():
         print(f"published tight box of the dino: {list(DEMO_BBOX[0])} - {list(DEMO_BBOX[1])}")
     return 0
@@ -231,14 +250,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_photo(args: argparse.Namespace) -> int:
     """Voxel colouring (``color``) or space carving (``carve``), then the outputs and a rendering."""
     from .photo import ConsistencyOptions
-    from .pipelines import scene_files, scene_photo, write_volume
+    from .pipelines import scene_photo, write_volume
 
     out = check_output(args.out, VOLUME_SUFFIXES)
     if args.points and out.suffix.lower() != ".ply":
         raise InputError("--points writes a .ply point cloud")
     render = check_output(args.render, (".png",), "--render") if args.render else None
     scene = load(args)
-    check_outputs({"--out": out, "--render": render}, scene_files(scene))
+    check_outputs({"--out": out, "--render": render}, run_inputs(args, scene))
     run = scene_photo(
         scene, verb=args.verb, max_rounds=args.max_rounds, **options_from(args, ConsistencyOptions),
         **hull_arguments(args, scene),
@@ -260,13 +279,13 @@ def cmd_photo(args: argparse.Namespace) -> int:
 def cmd_stereo(args: argparse.Namespace) -> int:
     """Plane sweep for one reference view (depth map or its points), or fused points over all views."""
     from .mesh import save_points
-    from .pipelines import scene_files, scene_stereo
+    from .pipelines import scene_stereo
     from .render import save_png
     from .stereo import FusionOptions, PlaneSweepOptions, colour_depth, write_pfm
 
     out = check_output(args.out, (".ply",) if args.fuse else (".pfm", ".png", ".ply"))
     scene = load(args)
-    check_outputs({"--out": out}, scene_files(scene))
+    check_outputs({"--out": out}, run_inputs(args, scene))
     views = parse_views(args.views, len(scene))
     n_used = len(scene) if views is None else len(views)
     sources = parse_views(args.sources, n_used, "--sources")
@@ -307,12 +326,12 @@ def cmd_stereo(args: argparse.Namespace) -> int:
 def cmd_graphcut(args: argparse.Namespace) -> int:
     """Silhouettes -> visual hull -> volumetric graph cut (Vogiatzis et al.) -> mesh coloured from the views."""
     from .graphcut import GraphCutOptions
-    from .pipelines import scene_files, scene_graphcut, scene_hull, write_volume
+    from .pipelines import scene_graphcut, scene_hull, write_volume
 
     out = check_output(args.out, VOLUME_SUFFIXES)
     render = check_output(args.render, (".png",), "--render") if args.render else None
     scene = load(args)
-    check_outputs({"--out": out, "--render": render}, scene_files(scene))
+    check_outputs({"--out": out, "--render": render}, run_inputs(args, scene))
     options = GraphCutOptions(**options_from(args, GraphCutOptions))
     options.validate()  # before the hull: a bad option is known now
     hull_run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
@@ -346,24 +365,31 @@ def _board_size(text: str) -> tuple[int, int]:
         columns, rows = (int(v) for v in text.lower().split("x"))
     except ValueError:
         raise InputError(f"--board must be COLUMNSxROWS inner corners, e.g. 9x6, got {text!r}") from None
-    if columns < 2 or rows < 2:
-        raise InputError(f"--board needs at least 2x2 inner corners, got {text!r}")
+    if not (2 <= columns <= MAX_BOARD and 2 <= rows <= MAX_BOARD):
+        raise InputError(f"--board needs 2..{MAX_BOARD} inner corners each way, got {text!r}")
     return columns, rows
 
 
 def _image_list(patterns: list[str]) -> list[Path]:
-    """Paths from file names, glob patterns or folders (their images, sorted)."""
+    """Paths from file names, glob patterns or folders (their images, sorted); a file named twice is an error."""
     import glob
+
+    from .io.images import folder_images
 
     paths: list[Path] = []
     for pattern in patterns:
         if Path(pattern).is_dir():
-            found = sorted(p for p in Path(pattern).iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".tif"))
+            found = folder_images(pattern)
         else:
             found = sorted(Path(p) for p in glob.glob(pattern)) or ([Path(pattern)] if Path(pattern).exists() else [])
         if not found:
             raise FileNotFoundError(f"no image matches {pattern!r}")
         paths += found
+    seen: dict[Path, Path] = {}
+    for path in paths:
+        if path.resolve() in seen:
+            raise InputError(f"{path} is given twice (also as {seen[path.resolve()]}): each view of the board once")
+        seen[path.resolve()] = path
     return paths
 
 
@@ -410,8 +436,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     out = check_output(args.out, (".json",))
     render = check_output(args.render, (".png",), "--render") if args.render else None
-    if not (np.isfinite(args.square) and args.square > 0):
-        raise InputError(f"--square must be a positive length, got {args.square}")
+    if not (np.isfinite(args.square) and 1e-9 <= args.square <= 1e9):
+        raise InputError(f"--square must be a length in 1e-9..1e9 (the unit of the poses), got {args.square}")
     columns, rows = _board_size(args.board)
     board = chessboard_points(columns, rows, args.square)
     if args.stereo:
@@ -420,6 +446,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         left_paths, right_paths = _image_list([args.stereo[0]]), _image_list([args.stereo[1]])
         if len(left_paths) != len(right_paths):
             raise InputError(f"--stereo: {len(left_paths)} left images but {len(right_paths)} right images")
+        shared = {p.resolve() for p in left_paths} & {p.resolve() for p in right_paths}
+        if shared:
+            raise InputError(f"--stereo: {len(shared)} images are both left and right (e.g. {sorted(shared)[0]})")
         paths = left_paths
     else:
         paths = _image_list(args.images)
@@ -442,6 +471,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             f"left RMS {pair.left.rms:.4f} px, right RMS {pair.right.rms:.4f} px, pair RMS {pair.rms:.4f} px; "
             f"t = {np.round(pair.t, 4).tolist()} (baseline {np.linalg.norm(pair.t):.4f} board units)"
         )
+        if pair.rms > max(1.0, 3 * max(pair.left.rms, pair.right.rms)):
+            log(
+                f"warning: the pair's RMS ({pair.rms:.2f} px) is far above each camera's: the left and right images "
+                "may not show the board at the same moments (they pair in sorted order)"
+            )
     else:
         calibration = calibrate_planar(board, left, size)
         write_calibration(out, calibration, paths, board_info)
@@ -477,17 +511,25 @@ def _defaults(options_class) -> dict:
     return {f.name: f.default for f in dataclasses.fields(options_class)}
 
 
-def _int_at_least(low: int):
+def _int_in(low: int, high: int | None = None):
+    """An argparse type: a whole number in ``[low, high]``."""
+
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be at least {low}, got {value}")
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(
+                f"must be {low}..{high}, got {value}" if high else f"must be at least {low}, got {value}"
+            )
         return value
 
     return parse
+
+
+def _int_at_least(low: int):
+    return _int_in(low)
 
 
 def _finite(text: str) -> float:
@@ -536,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def verb(name: str, description: str, run) -> argparse.ArgumentParser:
         sub = verbs.add_parser(name, help=description, description=description, formatter_class=formatter)
+        sub._negative_number_matcher = NEGATIVE_NUMBER  # "--bbox -6.2e-02 ...": a value, not an option
         sub.set_defaults(run=run)
         return sub
 
@@ -580,7 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("--outside", ("keep", "carve"), hull["outside"], "a voxel outside an image: that view says nothing "
              "(keep) or carves it"),
             ("--min-views", positive, hull["min_views"], "keep voxels seen by at least K views"),
-            ("--smooth", whole, 0, "Taubin smoothing iterations of the mesh"),
+            ("--smooth", _int_in(0, MAX_SMOOTHING), 0, "Taubin smoothing iterations of the mesh"),
             ("--no-color", bool, False, "mesh without vertex colours"),
         )  # fmt: skip
         silhouette_options(sub)
@@ -607,7 +650,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("--min-views", positive, photo["min_views"], "judge a voxel only when this many views see it"),
             ("--max-rounds", positive, max_rounds, "carving: rounds of six sweeps at most"),
             ("--points", bool, False, "write the coloured voxels as PLY points"),
-            ("--smooth", whole, 0, "Taubin smoothing iterations of a mesh"),
+            ("--smooth", _int_in(0, MAX_SMOOTHING), 0, "Taubin smoothing iterations of a mesh"),
             ("--render", str, None, "also write a PNG of the result seen from view 0"),
             ("--out", str, None, "output: .npz grid with colours, .ply / .obj / .glb mesh, or .ply points"),
         )
@@ -685,20 +728,52 @@ def _require_out(sub: argparse.ArgumentParser) -> None:
             action.required = True
 
 
+class _PipeSafe:
+    """stdout that, once the reader has gone (a closed pipe), sends the rest of the output to /dev/null."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def write(self, text: str) -> int:
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+            return len(text)
+
+    def flush(self) -> None:
+        try:
+            self._stream.flush()
+        except BrokenPipeError:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+def one_line(error: BaseException) -> str:
+    """The error's message on one line (a path may hold a newline)."""
+    return str(error).replace("\n", "\\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run one verb; the exit status: 0 done, 1 a write failed or an internal error, 2 bad input, 130 interrupted."""
     argv = sys.argv[1:] if argv is None else list(argv)
     install_signal_handlers()
     if hasattr(sys.stdout, "reconfigure"):  # paths that are not valid UTF-8 print escaped instead of failing
         sys.stdout.reconfigure(errors="backslashreplace")
+    if sys.stdout is sys.__stdout__:
+        sys.stdout = _PipeSafe(sys.stdout)  # `ibmgpu ... | head -1` must not stop the work at the second line
     verb = argv[0] if argv else "?"
     try:
         if verb == "bench":  # every argument, options included, belongs to perf/run.py
             return cmd_bench(argv[1:])
         args = build_parser().parse_args(argv)
         return args.run(args)
+    except WriteError as error:
+        return report_write_error(verb, error)
     except (InputError, BackendUnavailableError, MemoryBudgetError, FileNotFoundError) as error:
-        print(f"ibmgpu {verb}: error: {error}", file=sys.stderr)
+        print(f"ibmgpu {verb}: error: {one_line(error)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"ibmgpu {verb}: interrupted", file=sys.stderr)

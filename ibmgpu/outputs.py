@@ -24,6 +24,11 @@ from pathlib import Path
 from .errors import InputError
 
 _open_temporaries: set[Path] = set()
+NAME_MAX = 255  # bytes in a file name on the usual file systems; a temporary name needs ~12 more than its stem
+
+
+class WriteError(OSError):
+    """An output could not be written (the folder vanished, the disk is full, ...): names the destination."""
 
 
 def _umask() -> int:
@@ -48,19 +53,23 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     Example:
         ``with atomic_path("mesh.ply") as temporary: mesh.export(temporary)``
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)  # write through a link
     try:
-        descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        prefix = f".{path.stem[:64]}."
+        descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=path.suffix[:16] or ".tmp")
     except OSError as error:
-        raise OSError(error.errno, error.strerror, str(path)) from None
+        raise WriteError(error.errno, error.strerror, str(path)) from None
     os.close(descriptor)
     temporary = Path(name)
     _open_temporaries.add(temporary)
     try:
         yield temporary
-        os.chmod(temporary, _new_file_mode(path))
-        os.replace(temporary, path)
+        try:
+            os.chmod(temporary, _new_file_mode(path))
+            os.replace(temporary, path)
+        except OSError as error:
+            raise WriteError(error.errno, error.strerror, str(path)) from None
     finally:
         _open_temporaries.discard(temporary)
         temporary.unlink(missing_ok=True)
@@ -125,11 +134,18 @@ def check_output(path: str | Path, allowed: Iterable[str], option: str = "--out"
         )
     if path.is_dir():
         raise InputError(f"{option} {path}: is a folder; give a file name inside it")
+    if len(os.fsencode(path.name)) > NAME_MAX - 12:
+        raise InputError(
+            f"{option}: the file name is {len(os.fsencode(path.name))} bytes long, over the "
+            f"{NAME_MAX - 12} this tool can write atomically; use a shorter name"
+        )
     folder = path.parent
     if not folder.is_dir():
         raise InputError(f"{option} {path}: folder {folder} does not exist")
     if not os.access(folder, os.W_OK | os.X_OK):
         raise InputError(f"{option} {path}: folder {folder} is not writable")
+    if path.is_file() and not os.access(path, os.W_OK):
+        raise InputError(f"{option} {path}: the file exists and is read-only; remove it or choose another name")
     return path
 
 

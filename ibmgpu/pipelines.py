@@ -371,7 +371,8 @@ def scene_stereo(
         if masks is None and bbox is None:
             raise InputError("give a depth range (near, far), a box, or silhouettes to bound the scene")
         box = reconstruction_box(scene.cameras, masks, bbox, log=log)
-    images = [scene.images[v] for v in range(len(scene))]
+    # one reference decodes only its views (the lazy sequence); several decode every view once
+    images = scene.images if len(refs) == 1 else [scene.images[v] for v in range(len(scene))]
     maps = []
     started = time.perf_counter()
     sweeps = bar(progress and len(refs) > 1, "plane sweeps", "view", len(refs))

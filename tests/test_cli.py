@@ -66,7 +66,7 @@ def test_failed_hull_writes_nothing(tmp_path, capsys):
     assert main(["hull", str(folder), "--out", str(tmp_path / "hull.stl")]) == 2
     assert "unknown extension" in capsys.readouterr().err
     assert main(["hull", str(folder), "--views", "7", "--out", str(out)]) == 2
-    assert "--views [7] do not exist" in capsys.readouterr().err
+    assert "--views 7 does not exist" in capsys.readouterr().err
 
 
 def test_bad_scene_is_a_clear_error(tmp_path, capsys):

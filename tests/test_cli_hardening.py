@@ -88,7 +88,7 @@ def test_options_are_checked_and_blamed_by_name(sphere, tmp_path, capsys):
     cases = [
         (["hull", sphere, "--views", "5-2", "--out", tmp_path / "h.ply"], "runs backwards"),
         (["hull", sphere, "--views", "1,1", "--out", tmp_path / "h.ply"], "more than once"),
-        (["stereo", sphere, "--sources", "9", "--out", out], "--sources [9] do not exist"),
+        (["stereo", sphere, "--sources", "9", "--out", out], "--sources 9 does not exist"),
         (["stereo", sphere, "--views", "0-2", "--ref", "4", "--out", out], "--ref 4 does not exist"),
         (["carve", sphere, "--render", tmp_path / "r.jpg", "--out", tmp_path / "c.npz"], "--render"),
         (["stereo", sphere, "--window", "2001", "--out", out], "window 2001 is larger than the reference image"),
@@ -183,7 +183,71 @@ def test_ctrl_c_is_one_line_and_exit_130(tmp_path):
 
 def test_a_failed_write_is_one_line(sphere):
     status, _, err = run_cli("hull", sphere, "--resolution", "8", "--out", "/proc/hull.ply", "--quiet")
-    assert status in (1, 2) and "Traceback" not in err and "hull.ply" in err, err
+    one_line_error(err, status, 1)
+    assert "cannot write /proc/hull.ply" in err, err
+
+
+def test_more_bad_outputs_and_inputs(sphere, tmp_path, capsys):
+    """Background frames are inputs too; names too long to write atomically, and newlines, are one-line errors;
+    demo leaves no empty folder when it fails."""
+    frames = tmp_path / "empty_scene"
+    frames.mkdir()
+    for index in range(2):
+        (frames / f"bg{index}.png").write_bytes((sphere / "view000.png").read_bytes())
+    before = (frames / "bg0.png").read_bytes()
+    arguments = ["stereo", sphere, "--silhouettes", "background", "--background", frames, "--out", frames / "bg0.png"]
+    assert main([*map(str, arguments), "--quiet"]) == 2
+    assert "inputs" in capsys.readouterr().err and (frames / "bg0.png").read_bytes() == before
+    assert main(["hull", str(sphere), "--out", str(tmp_path / ("x" * 250 + ".ply")), "--quiet"]) == 2
+    assert "use a shorter name" in capsys.readouterr().err
+    assert main(["hull", str(sphere), "--out", str(tmp_path / "a\nb.xyz"), "--quiet"]) == 2
+    assert capsys.readouterr().err.count("\n") == 1
+    assert main(["demo", str(sphere), "--views", "0", "--out", str(tmp_path / "new" / "demo"), "--quiet"]) == 2
+    capsys.readouterr()
+    assert not (tmp_path / "new").exists()
+
+
+def test_option_values_and_ranges(sphere, tmp_path, capsys):
+    out = str(tmp_path / "h.ply")
+    assert main(["hull", str(sphere), "--views", "0-100000000", "--out", out, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "0-100000000 does not exist" in err and len(err) < 200
+    assert main(["hull", str(sphere), "--device", "cuda:7", "--out", out, "--quiet"]) == 2
+    assert "cuda:7" in capsys.readouterr().err
+    box = ["--bbox", "-1.5e0", "-1.5e0", "-1.5e0", "1.5e0", "1.5e0", "1.5e0"]  # negative numbers in exponent form
+    assert main(["hull", str(sphere), *box, "--resolution", "8", "--out", out, "--quiet"]) == 0
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["hull", str(sphere), "--smooth", "100000000", "--out", out])
+    capsys.readouterr()
+
+
+def test_calibrate_refuses_what_it_cannot_calibrate(shared_data, tmp_path, capsys):
+    left = shared_data / "opencv_chessboard"
+    out = str(tmp_path / "c.json")
+    views = [str(left / f"left0{i}.jpg") for i in (1, 2, 3)]
+    cases = [
+        ([*views, views[0]], "given twice"),
+        ([*views, "--board", "1000000x1000000"], "--board needs 2..100"),
+        ([*views, "--square", "1e-320"], "--square must be a length"),
+        (["--stereo", str(left / "left0[1-4].jpg"), str(left / "left0[1-4].jpg")], "both left and right"),
+    ]
+    for arguments, message in cases:
+        assert main(["calibrate", *arguments, "--out", out, "--quiet"]) == 2, arguments
+        assert message in capsys.readouterr().err, arguments
+    assert not (tmp_path / "c.json").exists()
+
+
+def test_a_closed_pipe_does_not_stop_the_work(sphere, tmp_path):
+    out = tmp_path / "h.ply"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "ibmgpu", "hull", str(sphere), "--resolution", "16", "--out", str(out), "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    process.stdout.readline()
+    process.stdout.close()  # `| head -1`
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 0 and out.is_file() and "Traceback" not in err, err
 
 
 def test_internal_errors_are_not_reported_as_bad_input(sphere, tmp_path, capsys, monkeypatch):
