@@ -185,6 +185,8 @@ def markdown_table(timings: list[Timing], baseline: str) -> str:
 def write_results(family: str, timings: list[Timing], args, cpu_baseline: str = "ibmgpu-numpy") -> Path:
     """Write the JSON record and the markdown table of a run with ``args`` (``--device``, ``--quick``); print the
     table. Ratios are to ``cpu_baseline`` on the CPU and to Warp on a GPU. Returns the JSON path."""
+    if not timings:  # nothing ran (e.g. no backend starts on the device): keep the last real results
+        raise SystemExit(f"{family}: nothing was timed on {args.device}; no results written")
     RESULTS.mkdir(parents=True, exist_ok=True)
     meta = machine()
     baseline = cpu_baseline if args.device == "cpu" else "ibmgpu-warp"

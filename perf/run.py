@@ -22,6 +22,8 @@ def main(argv=None) -> int:
     parser.add_argument("--only", default=None, help="comma-separated families, e.g. projection,visual_hull")
     args = parser.parse_args(argv)
     devices = args.device or (["cpu", "cuda"] if gpu_name() else ["cpu"])
+    if any(device != "cpu" for device in devices) and not gpu_name():
+        parser.error(f"--device {' '.join(devices)}: no CUDA device here (nvidia-smi finds none)")
     families = sorted(p.stem.removeprefix("bench_") for p in HERE.glob("bench_*.py"))
     if args.only:
         wanted = args.only.split(",")
