@@ -129,7 +129,7 @@ def load(args: argparse.Namespace):
 
     backends.choose_backend(args.backend, args.device)
     scene = load_scene(args.scene, allow_truncated=args.allow_truncated)
-    for note in getattr(scene, "notes", []):
+    for note in scene.notes:
         print(f"scene: {note}")
     return scene
 

@@ -65,7 +65,7 @@ def select_views(scene: Scene, views: Sequence[int] | None, *, for_silhouettes: 
         if len(views) == 0:
             raise InputError("the view list is empty")
         return scene.subset(views)
-    listed = getattr(scene, "silhouette_views", None)
+    listed = scene.silhouette_views
     if for_silhouettes and listed is not None and len(listed) < len(scene):
         log(f"views: the {len(listed)} of {len(scene)} the scene lists as having good silhouettes ({listed})")
         return scene.subset(listed)
@@ -315,7 +315,7 @@ class StereoRun:
 
     Attributes:
         scene: the views used (indices below are into it). maps: :class:`ibmgpu.stereo.DepthMap` per reference.
-        images: the decoded views. seconds: sweep time. fused: (points (N, 3), colours (N, 3) uint8, median
+        images: the views (decoded, or the lazy sequence for one reference). seconds: sweep time. fused: (points (N, 3), colours (N, 3) uint8, median
             reprojection px) or None.
     """
 
