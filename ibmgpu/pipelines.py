@@ -315,8 +315,8 @@ class StereoRun:
 
     Attributes:
         scene: the views used (indices below are into it). maps: :class:`ibmgpu.stereo.DepthMap` per reference.
-        images: the views (decoded, or the lazy sequence for one reference). seconds: sweep time. fused: (points (N, 3), colours (N, 3) uint8, median
-            reprojection px) or None.
+        images: the views (decoded, or the lazy sequence for one reference). seconds: sweep time.
+        fused: (points (N, 3), colours (N, 3) uint8, median reprojection px) or None.
     """
 
     scene: Scene
