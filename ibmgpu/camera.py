@@ -28,12 +28,42 @@ _MAX_ASPECT = 100.0  # fy / fx (and fx / fy) beyond this is a mistyped K, not a 
 
 
 def _as_matrix(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    array = np.asarray(value, dtype=np.float64)
+    wanted = f"{name} must be a {'x'.join(map(str, shape))} array of real numbers"
+    try:
+        if isinstance(value, str | bytes) or np.asarray(value).dtype.kind in "USVMmc":  # "1.5" would read as 1.5
+            raise InputError(f"{wanted}, got {value!r}")
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as error:  # ragged, an object, an int beyond float64
+        if isinstance(error, InputError):
+            raise
+        raise InputError(f"{wanted} ({error})") from None
     if array.shape != shape:
         raise InputError(f"{name} must have shape {shape}, got {array.shape}")
     if not np.all(np.isfinite(array)):
         raise InputError(f"{name} contains NaN or infinity: {array.tolist()}")
     return array
+
+
+def _whole(value) -> int | None:
+    """``value`` as an int when it is one finite whole real number (``640``, ``np.int32(640)``, ``640.0``), else
+    None (bools, strings, NaN, infinity, arrays of several numbers)."""
+    if isinstance(value, bool | np.bool_ | str | bytes):
+        return None
+    array = np.asarray(value) if not isinstance(value, list | tuple | dict | set) else None
+    if array is None or array.shape != () or array.dtype.kind not in "iuf":
+        return None
+    number = array.item()
+    if not np.isfinite(number) or number != int(number):
+        return None
+    return int(number)
+
+
+def _pixel_count(name: str, value) -> int:
+    """An image width or height: a positive whole number of pixels, or an InputError naming it."""
+    number = _whole(value)
+    if number is None or number <= 0:
+        raise InputError(f"{name} must be a positive integer (pixels) or None, got {value!r}")
+    return number
 
 
 def _normalised_intrinsics(K: np.ndarray) -> np.ndarray:
@@ -119,10 +149,12 @@ class Camera:
             )
         for name in ("width", "height"):
             value = getattr(self, name)
-            if value is not None and (int(value) != value or value <= 0):
-                raise InputError(f"{name} must be a positive integer or None, got {value!r}")
-        if self.cheirality not in (1, -1):
+            if value is not None:
+                object.__setattr__(self, name, _pixel_count(name, value))
+        cheirality = _whole(self.cheirality)
+        if cheirality not in (1, -1):
             raise InputError(f"cheirality must be +1 or -1, got {self.cheirality!r}")
+        object.__setattr__(self, "cheirality", cheirality)
         for name, value in (("K", K), ("R", R), ("t", t)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)

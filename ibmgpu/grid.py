@@ -7,6 +7,8 @@ C-ordered ``[i, j, k]``, and voxel (i, j, k) has centre ``origin + (np.array([i,
 from __future__ import annotations
 
 import math
+import zipfile
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,9 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera, image_rectangle_planes
-from .errors import InputError
+from .errors import InputError, SceneFormatError
 from .memory import check_allocation
 from .outputs import write_with
+
+_SMALLEST_NORMAL = float(np.finfo(np.float64).tiny)
+# A voxel must span many float64 steps at the box's coordinates (~450 at this share) or its centres and faces round
+# onto each other: a box at 1e308 with voxels of 1 has every vertex at 1e308.
+_MIN_VOXEL_SHARE = 1e-13
 
 
 def _real_scalar(value) -> int | float | None:
@@ -68,12 +75,31 @@ class VoxelGrid:
         voxel_size = _real_scalar(self.voxel_size)
         if voxel_size is None or not np.isfinite(voxel_size) or voxel_size <= 0:
             raise InputError(f"voxel_size must be a positive finite number (world units), got {self.voxel_size!r}")
+        if voxel_size < _SMALLEST_NORMAL:
+            raise InputError(
+                f"voxel_size {voxel_size!r} is below float64's normal range (subnormal: too few digits for voxel "
+                "coordinates); rescale the scene"
+            )
         try:
             shape = tuple(_whole_number(n) for n in self.shape)
         except TypeError:  # not a sequence
             shape = ()
         if len(shape) != 3 or any(n is None or n <= 0 for n in shape):
             raise InputError(f"shape must be 3 positive integers (nx, ny, nz), got {self.shape!r}")
+        with np.errstate(over="ignore", invalid="ignore"):  # the box and one voxel around it (meshes pad by one)
+            hi = origin + np.array(shape, dtype=np.float64) * voxel_size
+            finite = np.all(np.isfinite(hi + voxel_size)) and np.all(np.isfinite(origin - voxel_size))
+        if not finite:
+            raise InputError(
+                f"the grid's box from {origin.tolist()} with {shape} voxels of {voxel_size!r} overflows float64; "
+                "rescale the scene"
+            )
+        reach = float(max(np.abs(origin).max(), np.abs(hi).max()))
+        if voxel_size < _MIN_VOXEL_SHARE * reach:
+            raise InputError(
+                f"voxel_size {voxel_size!r} is below float64's resolution at the box's coordinates (up to {reach!r}): "
+                "voxels there would collapse onto each other; move the scene nearer the origin or use larger voxels"
+            )
         origin.setflags(write=False)
         object.__setattr__(self, "origin", origin)
         object.__setattr__(self, "voxel_size", float(voxel_size))
@@ -101,6 +127,11 @@ class VoxelGrid:
         if not np.all(np.isfinite(extent)):
             raise InputError(f"the bbox {lo.tolist()} - {hi.tolist()} is too large for float64; rescale the scene")
         voxel_size = float(extent.max() / voxels)
+        if voxel_size < _SMALLEST_NORMAL:
+            raise InputError(
+                f"the bbox {lo.tolist()} - {hi.tolist()} is too small for float64 at resolution {voxels} (voxels of "
+                f"{voxel_size!r}, below the normal range); rescale the scene"
+            )
         shape = tuple(max(1, math.ceil(side / voxel_size - 1e-9)) for side in extent)  # Python ints: no overflow
         return cls(lo, voxel_size, shape)
 
@@ -205,8 +236,14 @@ class Volume:
 
     def save(self, path: str | Path) -> None:
         """Write the ``.npz`` of DESIGN.md (``occupancy``, ``origin``, ``voxel_size``, optional ``colors``,
-        ``score``), via a temporary file and a rename."""
+        ``score``), via a temporary file and a rename.
+
+        Raises:
+            InputError: ``path`` is a folder, or cannot be written (naming it and the reason).
+        """
         path = Path(path)
+        if path.is_dir():
+            raise InputError(f"{path}: is a folder; give the grid a file name such as {path / 'volume.npz'}")
         arrays = {
             "occupancy": self.occupancy,
             "origin": self.grid.origin.astype(np.float64),
@@ -221,35 +258,97 @@ class Volume:
             with open(temporary, "wb") as f:
                 np.savez_compressed(f, **arrays)
 
-        write_with(path, write)
+        try:
+            write_with(path, write)
+        except OSError as error:
+            raise InputError(f"{path}: cannot write the grid file ({error.strerror or error})") from None
 
     @classmethod
     def load(cls, path: str | Path) -> Volume:
-        """Read a grid ``.npz``; raises ValueError naming the file when a key is missing or malformed."""
+        """Read a grid ``.npz`` (as :meth:`save` writes it; never unpickling anything).
+
+        Raises:
+            SceneFormatError: the file is missing, a folder, not an ``.npz`` (a ``.npy``, text, truncated), or a key
+                is missing or malformed: ``occupancy`` must be 3-D bool (or integers 0 / 1), ``origin`` 3 finite
+                numbers, ``voxel_size`` one positive normal number, the box finite; naming the file and the key.
+        """
         path = Path(path)
-        with np.load(path) as data:
-            missing = [key for key in ("occupancy", "origin", "voxel_size") if key not in data]
-            if missing:
-                raise InputError(f"{path}: not an ibmgpu grid file, missing keys {missing}")
-            occupancy = data["occupancy"]
-            if occupancy.ndim != 3:
-                raise InputError(f"{path}: occupancy must be 3-D, got shape {occupancy.shape}")
-            try:
-                grid = VoxelGrid(data["origin"], float(data["voxel_size"]), occupancy.shape)
-                return cls(
-                    grid,
-                    occupancy.astype(bool),
-                    data["colors"] if "colors" in data else None,
-                    data["score"] if "score" in data else None,
+        head = _grid_file_head(path)
+        if head.startswith(b"\x93NUMPY"):
+            raise SceneFormatError("a single-array .npy file, not a grid file (.npz, as Volume.save writes)", path)
+        if not head.startswith((b"PK\x03\x04", b"PK\x05\x06")):
+            raise SceneFormatError("not a grid file (.npz, as Volume.save writes: a zip of .npy arrays)", path)
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                missing = [key for key in ("occupancy", "origin", "voxel_size") if key not in data.files]
+                if missing:
+                    raise SceneFormatError(f"not an ibmgpu grid file, missing keys {missing}", path)
+                arrays = {key: _grid_array(data, key, path) for key in _GRID_KEYS if key in data.files}
+        except SceneFormatError:
+            raise
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error) as error:
+            raise SceneFormatError(f"not a readable grid file: truncated or corrupt ({error})", path) from None
+        occupancy = arrays["occupancy"]
+        if occupancy.ndim != 3:
+            raise SceneFormatError(f"occupancy must be 3-D, got shape {occupancy.shape}", path)
+        if occupancy.dtype != bool:
+            if occupancy.dtype.kind not in "iu" or not np.all((occupancy == 0) | (occupancy == 1)):
+                raise SceneFormatError(
+                    f"occupancy must be bool (or integers 0 and 1), got {occupancy.dtype}"
+                    + (" with other values" if occupancy.dtype.kind in "iu" else ""),
+                    path,
                 )
-            except ValueError as error:
-                raise InputError(f"{path}: {error}") from None
+            occupancy = occupancy.astype(bool)
+        voxel_size = arrays["voxel_size"]
+        if voxel_size.size != 1 or voxel_size.ndim > 1:
+            raise SceneFormatError(f"voxel_size must be one number, got shape {voxel_size.shape}", path)
+        try:
+            grid = VoxelGrid(arrays["origin"], voxel_size.reshape(()), occupancy.shape)
+            return cls(grid, occupancy, arrays.get("colors"), arrays.get("score"))
+        except InputError as error:
+            raise SceneFormatError(str(error), path) from None
 
     def to_mesh(self, **options):
         """Marching-cubes surface of the occupancy (see :func:`ibmgpu.mesh.occupancy_to_mesh`)."""
         from .mesh import occupancy_to_mesh
 
         return occupancy_to_mesh(self, **options)
+
+
+_GRID_KEYS = {  # key -> (dtype kinds it may have, what it must hold)
+    "occupancy": ("biu", "bool (or integers 0 and 1)"),
+    "origin": ("iuf", "3 numbers"),
+    "voxel_size": ("iuf", "one number"),
+    "colors": ("u", "uint8 RGB"),
+    "score": ("iuf", "numbers"),
+}
+
+
+def _grid_file_head(path: Path) -> bytes:
+    """The first bytes of a grid file, or a SceneFormatError: missing, a folder, unreadable."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(8)
+    except FileNotFoundError:
+        raise SceneFormatError("grid file not found", path) from None
+    except IsADirectoryError:
+        raise SceneFormatError("is a folder, not a grid file (.npz)", path) from None
+    except OSError as error:
+        raise SceneFormatError(f"cannot read the grid file ({error.strerror})", path) from None
+
+
+def _grid_array(data, key: str, path: Path) -> np.ndarray:
+    """Array ``key`` of an open grid ``.npz``, refused when its type is not one that key may have."""
+    try:
+        array = data[key]
+    except ValueError as error:
+        if "allow_pickle" in str(error):
+            raise SceneFormatError(f"{key} is an array of Python objects, which grid files never hold", path) from None
+        raise
+    kinds, expected = _GRID_KEYS[key]
+    if array.dtype.kind not in kinds:
+        raise SceneFormatError(f"{key} must be {expected}, got an array of {array.dtype}", path)
+    return array
 
 
 def require_grid(grid, name: str = "grid") -> VoxelGrid:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import operator
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,7 +13,7 @@ from .errors import InputError, SceneFormatError
 from .io._common import SceneRecord
 from .io.calibration_json import FILE_NAME as CALIBRATION_FILE
 from .io.calibration_json import is_calibration_file, read_calibration
-from .io.colmap import find_colmap_model, read_colmap
+from .io.colmap import find_colmap_model, read_colmap, scene_root
 from .io.images import LazyImages, check_complete, image_size, read_mask, read_rgb
 from .io.middlebury import read_middlebury
 from .io.nerf import read_nerf
@@ -52,10 +54,20 @@ class Scene:
     def subset(self, views: Sequence[int]) -> Scene:
         """The scene restricted to the given view indices (order kept as given); ``silhouette_views`` follows,
         renumbered, without the views left out."""
-        views = list(views)
+        try:
+            views = [operator.index(view) for view in views]
+        except TypeError:
+            raise InputError(f"views must be integer view indices, got {views!r}") from None
+        seen: dict[int, int] = {}
         for view in views:
             if not -len(self) <= view < len(self):
                 raise InputError(f"view {view} does not exist: the scene has views 0..{len(self) - 1}")
+            if view % len(self) in seen:
+                raise InputError(
+                    f"views {seen[view % len(self)]} and {view} are the same view ({self.names[view]}): "
+                    "list each view once"
+                )
+            seen[view % len(self)] = view
         silhouette_views = None
         if self.silhouette_views is not None:
             listed = set(self.silhouette_views)
@@ -77,48 +89,111 @@ class Scene:
         return f"Scene({self.format}, {len(self)} views, {size}, {masks}, root={self.root})"
 
 
-def _detect(folder: Path, camera_file: str | None) -> tuple[str, SceneRecord]:
-    if camera_file is not None:
-        path = folder / camera_file
-        if not path.is_file():
-            raise SceneFormatError("camera file not found", path)
-        readers = {
-            "_par.txt": ("middlebury", read_middlebury),
-            ".xml": ("oxford-xml", read_viff_xml),
-            ".mat": ("oxford-mat", read_projection_mat),
-            ".json": ("nerf", read_nerf),
-        }
-        if is_calibration_file(path):
-            return "ibmgpu-cameras", read_calibration(path)
-        for suffix, (name, reader) in readers.items():
-            if path.name.endswith(suffix):
-                return name, reader(path)
-        raise SceneFormatError("unknown camera file type (expected *_par.txt, viff.xml, *.mat, transforms.json)", path)
+_READERS = {  # format -> reader of its camera file
+    "middlebury": read_middlebury,
+    "colmap": lambda path: read_colmap(path.parent),
+    "nerf": read_nerf,
+    "ibmgpu-cameras": read_calibration,
+    "oxford-mat": read_projection_mat,
+    "oxford-xml": read_viff_xml,
+}
+_UNKNOWN_LAYOUT = (
+    "unknown scene layout: expected a Middlebury *_par.txt, a COLMAP text model (cameras.txt + images.txt, "
+    "also under sparse/0), a NeRF transforms.json, Oxford VGG cameras (viff.xml or a .mat with a cell 'P'), "
+    "or an ibmgpu cameras.json"
+)
+
+
+def _format_of_file(path: Path) -> str:
+    """The format of a camera file the caller named, by its name (and, for a .json, its content)."""
+    if path.name in ("cameras.txt", "images.txt"):
+        return "colmap"
+    if is_calibration_file(path):
+        return "ibmgpu-cameras"
+    for suffix, name in (("_par.txt", "middlebury"), (".xml", "oxford-xml"), (".mat", "oxford-mat")):
+        if path.name.endswith(suffix):
+            return name
+    if path.name.endswith(".json"):
+        return "nerf"
+    raise SceneFormatError(
+        "unknown camera file type (expected *_par.txt, cameras.txt / images.txt, transforms.json, cameras.json, "
+        "viff.xml or *.mat)",
+        path,
+    )
+
+
+def _camera_files(folder: Path) -> list[tuple[str, Path]]:
+    """(format, camera file) of every camera file found in ``folder``, in the order of preference: Middlebury,
+    COLMAP, NeRF, ibmgpu cameras.json, an Oxford .mat (float64), then viff.xml (5 significant digits)."""
+    try:
+        with os.scandir(folder):  # glob() and is_file() read an unlistable folder as an empty one
+            pass
+    except OSError as error:
+        raise SceneFormatError(
+            f"cannot read the scene folder ({error.strerror}): check its permissions", folder
+        ) from None
+    found: list[tuple[str, Path]] = []
     par_files = sorted(folder.glob("*_par.txt"))
     if len(par_files) > 1:
         raise SceneFormatError(
             f"several Middlebury camera files ({', '.join(p.name for p in par_files)}); pass camera_file=", folder
         )
-    if par_files:
-        return "middlebury", read_middlebury(par_files[0])
+    found += [("middlebury", path) for path in par_files]
     model = find_colmap_model(folder)
     if model is not None:
-        return "colmap", read_colmap(model)
+        found.append(("colmap", model / "images.txt"))
     if (folder / "transforms.json").is_file():
-        return "nerf", read_nerf(folder / "transforms.json")
+        found.append(("nerf", folder / "transforms.json"))
     if (folder / CALIBRATION_FILE).is_file() and is_calibration_file(folder / CALIBRATION_FILE):
-        return "ibmgpu-cameras", read_calibration(folder / CALIBRATION_FILE)
+        found.append(("ibmgpu-cameras", folder / CALIBRATION_FILE))
     mats = sorted(folder.glob("*.mat"))
-    if len(mats) == 1:  # preferred over viff.xml: the .mat holds float64, the xml 5 significant digits
-        return "oxford-mat", read_projection_mat(mats[0])
+    if len(mats) == 1:
+        found.append(("oxford-mat", mats[0]))
     if (folder / "viff.xml").is_file():
-        return "oxford-xml", read_viff_xml(folder / "viff.xml")
-    raise SceneFormatError(
-        "unknown scene layout: expected a Middlebury *_par.txt, a COLMAP text model (cameras.txt + images.txt, "
-        "also under sparse/0), a NeRF transforms.json, Oxford VGG cameras (viff.xml or a .mat with a cell 'P'), "
-        "or an ibmgpu cameras.json",
-        folder,
-    )
+        found.append(("oxford-xml", folder / "viff.xml"))
+    return found
+
+
+def _how_to_pick(folder: Path, others: list[tuple[str, Path]]) -> str:
+    choices = " or ".join(f"camera_file={path.relative_to(folder).as_posix()!r}" for _, path in others)
+    return f"to use another, pass {choices} to load_scene (or that file's path as the scene)"
+
+
+def _detect(folder: Path, camera_file: str | None) -> tuple[str, SceneRecord]:
+    if camera_file is not None:
+        path = folder / camera_file
+        if not path.is_file():
+            raise SceneFormatError("camera file not found", path)
+        format_name = _format_of_file(path)
+        if format_name == "colmap" and find_colmap_model(path.parent) != path.parent:
+            raise SceneFormatError("a COLMAP model needs cameras.txt and images.txt side by side", path)
+        return format_name, _READERS[format_name](path)
+    found = _camera_files(folder)
+    if not found:
+        message = _UNKNOWN_LAYOUT
+        if (folder / CALIBRATION_FILE).is_file():  # found but not ours: say why
+            try:
+                read_calibration(folder / CALIBRATION_FILE)
+            except SceneFormatError as error:
+                message += f" ({CALIBRATION_FILE} here is not one: {error})"
+        raise SceneFormatError(message, folder)
+    (format_name, path), others = found[0], found[1:]
+    try:
+        record = _READERS[format_name](path)
+    except SceneFormatError as error:
+        if not others:
+            raise
+        hint = f"; other camera files are here ({', '.join(p.name for _, p in others)}): {_how_to_pick(folder, others)}"
+        raised = SceneFormatError(str(error) + hint)
+        raised.path, raised.line = error.path, error.line
+        raise raised from None
+    if others:
+        listing = ", ".join(f"{p.relative_to(folder).as_posix()} ({name})" for name, p in others)
+        record.notes.append(
+            f"several camera files: used {path.relative_to(folder).as_posix()} ({format_name}), not {listing}; "
+            + _how_to_pick(folder, others)
+        )
+    return format_name, record
 
 
 def _mask_paths(folder: Path, record: SceneRecord, image_root: Path) -> list[Path] | None:
@@ -160,8 +235,11 @@ def load_scene(path: str | Path, *, camera_file: str | None = None, allow_trunca
 
     Args:
         path: the scene folder (or a camera file inside it).
-        camera_file: pick one camera file in the folder when several formats are present (e.g. ``"viff.xml"``
-            next to ``dino_Ps.mat``); by default a ``.mat`` wins over ``viff.xml`` for its precision.
+        camera_file: pick one camera file in the folder (a path relative to it) when several formats are present
+            (e.g. ``"viff.xml"`` next to ``dino_Ps.mat``, ``"transforms.json"`` next to a ``*_par.txt``, or
+            ``"sparse/0/images.txt"`` for a COLMAP model). By default the first found of Middlebury, COLMAP, NeRF,
+            cameras.json, ``.mat``, ``viff.xml`` is used (a ``.mat`` wins over ``viff.xml`` for its precision), and
+            a note in :attr:`Scene.notes` names the files left unused.
         allow_truncated: use truncated PNG / JPEG files (decoded as far as they go, with a warning) instead of
             refusing them.
 
@@ -176,9 +254,11 @@ def load_scene(path: str | Path, *, camera_file: str | None = None, allow_trunca
     folder = Path(path)
     if folder.is_file():
         folder, camera_file = folder.parent, folder.name
+        if camera_file in ("cameras.txt", "images.txt") and scene_root(folder) != folder:  # sparse/0/images.txt
+            folder, camera_file = scene_root(folder), (folder / camera_file).relative_to(scene_root(folder))
     if not folder.is_dir():
         raise SceneFormatError("scene folder not found", folder)
-    format_name, record = _detect(folder, camera_file)
+    format_name, record = _detect(folder, None if camera_file is None else str(camera_file))
     image_root = folder / "images" if format_name == "colmap" else folder
     masks = _mask_paths(folder, record, image_root)
     notes = list(record.notes)

@@ -168,3 +168,36 @@ def test_K_is_normalised_by_a_positive_K22():
     assert Camera(K * 1e-20, np.eye(3), np.zeros(3)).K[0, 0] == pytest.approx(1000.0)  # scale alone is not refused
     with pytest.raises(ValueError, match="negligible"):
         Camera.from_P(np.hstack([np.diag([1000.0, 1000.0, 1e-8]), np.ones((3, 1))]))
+
+
+@pytest.mark.parametrize("value", [np.nan, np.inf, -np.inf, 640.5, 0, -1, True, "640", [640], np.array([640, 480])])
+@pytest.mark.parametrize("name", ["width", "height"])
+def test_image_size_must_be_a_positive_whole_number(name, value):
+    from ibmgpu import InputError
+
+    sizes = {"width": 640, "height": 480, name: value}
+    with pytest.raises(InputError, match=rf"{name} must be a positive integer \(pixels\) or None, got"):
+        Camera(np.eye(3), np.eye(3), np.zeros(3), **sizes)  # NaN raised a raw ValueError, inf an OverflowError
+
+
+def test_image_size_is_stored_as_int():
+    camera = Camera(np.eye(3), np.eye(3), np.zeros(3), width=np.int32(640), height=480.0)
+    assert type(camera.width) is int and type(camera.height) is int and camera.image_size == (640, 480)
+
+
+@pytest.mark.parametrize(
+    "K", ["abc", {"K": 1}, [[1, 0, 0], [0, 1]], [[1, 0, 0], [0, 1, 0], [0, 0, 10**400]], np.eye(3).astype(str)]
+)
+def test_non_numeric_matrices_are_input_errors(K):
+    from ibmgpu import InputError
+
+    with pytest.raises(InputError, match=r"K must be a 3x3 array of real numbers"):
+        Camera(K, np.eye(3), np.zeros(3))
+
+
+@pytest.mark.parametrize("cheirality", [0, 2, True, np.nan, "1", [1, 1]])
+def test_cheirality_must_be_plus_or_minus_one(cheirality):
+    from ibmgpu import InputError
+
+    with pytest.raises(InputError, match="cheirality must be"):
+        Camera(np.eye(3), np.eye(3), np.zeros(3), cheirality=cheirality)

@@ -334,3 +334,71 @@ def test_mutated_viff_xml(tmp_path_factory, numbers, closed):
     text = '<?xml version="1.0"?>\n<opencv_storage>\n' + VIFF_ENTRY.format(" ".join(numbers)) + "\n"
     (folder / "viff.xml").write_text(text + ("</opencv_storage>\n" if closed else ""))
     load_or_format_error(folder)
+
+
+HOSTILE_JSON = st.one_of(  # raw JSON text for one value: Python's parser takes each, the readers must refuse it
+    st.integers(300, 6000).map(lambda digits: "9" * digits),  # beyond float64 (OverflowError); > 4300: ValueError
+    st.integers(300, 6000).map(lambda digits: "-" + "9" * digits),
+    st.integers(1, 30_000).map(lambda depth: "[" * depth + "]" * depth),  # deep: RecursionError
+    st.integers(1, 30_000).map(lambda depth: "[" * depth),
+    st.integers(1, 30_000).map(lambda depth: '{"a": ' * depth + "0" + "}" * depth),
+    st.sampled_from(["NaN", "Infinity", "-Infinity", "1e999", "[1e999, 0, 0]", "[[1e400]]", '"\ufeff1"']),
+)
+
+
+@pytest.mark.parametrize("which", sorted(JSON_FIELDS))
+@settings(FUZZ, max_examples=40)
+@given(raw=HOSTILE_JSON, field=st.integers(0, 4), bom=st.booleans())
+def test_hostile_json_values(valid_folders, tmp_path_factory, which, raw, field, bom):
+    source, folder, file_name = copy_folder(valid_folders, tmp_path_factory, which)
+    data = json.loads((source / file_name).read_text())
+    entries, key = JSON_FIELDS[which][field % len(JSON_FIELDS[which])]
+    (data if entries is None else data[entries][1])[key] = "@HOSTILE@"
+    text = json.dumps(data, indent=1).replace('"@HOSTILE@"', raw)
+    (folder / file_name).write_text(("\ufeff" if bom else "") + text)
+    assert load_or_format_error(folder) is None  # no field takes any of these values
+
+
+def fullwidth(token: str) -> str:
+    """The token in full-width digits (U+FF10..), which Python's float() and int() read as ASCII digits."""
+    return token.translate({ord(c): 0xFF10 + int(c) for c in "0123456789"})
+
+
+NUMBER_FORMS = st.sampled_from(
+    [
+        lambda t: t[:1] + "_" + t[1:] if t[1:2].isdigit() else "1_" + t,  # 1_000: Python's digit grouping
+        fullwidth,
+        lambda t: t.translate({ord(c): 0x0660 + int(c) for c in "0123456789"}),  # Arabic-Indic digits
+        lambda t: "0x1F",
+        lambda t: t + "e",
+        lambda t: "+-" + t,
+        lambda t: t.replace(".", ",") if "." in t else t + ",5",
+    ]
+)
+
+
+@pytest.mark.parametrize("which", ["middlebury", "colmap", "colmap-cameras"])
+@settings(FUZZ, max_examples=40)
+@given(data=st.data(), form=NUMBER_FORMS, bom=st.booleans())
+def test_python_only_number_syntax_and_bom(valid_folders, tmp_path_factory, which, data, form, bom):
+    source, folder, file_name = copy_folder(valid_folders, tmp_path_factory, which)
+    lines = (source / file_name).read_text().splitlines()
+    numbers = [
+        (row, column)
+        for row, line in enumerate(lines)
+        if not line.lstrip().startswith("#")
+        for column, token in enumerate(line.split())
+        if re.fullmatch(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?", token)
+    ]
+    row, column = data.draw(st.sampled_from(numbers), label="token")
+    tokens = lines[row].split()
+    mutated = form(tokens[column])
+    assert mutated != tokens[column]
+    tokens[column] = mutated
+    lines[row] = " ".join(tokens)
+    (folder / file_name).write_text(("\ufeff" if bom else "") + "\n".join(lines) + "\n")
+    with pytest.raises(SceneFormatError) as error:
+        ibmgpu.load_scene(folder)
+    assert error.value.path.name == file_name and error.value.line == row + 1, str(error.value)
+    (folder / file_name).write_text("\ufeff" + (source / file_name).read_text())  # a BOM alone changes nothing
+    assert len(load_or_format_error(folder, len(NAMES))) == len(NAMES)

@@ -1,5 +1,7 @@
 """Voxel grids, the .npz file, automatic boxes, marching cubes and mesh / point files."""
 
+import re
+
 import numpy as np
 import pytest
 import trimesh
@@ -206,3 +208,90 @@ def test_vertex_colours_come_from_the_views():
     truth = texture(mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True) * 0.5) * 255
     error = np.abs(colors.astype(float) - truth).mean(axis=1)
     assert np.median(error) < 25
+
+
+def test_from_bbox_refuses_a_box_too_small_for_float64():
+    with pytest.raises(ibmgpu.InputError, match=r"the bbox .* is too small for float64 at resolution 16"):
+        VoxelGrid.from_bbox([0] * 3, [1e-320] * 3, 16)  # subnormal extent: its voxels came out NaN / wrong
+    with pytest.raises(ibmgpu.InputError, match="below float64's resolution at the box's coordinates"):
+        VoxelGrid.from_bbox([1e6] * 3, [1e6 + 1e-7] * 3, 16)
+    assert VoxelGrid.from_bbox([0] * 3, [1e-300] * 3, 16).shape == (16, 16, 16)  # tiny but normal is fine
+
+
+@pytest.mark.parametrize(
+    ("origin", "voxel_size", "message"),
+    [
+        ((0, 0, 0), 1e-320, "voxel_size 1e-320 is below float64's normal range"),
+        ((1e308, 0, 0), 1.0, r"below float64's resolution at the box's coordinates \(up to 1e\+308\)"),
+        ((1.75e308, 0, 0), 1e306, r"the grid's box from .* overflows float64"),
+        ((0, 0, 0), 1e307, r"the grid's box from .* overflows float64"),
+    ],
+)
+def test_voxel_grid_refuses_a_box_float64_cannot_hold(origin, voxel_size, message):
+    with pytest.raises(ibmgpu.InputError, match=message):
+        VoxelGrid(origin, voxel_size, (20, 2, 2))
+
+
+def _grid_arrays(**changes):
+    arrays = {"occupancy": np.ones((2, 3, 4), bool), "origin": np.zeros(3), "voxel_size": np.float64(0.5)}
+    arrays.update(changes)
+    return {key: value for key, value in arrays.items() if value is not None}
+
+
+@pytest.mark.parametrize(
+    ("write", "message"),
+    [
+        (lambda p: p.write_bytes(_npz_bytes()[:-40]), r"not a readable grid file: truncated or corrupt"),
+        (lambda p: p.write_bytes(_npz_bytes()[:100]), r"not a readable grid file: truncated or corrupt"),
+        (lambda p: p.write_text("hello"), r"not a grid file \(\.npz, as Volume\.save writes"),
+        (lambda p: p.write_bytes(b""), r"not a grid file \(\.npz"),
+        (lambda p: np.save(open(p, "wb"), np.zeros(3)), r"a single-array \.npy file, not a grid file"),
+        (lambda p: np.savez(p, **_grid_arrays(voxel_size=np.ones(2))), r"voxel_size must be one number, got shape"),
+        (lambda p: np.savez(p, **_grid_arrays(voxel_size=np.array("0.5"))), r"voxel_size must be one number, got an"),
+        (lambda p: np.savez(p, **_grid_arrays(voxel_size=np.float64(1e-320))), r"voxel_size 1e-320 is below float64"),
+        (lambda p: np.savez(p, **_grid_arrays(origin=np.full(3, 1e308))), r"below float64's resolution"),
+        (lambda p: np.savez(p, **_grid_arrays(origin=np.array(["0", "0", "0"]))), r"origin must be 3 numbers, got an"),
+        (lambda p: np.savez(p, **_grid_arrays(occupancy=np.full((2, 3, 4), 0.5))), r"occupancy must be bool \(or"),
+        (lambda p: np.savez(p, **_grid_arrays(occupancy=np.full((2, 3, 4), "a"))), r"occupancy must be bool .* <U1"),
+        (lambda p: np.savez(p, **_grid_arrays(occupancy=np.full((2, 3, 4), 2))), r"int64 with other values"),
+        (lambda p: np.savez(p, **_grid_arrays(occupancy=np.zeros((2, 3, 4), object))), r"array of Python objects"),
+        (lambda p: np.savez(p, **_grid_arrays(colors=np.zeros((2, 3, 4, 3), object))), r"colors is an array of Pyth"),
+        (lambda p: np.savez(p, **_grid_arrays(score=np.zeros((2, 3)))), r"score must have shape \(2, 3, 4\)"),
+        (lambda p: np.savez(p, **_grid_arrays(origin=None)), r"missing keys \['origin'\]"),
+        (lambda p: p.mkdir(), r"is a folder, not a grid file"),
+        (lambda p: None, r"grid file not found"),
+    ],
+    ids=["truncated-end", "truncated", "text", "empty", "npy", "voxel-size-shape", "voxel-size-text", "subnormal",
+         "huge-origin", "origin-text", "float-occupancy", "text-occupancy", "int-occupancy", "object-occupancy",
+         "object-colors", "score-shape", "missing", "folder", "not-found"],
+)  # fmt: skip
+def test_bad_grid_files_are_format_errors_naming_the_file(tmp_path, write, message):
+    path = tmp_path / "v.npz"
+    write(path)
+    with pytest.raises(ibmgpu.SceneFormatError, match=rf"^{re.escape(str(path))}: .*{message}"):
+        Volume.load(path)
+
+
+def _npz_bytes() -> bytes:
+    import io
+
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **_grid_arrays(occupancy=np.random.default_rng(1).random((8, 8, 8)) > 0.5))
+    return buffer.getvalue()
+
+
+def test_grid_files_take_0_1_integer_occupancy(tmp_path):
+    occupancy = np.random.default_rng(2).integers(0, 2, (2, 3, 4)).astype(np.uint8)
+    np.savez(tmp_path / "v.npz", **_grid_arrays(occupancy=occupancy, voxel_size=np.array([0.5])))
+    loaded = Volume.load(tmp_path / "v.npz")
+    assert loaded.occupancy.dtype == bool and np.array_equal(loaded.occupancy, occupancy == 1)
+    assert loaded.grid.voxel_size == 0.5
+
+
+def test_volume_save_to_a_folder_is_an_input_error(tmp_path):
+    volume = Volume(VoxelGrid((0, 0, 0), 1.0, (2, 2, 2)), np.zeros((2, 2, 2), bool))
+    with pytest.raises(ibmgpu.InputError, match=rf"^{re.escape(str(tmp_path))}: is a folder; give the grid a file"):
+        volume.save(tmp_path)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ibmgpu.InputError, match=r"file/v\.npz: cannot write the grid file"):
+        volume.save(tmp_path / "file" / "v.npz")  # its folder is a file

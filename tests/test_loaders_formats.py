@@ -262,3 +262,158 @@ def test_bad_silhouette_lists_name_file_and_line(tmp_path, lines, match):
     (tmp_path / "s_good_silhouette_images.txt").write_text("\n".join(lines) + "\n")
     with pytest.raises(SceneFormatError, match=match):
         ibmgpu.load_scene(tmp_path)
+
+
+# Hostile input: JSON numbers and nesting, Oxford matrices, unreadable folders, several camera files.
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (lambda c: c["K"][0].__setitem__(0, 10**400), r"camera: 'K' holds a number beyond float64's range"),
+        (lambda c: c["dist"].__setitem__(0, 10**400), r"camera: 'dist' holds a number beyond float64's range"),
+        (lambda c: c["image_size"].__setitem__(0, 10**400), r"camera: 'image_size' holds a number beyond"),
+        (lambda c: c["views"][1]["t"].__setitem__(2, -(10**400)), r"camera view 1: 't' holds a number beyond"),
+        (lambda c: c["views"][0]["R"][1].__setitem__(1, 10**400), r"camera view 0: 'R' holds a number beyond"),
+    ],
+    ids=["K", "dist", "image_size", "t", "R"],
+)
+def test_calibration_json_huge_integers_are_format_errors(tmp_path, edit, match):
+    write_cameras_json(tmp_path, small_cameras(3), ["a.png", "b.png", "c.png"])
+    content = json.loads((tmp_path / "cameras.json").read_text())
+    edit(content)  # json reads 10**400 as a Python int, which NumPy refused with OverflowError
+    (tmp_path / "cameras.json").write_text(json.dumps(content))
+    with pytest.raises(SceneFormatError, match=rf"cameras\.json: {match}"):
+        ibmgpu.load_scene(tmp_path)
+
+
+@pytest.mark.parametrize("camera_file", [None, "cameras.json"])
+def test_deeply_nested_cameras_json_is_a_format_error(tmp_path, camera_file):
+    write_cameras_json(tmp_path, small_cameras(3), ["a.png", "b.png", "c.png"])
+    (tmp_path / "cameras.json").write_text('{"format": "ibmgpu-cameras", "K": ' + "[" * 100_000)
+    with pytest.raises(SceneFormatError, match=r"cameras\.json: JSON nested too deeply to read"):
+        ibmgpu.load_scene(tmp_path, camera_file=camera_file)
+
+
+@pytest.mark.parametrize("camera_file", ["viff.xml", "cams_Ps.mat"])
+def test_oxford_singular_matrix_is_named(tmp_path, camera_file):
+    import scipy.io
+
+    cameras = small_cameras(3)
+    write_oxford(tmp_path, cameras)
+    P = cameras[2].P.copy()
+    P[:, 2] = P[:, 0] + P[:, 1]  # rank-2 left block
+    text = (tmp_path / "viff.xml").read_text()
+    old = " ".join(repr(float(v)) for v in cameras[2].P.ravel())
+    (tmp_path / "viff.xml").write_text(text.replace(old, " ".join(repr(float(v)) for v in P.ravel())))
+    cells = scipy.io.loadmat(str(tmp_path / "cams_Ps.mat"))["P"]
+    cells[0, 2] = P
+    scipy.io.savemat(str(tmp_path / "cams_Ps.mat"), {"P": cells})
+    label = "viff002_matrix" if camera_file == "viff.xml" else r"P\{3\}"
+    with pytest.raises(
+        SceneFormatError,
+        match=rf"{camera_file}: matrix 2 \({label}, image viff\.002\.png\) has a singular left 3x3 block",
+    ):
+        ibmgpu.load_scene(tmp_path, camera_file=camera_file)
+
+
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        ("nan 1 2 3 4 5 6 7 8 9 10 11", "holds NaN or infinity"),
+        ("1 2 -inf 3 4 5 6 7 8 9 10 11", "holds NaN or infinity"),
+        (".nan 1 2 3 4 5 6 7 8 9 10 11", r"matrix 0 \(viff000_matrix, image viff\.000\.png\) contains NaN"),
+        ("1 2 3 4 5 6 7 8 9 10 11", "holds 11 values in <data>, but a 3x4 matrix has 12"),
+    ],
+)
+def test_viff_xml_non_finite_or_short_matrix_says_so(tmp_path, data, match):
+    write_blank_images(tmp_path, ["viff.000.png"], small_cameras(1))
+    (tmp_path / "viff.xml").write_text(
+        '<?xml version="1.0"?>\n<opencv_storage>\n<viff000_matrix type_id="opencv-matrix"><rows>3</rows>'
+        f"<cols>4</cols><dt>d</dt><data>{data}</data></viff000_matrix>\n</opencv_storage>\n"
+    )
+    with pytest.raises(SceneFormatError, match=rf"viff\.xml: .*{match}"):
+        ibmgpu.load_scene(tmp_path)
+
+
+def test_a_scene_folder_that_cannot_be_listed_says_so(tmp_path, monkeypatch):
+    import os
+
+    cameras = small_cameras(3)
+    write_blank_images(tmp_path, ["a.png", "b.png", "c.png"], cameras)
+    write_middlebury(tmp_path / "s_par.txt", cameras, ["a.png", "b.png", "c.png"])
+    scandir = os.scandir
+
+    def refuse(path="."):  # what a folder without read permission does (root reads any folder: simulated)
+        if os.fspath(path) == os.fspath(tmp_path):
+            raise PermissionError(13, "Permission denied", os.fspath(path))
+        return scandir(path)
+
+    monkeypatch.setattr(os, "scandir", refuse)
+    with pytest.raises(SceneFormatError, match=r"cannot read the scene folder \(Permission denied\)"):
+        ibmgpu.load_scene(tmp_path)
+
+
+def test_several_camera_formats_are_noted_with_how_to_pick(tmp_path):
+    cameras, names = small_cameras(3), ["a.png", "b.png", "c.png"]
+    write_blank_images(tmp_path, names, cameras)
+    write_middlebury(tmp_path / "s_par.txt", cameras, names)
+    shifted = [ibmgpu.Camera(c.K, c.R, c.t + 0.1, width=c.width, height=c.height) for c in cameras]
+    write_nerf(tmp_path / "transforms.json", shifted, names)
+    scene = ibmgpu.load_scene(tmp_path)
+    assert scene.format == "middlebury"
+    assert scene.notes == [
+        "several camera files: used s_par.txt (middlebury), not transforms.json (nerf); to use another, pass "
+        "camera_file='transforms.json' to load_scene (or that file's path as the scene)"
+    ]
+    for picked in (
+        ibmgpu.load_scene(tmp_path, camera_file="transforms.json"),
+        ibmgpu.load_scene(tmp_path / "transforms.json"),
+    ):
+        assert picked.format == "nerf" and not picked.notes
+        same_cameras_by_name(picked, shifted, names)
+    write_blank_images(tmp_path / "images", names, cameras)
+    write_colmap(tmp_path / "sparse" / "0", shifted, names)
+    notes = ibmgpu.load_scene(tmp_path).notes
+    assert notes[0].startswith("several camera files: used s_par.txt (middlebury), not sparse/0/images.txt (colmap), ")
+    assert "camera_file='sparse/0/images.txt' or camera_file='transforms.json'" in notes[0]
+    for picked in (
+        ibmgpu.load_scene(tmp_path, camera_file="sparse/0/images.txt"),
+        ibmgpu.load_scene(tmp_path / "sparse" / "0" / "cameras.txt"),
+    ):
+        assert picked.format == "colmap" and picked.root == tmp_path
+        same_cameras_by_name(picked, shifted, names)
+
+
+def test_a_broken_camera_file_names_the_others_to_use(tmp_path):
+    cameras = small_cameras(3)
+    names = write_oxford(tmp_path, cameras, mat=False)
+    (tmp_path / "stray.mat").write_bytes(b"not a MAT-file")  # preferred over viff.xml, but unreadable
+    with pytest.raises(
+        SceneFormatError,
+        match=r"stray\.mat: not a MATLAB v5/v7 MAT-file.*; other camera files are here \(viff\.xml\): to use another, "
+        r"pass camera_file='viff\.xml' to load_scene \(or that file's path as the scene\)$",
+    ):
+        ibmgpu.load_scene(tmp_path)
+    same_cameras_by_name(ibmgpu.load_scene(tmp_path / "viff.xml"), cameras, names)
+
+
+def test_numbers_of_thousands_of_digits_are_format_errors(colmap_folder, tmp_path_factory):
+    # int() refuses more than 4300 digits with a raw ValueError
+    text = (colmap_folder / "images.txt").read_text()
+    many = "9" * 5000
+    header = r":4: the header announces 9+\.\.\. \(5000 digits\) images but the file holds 6 \(truncated"
+    image_id = r":5: IMAGE_ID and CAMERA_ID must be integers \(plain digits\), got '9+\.\.\.'"
+    for edited, match in (
+        (text.replace("# Number of images: 6", f"# Number of images: {many}"), header),
+        (text.replace("\n1 ", f"\n{many} ", 1), image_id),
+    ):
+        (colmap_folder / "images.txt").write_text(edited)
+        with pytest.raises(SceneFormatError, match=rf"images\.txt{match}"):
+            ibmgpu.load_scene(colmap_folder)
+    oxford = tmp_path_factory.mktemp("oxford")
+    write_oxford(oxford, small_cameras(3), mat=False)
+    text = (oxford / "viff.xml").read_text()
+    (oxford / "viff.xml").write_text(text.replace("viff001_matrix", f"viff{many}_matrix"))
+    with pytest.raises(SceneFormatError, match=r"viff\.xml:4: viff999999999\.\.\._matrix: a matrix number of 5000"):
+        ibmgpu.load_scene(oxford)

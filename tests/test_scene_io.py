@@ -262,3 +262,182 @@ def test_writers_refuse_what_the_formats_cannot_hold(tmp_path):
         with pytest.raises(ValueError, match="has skew"):
             writer(path, [skewed], ["a.png"])
     assert list(tmp_path.iterdir()) == []
+
+
+# Hostile input: each of these loaded silently wrong or raised something other than SceneFormatError.
+
+
+@pytest.fixture
+def colmap_folder(tmp_path):
+    cameras = make_cameras(3)
+    names = ["a.png", "b.png", "c.png"]
+    write_blank_images(tmp_path / "images", names, cameras)
+    write_colmap(tmp_path, cameras, names)
+    return tmp_path
+
+
+def _set_quaternion(folder, quaternion):
+    path = folder / "images.txt"
+    lines = path.read_text().splitlines()
+    first = next(i for i, line in enumerate(lines) if line and not line.startswith("#"))
+    tokens = lines[first].split()
+    tokens[1:5] = quaternion
+    lines[first] = " ".join(tokens)
+    path.write_text("\n".join(lines) + "\n")
+    return first + 1
+
+
+@pytest.mark.parametrize("scale", ["1e200", "1e-200", "1e300"])
+def test_colmap_quaternions_of_any_scale_are_normalised(colmap_folder, scale):
+    # the norm of (1e200, ...) overflows to inf: the rotation became the identity, silently
+    _set_quaternion(colmap_folder, [f"{sign}{scale}" for sign in ("", "", "", "-")])
+    expected = quaternion_to_rotation(np.array([1.0, 1.0, 1.0, -1.0]))
+    np.testing.assert_allclose(ibmgpu.load_scene(colmap_folder).cameras[0].R, expected, atol=1e-15)
+    assert not np.allclose(expected, np.eye(3))
+
+
+@pytest.mark.parametrize("quaternion", [["0", "0", "0", "0"], ["0", "1e-320", "0", "0"]])
+def test_colmap_zero_or_subnormal_quaternion_is_refused(colmap_folder, quaternion):
+    line = _set_quaternion(colmap_folder, quaternion)
+    with pytest.raises(SceneFormatError, match=rf"images\.txt:{line}: the quaternion .* is zero"):
+        ibmgpu.load_scene(colmap_folder)
+
+
+def test_quaternion_to_rotation_refuses_non_finite():
+    with pytest.raises(ibmgpu.InputError, match="4 finite numbers"):
+        quaternion_to_rotation(np.array([np.inf, 0.0, 0.0, 0.0]))
+
+
+NUMBER_SYNTAX = {  # id: (file, edit of its text, the error expected)
+    "par-underscore": ("s_par.txt", lambda t: t[: t.rstrip().rindex(" ")] + " 1_000\n", r"s_par\.txt:4: .*'1_000'"),
+    "par-fullwidth": ("s_par.txt", lambda t: t.replace(t.split()[2], "５７.３", 1), r"s_par\.txt:2: .*'５７\.３'"),
+    "par-count-fullwidth": ("s_par.txt", lambda t: "３" + t[1:], r"s_par\.txt:1: line 1 must hold the number"),
+    "cameras-underscore": ("cameras.txt", lambda t: t.replace(" 40 30", " 4_0 30"), r"cameras\.txt:4: .*4_0 30'"),
+    "cameras-fullwidth": ("cameras.txt", lambda t: t.replace(" 40 30", " ４0 30"), r"cameras\.txt:4: .*integers"),
+    "images-fullwidth": ("images.txt", lambda t: t.replace("\n1 ", "\n１ ", 1), r"images\.txt:5: IMAGE_ID and"),
+    "images-underscore": ("images.txt", lambda t: t.replace(" 1 a.png", " 1_0 a.png"), r"images\.txt:5: IMAGE_ID"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(NUMBER_SYNTAX))
+def test_python_only_number_syntax_is_refused(tmp_path, case):
+    # float() and int() read "1_000" as 1000 and full-width digits as digits: no camera file means either
+    file_name, edit, match = NUMBER_SYNTAX[case]
+    cameras, names = make_cameras(3), ["a.png", "b.png", "c.png"]
+    if file_name.endswith("_par.txt"):
+        write_blank_images(tmp_path, names, cameras)
+        write_middlebury(tmp_path / file_name, cameras, names)
+    else:
+        write_blank_images(tmp_path / "images", names, cameras)
+        write_colmap(tmp_path, cameras, names)
+    path = tmp_path / file_name
+    text = path.read_text()
+    path.write_text(edit(text))
+    assert path.read_text() != text
+    with pytest.raises(SceneFormatError, match=match):
+        ibmgpu.load_scene(tmp_path)
+
+
+@pytest.mark.parametrize("file_name", ["s_par.txt", "cameras.txt", "images.txt", "transforms.json"])
+def test_a_leading_byte_order_mark_is_ignored(tmp_path, file_name):
+    cameras, names = make_cameras(3), ["a.png", "b.png", "c.png"]
+    if file_name == "s_par.txt":
+        write_blank_images(tmp_path, names, cameras)
+        write_middlebury(tmp_path / file_name, cameras, names)
+    elif file_name == "transforms.json":
+        write_blank_images(tmp_path, names, cameras)
+        write_nerf(tmp_path / file_name, cameras, names)
+    else:
+        write_blank_images(tmp_path / "images", names, cameras)
+        write_colmap(tmp_path, cameras, names)
+    path = tmp_path / file_name
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())  # what Windows editors write as "UTF-8"
+    assert_same_cameras(ibmgpu.load_scene(tmp_path).cameras, cameras)
+
+
+@pytest.fixture
+def nerf_folder(tmp_path):
+    cameras = make_cameras(3)
+    write_blank_images(tmp_path, ["a.png", "b.png", "c.png"], cameras)
+    write_nerf(tmp_path / "transforms.json", cameras, ["a.png", "b.png", "c.png"])
+    return tmp_path
+
+
+def _edit_nerf(folder, edit) -> None:
+    content = json.loads((folder / "transforms.json").read_text())
+    edit(content)
+    (folder / "transforms.json").write_text(json.dumps(content, indent=1))
+
+
+def _angles_only(content, angle_x, angle_y=None):
+    for frame in content["frames"]:
+        frame.pop("fl_x", None), frame.pop("fl_y", None)
+        frame["camera_angle_x"] = angle_x
+        if angle_y is not None:
+            frame["camera_angle_y"] = angle_y
+
+
+@pytest.mark.parametrize(
+    ("angle", "match"),
+    [
+        (0, r"0 < camera_angle_x <= 3\.1241 \(179 degrees.*got 0\.0$"),  # raised ZeroDivisionError
+        (-0.5, r"0 < camera_angle_x <= 3\.1241 .*got -0\.5$"),
+        (3.14159265, r"0 < camera_angle_x <= 3\.1241 .*got 3\.14159265$"),  # fx ~ 1e-7 pixels was accepted
+        (np.pi, r"0 < camera_angle_x <= 3\.1241 .*got 3\.14159"),
+        (60, r"got 60\.0 \(it is in radians, not degrees\)$"),
+        (1e-320, r"camera_angle_x = 1e-320 is too small to give a focal length: write fl_x"),
+    ],
+)
+def test_nerf_camera_angle_must_be_a_pinhole_field_of_view(nerf_folder, angle, match):
+    _edit_nerf(nerf_folder, lambda content: _angles_only(content, angle))
+    with pytest.raises(SceneFormatError, match=r"transforms\.json:\d+: frame 0: camera_angle_x") as error:
+        ibmgpu.load_scene(nerf_folder)
+    assert error.match(match)
+    _edit_nerf(nerf_folder, lambda content: _angles_only(content, 1.0, 0))
+    with pytest.raises(SceneFormatError, match=r"frame 0: camera_angle_y must be the field of view in radians"):
+        ibmgpu.load_scene(nerf_folder)
+
+
+def test_nerf_camera_angle_gives_the_focal_length(nerf_folder):
+    _edit_nerf(nerf_folder, lambda content: _angles_only(content, 2 * np.arctan(20 / 50), 2 * np.arctan(15 / 60)))
+    K = ibmgpu.load_scene(nerf_folder).cameras[0].K
+    np.testing.assert_allclose([K[0, 0], K[1, 1]], [50.0, 60.0])  # 0.5 w / tan(angle / 2), w = 40, h = 30
+
+
+@pytest.mark.parametrize("key", ["fl_x", "w", "cx", "k1", "transform_matrix"])
+def test_nerf_huge_json_integers_are_format_errors(nerf_folder, key):
+    def edit(content):
+        frame = content["frames"][1]
+        if key == "transform_matrix":
+            frame[key][0][3] = 10**400
+        else:
+            frame[key] = 10**400
+
+    _edit_nerf(nerf_folder, edit)  # json reads it as a Python int; float() of it raised OverflowError
+    with pytest.raises(SceneFormatError, match=rf"frame 1: {key} must be a finite number, got 1000+\.\.\.$"):
+        ibmgpu.load_scene(nerf_folder)
+
+
+def test_json_integers_beyond_pythons_digit_limit_are_format_errors(nerf_folder):
+    text = (nerf_folder / "transforms.json").read_text()
+    (nerf_folder / "transforms.json").write_text(text.replace('"fl_x": ', '"fl_x": ' + "9" * 5000 + ', "x": ', 1))
+    with pytest.raises(SceneFormatError, match=r"transforms\.json: not usable JSON \(Exceeds the limit"):
+        ibmgpu.load_scene(nerf_folder)
+
+
+@pytest.mark.parametrize("text", ["[" * 100_000, '{"frames": ' + "[" * 100_000, "{" + '"a": {' * 50_000])
+def test_deeply_nested_transforms_json_is_a_format_error(nerf_folder, text):
+    (nerf_folder / "transforms.json").write_text(text)
+    with pytest.raises(SceneFormatError, match=r"transforms\.json: JSON nested too deeply"):
+        ibmgpu.load_scene(nerf_folder)
+
+
+def test_scene_subset_refuses_repeated_views(par_folder):
+    scene = ibmgpu.load_scene(par_folder)
+    with pytest.raises(ibmgpu.InputError, match=r"views 0 and 0 are the same view \(a\.png\): list each view once"):
+        scene.subset([0, 0])
+    with pytest.raises(ibmgpu.InputError, match=r"views 1 and -2 are the same view \(b\.png\)"):
+        scene.subset([1, 2, -2])  # -2 is view 1 of 3
+    with pytest.raises(ibmgpu.InputError, match="views must be integer view indices"):
+        scene.subset([0.5])
+    assert scene.subset(np.array([2, 0])).names == ["c.png", "a.png"]

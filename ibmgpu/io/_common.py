@@ -40,9 +40,10 @@ class SceneRecord:
 
 
 def read_text(path: Path) -> str:
-    """The text of a camera file, or a SceneFormatError for a missing, unreadable or non-text file."""
+    """The text of a camera file, without a leading byte-order mark (Windows editors write one), or a
+    SceneFormatError for a missing, unreadable or non-text file."""
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8").removeprefix("\ufeff")
     except FileNotFoundError:
         raise SceneFormatError("file not found", path) from None
     except UnicodeDecodeError as error:
@@ -54,21 +55,70 @@ def read_text(path: Path) -> str:
 def read_json(path: Path) -> tuple[str, object]:
     """(text, parsed content) of a JSON camera file, or a SceneFormatError naming the file and the line."""
     text = read_text(path)
+    return text, parse_json(text, path)
+
+
+def parse_json(text: str, path: Path):
+    """The parsed JSON ``text`` of the file ``path``, or a SceneFormatError naming it (and the line): invalid
+    syntax, nesting too deep for Python's parser, or an integer with more digits than Python converts."""
     try:
-        return text, json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as error:
         raise SceneFormatError(f"not valid JSON ({error.msg})", path, error.lineno) from None
+    except RecursionError:
+        raise SceneFormatError(
+            "JSON nested too deeply to read (thousands of [ or {): not a camera file", path
+        ) from None
+    except ValueError as error:  # Python refuses to convert an integer of more than 4300 digits
+        raise SceneFormatError(f"not usable JSON ({str(error).split(';')[0]})", path) from None
+
+
+# A number as camera files write it: ASCII digits, optional sign, point and exponent. Python's float() and int()
+# also take "1_000" and non-ASCII digits ("３"), which no camera file means: refused, not read as 1000 or 3.
+_FLOAT = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?", re.ASCII)
+_INTEGER = re.compile(r"[+-]?\d{1,18}", re.ASCII)  # ids and sizes: 18 digits fit int64 (int() refuses 4300+)
+_NON_FINITE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.ASCII | re.IGNORECASE)
+
+
+def shown(token: str, limit: int = 40) -> str:
+    """``repr(token)``, cut short: a hostile token may be thousands of characters."""
+    return repr(token if len(token) <= limit else token[:limit] + "...")
+
+
+def is_float(token: str) -> bool:
+    """Whether ``token`` is a plain ASCII decimal number (``-1.5``, ``2e-3``; no ``1_000``, ``nan`` or ``３``)."""
+    return _FLOAT.fullmatch(token) is not None
+
+
+def is_integer(token: str) -> bool:
+    """Whether ``token`` is a plain ASCII integer of at most 18 digits (``12``, ``-3``; no ``1_000`` or ``３``)."""
+    return _INTEGER.fullmatch(token) is not None
 
 
 def parse_floats(tokens: list[str], path: Path, line: int, what: str) -> np.ndarray:
-    """Tokens to a finite float64 array, or a SceneFormatError naming the file, the line and the token."""
-    try:
-        values = np.array([float(token) for token in tokens], dtype=np.float64)
-    except ValueError as error:
-        raise SceneFormatError(f"{what}: not a number ({error})", path, line) from None
+    """Tokens (plain ASCII decimal numbers) to a finite float64 array, or a SceneFormatError naming the file, the
+    line and the token."""
+    for token in tokens:
+        if _NON_FINITE.fullmatch(token):
+            raise SceneFormatError(f"{what}: NaN or infinity ({shown(token)})", path, line)
+        if not is_float(token):
+            raise SceneFormatError(
+                f"{what}: {shown(token)} is not a number (write plain decimal numbers such as -1.5 or 2e-3)",
+                path,
+                line,
+            )
+    values = np.array([float(token) for token in tokens], dtype=np.float64)
     if not np.all(np.isfinite(values)):
-        raise SceneFormatError(f"{what}: NaN or infinity in {tokens}", path, line)
+        token = tokens[int(np.argmin(np.isfinite(values)))]
+        raise SceneFormatError(f"{what}: {shown(token)} is beyond float64's range", path, line)
     return values
+
+
+def parse_int(token: str, path: Path, line: int, what: str) -> int:
+    """A plain ASCII integer token, or a SceneFormatError naming the file, the line, ``what`` and the token."""
+    if not is_integer(token):
+        raise SceneFormatError(f"{what} must be an integer (plain digits), got {shown(token)}", path, line)
+    return int(token)
 
 
 def camera_image_size(

@@ -28,6 +28,7 @@ from ._common import (
     camera_image_size,
     json_key_lines,
     make_camera,
+    parse_json,
     path_key,
     read_json,
     read_text,
@@ -75,9 +76,10 @@ def write_calibration(path, calibration, image_paths, board: dict, *, right_imag
 def is_calibration_file(path: Path) -> bool:
     """Whether ``path`` is a cameras.json of this format (not, e.g., a NeRF transforms.json)."""
     try:
-        return json.loads(read_text(path)).get("format") == FORMAT
-    except (SceneFormatError, json.JSONDecodeError, AttributeError):
+        content = parse_json(read_text(path), path)
+    except SceneFormatError:
         return False
+    return isinstance(content, dict) and content.get("format") == FORMAT
 
 
 def _array(block: dict, key: str, shape, path: Path, where: str) -> np.ndarray:
@@ -87,6 +89,8 @@ def _array(block: dict, key: str, shape, path: Path, where: str) -> np.ndarray:
         raise SceneFormatError(f"{where}: missing {key!r}", path) from None
     except (TypeError, ValueError):
         raise SceneFormatError(f"{where}: {key!r} is not numeric", path) from None
+    except OverflowError:  # a JSON integer beyond float64's range
+        raise SceneFormatError(f"{where}: {key!r} holds a number beyond float64's range", path) from None
     if (shape is not None and value.shape != shape) or not np.all(np.isfinite(value)):
         raise SceneFormatError(f"{where}: {key!r} must be finite numbers of shape {shape}, got {value.shape}", path)
     return value

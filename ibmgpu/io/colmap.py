@@ -29,10 +29,13 @@ from ._common import (
     camera_image_size,
     check_writable,
     fmt,
+    is_float,
+    is_integer,
     make_camera,
     parse_floats,
     path_key,
     read_text,
+    shown,
     undistortion_transforms,
 )
 from .images import IMAGE_SUFFIXES
@@ -50,11 +53,20 @@ CAMERA_MODELS = {
 
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation of a unit Hamilton quaternion (w, x, y, z); the input is normalised first."""
-    norm = np.linalg.norm(q)
-    if norm == 0:
-        raise InputError("zero quaternion")
-    w, x, y, z = q / norm
+    """(3, 3) rotation of a unit Hamilton quaternion (w, x, y, z); the input is normalised first (divided by its
+    largest |component| before its norm is taken, so neither 1e200 nor 1e-200 components overflow or underflow).
+
+    Raises:
+        InputError: a quaternion that is zero or not finite (no rotation).
+    """
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape != (4,) or not np.all(np.isfinite(q)):
+        raise InputError(f"the quaternion QW QX QY QZ must be 4 finite numbers, got {q.tolist()}")
+    largest = float(np.abs(q).max())
+    if largest < np.finfo(np.float64).tiny:  # zero, or subnormal: too few digits left to give a direction
+        raise InputError(f"the quaternion QW QX QY QZ {q.tolist()} is zero, which is no rotation: write a unit one")
+    q = q / largest
+    w, x, y, z = q / np.linalg.norm(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -85,17 +97,23 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-_COUNT_HEADER = re.compile(r"#\s*Number of (cameras|images)\s*:\s*(\d+)")
+_COUNT_HEADER = re.compile(r"#\s*Number of (cameras|images)\s*:\s*(\d+)", re.ASCII)
 
 
 def _check_count(lines: list[str], what: str, found: int, path: Path) -> None:
     """Refuse a ``# Number of <what>: N`` header that disagrees with the ``found`` entries."""
     for number, text in enumerate(lines, 1):
         match = _COUNT_HEADER.match(text.strip())
-        if match and match.group(1) == what and int(match.group(2)) != found:
+        if not match or match.group(1) != what:
+            continue
+        digits = match.group(2).lstrip("0") or "0"
+        announced = int(digits) if len(digits) <= 18 else None  # int() refuses 4300+ digits: no count is that big
+        if announced != found:
+            count = digits if announced is not None else f"{digits[:18]}... ({len(digits)} digits)"
+            fewer = announced is None or found < announced
             raise SceneFormatError(
-                f"the header announces {match.group(2)} {what} but the file holds {found} "
-                f"({'truncated or lines commented out' if found < int(match.group(2)) else 'miscounted'})",
+                f"the header announces {count} {what} but the file holds {found} "
+                f"({'truncated or lines commented out' if fewer else 'miscounted'})",
                 path,
                 number,
             )
@@ -107,6 +125,15 @@ def find_colmap_model(folder: Path) -> Path | None:
         if (candidate / "cameras.txt").is_file() and (candidate / "images.txt").is_file():
             return candidate
     return None
+
+
+def scene_root(model_dir: Path) -> Path:
+    """The scene folder of a model folder: the folder holding ``sparse/`` for ``sparse/N`` or ``sparse``, else the
+    model folder itself (where ``images/`` is looked for)."""
+    model_dir = Path(model_dir)
+    if model_dir.parent.name == "sparse":
+        return model_dir.parent.parent
+    return model_dir.parent if model_dir.name == "sparse" else model_dir
 
 
 def _read_cameras(path: Path) -> dict[int, tuple]:
@@ -126,10 +153,13 @@ def _read_cameras(path: Path) -> dict[int, tuple]:
         expected, unpack = CAMERA_MODELS[model]
         if len(tokens) - 4 != expected:
             raise SceneFormatError(f"{model} takes {expected} parameters, got {len(tokens) - 4}", path, number)
-        try:
-            camera_id, width, height = int(tokens[0]), int(tokens[2]), int(tokens[3])
-        except ValueError:
-            raise SceneFormatError("CAMERA_ID, WIDTH and HEIGHT must be integers", path, number) from None
+        if not all(is_integer(token) for token in (tokens[0], tokens[2], tokens[3])):
+            raise SceneFormatError(
+                f"CAMERA_ID, WIDTH and HEIGHT must be integers (plain digits), got {shown(' '.join(tokens[:4]), 60)}",
+                path,
+                number,
+            )
+        camera_id, width, height = int(tokens[0]), int(tokens[2]), int(tokens[3])
         if width <= 0 or height <= 0:
             raise SceneFormatError(f"image size must be positive, got {width}x{height}", path, number)
         unique.add(camera_id, str(camera_id), number)
@@ -146,11 +176,9 @@ def _is_pose_line(tokens: list[str], intrinsics: dict) -> bool:
     """Whether tokens read as ``IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`` of a known camera and image file."""
     if len(tokens) < 10 or not tokens[-1].lower().endswith(IMAGE_SUFFIXES):
         return False
-    try:
-        int(tokens[0]), [float(token) for token in tokens[1:8]]
-        return int(tokens[8]) in intrinsics
-    except ValueError:
+    if not (is_integer(tokens[0]) and is_integer(tokens[8]) and all(map(is_float, tokens[1:8]))):
         return False
+    return int(tokens[8]) in intrinsics
 
 
 def _check_points_line(text: str, path: Path, number: int, pose_number: int, intrinsics: dict) -> None:
@@ -164,13 +192,10 @@ def _check_points_line(text: str, path: Path, number: int, pose_number: int, int
             path,
             number,
         )
-    valid = len(tokens) % 3 == 0
+    valid = len(tokens) % 3 == 0 and all(map(is_float, tokens))
     if valid and tokens:
-        try:
-            ids = np.array(tokens, dtype=np.float64).reshape(-1, 3)[:, 2]
-            valid = bool(np.all(ids == np.round(ids)))
-        except ValueError:
-            valid = False
+        ids = np.array(tokens, dtype=np.float64).reshape(-1, 3)[:, 2]
+        valid = bool(np.all(ids == np.round(ids)))
     if not valid:
         raise SceneFormatError(
             f"expected the POINTS2D line of the image on line {pose_number} (X Y POINT3D_ID triples, or an empty "
@@ -195,10 +220,14 @@ def _read_image_lines(path: Path, intrinsics: dict) -> list[tuple[int, list[str]
             raise SceneFormatError(
                 f"expected IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME, got {len(tokens)} fields", path, number
             )
-        try:
-            image_id, _ = int(tokens[0]), int(tokens[8])
-        except ValueError:
-            raise SceneFormatError("IMAGE_ID and CAMERA_ID must be integers", path, number) from None
+        if not (is_integer(tokens[0]) and is_integer(tokens[8])):
+            raise SceneFormatError(
+                f"IMAGE_ID and CAMERA_ID must be integers (plain digits), got {shown(tokens[0])} and "
+                f"{shown(tokens[8])}",
+                path,
+                number,
+            )
+        image_id = int(tokens[0])
         ids.add(image_id, str(image_id), number)
         names.add(path_key(Path(" ".join(tokens[9:]))), " ".join(tokens[9:]), number)
         entries.append((number, tokens))
@@ -218,14 +247,7 @@ def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> S
         SceneFormatError: malformed lines, unknown camera ids or models, missing images (file and line named).
     """
     model_dir = Path(model_dir)
-    if image_dir is None:
-        scene_root = (
-            model_dir.parent.parent
-            if model_dir.parent.name == "sparse"
-            else (model_dir.parent if model_dir.name == "sparse" else model_dir)
-        )
-        image_dir = scene_root / "images"
-    image_dir = Path(image_dir)
+    image_dir = Path(image_dir) if image_dir is not None else scene_root(model_dir) / "images"
     cameras_file, images_file = model_dir / "cameras.txt", model_dir / "images.txt"
     intrinsics = _read_cameras(cameras_file)
     entries = sorted(_read_image_lines(images_file, intrinsics), key=lambda entry: int(entry[1][0]))

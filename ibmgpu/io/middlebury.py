@@ -36,12 +36,11 @@ def read_middlebury(par_file: str | Path) -> common.SceneRecord:
     if not lines:
         raise SceneFormatError("empty camera file (expected a count on line 1)", par_file, 1)
     first_number, first = lines[0]
-    try:
-        count = int(first.split()[0])
-    except ValueError:
+    if not common.is_integer(first.split()[0]):
         raise SceneFormatError(
-            f"line 1 must hold the number of cameras, got {first!r}", par_file, first_number
-        ) from None
+            f"line 1 must hold the number of cameras (plain digits), got {first!r}", par_file, first_number
+        )
+    count = int(first.split()[0])
     if count <= 0 or len(first.split()) != 1:
         raise SceneFormatError(f"line 1 must hold a positive camera count alone, got {first!r}", par_file, first_number)
     records = lines[1:]

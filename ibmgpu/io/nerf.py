@@ -36,6 +36,10 @@ from ._common import (
 
 PIXEL_CENTRE_OFFSET = 0.5
 OPENGL_TO_OPENCV = np.diag([1.0, -1.0, -1.0, 1.0])
+# Widest camera_angle_x / _y read: a pinhole's focal length goes to 0 as its field of view nears 180 degrees, where
+# a lens is a fisheye (camera_angle_x = 3.14159265 gives fx ~ 1e-7 pixels); 179 degrees is already far beyond any
+# rectilinear lens.
+MAX_FIELD_OF_VIEW = math.radians(179.0)
 INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y", "k1", "k2", "p1", "p2")
 
 
@@ -43,7 +47,7 @@ def _resolve_image(folder: Path, file_path, json_file: Path, frame: int, line: i
     """The image a frame's ``file_path`` names (the Blender sets omit the extension)."""
     if not isinstance(file_path, str) or not file_path.strip():
         raise SceneFormatError(
-            f"frame {frame}: file_path must be a non-empty string, got {file_path!r}", json_file, line
+            f"frame {frame}: file_path must be a non-empty string, got {_shown(file_path)}", json_file, line
         )
     path = folder / file_path
     if path.is_file():
@@ -55,17 +59,51 @@ def _resolve_image(folder: Path, file_path, json_file: Path, frame: int, line: i
     return path
 
 
+def _shown(value, limit: int = 40) -> str:
+    """``repr(value)``, cut short (a JSON integer may have thousands of digits)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def _number(value, key: str, path: Path, frame: int | None, line: int | None = None) -> float:
     where = f"frame {frame}: " if frame is not None else ""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise SceneFormatError(f"{where}{key} must be a finite number, got {value!r}", path, line)
-    return float(value)
+    number = None
+    if not isinstance(value, bool) and isinstance(value, int | float):
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond float64's range
+            number = None
+    if number is None or not math.isfinite(number):
+        raise SceneFormatError(f"{where}{key} must be a finite number, got {_shown(value)}", path, line)
+    return number
+
+
+def _focal_from_angle(angle: float, pixels: int, key: str, path: Path, frame: int, line: int | None) -> float:
+    """The focal length (pixels) of a pinhole whose field of view across ``pixels`` is ``angle`` radians."""
+    if not 0 < angle <= MAX_FIELD_OF_VIEW:
+        hint = " (it is in radians, not degrees)" if angle > math.pi else ""
+        raise SceneFormatError(
+            f"frame {frame}: {key} must be the field of view in radians, 0 < {key} <= {MAX_FIELD_OF_VIEW:.4f} "
+            f"({math.degrees(MAX_FIELD_OF_VIEW):.0f} degrees; wider is not a pinhole lens), got {angle!r}{hint}",
+            path,
+            line,
+        )
+    focal = 0.5 * pixels / math.tan(0.5 * angle)
+    if not math.isfinite(focal):
+        raise SceneFormatError(
+            f"frame {frame}: {key} = {angle!r} is too small to give a focal length: write fl_x / fl_y instead",
+            path,
+            line,
+        )
+    return focal
 
 
 def _pixels(value, key: str, path: Path, frame: int, line: int | None) -> int:
     number = _number(value, key, path, frame, line)
     if number <= 0 or not number.is_integer():
-        raise SceneFormatError(f"frame {frame}: {key} must be a whole number of pixels > 0, got {value!r}", path, line)
+        raise SceneFormatError(
+            f"frame {frame}: {key} must be a whole number of pixels > 0, got {_shown(value)}", path, line
+        )
     return int(number)
 
 
@@ -82,7 +120,7 @@ def read_nerf(json_file: str | Path) -> SceneRecord:
         raise SceneFormatError("expected an object with a non-empty list 'frames'", json_file)
     model = data.get("camera_model", "OPENCV")
     if model not in ("OPENCV", "PINHOLE"):
-        raise SceneFormatError(f"camera_model {model!r} is not supported (OPENCV, PINHOLE)", json_file)
+        raise SceneFormatError(f"camera_model {_shown(model)} is not supported (OPENCV, PINHOLE)", json_file)
     shared = {key: data[key] for key in INTRINSIC_KEYS if key in data}
     lines = json_key_lines(text, "file_path", len(data["frames"]))
     record = SceneRecord([], [], [], [], [])
@@ -106,13 +144,13 @@ def read_nerf(json_file: str | Path) -> SceneRecord:
         if "fl_x" in intrinsics:
             fx = number("fl_x")
         elif "camera_angle_x" in intrinsics:
-            fx = 0.5 * width / math.tan(0.5 * number("camera_angle_x"))
+            fx = _focal_from_angle(number("camera_angle_x"), width, "camera_angle_x", json_file, index, line)
         else:
             raise SceneFormatError(f"frame {index}: no focal length (fl_x or camera_angle_x)", json_file, line)
         if "fl_y" in intrinsics:
             fy = number("fl_y")
         elif "camera_angle_y" in intrinsics:
-            fy = 0.5 * height / math.tan(0.5 * number("camera_angle_y"))
+            fy = _focal_from_angle(number("camera_angle_y"), height, "camera_angle_y", json_file, index, line)
         else:
             fy = fx
         cx = number("cx", width / 2) - PIXEL_CENTRE_OFFSET

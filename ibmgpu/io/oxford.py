@@ -24,8 +24,8 @@ from ..errors import SceneFormatError
 from ._common import SceneRecord, read_text
 from .images import folder_images, image_size
 
-_VIFF_KEY = re.compile(r"<(viff(\d+)_matrix)\b")
-_VIFF_IMAGE = re.compile(r"viff\.(\d+)\.[^.]+")
+_VIFF_KEY = re.compile(r"<(viff(\d+)_matrix)\b", re.ASCII)
+_VIFF_IMAGE = re.compile(r"viff\.(\d{1,9})\.[^.]+", re.ASCII)
 
 
 def natural_key(name: str) -> list:
@@ -90,22 +90,55 @@ def pair_images(numbers: list[int], folder: Path, source: Path) -> tuple[list[Pa
     ]
 
 
-def _cameras_from_matrices(matrices: list[np.ndarray], paths: list[Path], source: Path) -> SceneRecord:
+def _cameras_from_matrices(
+    matrices: list[np.ndarray], paths: list[Path], source: Path, labels: list[str]
+) -> SceneRecord:
+    """Cameras of the matrices (``labels[i]`` names matrix i in ``source``: ``viff003_matrix``, ``P{4}``), each
+    refused naming its index, label and image."""
     sizes = [image_size(path) for path in paths]
+
+    def which(index: int) -> str:
+        return f"matrix {index} ({labels[index]}, image {paths[index].name})"
+
     for index, P in enumerate(matrices):
         if not np.all(np.isfinite(P)):
-            raise SceneFormatError(f"matrix {index} ({paths[index].name}) contains NaN or infinity", source)
+            raise SceneFormatError(f"{which(index)} contains NaN or infinity", source)
+        M = P[:, :3]
+        if not np.any(M) or np.linalg.matrix_rank(M, tol=1e-12 * np.abs(M).max()) < 3:
+            raise SceneFormatError(
+                f"{which(index)} has a singular left 3x3 block (rank < 3: not a finite camera): "
+                "fix or remove that matrix and its image",
+                source,
+            )
     try:
         matrices = orient_projections(matrices, sizes)
-    except np.linalg.LinAlgError:
+    except np.linalg.LinAlgError:  # not expected after the rank check above
         raise SceneFormatError("a matrix has a singular left 3x3 block (not a finite camera)", source) from None
     cameras = []
-    for index, (P, path, (width, height)) in enumerate(zip(matrices, paths, sizes, strict=True)):
+    for index, (P, (width, height)) in enumerate(zip(matrices, sizes, strict=True)):
         try:
             cameras.append(Camera.from_P(P, width=width, height=height))
         except ValueError as error:
-            raise SceneFormatError(f"matrix {index} ({path.name}): {error}", source) from None
+            raise SceneFormatError(f"{which(index)}: {error}", source) from None
     return SceneRecord([p.name for p in paths], cameras, paths)
+
+
+_NON_FINITE_TOKEN = re.compile(r"[+-]?\.?(?:nan|inf|infinity)", re.ASCII | re.IGNORECASE)
+
+
+def _viff_matrix_problem(text: str, key: str) -> str:
+    """Why OpenCV could not read ``key`` as a 3x4 matrix, from its ``<data>`` text: NaN / infinity (which OpenCV's
+    parser refuses unless spelled ``.nan`` / ``.inf``), a wrong count of numbers, or a malformed entry."""
+    element = re.search(rf"<{key}\b(.*?)</{key}>", text, flags=re.S)
+    match = None if element is None else re.search(r"<data>(.*?)</data>", element.group(1), flags=re.S)
+    if match is None:
+        return "is not a 3x4 matrix (expected an opencv-matrix with rows 3, cols 4 and its <data>)"
+    tokens = match.group(1).split()
+    if any(_NON_FINITE_TOKEN.fullmatch(token) for token in tokens):
+        return "holds NaN or infinity: a camera matrix needs 12 finite numbers"
+    if len(tokens) != 12:
+        return f"holds {len(tokens)} values in <data>, but a 3x4 matrix has 12"
+    return "is not a 3x4 matrix of numbers (check its rows, cols, dt and <data>)"
 
 
 def _viff_keys(text: str, xml_file: Path) -> list[tuple[int, str]]:
@@ -113,6 +146,10 @@ def _viff_keys(text: str, xml_file: Path) -> list[tuple[int, str]]:
     lines: dict[int, tuple[str, int]] = {}
     for number, line in enumerate(text.splitlines(), 1):
         for key, digits in _VIFF_KEY.findall(line):
+            if len(digits) > 9:  # int() refuses 4300+ digits; no set has a billion images
+                raise SceneFormatError(
+                    f"viff{digits[:9]}..._matrix: a matrix number of {len(digits)} digits (at most 9)", xml_file, number
+                )
             if int(digits) in lines:
                 first_key, first_line = lines[int(digits)]
                 raise SceneFormatError(
@@ -148,12 +185,14 @@ def read_viff_xml(xml_file: str | Path) -> SceneRecord:
             matrix = storage.getNode(key).mat()
         except (cv2.error, SystemError):
             matrix = None
-        if matrix is None or matrix.shape != (3, 4):
-            raise SceneFormatError(f"{key} is not a 3x4 matrix", xml_file)
+        if matrix is None:
+            raise SceneFormatError(f"{key} {_viff_matrix_problem(text, key)}", xml_file)
+        if matrix.shape != (3, 4):
+            raise SceneFormatError(f"{key} is a {'x'.join(map(str, matrix.shape))} matrix, not 3x4", xml_file)
         matrices.append(matrix.astype(np.float64))
     storage.release()
     paths, notes = pair_images([number for number, _ in keys], xml_file.parent, xml_file)
-    record = _cameras_from_matrices(matrices, paths, xml_file)
+    record = _cameras_from_matrices(matrices, paths, xml_file, [key for _, key in keys])
     record.notes.extend(notes)
     return record
 
@@ -271,6 +310,6 @@ def read_projection_mat(mat_file: str | Path) -> SceneRecord:
     if not matrices or any(not isinstance(m, np.ndarray) or m.shape != (3, 4) for m in matrices):
         raise SceneFormatError("'P' must be a cell array of 3x4 matrices", mat_file)
     paths, notes = pair_images(list(range(len(matrices))), mat_file.parent, mat_file)
-    record = _cameras_from_matrices(matrices, paths, mat_file)
+    record = _cameras_from_matrices(matrices, paths, mat_file, [f"P{{{i + 1}}}" for i in range(len(matrices))])
     record.notes.extend(notes)
     return record
