@@ -26,12 +26,22 @@ from .errors import InputError
 from .grid import Volume, VoxelGrid, require_volume
 from .kernels.contract import GRAPHCUT_PATCH_RADIUS, neighbour_slices
 from .memory import check_allocation
-from .views import check_box_is_seen, check_cameras, grey_image, index_projections, stack_images
+from .views import (
+    check_box_is_seen,
+    check_callback,
+    check_cameras,
+    check_number,
+    grey_image,
+    index_projections,
+    stack_images,
+)
 
 # bytes per voxel of the padded grid (distance, rho, three weights, masks) and per band voxel (PyMaxflow's node
 # and its six half-edges, ids, capacities): the budget check before anything is allocated
 GRID_BYTES_PER_VOXEL = 32
 GRAPH_BYTES_PER_BAND_VOXEL = 240
+# at sigma 1e-3 rho is already a step (0.46 at NCC 0.999, 1 below 0.995); smaller only nears 0 / 0 (sigma^2 = 0)
+MIN_SIGMA = 1e-3
 DEFAULT_OFFSET_SHARE = 0.25  # of the hull's deepest voxel depth, when no offset is given
 GRAPH_CUT_STAGES = ("distance", "photo-consistency", "n-links", "max-flow")  # what ``progress`` reports
 
@@ -48,7 +58,8 @@ class GraphCutOptions:
             longest side of its occupied box), so it does not depend on the scene's scale or the resolution:
             against the area term a blob of radius r (same unit) with rho ~ 1 survives when r > 2 / lambda;
             0 gives the minimal surface. Default 50: keeps the thin parts of the Middlebury rings.
-        sigma: sharpness of the NCC -> rho map (smaller: only near-perfect agreement is cheap).
+        sigma: sharpness of the NCC -> rho map (smaller: only near-perfect agreement is cheap); at least
+            ``MIN_SIGMA``.
         max_angle_deg: a view sees a voxel when the direction to it is within this angle of the hull normal.
         max_pair_angle_deg: a voxel's score correlates its most frontal view with the views within this angle of
             it (as seen from the voxel): wide baselines do not correlate.
@@ -67,22 +78,22 @@ class GraphCutOptions:
 
     def validate(self, grid: VoxelGrid | None = None) -> None:
         """Raise InputError for a bad field; ``offset`` is checked against the voxel size when ``grid`` is given."""
-        if self.offset is not None and not np.isfinite(self.offset):
-            raise InputError(f"offset must be a finite depth, got {self.offset}")
-        if self.offset is not None and grid is not None and self.offset < grid.voxel_size:
-            raise InputError(f"offset must be at least one voxel ({grid.voxel_size:.4g}), got {self.offset}")
-        if not np.isfinite(self.balloon) or self.balloon < 0:
-            raise InputError(f"the ballooning term lambda must be >= 0, got {self.balloon}")
-        if not np.isfinite(self.sigma) or self.sigma <= 0:
-            raise InputError(f"sigma must be positive, got {self.sigma}")
-        if not 0 < self.max_angle_deg < 90:
-            raise InputError(f"max_angle_deg must be in (0, 90), got {self.max_angle_deg}")
-        if not 0 < self.max_pair_angle_deg < 180:
-            raise InputError(f"max_pair_angle_deg must be in (0, 180), got {self.max_pair_angle_deg}")
-        if self.connectivity not in (6, 26):
+        if self.offset is not None:
+            check_number(self.offset, "offset (a depth, world units, or None)", above=0)
+            if grid is not None and self.offset < grid.voxel_size:
+                raise InputError(f"offset must be at least one voxel ({grid.voxel_size:.4g}), got {self.offset}")
+        check_number(self.balloon, "the ballooning term lambda", at_least=0)
+        check_number(self.sigma, "sigma", at_least=MIN_SIGMA)
+        check_number(self.max_angle_deg, "max_angle_deg", above=0, below=90, unit="degrees")
+        check_number(self.max_pair_angle_deg, "max_pair_angle_deg", above=0, below=180, unit="degrees")
+        connectivity = self.connectivity
+        if (
+            isinstance(connectivity, bool)
+            or not isinstance(connectivity, int | np.integer)
+            or connectivity not in (6, 26)
+        ):
             raise InputError(f"connectivity must be 6 or 26, got {self.connectivity!r}")
-        if not np.isfinite(self.patch_voxels) or self.patch_voxels < 0:
-            raise InputError(f"patch_voxels must be >= 0, got {self.patch_voxels}")
+        check_number(self.patch_voxels, "patch_voxels", at_least=0, unit="voxels")
 
     def kernel_arguments(self) -> tuple[float, float, float]:
         """(cos_max_angle, cos_pair_angle, min_spacing) of the ``photo_consistency`` kernels."""
@@ -298,6 +309,7 @@ def graph_cut_energy(
     if not isinstance(options, GraphCutOptions):
         raise InputError(f"options must be an ibmgpu.GraphCutOptions, got {type(options).__name__}")
     options.validate(hull.grid)
+    check_callback(progress, "progress")
     if hull.n_occupied == 0:
         raise InputError("the visual hull is empty: nothing to cut")
     stack = stack_images(cameras, images, what="the graph cut")

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import math
+import numbers
 import os
+
+import numpy as np
 
 from .errors import InputError, MemoryBudgetError
 
@@ -28,16 +32,33 @@ def memory_budget() -> int:
     if _budget_override is not None:
         return _budget_override
     if "IBMGPU_MEMORY_BUDGET" in os.environ:
-        return int(float(os.environ["IBMGPU_MEMORY_BUDGET"]))
+        text = os.environ["IBMGPU_MEMORY_BUDGET"]
+        try:
+            nbytes = float(text)
+        except ValueError:
+            nbytes = float("nan")
+        if not (math.isfinite(nbytes) and nbytes >= 1):
+            raise InputError(
+                f"IBMGPU_MEMORY_BUDGET must be a positive number of bytes (e.g. 4e9), got {text!r}; fix or unset it"
+            )
+        return int(nbytes)
     return int(DEFAULT_FRACTION * available_memory())
 
 
 def set_memory_budget(nbytes: int | None) -> None:
-    """Set the budget in bytes for this process (None: back to the default)."""
+    """Set the budget in bytes for this process (None: back to the default).
+
+    Raises:
+        InputError: ``nbytes`` is not a finite number of at least one byte (bools, strings such as "1G", NaN).
+    """
     global _budget_override
-    if nbytes is not None and nbytes <= 0:
-        raise InputError(f"memory budget must be positive, got {nbytes}")
-    _budget_override = None if nbytes is None else int(nbytes)
+    if nbytes is None:
+        _budget_override = None
+        return
+    number = nbytes if isinstance(nbytes, numbers.Real) and not isinstance(nbytes, bool | np.bool_) else None
+    if number is None or not math.isfinite(number) or number < 1:
+        raise InputError(f"memory budget must be a positive number of bytes (e.g. 2**30 for 1 GiB), got {nbytes!r}")
+    _budget_override = int(number)
 
 
 def format_bytes(nbytes: float) -> str:

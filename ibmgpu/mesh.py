@@ -12,10 +12,46 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .grid import Volume, VoxelGrid, require_grid
+from .grid import Volume, VoxelGrid, require_grid, require_volume
+from .memory import check_allocation
 from .outputs import write_with
+from .views import check_number
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
+# Peak memory of meshing, measured (ru_maxrss) on spheres 128^3-512^3, random 64^3-128^3 and slabs 128^3-256^3:
+# the float32 field and its padded copy per voxel, and per voxel face between solid and empty (marching cubes
+# makes two triangles of each: scikit-image's vertex and face lists, trimesh's copies and normals) 170-210 B;
+# Taubin smoothing's Laplacian adds up to 300 B per face (random 128^3: 486 B in all)
+MESH_BYTES_PER_VOXEL = 8
+MESH_BYTES_PER_FACE = 220
+SMOOTHING_BYTES_PER_FACE = 300
+# Taubin steps: on a 64^3 sphere 10 take the voxel staircase (radial spread) from 0.8 % to 0.5 %, 50 to 0.3 %, 1000
+# to 0.14 % (0.2 s); a hostile-input probe's millions ran for hours and shrank a hull's mesh by 94 %
+MAX_SMOOTH_ITERATIONS = 1000
+
+
+def exposed_faces(solid: np.ndarray) -> int:
+    """Voxel faces between a solid voxel and an empty one or the grid's exterior, of an (nx, ny, nz) bool solid
+    (about half the triangles of its marching-cubes surface). Temporary memory: one bool copy of the grid."""
+    count = 0
+    for axis in range(3):
+        count += int(np.count_nonzero(np.diff(solid, axis=axis)))
+        count += int(np.count_nonzero(np.take(solid, 0, axis=axis)))
+        count += int(np.count_nonzero(np.take(solid, -1, axis=axis)))
+    return count
+
+
+def check_mesh_memory(solid: np.ndarray, *, smoothing: bool = False) -> None:
+    """Raise MemoryBudgetError when meshing the (nx, ny, nz) bool ``solid`` (and smoothing the mesh) would not fit
+    the memory budget, before any of it is allocated."""
+    faces = exposed_faces(solid)
+    padded = int(np.prod(np.array(solid.shape, np.int64) + 2))
+    per_face = MESH_BYTES_PER_FACE + (SMOOTHING_BYTES_PER_FACE if smoothing else 0)
+    check_allocation(
+        MESH_BYTES_PER_VOXEL * padded + per_face * faces,
+        f"the mesh of a {'x'.join(map(str, solid.shape))} grid ({faces} voxel faces on its surface"
+        f"{', smoothed' if smoothing else ''})",
+    )
 
 
 def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside: str = "above"):
@@ -31,17 +67,29 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
         A watertight ``trimesh.Trimesh`` with outward normals when the solid stays inside the grid (the field is
         padded with one layer of outside values, so the surface closes at the grid's border).
     """
-    import trimesh
-    from skimage.measure import marching_cubes
-
     grid = require_grid(grid)
-    values = np.asarray(values, dtype=np.float32)
+    try:
+        values = np.asarray(values, dtype=np.float32)
+    except (TypeError, ValueError):
+        raise InputError(f"values must be an array of numbers, got {type(values).__name__}") from None
     if values.shape != grid.shape:
         raise InputError(f"values must have the grid's shape {grid.shape}, got {values.shape}")
     if inside not in ("above", "below"):
         raise InputError(f"inside must be 'above' or 'below', got {inside!r}")
+    if not np.all(np.isfinite(values)):
+        raise InputError("values contain NaN or infinity: marching cubes needs a finite field")
+    level = check_number(level, "level")
     field = values if inside == "above" else -values
     level = level if inside == "above" else -level
+    check_mesh_memory(field > level)
+    return _surface(field, grid, level)
+
+
+def _surface(field: np.ndarray, grid: VoxelGrid, level: float):
+    """:func:`scalar_to_mesh` of a checked float32 field whose solid is ``field > level``."""
+    import trimesh
+    from skimage.measure import marching_cubes
+
     outside = min(float(field.min()), level) - 1.0
     padded = np.pad(field, 1, constant_values=outside)
     if not (padded.max() > level):
@@ -58,20 +106,37 @@ def occupancy_to_mesh(volume: Volume, *, smooth_iterations: int = 0):
 
     Args:
         volume: a :class:`Volume`.
-        smooth_iterations: Taubin smoothing steps (volume-preserving, removes the voxel staircase); 0 = none.
+        smooth_iterations: Taubin smoothing steps (volume-preserving, removes the voxel staircase); 0 = none, at
+            most ``MAX_SMOOTH_ITERATIONS``.
+
+    Raises:
+        InputError: a bad argument. MemoryBudgetError: the mesh would not fit (checked before meshing).
     """
     import trimesh
 
+    volume = require_volume(volume, "volume")
+    smooth_iterations = check_number(
+        smooth_iterations,
+        "smooth_iterations (Taubin steps: tens remove most of the voxel staircase, more run long and shrink)",
+        at_least=0,
+        at_most=MAX_SMOOTH_ITERATIONS,
+        whole=True,
+    )
+    check_mesh_memory(volume.occupancy, smoothing=smooth_iterations > 0)  # before the float copies
     # just below 0.5: ambiguous faces (diagonal voxels) resolve as connected instead of tying, which would leave
     # edges shared by four faces; vertices move by 1e-3 voxel
-    mesh = scalar_to_mesh(volume.occupancy.astype(np.float32), volume.grid, 0.5 - 1e-3)
+    mesh = _surface(volume.occupancy.astype(np.float32), volume.grid, 0.5 - 1e-3)
     if smooth_iterations and len(mesh.faces):
-        trimesh.smoothing.filter_taubin(mesh, iterations=int(smooth_iterations))
+        trimesh.smoothing.filter_taubin(mesh, iterations=smooth_iterations)
     return mesh
 
 
 def save_mesh(mesh, path: str | Path) -> None:
     """Write a mesh; the suffix picks the format (.ply, .obj, .glb). Written to a temporary name, then renamed."""
+    import trimesh
+
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise InputError(f"mesh must be a trimesh.Trimesh (e.g. from occupancy_to_mesh), got {type(mesh).__name__}")
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
@@ -91,9 +156,16 @@ def save_points(points, path: str | Path, colors=None) -> None:
     path = Path(path)
     if path.suffix.lower() != ".ply":
         raise InputError(f"point cloud file {path}: points are written as .ply")
-    points = np.asarray(points, dtype=np.float64)
+    try:
+        points = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"points must be an (N, 3) array of numbers, got {type(points).__name__}") from None
     if points.ndim != 2 or points.shape[1] != 3:
         raise InputError(f"points must have shape (N, 3), got {points.shape}")
+    if len(points) == 0:
+        raise InputError(f"point cloud file {path}: no points to write (the point cloud is empty)")
+    if not np.all(np.isfinite(points)):
+        raise InputError(f"point cloud file {path}: the points contain NaN or infinity")
     if colors is not None:
         colors = np.asarray(colors)
         if colors.shape != points.shape or colors.dtype != np.uint8:

@@ -21,7 +21,19 @@ from .camera import Camera
 from .errors import InputError
 from .grid import Volume, VoxelGrid, require_grid
 from .memory import check_allocation
-from .views import box_corners, check_box_is_seen, check_cameras, index_projections, stack_images, stack_silhouettes
+from .views import (
+    as_array,
+    box_corners,
+    check_box_is_seen,
+    check_callback,
+    check_cameras,
+    check_choice,
+    check_number,
+    index_projections,
+    make_options,
+    stack_images,
+    stack_silhouettes,
+)
 
 ConsistencyTest = Literal["spread", "noise", "ncc"]
 
@@ -55,17 +67,21 @@ class ConsistencyOptions:
     min_ncc: float = 0.4
     min_views: int = 2
 
-    def validate(self) -> None:
-        if self.test not in ("spread", "noise", "ncc"):
-            raise InputError(f"test must be 'spread', 'noise' or 'ncc', got {self.test!r}")
-        if not -1 <= self.min_ncc <= 1:
-            raise InputError(f"min_ncc must be in [-1, 1], got {self.min_ncc}")
-        if not 0 < self.threshold <= 255:
-            raise InputError(f"threshold must be in (0, 255] levels, got {self.threshold}")
-        if not 0 <= self.noise <= 255:
-            raise InputError(f"noise must be in [0, 255] levels, got {self.noise}")
-        if isinstance(self.min_views, bool) or not isinstance(self.min_views, int | np.integer) or self.min_views < 1:
-            raise InputError(f"min_views must be an integer >= 1, got {self.min_views!r}")
+    def validate(self, n_views: int | None = None) -> None:
+        """Raise InputError for a bad field; with ``n_views``, also for fewer than 2 views or ``min_views`` above
+        ``n_views`` (no voxel could be judged: the start volume would come back as the photo hull)."""
+        check_choice(self.test, "test", ("spread", "noise", "ncc"))
+        check_number(self.min_ncc, "min_ncc", at_least=-1, at_most=1)
+        check_number(self.threshold, "threshold", above=0, at_most=255, unit="levels")
+        check_number(self.noise, "noise", at_least=0, at_most=255, unit="levels")
+        check_number(self.min_views, "min_views", at_least=1, whole=True)
+        if n_views is not None and n_views < 2:
+            raise InputError(f"photo-consistency compares views: it needs at least 2, got {n_views}")
+        if n_views is not None and self.min_views > n_views:
+            raise InputError(
+                f"min_views={self.min_views} is more than the {n_views} views: no voxel would be judged and the "
+                f"start volume would come back unchanged; use min_views at most {n_views}"
+            )
 
     def consistent(self, spread: np.ndarray, n_views: np.ndarray, ncc=None, ncc_views=None) -> np.ndarray:
         """(N,) bool: voxels that pass (those seen by fewer than ``min_views`` views always pass)."""
@@ -102,10 +118,10 @@ class CarvingReport:
 
 
 class _Sweeper:
-    """The kernels of one backend bound to one run's views, and the layer step both algorithms share."""
+    """The kernels of one backend bound to one run's views, and the layer step both algorithms share (``options``
+    validated by the caller)."""
 
     def __init__(self, cameras, images, grid, options: ConsistencyOptions, backend: str, device: str, masks=None):
-        options.validate()
         check_box_is_seen(cameras, grid)
         self.options = options
         name = backends.choose_backend(backend, device, "photo-consistency")
@@ -197,7 +213,9 @@ def voxel_coloring(
         A :class:`Volume` of the coloured voxels (occupancy) and their colours.
     """
     cameras, grid = check_cameras(cameras, "voxel colouring"), require_grid(grid)
-    options = ConsistencyOptions(**consistency)
+    options = make_options(ConsistencyOptions, consistency, "voxel_coloring")
+    options.validate(len(cameras))
+    check_callback(progress, "progress")
     direction = separating_direction(cameras, grid)
     candidates = _initial_occupancy(cameras, masks, grid, backend, device)
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
@@ -299,15 +317,14 @@ def space_carving(
         (photo hull :class:`Volume` with colours, :class:`CarvingReport`).
     """
     cameras, grid = check_cameras(cameras, "space carving"), require_grid(grid)
-    options = ConsistencyOptions(**consistency)
+    options = make_options(ConsistencyOptions, consistency, "space_carving")
+    options.validate(len(cameras))
+    check_number(max_rounds, "max_rounds", at_least=1, whole=True)
+    check_callback(progress, "progress")
     if initial is None:
         occupancy = _initial_occupancy(cameras, masks, grid, backend, device)
     else:
-        occupancy = np.array(initial.occupancy if isinstance(initial, Volume) else initial, dtype=bool)
-        if occupancy.shape != grid.shape:
-            raise InputError(f"initial occupancy has shape {occupancy.shape}, the grid {grid.shape}")
-    if isinstance(max_rounds, bool) or not isinstance(max_rounds, int) or max_rounds < 1:
-        raise InputError(f"max_rounds must be a positive integer, got {max_rounds!r}")
+        occupancy = _initial_volume(initial, grid)
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
     record = _ColourRecord(grid)
     report = CarvingReport()
@@ -327,6 +344,27 @@ def space_carving(
             "threshold) or the cameras do not agree with the images"
         )
     return Volume(grid, occupancy, record.colors, record.score), report
+
+
+def _initial_volume(initial, grid: VoxelGrid) -> np.ndarray:
+    """(nx, ny, nz) bool copy of a starting Volume's (on ``grid``) or occupancy array's voxels, not empty."""
+    if isinstance(initial, Volume):
+        other = initial.grid
+        if (
+            other.shape != grid.shape
+            or other.voxel_size != grid.voxel_size
+            or not np.allclose(other.origin, grid.origin)
+        ):
+            raise InputError("initial is a Volume on another grid than grid: pass grid=initial.grid")
+        initial = initial.occupancy
+    occupancy = as_array(initial, "initial")
+    if occupancy.dtype.kind not in "biu":
+        raise InputError(f"initial must be a Volume or an (nx, ny, nz) bool occupancy, got {occupancy.dtype}")
+    if occupancy.shape != grid.shape:
+        raise InputError(f"initial occupancy has shape {occupancy.shape}, the grid {grid.shape}")
+    if not occupancy.any():
+        raise InputError("initial occupancy is empty: there is nothing to carve")
+    return occupancy != 0
 
 
 class _ColourRecord:

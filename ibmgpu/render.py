@@ -12,7 +12,21 @@ import numpy as np
 
 from .camera import Camera
 from .errors import InputError
-from .grid import Volume
+from .grid import Volume, require_volume
+from .views import as_array, check_flag, check_numbers
+
+
+def _check_view(volume, camera, background, what: str) -> tuple[Volume, np.ndarray]:
+    """The volume, and the background as (3,) uint8, or InputError naming the argument."""
+    volume = require_volume(volume, "volume")
+    if not isinstance(camera, Camera):
+        raise InputError(f"camera must be an ibmgpu.Camera, got {type(camera).__name__}")
+    if camera.image_size is None:
+        raise InputError(f"{what} needs a camera with an image size")
+    colour = np.array(check_numbers(background, "background", 3, "an (r, g, b) colour with values 0..255"))
+    if np.any(colour < 0) or np.any(colour > 255):
+        raise InputError(f"background must be an (r, g, b) colour with values 0..255, got {background!r}")
+    return volume, np.round(colour).astype(np.uint8)
 
 
 def render_voxels(volume: Volume, camera: Camera, *, background=(255, 255, 255), only_coloured: bool = True):
@@ -23,11 +37,11 @@ def render_voxels(volume: Volume, camera: Camera, *, background=(255, 255, 255),
             ``only_coloured`` and a ``score`` marks which were coloured).
         camera: a camera with an image size.
     """
-    if camera.image_size is None:
-        raise InputError("render_voxels needs a camera with an image size")
+    volume, background = _check_view(volume, camera, background, "render_voxels")
+    check_flag(only_coloured, "only_coloured")
     width, height = camera.image_size
     image = np.empty((height, width, 3), np.uint8)
-    image[:] = np.asarray(background, np.uint8)
+    image[:] = background
     occupied = volume.occupancy.copy()
     if only_coloured and volume.score is not None:
         occupied &= np.isfinite(volume.score)
@@ -67,6 +81,7 @@ def render_shaded(volume: Volume, camera: Camera, *, background=(255, 255, 255))
     gradient of the smoothed occupancy), for results without colours (e.g. a graph cut's solid)."""
     import scipy.ndimage
 
+    volume, _ = _check_view(volume, camera, background, "render_shaded")
     smooth = scipy.ndimage.gaussian_filter(volume.occupancy.astype(np.float32), 1.0)
     gradient = np.stack(np.gradient(smooth), axis=-1)
     index = np.argwhere(volume.occupancy)
@@ -90,6 +105,9 @@ def save_png(image: np.ndarray, path: str | Path) -> None:
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise InputError(f"{path}: renders are written as .png")
+    image = as_array(image, "the image")
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or 0 in image.shape:
+        raise InputError(f"{path}: the image to write must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
     if not ok:
         raise InputError(f"{path}: PNG encoding failed")

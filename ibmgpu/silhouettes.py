@@ -16,6 +16,8 @@ Middlebury recipe dilates more than it erodes, and chroma key fills holes enclos
 
 from __future__ import annotations
 
+import inspect
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -24,16 +26,32 @@ import cv2
 import numpy as np
 
 from .errors import InputError
+from .views import as_array, check_choice, check_flag, check_number, check_numbers
 
 Method = Literal["threshold", "chroma", "background"]
 METHODS = ("threshold", "chroma", "background")
 
 
 def _check_image(image: np.ndarray, what: str = "image") -> np.ndarray:
-    image = np.asarray(image)
+    image = as_array(image, what)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise InputError(f"{what} must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
+    if 0 in image.shape:
+        raise InputError(f"{what} is empty ({image.shape[1]}x{image.shape[0]} pixels)")
     return image
+
+
+def _check_key(key) -> np.ndarray:
+    """(3,) float64: a chroma key colour (r, g, b), each 0..255 and not black, or InputError."""
+    meaning = "an (r, g, b) colour with values 0..255, not black"
+    key = np.array(check_numbers(key, "the key", 3, meaning))
+    if np.any(key < 0) or np.any(key > 255) or key.sum() <= 0:
+        raise InputError(f"the key must be {meaning}, got {tuple(key.tolist())}")
+    return key
+
+
+def _check_radius(value, name: str) -> int:
+    return check_number(value, name, at_least=0, at_most=1000, whole=True, unit="pixels")
 
 
 def _disk(radius: int) -> np.ndarray:
@@ -61,16 +79,13 @@ def threshold_silhouette(
     ``channel="max"`` takes the brightest channel (a coloured object on black counts fully); "gray" the luma.
     """
     image = _check_image(image)
-    if not 0 <= threshold < 1:
-        raise InputError(f"threshold must be in [0, 1), got {threshold}")
-    if dilate < 0 or erode < 0:
-        raise InputError(f"dilate and erode must be >= 0 pixels, got {dilate}, {erode}")
+    check_number(threshold, "threshold", at_least=0, below=1)
+    dilate, erode = _check_radius(dilate, "dilate"), _check_radius(erode, "erode")
+    check_choice(channel, "channel", ("max", "gray"))
     if channel == "max":
         brightness = image.max(axis=2)
-    elif channel == "gray":
-        brightness = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     else:
-        raise InputError(f"channel must be 'max' or 'gray', got {channel!r}")
+        brightness = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     mask = (brightness > threshold * 255).astype(np.uint8)
     if dilate:
         mask = cv2.dilate(mask, _disk(dilate))
@@ -89,6 +104,8 @@ def chromaticity(image: np.ndarray) -> np.ndarray:
 def estimate_key_color(image: np.ndarray, *, border: int = 8, min_brightness: float = 0.15) -> np.ndarray:
     """The median colour of the image's border strips, skipping pixels darker than ``min_brightness`` (frames)."""
     image = _check_image(image)
+    check_number(border, "border", at_least=1, whole=True, unit="pixels")
+    check_number(min_brightness, "min_brightness", at_least=0, at_most=1)
     strips = np.concatenate(
         [
             image[:border].reshape(-1, 3),
@@ -124,9 +141,12 @@ def chroma_key(
         min_area: drop connected components smaller than this fraction of the image.
     """
     image = _check_image(image)
-    key = estimate_key_color(image) if key is None else np.asarray(key, dtype=np.float64)
-    if key.shape != (3,) or key.sum() <= 0:
-        raise InputError(f"key must be an (r, g, b) colour, got {key!r}")
+    check_number(threshold, "threshold (a chromaticity distance)", above=0)
+    check_number(min_brightness, "min_brightness", at_least=0, at_most=1)
+    open_radius = _check_radius(open_radius, "open_radius")
+    check_flag(fill, "fill")
+    check_number(min_area, "min_area (a fraction of the image)", at_least=0, at_most=1)
+    key = estimate_key_color(image) if key is None else _check_key(key)
     key_chroma = (key / key.sum()).astype(np.float32)
     distance = np.linalg.norm(chromaticity(image) - key_chroma, axis=2)
     mask = (distance > threshold) & (image.max(axis=2) >= min_brightness * 255)
@@ -185,11 +205,23 @@ class BackgroundModel:
             shadow_ratio: pixels down to this fraction of the background brightness count as shaded background
                 (the lower brightness threshold is the lower of the detection-rate quantile and this).
         """
-        stack = np.stack([_check_image(f, "background frame") for f in frames]).astype(np.float32)
-        if len(stack) < 2:
-            raise InputError("BackgroundModel.fit needs at least 2 background frames")
-        if not 0.5 < detection_rate < 1:
-            raise InputError(f"detection_rate must be in (0.5, 1), got {detection_rate}")
+        if isinstance(frames, np.ndarray) and frames.ndim == 3:
+            raise InputError("BackgroundModel.fit needs a list of background frames, got one image")
+        if isinstance(frames, str | bytes) or not hasattr(frames, "__len__"):
+            raise InputError(f"BackgroundModel.fit needs a list of background frames, got {type(frames).__name__}")
+        if len(frames) < 2:
+            raise InputError(f"BackgroundModel.fit needs at least 2 background frames, got {len(frames)}")
+        check_number(detection_rate, "detection_rate", above=0.5, below=1)
+        check_number(min_spread, "min_spread", above=0, unit="grey levels")
+        check_number(shadow_ratio, "shadow_ratio", above=0, below=1)
+        checked = [_check_image(frame, f"background frame {index}") for index, frame in enumerate(frames)]
+        for index, frame in enumerate(checked):
+            if frame.shape != checked[0].shape:
+                raise InputError(
+                    f"background frame {index} is {_size(frame)}, frame 0 {_size(checked[0])}: all frames of the "
+                    "empty scene must have one size (that of the views)"
+                )
+        stack = np.stack(checked).astype(np.float32)
         statistics = cls._statistics(stack, min_spread)
         # thresholds from frames the statistics did not see (even frames fit, odd frames test): in-sample
         # distortions are smaller than those of new images, which would flag too much background
@@ -221,7 +253,10 @@ class BackgroundModel:
         """(H, W) bool object mask of an image of the same scene."""
         image = _check_image(image)
         if image.shape != self.mean.shape:
-            raise InputError(f"image is {image.shape}, the background model {self.mean.shape}")
+            raise InputError(
+                f"image is {_size(image)} but the background model is {_size(self.mean)}: the frames of the empty "
+                "scene must match the views (same camera, same size)"
+            )
         normalised_alpha, normalised_cd = self._normalised(
             image[None], self.mean, self.spread, self.brightness_spread, self.chroma_spread
         )
@@ -230,9 +265,23 @@ class BackgroundModel:
         return (normalised_cd > tau_cd) | (normalised_alpha < tau_low) | (normalised_alpha > tau_high)
 
 
+def _size(image: np.ndarray) -> str:
+    """``"640x480"``: an image's width x height."""
+    return f"{image.shape[1]}x{image.shape[0]}"
+
+
 def compute_silhouettes(images: Sequence[np.ndarray], method: Method, *, background=None, **options) -> list:
     """Masks for every image by ``method``: "threshold", "chroma" or "background" (needs ``background`` frames
     or a fitted :class:`BackgroundModel`). ``options`` go to the method."""
+    if not isinstance(method, str) or method not in METHODS:
+        raise InputError(f"unknown silhouette method {method!r}; choose from {', '.join(METHODS)}")
+    function = {"threshold": threshold_silhouette, "chroma": chroma_key, "background": BackgroundModel.fit}[method]
+    allowed = [name for name, p in inspect.signature(function).parameters.items() if p.kind == p.KEYWORD_ONLY]
+    unknown = [name for name in options if name not in allowed]
+    if unknown:
+        raise InputError(
+            f"silhouette method {method!r} has no option {unknown[0]!r}; its options: {', '.join(allowed)}"
+        )
     if method == "threshold":
         return [threshold_silhouette(image, **options) for image in images]
     if method == "chroma":
@@ -242,7 +291,6 @@ def compute_silhouettes(images: Sequence[np.ndarray], method: Method, *, backgro
             raise InputError("method 'background' needs background frames (background=[...]) or a BackgroundModel")
         model = background if isinstance(background, BackgroundModel) else BackgroundModel.fit(background, **options)
         return [model.classify(image) for image in images]
-    raise InputError(f"unknown silhouette method {method!r}; choose from {', '.join(METHODS)}")
 
 
 # A backdrop is "dark" when this share of the border's pixels is below the threshold method's level, and "one
@@ -314,25 +362,38 @@ def check_plausible(masks: Sequence[np.ndarray], method: str, names: Sequence[st
     more than ``BORDER_SHARE`` of the image border (the backdrop taken for object; an object may leave the frame
     in some views, not in most).
 
+    Args:
+        masks: (H, W) masks, non-zero = object. method: what made them: a silhouette method, or "masks" (the scene's
+            masks/ folder), which changes the advice (the files, not a method's level, are to fix).
+
     Raises:
-        InputError: naming the method, the views and the alternatives.
+        InputError: naming the source, the views and the alternatives.
     """
+    from_files = method == "masks"
     problems = []
     for view, mask in enumerate(masks):
-        mask = np.asarray(mask, dtype=bool)
+        mask = as_array(mask, f"mask {view}") != 0
+        if mask.ndim != 2 or mask.size == 0:
+            raise InputError(f"mask {view} has shape {mask.shape}: masks are (H, W) images")
         share = float(np.count_nonzero(mask)) / mask.size
         edge = np.concatenate([mask[0], mask[-1], mask[1:-1, 0], mask[1:-1, -1]]).mean()
         if share < EMPTY_SHARE:
             problems.append((view, "empty"))
         elif share > FULL_SHARE or edge > BORDER_SHARE:
-            problems.append((view, "the backdrop taken for object"))
+            problems.append((view, "object over the whole frame" if from_files else "the backdrop taken for object"))
     if 2 * len(problems) > len(masks):
         label = [names[v] if names is not None else str(v) for v, _ in problems[:5]]
-        kinds = sorted({kind for _, kind in problems})
+        views = f"{len(problems)} of {len(masks)} views ({', '.join(label)}{', ...' if len(problems) > 5 else ''})"
+        kinds = " or ".join(sorted({kind for _, kind in problems}))
+        if from_files:
+            raise InputError(
+                f"the masks/ folder's files of {views} are {kinds}: a mask file marks the object with non-zero "
+                "values and the background with 0 (a file white or opaque everywhere marks the whole frame); fix the "
+                "mask files, or compute silhouettes instead (--silhouettes auto, threshold or chroma)"
+            )
         others = ", ".join(m for m in ("auto", "threshold", "chroma") if m != method)
         raise InputError(
-            f"the {method!r} silhouettes of {len(problems)} of {len(masks)} views are {' or '.join(kinds)} "
-            f"({', '.join(label)}{', ...' if len(problems) > 5 else ''}): this method does not fit these images; "
+            f"the {method!r} silhouettes of {views} are {kinds}: this method does not fit these images; "
             f"try --silhouettes {others}, adjust the method's level, or give masks"
         )
 
@@ -361,28 +422,15 @@ class SilhouetteOptions:
     background: str | None = None
 
     def validate(self) -> None:
-        if self.method not in ("auto", "masks", "none", *METHODS):
-            raise InputError(
-                f"silhouette method must be auto, masks, none or one of {', '.join(METHODS)}, got {self.method!r}"
-            )
-        if not (np.isfinite(self.level) and 0 <= self.level < 1):
-            raise InputError(f"the silhouette level must be in [0, 1), got {self.level}")
-        for name in ("dilate", "erode"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int | np.integer) or not 0 <= value <= 1000:
-                raise InputError(f"{name} must be a whole number of pixels in 0..1000, got {value!r}")
+        check_choice(self.method, "the silhouette method", ("auto", "masks", "none", *METHODS))
+        check_number(self.level, "the silhouette level", at_least=0, below=1)
+        _check_radius(self.dilate, "dilate")
+        _check_radius(self.erode, "erode")
         if self.key is not None:
-            key = np.asarray(self.key, dtype=np.float64)
-            if (
-                key.shape != (3,)
-                or not np.all(np.isfinite(key))
-                or np.any(key < 0)
-                or np.any(key > 255)
-                or key.sum() <= 0
-            ):
-                raise InputError(f"the key must be an (r, g, b) colour with values 0..255, got {self.key}")
-        if not (np.isfinite(self.key_distance) and 0 < self.key_distance < 1.5):
-            raise InputError(f"the key distance must be in (0, 1.5), got {self.key_distance}")
+            _check_key(self.key)
+        check_number(self.key_distance, "the key distance", above=0, below=1.5)
+        if self.background is not None and not isinstance(self.background, str | os.PathLike):
+            raise InputError(f"background must be a folder (a path), got {type(self.background).__name__}")
         if self.method == "background" and self.background is None:
             raise InputError("silhouettes by 'background' need a folder of empty-scene frames (--background DIR)")
 

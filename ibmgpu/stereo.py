@@ -32,12 +32,27 @@ from .kernels.contract import (
 )
 from .kernels.numpy import sweep as _sweep
 from .memory import check_allocation, memory_budget
-from .views import box_corners, check_cameras, check_per_view, grey_image
+from .views import (
+    as_array,
+    box_corners,
+    check_cameras,
+    check_choice,
+    check_flag,
+    check_number,
+    check_numbers,
+    check_per_view,
+    grey_image,
+    make_options,
+)
 
 Cost = Literal["sssd", "ssad", "sncc"]
 # scratch for the planes processed together (measured on an H100, running window sums, 256 planes: 256 MB = 6 planes
 # per chunk 0.143 s with Warp, 4 GB = 100 planes 0.212 s; the CPU is no faster with more)
 SWEEP_SCRATCH_BYTES = 256 << 20
+NCC_MIN_WINDOW = 3  # a correlation over one pixel is undefined (zero variance): every cost would be NaN
+# far / near above this (1e6: a 1 mm near plane with a 1 km far one) bounds no scene: a slip or a degenerate box;
+# and near planes next to a camera centre make the corner homographies singular
+MAX_DEPTH_RATIO = 1e6
 
 
 @dataclass
@@ -67,12 +82,21 @@ class DepthMap:
         return X, (None if image is None else np.asarray(image)[v, u])
 
 
-def plane_depths(near: float, far: float, n_planes: int) -> np.ndarray:
-    """(D,) depths from near to far, uniform in inverse depth."""
+def check_depth_range(near: float, far: float) -> None:
+    """Raise InputError unless ``0 < near < far`` are finite and ``far / near <= MAX_DEPTH_RATIO``."""
     if not (np.isfinite(near) and np.isfinite(far)) or near <= 0 or far <= near:
-        raise InputError(f"the depth range must satisfy 0 < near < far, got near={near}, far={far}")
-    if n_planes < 2:
-        raise InputError(f"at least 2 planes are needed, got {n_planes}")
+        raise InputError(f"the depth range must satisfy 0 < near < far (finite), got near={near:g}, far={far:g}")
+    if far / near > MAX_DEPTH_RATIO:
+        raise InputError(
+            f"the depth range {near:g} - {far:g} spans a ratio far / near of {far / near:.3g}, over "
+            f"{MAX_DEPTH_RATIO:g}: the planes cannot sample it; bound the scene's depths (--depth-range or --bbox)"
+        )
+
+
+def plane_depths(near: float, far: float, n_planes: int) -> np.ndarray:
+    """(D,) depths from near to far, uniform in inverse depth (see :func:`check_depth_range`)."""
+    check_depth_range(near, far)
+    check_number(n_planes, "the number of planes", at_least=2, whole=True)
     return 1.0 / np.linspace(1.0 / near, 1.0 / far, n_planes)
 
 
@@ -93,7 +117,17 @@ def plane_homographies(reference: Camera, sources: Sequence[Camera], depths: np.
     rows_y = np.stack([zero, zero, zero, U, V, one, -U * y, -V * y], axis=-1)
     A = np.concatenate([rows_x, rows_y], axis=-2)  # (D, S, 8, 8)
     b = np.concatenate([x, y], axis=-1)[..., None]
-    h = np.linalg.solve(A, b)[..., 0]
+    try:
+        with np.errstate(invalid="ignore", over="ignore"):
+            h = np.linalg.solve(A, b)[..., 0]
+    except np.linalg.LinAlgError:
+        h = np.full((*b.shape[:-2], 8), np.nan)
+    if not np.all(np.isfinite(h)):
+        raise InputError(
+            f"the plane homographies of depths {depths.min():g} - {depths.max():g} are singular: the reference "
+            "image's corners do not map to four distinct points of a source there (a depth next to a camera centre, "
+            "a plane through a source camera, or an image of one pixel); check the depth range and the cameras"
+        )
     return np.concatenate([h, np.ones((*h.shape[:-1], 1))], axis=-1).reshape(*h.shape[:-1], 3, 3)
 
 
@@ -227,19 +261,23 @@ class PlaneSweepOptions:
     keep_volume: bool = False
 
     def validate(self) -> None:
-        if isinstance(self.n_planes, bool) or not isinstance(self.n_planes, int | np.integer) or self.n_planes < 2:
-            raise InputError(f"n_planes must be an integer >= 2, got {self.n_planes!r}")
-        if self.cost not in COST_CODES:
-            raise InputError(f"cost must be one of {', '.join(COST_CODES)}, got {self.cost!r}")
+        check_number(self.n_planes, "n_planes", at_least=2, whole=True)
+        check_choice(self.cost, "cost", tuple(COST_CODES))
         window = self.window
         if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
             raise InputError(f"window must be an odd positive integer, got {window!r}")
-        if self.windows not in WINDOW_METHODS:
-            raise InputError(f"windows must be one of {', '.join(WINDOW_METHODS)}, got {self.windows!r}")
+        if self.cost == "sncc" and window < NCC_MIN_WINDOW:
+            raise InputError(
+                f"window {window} is too small for cost sncc: a correlation over one pixel is undefined; "
+                f"use a window of at least {NCC_MIN_WINDOW}"
+            )
+        check_choice(self.windows, "windows", WINDOW_METHODS)
         if self.smoothness is not None:
-            p1, p2 = (float(v) for v in self.smoothness)
-            if not (np.isfinite(p1) and np.isfinite(p2) and 0 <= p1 <= p2):
-                raise InputError(f"smoothness must be (p1, p2) with 0 <= p1 <= p2, got {self.smoothness}")
+            meaning = "None or (p1, p2), 0 <= p1 <= p2 in cost units"
+            p1, p2 = check_numbers(self.smoothness, "smoothness", 2, meaning)
+            if not 0 <= p1 <= p2:
+                raise InputError(f"smoothness must be {meaning}, got {self.smoothness!r}")
+        check_flag(self.keep_volume, "keep_volume")
 
 
 @dataclass(frozen=True)
@@ -257,12 +295,19 @@ class FusionOptions:
     min_confidence: float = 0.2
 
     def validate(self, n_maps: int) -> None:
-        if isinstance(self.min_agree, bool) or not 1 <= self.min_agree <= max(n_maps - 1, 1):
-            raise InputError(f"min_agree must be between 1 and {n_maps - 1} (the other maps), got {self.min_agree}")
-        if not (np.isfinite(self.tolerance) and 0 < self.tolerance < 1):
-            raise InputError(f"tolerance must be a relative depth in (0, 1), got {self.tolerance}")
-        if not 0 <= self.min_confidence <= 1:
-            raise InputError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        """Raise InputError for a bad field, or for too few depth maps (``n_maps``) for ``min_agree``."""
+        if n_maps < 2:
+            raise InputError(f"fusion needs the depth maps of at least 2 reference views, got {n_maps}")
+        min_agree = check_number(self.min_agree, "min_agree", at_least=1, whole=True)
+        if min_agree > n_maps - 1:
+            default = " (the default)" if min_agree == FusionOptions.min_agree else ""
+            raise InputError(
+                f"min_agree={min_agree}{default} asks more other maps to agree than {n_maps} depth maps have "
+                f"(each has {n_maps - 1} other{'s' if n_maps > 2 else ''}): pass min_agree at most {n_maps - 1} "
+                f"or fuse more views"
+            )
+        check_number(self.tolerance, "tolerance (a relative depth)", above=0, below=1)
+        check_number(self.min_confidence, "min_confidence", at_least=0, at_most=1)
 
 
 PLANES_PER_PIXEL = 16  # planes 1/16 px apart along the epipolar lines: finer than any window match can resolve
@@ -301,54 +346,62 @@ def plane_sweep(
     """Depth of view ``ref`` by a fronto-parallel plane sweep over the other views.
 
     Args:
-        cameras, images: V views (RGB or grey; sources may differ in size from the reference). The reference's
-            size is its image's; a camera with an image size must agree with its image.
-        ref: the reference view. sources: the views matched against it (default: all others).
-        depths: (D,) plane depths; or ``depth_range=(near, far)`` with ``n_planes`` uniform in inverse depth.
+        cameras, images: V views, 8-bit: (H, W, 3) uint8 RGB or (H, W) uint8 grey (sources may differ in size from
+            the reference). 16-bit and float images are refused, as by every other pass (their scale would change
+            the costs silently): convert them to 8 bits first. The reference's size is its image's; a camera with
+            an image size must agree with its image.
+        ref: the reference view. sources: the views matched against it (default: all others; the reference is
+            never its own source).
+        depths: (D,) plane depths; or ``depth_range=(near, far)`` with ``n_planes`` uniform in inverse depth (not
+            both; ``0 < near < far``, ``far / near`` at most :data:`MAX_DEPTH_RATIO`).
             More planes than ``PLANES_PER_PIXEL`` per pixel of :func:`epipolar_travel` are refused (they cost time
             and add nothing).
-        masks: optional; pixels outside the reference mask are NaN.
+        masks: optional, one per view (non-zero = object); pixels outside the reference's mask are NaN.
         options: fields of :class:`PlaneSweepOptions` (``n_planes``, ``cost``, ``window``, ``smoothness``,
             ``windows``, ``keep_volume``).
 
     Raises:
-        InputError: a bad index, depth range, window, cost or plane count; MemoryBudgetError: the volume does not
-        fit.
+        InputError: a bad index, depth range, window, cost, plane count, mask or image; a sweep in which no pixel
+        (inside the reference's mask) matched at any plane. MemoryBudgetError: the volume does not fit.
     """
-    options = PlaneSweepOptions(**options)
+    options = make_options(PlaneSweepOptions, options, "plane_sweep")
     options.validate()
     cameras = check_cameras(cameras, "the plane sweep", sized=False)
     n_views = len(cameras)
     check_per_view(images, "images", n_views)
     if isinstance(ref, bool) or not isinstance(ref, int | np.integer) or not 0 <= ref < n_views:
         raise InputError(f"ref must be a view index in 0..{n_views - 1}, got {ref!r}")
-    sources = [v for v in range(n_views) if v != ref] if sources is None else list(sources)
-    if not sources or any(not 0 <= s < n_views or s == ref for s in sources):
-        raise InputError(f"sources must be other view indices in 0..{n_views - 1}, got {sources}")
-    if len(set(sources)) != len(sources):
-        raise InputError(f"sources must not repeat a view, got {sources}")
+    sources = _check_sources(sources, ref, n_views)
     ref_grey = grey_image(cameras[ref], images[ref], ref)
     height, width = ref_grey.shape
+    if min(width, height) < 2:
+        raise InputError(f"the reference image {ref} is {width}x{height}: the plane sweep needs at least 2x2 pixels")
     reference = cameras[ref] if cameras[ref].image_size is not None else cameras[ref].with_image_size(width, height)
     if options.window > min(width, height):
         raise InputError(f"window {options.window} is larger than the reference image ({width}x{height})")
+    inside = None if masks is None else _reference_mask(masks, ref, n_views, width, height)
     source_grey = [grey_image(cameras[s], images[s], s) for s in sources]
     if len({g.shape for g in source_grey}) > 1:
         raise InputError(f"the source views must share one image size, got {sorted({g.shape for g in source_grey})}")
+    source_cameras = [cameras[s] for s in sources]
+    if depths is not None and depth_range is not None:
+        raise InputError("give depths= or depth_range=(near, far), not both")
     if depths is None:
         if depth_range is None:
             raise InputError("give depths= or depth_range=(near, far)")
-        depths = plane_depths(float(depth_range[0]), float(depth_range[1]), int(options.n_planes))
-    depths = np.asarray(depths, dtype=np.float64)
-    if depths.ndim != 1 or len(depths) < 2 or not np.all(np.isfinite(depths)) or np.any(depths <= 0):
-        raise InputError("depths must be at least 2 positive finite plane depths")
-    travel = epipolar_travel(reference, [cameras[s] for s in sources], float(depths.min()), float(depths.max()))
-    useful = max(2, int(np.ceil(PLANES_PER_PIXEL * travel)))
-    if len(depths) > useful:
-        raise InputError(
-            f"{len(depths)} planes for a depth range over which a match moves at most {travel:.1f} px in the sources: "
-            f"more than {useful} planes ({PLANES_PER_PIXEL} per pixel) cost time and add nothing; use fewer planes"
-        )
+        near, far = check_numbers(depth_range, "depth_range", 2, "(near, far): 2 depths with 0 < near < far")
+        check_depth_range(near, far)
+        _check_plane_count(int(options.n_planes), reference, source_cameras, near, far)
+        depths = plane_depths(near, far, int(options.n_planes))
+    else:
+        try:
+            depths = np.asarray(depths, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(f"depths must be an array of plane depths, got {type(depths).__name__}") from None
+        if depths.ndim != 1 or len(depths) < 2 or not np.all(np.isfinite(depths)) or np.any(depths <= 0):
+            raise InputError("depths must be at least 2 positive finite plane depths")
+        check_depth_range(float(depths.min()), float(depths.max()))
+        _check_plane_count(len(depths), reference, source_cameras, float(depths.min()), float(depths.max()))
     cost, window, smoothness, windows = options.cost, options.window, options.smoothness, options.windows
     keep_volume = options.keep_volume
     n_planes = len(depths)
@@ -364,7 +417,7 @@ def plane_sweep(
     scratch = min(SWEEP_SCRATCH_BYTES, memory_budget() // 4)
     chunk = int(max(1, min(n_planes, scratch // scratch_per_plane)))
     sweep_winner = backends.resolve("sweep_winner", name, device)
-    homographies = plane_homographies(reference, [cameras[s] for s in sources], depths)
+    homographies = plane_homographies(reference, source_cameras, depths)
     state, index, volume = sweep_winner(
         ref_grey,
         np.ascontiguousarray(np.stack(source_grey)),
@@ -380,10 +433,70 @@ def plane_sweep(
     else:
         depth_map, best_cost, confidence = refine_winner(semi_global_aggregation(volume, *smoothness), depths)
         volume = volume if keep_volume else None
-    if masks is not None:
-        outside = ~np.asarray(masks[ref], dtype=bool)
-        depth_map[outside] = np.nan
+    if not np.isfinite(depth_map).any():
+        raise InputError(
+            f"no pixel of view {ref} matched views {sources} at any plane of depths {depths.min():g} - "
+            f"{depths.max():g}: check that the depth range holds the scene in this view, that the sources see what "
+            f"it sees, and the window ({window} px; {cost} needs texture inside it)"
+        )
+    if inside is not None:
+        depth_map[~inside] = np.nan
+        if not np.isfinite(depth_map).any():
+            raise InputError(
+                f"no pixel inside view {ref}'s mask matched views {sources} at any plane (pixels outside it did): "
+                "check the masks, the depth range and the sources"
+            )
     return DepthMap(depth_map, best_cost, confidence, depths, ref, reference, volume)
+
+
+def _check_sources(sources, ref: int, n_views: int) -> list[int]:
+    """The source views as a list of ints (default: every view but ``ref``), or InputError naming the problem."""
+    if sources is None:
+        sources = [v for v in range(n_views) if v != ref]
+        if not sources:
+            raise InputError("the plane sweep needs at least 2 views: a reference and a source, got 1 camera")
+        return sources
+    if isinstance(sources, str | bytes) or not hasattr(sources, "__iter__"):
+        raise InputError(f"sources must be a list of view indices, got {sources!r} (for one view: [{sources!r}])")
+    sources = list(sources)
+    for source in sources:
+        if isinstance(source, bool) or not isinstance(source, int | np.integer):
+            raise InputError(f"sources must be view indices (integers), got {source!r} in {sources}")
+        if not 0 <= source < n_views:
+            raise InputError(f"source view {source} does not exist: the views are 0..{n_views - 1}")
+    if ref in sources:
+        raise InputError(f"the reference view {ref} cannot be its own source: drop it from sources {sources}")
+    if not sources:
+        raise InputError("sources is empty: give at least one view other than the reference")
+    if len(set(sources)) != len(sources):
+        raise InputError(f"sources must not repeat a view, got {sources}")
+    return [int(source) for source in sources]
+
+
+def _reference_mask(masks, ref: int, n_views: int, width: int, height: int) -> np.ndarray:
+    """(H, W) bool: the reference view's mask (non-zero = object), checked against its image."""
+    check_per_view(masks, "masks", n_views)
+    mask = as_array(masks[ref], f"mask {ref}")
+    if mask.shape != (height, width):
+        raise InputError(f"mask {ref} has shape {mask.shape}, but its image has ({height}, {width})")
+    if mask.dtype.kind not in "biuf":
+        raise InputError(f"mask {ref} is {mask.dtype}: masks are bool or numbers (non-zero = object)")
+    inside = mask != 0
+    if not inside.any():
+        raise InputError(f"mask {ref} (the reference view's) is empty: there is no pixel to match")
+    return inside
+
+
+def _check_plane_count(n_planes: int, reference: Camera, sources: Sequence[Camera], near: float, far: float) -> None:
+    """Refuse more than ``PLANES_PER_PIXEL`` planes per pixel a match moves over the depth range (before any plane
+    is allocated)."""
+    travel = epipolar_travel(reference, sources, near, far)
+    useful = max(2, int(np.ceil(PLANES_PER_PIXEL * travel)))
+    if n_planes > useful:
+        raise InputError(
+            f"{n_planes} planes for a depth range over which a match moves at most {travel:.1f} px in the sources: "
+            f"more than {useful} planes ({PLANES_PER_PIXEL} per pixel) cost time and add nothing; use fewer planes"
+        )
 
 
 def rectified_cameras(width: int, height: int, focal: float = 1.0e3, baseline: float = 1.0) -> list[Camera]:
@@ -403,13 +516,22 @@ def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.
 
     ``disparities`` are the candidate disparities in pixels (they become fronto-parallel planes).
     """
-    left, right = np.asarray(left), np.asarray(right)
+    left, right = as_array(left, "the left image"), as_array(right, "the right image")
+    if left.ndim not in (2, 3):
+        raise InputError(f"the left image must be (H, W, 3) RGB or (H, W) grey, got shape {left.shape}")
     height, width = left.shape[:2]
     focal, baseline = 1.0e3, 1.0
     cameras = rectified_cameras(width, height, focal, baseline)
-    disparities = np.asarray(disparities, dtype=np.float64)
-    if np.any(disparities <= 0):
-        raise InputError("disparities must be positive")
+    try:
+        disparities = np.asarray(disparities, dtype=np.float64)
+    except (TypeError, ValueError):
+        disparities = np.zeros(0)
+    if (
+        disparities.ndim != 1
+        or len(np.unique(disparities)) < 2
+        or not np.all(np.isfinite(disparities) & (disparities > 0))
+    ):
+        raise InputError("disparities must be at least 2 distinct positive finite disparities (pixels)")
     depths = focal * baseline / np.sort(disparities)[::-1]  # near (large disparity) to far
     result = plane_sweep(cameras, [left, right], ref=0, depths=depths, **options)
     return (focal * baseline / result.depth).astype(np.float32)
@@ -429,10 +551,10 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, **options):
         points (N, 3) float64, colours (N, 3) uint8, and the median reprojection distance (pixels): each kept point
         is moved to the depth an agreeing map gives at its projection there and projected back into its own view.
     """
-    fusion = FusionOptions(**options)
+    depth_maps = _check_depth_maps(depth_maps)
+    fusion = make_options(FusionOptions, options, "fuse_depth_maps")
     fusion.validate(len(depth_maps))
-    if len(depth_maps) < 2:
-        raise InputError(f"fusion needs the depth maps of at least 2 views, got {len(depth_maps)}")
+    _check_fusion_images(images, depth_maps)
     min_agree, tolerance, min_confidence = fusion.min_agree, fusion.tolerance, fusion.min_confidence
     kept_points, kept_colours, reprojection = [], [], []
     if min_confidence > 0:
@@ -470,6 +592,56 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, **options):
     return np.concatenate(kept_points), np.concatenate(kept_colours), float(np.median(distances))
 
 
+def _check_depth_maps(depth_maps) -> list[DepthMap]:
+    """The maps as a list: at least 2, each a :class:`DepthMap` (its depth sized like its camera's image), each of a
+    different reference view (a map fused with itself agrees everywhere)."""
+    if isinstance(depth_maps, DepthMap):
+        raise InputError("fusion needs a list of depth maps, got one DepthMap")
+    if isinstance(depth_maps, str | bytes) or not hasattr(depth_maps, "__iter__"):
+        raise InputError(f"depth_maps must be a list of ibmgpu.DepthMap, got {type(depth_maps).__name__}")
+    depth_maps = list(depth_maps)
+    if len(depth_maps) < 2:
+        raise InputError(f"fusion needs the depth maps of at least 2 reference views, got {len(depth_maps)}")
+    first_of = {}
+    for index, depth_map in enumerate(depth_maps):
+        if not isinstance(depth_map, DepthMap):
+            raise InputError(
+                f"depth map {index} is a {type(depth_map).__name__}, not an ibmgpu.DepthMap (from plane_sweep)"
+            )
+        ref = depth_map.ref
+        if not isinstance(depth_map.camera, Camera) or isinstance(ref, bool) or not isinstance(ref, int | np.integer):
+            raise InputError(f"depth map {index} needs a view index ref and a Camera, got ref={ref!r}")
+        size = depth_map.camera.image_size
+        depth = np.asarray(depth_map.depth)
+        if size is None or depth.shape != size[::-1] or np.asarray(depth_map.confidence).shape != depth.shape:
+            raise InputError(f"depth map {index} has depths {depth.shape} for a camera of image size {size}")
+        if depth_map.ref in first_of:
+            raise InputError(
+                f"depth maps {first_of[depth_map.ref]} and {index} are both of reference view {depth_map.ref}: a map "
+                "agrees with itself everywhere; fuse the maps of different reference views"
+            )
+        first_of[depth_map.ref] = index
+    return depth_maps
+
+
+def _check_fusion_images(images, depth_maps: Sequence[DepthMap]) -> None:
+    """Raise InputError unless ``images[m.ref]`` is each map's (H, W, 3) uint8 RGB image."""
+    if isinstance(images, str | bytes) or not (hasattr(images, "__len__") and hasattr(images, "__getitem__")):
+        raise InputError(f"images must be the scene's images (a sequence indexed by view), got {type(images).__name__}")
+    for depth_map in depth_maps:
+        if not 0 <= depth_map.ref < len(images):
+            raise InputError(
+                f"a depth map is of view {depth_map.ref} but there are {len(images)} images: pass all the scene's "
+                "images (indexed by DepthMap.ref)"
+            )
+        image = as_array(images[depth_map.ref], f"image {depth_map.ref}")
+        if image.dtype != np.uint8 or image.shape != (*depth_map.depth.shape, 3):
+            raise InputError(
+                f"image {depth_map.ref} is {image.dtype} {image.shape}; its depth map needs "
+                f"({depth_map.depth.shape[0]}, {depth_map.depth.shape[1]}, 3) uint8 RGB"
+            )
+
+
 def _confident(depth_map: DepthMap, min_confidence: float) -> DepthMap:
     depth = np.where(depth_map.confidence >= min_confidence, depth_map.depth, np.nan).astype(np.float32)
     return DepthMap(depth, depth_map.cost, depth_map.confidence, depth_map.depths, depth_map.ref, depth_map.camera)
@@ -481,7 +653,8 @@ def depth_range_of_box(camera: Camera, lo, hi, margin: float = 0.05) -> tuple[fl
     if np.any(depth <= 0):
         raise InputError("the box reaches behind the reference camera; give --depth-range explicitly")
     span = depth.max() - depth.min()
-    return max(depth.min() - margin * span, 1e-6 * depth.max()), depth.max() + margin * span
+    far = depth.max() + margin * span
+    return max(depth.min() - margin * span, 2 * far / MAX_DEPTH_RATIO), far  # within the sweep's depth ratio
 
 
 def write_pfm(path, image: np.ndarray) -> None:

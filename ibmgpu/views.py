@@ -8,6 +8,10 @@ out of here.
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import numbers
+import sys
 from collections.abc import Sequence
 
 import numpy as np
@@ -17,6 +21,125 @@ from .errors import InputError
 from .grid import VoxelGrid
 from .io.images import to_grey
 from .memory import check_allocation
+
+
+def real_number(value) -> int | float | None:
+    """``value`` as a Python int or float when it is one real number (Python or NumPy scalar, or a 0-d array of
+    numbers), else None: bools, strings, None and sequences are not numbers here."""
+    if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind in "iuf":
+        value = value.item()
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        return None
+    return int(value) if isinstance(value, numbers.Integral) else float(value)
+
+
+def _finite(number: int | float) -> bool:
+    return isinstance(number, int) or math.isfinite(number)  # Python ints are finite, however large
+
+
+def _interval(at_least, above, at_most, below) -> str:
+    """The text of a range, for messages: " in [0, 1)", " >= 1", " < 5" or ""."""
+    low, high = (at_least if above is None else above), (at_most if below is None else below)
+    if low is not None and high is not None:
+        return f" in {'[' if above is None else '('}{low:g}, {high:g}{']' if below is None else ')'}"
+    if low is not None:
+        return f" {'>=' if above is None else '>'} {low:g}"
+    if high is not None:
+        return f" {'<=' if below is None else '<'} {high:g}"
+    return ""
+
+
+def check_number(
+    value,
+    name: str,
+    *,
+    at_least: float | None = None,
+    above: float | None = None,
+    at_most: float | None = None,
+    below: float | None = None,
+    whole: bool = False,
+    unit: str = "",
+) -> int | float:
+    """``value`` when it is a finite real number (a whole one of an integer type when ``whole``) within the bounds,
+    else InputError ``"{name} must be [a number] in [lo, hi) {unit}, got {value!r}"``.
+
+    Bools, strings, None, NaN and sequences are refused whatever the bounds: an option that takes a number never
+    takes ``True`` or ``"5"``.
+    """
+    number = real_number(value)
+    integral = isinstance(number, int)
+    good = number is not None and (integral or not whole) and _finite(number)
+    if good:
+        good = (
+            (at_least is None or number >= at_least)
+            and (above is None or number > above)
+            and (at_most is None or number <= at_most)
+            and (below is None or number < below)
+        )
+    if good:
+        return number
+    kind = "a whole number" if whole else ""
+    if number is None or not _finite(number):
+        kind = kind or ("a number" if number is None else "a finite number")
+    condition = " ".join(part for part in (kind, _interval(at_least, above, at_most, below).strip(), unit) if part)
+    raise InputError(f"{name} must be {condition}, got {value!r}")
+
+
+def check_numbers(value, name: str, count: int, meaning: str) -> tuple[float, ...]:
+    """``value`` as ``count`` finite floats (a tuple, list or 1-d array of numbers), else InputError
+    ``"{name} must be {meaning}, got {value!r}"`` (``meaning``: "(near, far): 2 positive depths")."""
+    if isinstance(value, str | bytes) or not hasattr(value, "__len__") or len(value) != count:
+        raise InputError(f"{name} must be {meaning}, got {value!r}")
+    numbers_ = [real_number(v) for v in value]
+    if any(n is None or not (_finite(n) and abs(n) <= sys.float_info.max) for n in numbers_):
+        raise InputError(f"{name} must be {meaning} (finite numbers), got {value!r}")
+    return tuple(float(n) for n in numbers_)
+
+
+def check_flag(value, name: str) -> bool:
+    """``value`` when it is True or False (Python or NumPy bool), else InputError: ``"no"`` and ``0`` are not
+    switches."""
+    if not isinstance(value, bool | np.bool_):
+        raise InputError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def check_choice(value, name: str, choices: Sequence[str]) -> str:
+    """``value`` when it is one of the strings ``choices``, else InputError listing them."""
+    if not isinstance(value, str) or value not in choices:
+        raise InputError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def check_callback(value, name: str) -> None:
+    """Raise InputError unless ``value`` is None or callable."""
+    if value is not None and not callable(value):
+        raise InputError(f"{name} must be a function (or None), got {type(value).__name__} {value!r}")
+
+
+def as_array(value, name: str) -> np.ndarray:
+    """``np.asarray(value)``, or InputError naming ``name`` when it is no array (ragged nested lists)."""
+    try:
+        return np.asarray(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} is not an array (got {type(value).__name__})") from None
+
+
+# what every image-based pass says of an image that is not 8-bit
+EIGHT_BIT = (
+    "takes 8-bit (uint8) images; convert it to 8 bits first (e.g. 16-bit: image >> 8; float 0..1: "
+    "np.clip(image * 255, 0, 255).astype(np.uint8))"
+)
+
+
+def make_options(options_class, options: dict, what: str):
+    """``options_class(**options)``, or InputError naming the unknown keyword and the fields there are (a typo
+    is bad input, not a TypeError)."""
+    fields = [field.name for field in dataclasses.fields(options_class)]
+    unknown = [name for name in options if name not in fields]
+    if unknown:
+        raise InputError(f"{what} has no option {unknown[0]!r}; its options are {', '.join(fields)}")
+    return options_class(**options)
 
 
 def check_cameras(cameras, what: str, *, sized: bool = True) -> list[Camera]:
@@ -79,7 +202,7 @@ def stack_silhouettes(cameras, masks, *, what: str = "the visual hull") -> np.nd
     check_allocation(len(cameras) * height * width, "silhouette stack")
     stack = np.empty((len(cameras), height, width), np.uint8)
     for view in range(len(cameras)):
-        mask = np.asarray(masks[view])
+        mask = as_array(masks[view], f"mask {view}")
         if mask.shape != (height, width):
             raise InputError(f"mask {view} has shape {mask.shape}, but its camera's image is {height}x{width}")
         if mask.dtype.kind not in "biuf":
@@ -92,8 +215,10 @@ def stack_silhouettes(cameras, masks, *, what: str = "the visual hull") -> np.nd
             )
         if area == mask.size:
             raise InputError(
-                f"mask {view} is all object: it constrains nothing, which usually means a wrong "
-                "silhouette threshold; fix the silhouettes or drop the view (--views)"
+                f"mask {view} is all object (no zero pixel), so it constrains nothing: a mask marks the background "
+                "with 0 and the object with any other value (a mask file that is white or opaque everywhere, or a "
+                "silhouette level that takes the backdrop for object, covers the whole frame); fix the masks or drop "
+                "the view (--views)"
             )
     return stack
 
@@ -113,8 +238,10 @@ def stack_images(cameras, images, *, what: str = "photo-consistency") -> np.ndar
     check_allocation(len(cameras) * height * width * 4, "image stack and occlusion maps")
     stack = np.empty((len(cameras), height, width, 3), np.uint8)
     for view in range(len(cameras)):
-        image = np.asarray(images[view])
-        if image.shape != (height, width, 3) or image.dtype != np.uint8:
+        image = as_array(images[view], f"image {view}")
+        if image.dtype != np.uint8:
+            raise InputError(f"image {view} is {image.dtype} {image.shape}: {what} {EIGHT_BIT}")
+        if image.shape != (height, width, 3):
             raise InputError(
                 f"image {view} is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) uint8 RGB"
             )
@@ -122,19 +249,18 @@ def stack_images(cameras, images, *, what: str = "photo-consistency") -> np.ndar
     return stack
 
 
-def grey_image(camera: Camera, image, view: int) -> np.ndarray:
-    """(H, W) float32 grey levels (0..255 for 8-bit input) of view ``view``'s RGB (H, W, 3) or grey (H, W) image,
-    checked against its camera's image size when the camera has one."""
-    image = np.asarray(image)
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3) or image.dtype.kind not in "biuf":
+def grey_image(camera: Camera, image, view: int, what: str = "the plane sweep") -> np.ndarray:
+    """(H, W) float32 grey levels 0..255 of view ``view``'s 8-bit RGB (H, W, 3) or grey (H, W) image, checked against
+    its camera's image size when the camera has one. Other types (uint16, float) are refused, as by
+    :func:`stack_images`: their scale (0..65535, 0..1) would silently change the costs."""
+    image = as_array(image, f"image {view}")
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3) or 0 in image.shape:
         raise InputError(f"image {view} is {image.dtype} {image.shape}: images are (H, W, 3) RGB or (H, W) grey")
-    if image.dtype.kind == "f" and not np.all(np.isfinite(image)):
-        raise InputError(f"image {view} contains NaN or infinity")
+    if image.dtype != np.uint8:
+        raise InputError(f"image {view} is {image.dtype} {image.shape}: {what} {EIGHT_BIT}")
     if camera.image_size is not None and image.shape[:2] != camera.image_size[::-1]:
         width, height = camera.image_size
         raise InputError(f"image {view} is {image.shape[1]}x{image.shape[0]}, its camera {width}x{height}")
-    if image.dtype not in (np.uint8, np.uint16, np.float32):  # the types the colour conversion takes
-        image = image.astype(np.float32)
     return to_grey(image)
 
 

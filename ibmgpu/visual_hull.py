@@ -22,7 +22,15 @@ from .errors import InputError
 from .grid import Volume, VoxelGrid, require_grid
 from .kernels.contract import AMBIGUOUS, INSIDE
 from .memory import check_allocation
-from .views import check_box_is_seen, check_cameras, index_projections, stack_silhouettes
+from .views import (
+    check_box_is_seen,
+    check_callback,
+    check_cameras,
+    check_flag,
+    index_projections,
+    make_options,
+    stack_silhouettes,
+)
 
 Outside = Literal["keep", "carve"]
 
@@ -44,7 +52,8 @@ class HullOptions:
     min_views: int = 1
 
     def validate(self, n_views: int) -> None:
-        if self.outside not in ("keep", "carve"):
+        check_flag(self.conservative, "conservative")
+        if not isinstance(self.outside, str) or self.outside not in ("keep", "carve"):
             raise InputError(f"outside must be 'keep' or 'carve', got {self.outside!r}")
         if isinstance(self.min_views, bool) or not isinstance(self.min_views, int | np.integer):
             raise InputError(f"min_views must be an integer, got {self.min_views!r}")
@@ -128,7 +137,7 @@ def visual_hull(
         InputError: bad cameras, masks, grid, options or box; an empty hull. MemoryBudgetError: the grid does not fit
             the budget.
     """
-    if octree:
+    if check_flag(octree, "octree"):
         return visual_hull_octree(
             cameras,
             masks,
@@ -218,7 +227,8 @@ def visual_hull_octree(
         An :class:`OctreeHull` (sparse; ``.to_volume()`` for a dense :class:`Volume`).
     """
     cameras, grid = check_cameras(cameras, "the visual hull"), require_grid(grid)
-    options = HullOptions(**options)
+    options = make_options(HullOptions, options, "visual_hull_octree")
+    check_callback(progress, "progress")
     name, views = _prepare(cameras, masks, grid, options, backend, device, footprints=True)
     classify = backends.resolve("classify_cells", name, device)
     finest = backends.resolve("hull_voxels", name, device)

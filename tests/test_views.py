@@ -75,20 +75,25 @@ class TestImages:
             views.stack_images(scene.cameras, scene.images[:2])
         with pytest.raises(ibmgpu.InputError, match="images must be a sequence of one array per camera, got str"):
             views.check_per_view("images/", "images", 4)
-        grey = [to_grey(image) for image in scene.images]
-        with pytest.raises(ibmgpu.InputError, match=r"image 0 is float32 \(24, 32\); its camera needs \(24, 32, 3\)"):
+        grey = [image[:, :, 0] for image in scene.images]
+        with pytest.raises(ibmgpu.InputError, match=r"image 0 is uint8 \(24, 32\); its camera needs \(24, 32, 3\)"):
             views.stack_images(scene.cameras, grey, what="the graph cut")
+        # float images (e.g. float TIFFs) are named by view, with the fix
+        floats = [image.astype(np.float32) for image in scene.images]
+        with pytest.raises(ibmgpu.InputError, match=r"image 0 is float32 \(24, 32, 3\): the graph cut takes 8-bit"):
+            views.stack_images(scene.cameras, floats, what="the graph cut")
 
     def test_grey_image(self, scene):
         camera, image = scene.cameras[1], scene.images[1]
         np.testing.assert_array_equal(views.grey_image(camera, image, 1), to_grey(image))
-        grey = to_grey(image).astype(np.float64)
+        grey = image[:, :, 1]
         np.testing.assert_array_equal(views.grey_image(camera, grey, 1), grey.astype(np.float32))
-        np.testing.assert_allclose(views.grey_image(camera, image.astype(np.float64), 1), to_grey(image), atol=0.5)
         with pytest.raises(ibmgpu.InputError, match="image 1 is 31x24, its camera 32x24"):
             views.grey_image(camera, image[:, :-1], 1)
-        with pytest.raises(ibmgpu.InputError, match="image 1 contains NaN"):
-            views.grey_image(camera, np.full((24, 32), np.nan), 1)
+        # not 8-bit: refused like by stack_images (0..1 floats or 16 bits would silently rescale the costs)
+        for other in (image.astype(np.float64) / 255, image.astype(np.uint16) * 256, np.full((24, 32), np.nan)):
+            with pytest.raises(ibmgpu.InputError, match=f"image 1 is {other.dtype} .*takes 8-bit"):
+                views.grey_image(camera, other, 1)
         with pytest.raises(ibmgpu.InputError, match=r"image 2 is uint8 \(24, 32, 4\)"):
             views.grey_image(camera, np.zeros((24, 32, 4), np.uint8), 2)
 
