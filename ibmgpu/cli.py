@@ -26,7 +26,7 @@ import numpy as np
 
 from . import backends
 from .errors import BackendUnavailableError, InputError, MemoryBudgetError
-from .mesh import MESH_SUFFIXES
+from .mesh import MAX_SMOOTH_ITERATIONS, MESH_SUFFIXES
 from .outputs import WriteError, check_output, check_outputs, install_signal_handlers, report_write_error
 
 DEMO_SCENE = "dinoSparseRing"
@@ -35,7 +35,6 @@ DEMO_BBOX = ((-0.061897, -0.018874, -0.057845), (0.010897, 0.068227, 0.015495))
 VOLUME_SUFFIXES = (".npz", *MESH_SUFFIXES)
 NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 MAX_BOARD = 100  # inner corners along one side of a chessboard
-MAX_SMOOTHING = 1000  # Taubin iterations: more takes hours and shrinks the mesh (Taubin is not volume-preserving)
 
 
 def bundled_scene_path(name: str = DEMO_SCENE) -> Path:
@@ -623,7 +622,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("--outside", ("keep", "carve"), hull["outside"], "a voxel outside an image: that view says nothing "
              "(keep) or carves it"),
             ("--min-views", positive, hull["min_views"], "keep voxels seen by at least K views"),
-            ("--smooth", _int_in(0, MAX_SMOOTHING), 0, "Taubin smoothing iterations of the mesh"),
+            ("--smooth", _int_in(0, MAX_SMOOTH_ITERATIONS), 0, "Taubin smoothing iterations of the mesh"),
             ("--no-color", bool, False, "mesh without vertex colours"),
         )  # fmt: skip
         silhouette_options(sub)
@@ -650,7 +649,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("--min-views", positive, photo["min_views"], "judge a voxel only when this many views see it"),
             ("--max-rounds", positive, max_rounds, "carving: rounds of six sweeps at most"),
             ("--points", bool, False, "write the coloured voxels as PLY points"),
-            ("--smooth", _int_in(0, MAX_SMOOTHING), 0, "Taubin smoothing iterations of a mesh"),
+            ("--smooth", _int_in(0, MAX_SMOOTH_ITERATIONS), 0, "Taubin smoothing iterations of a mesh"),
             ("--render", str, None, "also write a PNG of the result seen from view 0"),
             ("--out", str, None, "output: .npz grid with colours, .ply / .obj / .glb mesh, or .ply points"),
         )

@@ -392,6 +392,14 @@ def _box_of_halfspaces(planes: np.ndarray, what: str) -> tuple[np.ndarray, np.nd
     return lo, hi
 
 
+def grown_box(lo: np.ndarray, hi: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box ``[lo, hi]`` grown by ``margin`` (a fraction of its size, 0..10) on each side."""
+    if isinstance(margin, bool) or not isinstance(margin, int | float | np.number) or not 0 <= margin <= 10:
+        raise InputError(f"margin must be a fraction of the box size in 0..10, got {margin!r}")
+    pad = margin * (hi - lo)
+    return lo - pad, hi + pad
+
+
 def common_view_box(cameras: Sequence[Camera], *, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Box of the volume every camera sees (the intersection of the view frusta), grown by ``margin`` of its size.
 
@@ -402,8 +410,7 @@ def common_view_box(cameras: Sequence[Camera], *, margin: float = 0.0) -> tuple[
         raise InputError("common_view_box needs at least one camera")
     planes = np.vstack([camera.frustum_planes() for camera in cameras])
     lo, hi = _box_of_halfspaces(planes, "the intersection of the camera frusta")
-    pad = margin * (hi - lo)
-    return lo - pad, hi + pad
+    return grown_box(lo, hi, margin)
 
 
 def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -436,5 +443,4 @@ def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> 
         planes.extend(plane for plane, touching in zip(sides, touches, strict=True) if not touching)
         planes.append(camera.P[2])  # in front of the camera
     lo, hi = _box_of_halfspaces(np.array(planes), "the intersection of the silhouette cones")
-    pad = margin * (hi - lo)
-    return lo - pad, hi + pad
+    return grown_box(lo, hi, margin)

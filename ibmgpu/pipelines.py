@@ -377,6 +377,10 @@ def scene_stereo(
     started = time.perf_counter()
     sweeps = bar(progress and len(refs) > 1, "plane sweeps", "view", len(refs))
     for ref in refs:
+        if sources and fuse is None and ref in sources:
+            raise InputError(
+                f"the sources {list(sources)} include the reference view {ref}: a view is not its own source"
+            )
         partners = [s for s in sources if s != ref] if sources else nearest_views(scene.cameras, ref, 2)
         near_far = depth_range if box is None else depth_range_of_box(scene.cameras[ref], *box)
         maps.append(

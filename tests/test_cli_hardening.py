@@ -89,6 +89,7 @@ def test_options_are_checked_and_blamed_by_name(sphere, tmp_path, capsys):
         (["hull", sphere, "--views", "5-2", "--out", tmp_path / "h.ply"], "runs backwards"),
         (["hull", sphere, "--views", "1,1", "--out", tmp_path / "h.ply"], "more than once"),
         (["stereo", sphere, "--sources", "9", "--out", out], "--sources 9 does not exist"),
+        (["stereo", sphere, "--sources", "0,1", "--out", out], "include the reference view 0"),
         (["stereo", sphere, "--views", "0-2", "--ref", "4", "--out", out], "--ref 4 does not exist"),
         (["carve", sphere, "--render", tmp_path / "r.jpg", "--out", tmp_path / "c.npz"], "--render"),
         (["stereo", sphere, "--window", "2001", "--out", out], "window 2001 is larger than the reference image"),

@@ -295,3 +295,11 @@ def test_volume_save_to_a_folder_is_an_input_error(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(ibmgpu.InputError, match=r"file/v\.npz: cannot write the grid file"):
         volume.save(tmp_path / "file" / "v.npz")  # its folder is a file
+
+
+@pytest.mark.parametrize("margin", [float("nan"), -1.0, float("inf"), True, "0.1"])
+def test_box_margins_must_be_fractions(margin):
+    from ibmgpu.grid import grown_box
+
+    with pytest.raises(ibmgpu.InputError, match="margin must be a fraction"):
+        grown_box(np.zeros(3), np.ones(3), margin)

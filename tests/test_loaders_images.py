@@ -181,3 +181,20 @@ def test_missing_and_empty_image_files(tmp_path):
     (tmp_path / "empty.png").write_bytes(b"")
     with pytest.raises(SceneFormatError, match=r"empty\.png: not a readable image"):
         image_size(tmp_path / "empty.png")
+
+
+def test_masks_with_an_alpha_channel(tmp_path):
+    """A cut-out (alpha varies) marks the object by alpha; an opaque RGBA mask by its colour channels."""
+    cutout = np.full((4, 5, 4), 255, np.uint8)
+    cutout[:, :, 3] = 0
+    cutout[1:3, 1:4, 3] = 255
+    opaque = np.zeros((4, 5, 4), np.uint8)
+    opaque[:, :, 3] = 255
+    opaque[0, 0, :3] = 255
+    for name, image, expected in (("cutout.png", cutout, cutout[:, :, 3] > 0), ("opaque.png", opaque, None)):
+        cv2.imwrite(str(tmp_path / name), image)
+        mask = read_mask(tmp_path / name)
+        if expected is None:
+            expected = np.zeros((4, 5), bool)
+            expected[0, 0] = True
+        np.testing.assert_array_equal(mask, expected)

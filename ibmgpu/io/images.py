@@ -246,9 +246,17 @@ def read_rgb(path: str | Path, *, allow_truncated: bool = False) -> np.ndarray:
 
 
 def read_mask(path: str | Path, *, allow_truncated: bool = False) -> np.ndarray:
-    """(H, W) bool mask: non-zero (in any channel) is object."""
+    """(H, W) bool mask: non-zero (in any colour channel) is object; in an image with an alpha channel that is not
+    constant (a cut-out), non-zero alpha is object instead."""
     image = _decode(path, allow_truncated=allow_truncated, what="mask image")
-    return image.any(axis=2) if image.ndim == 3 else image != 0
+    if image.ndim == 2:
+        return image != 0
+    if image.shape[2] in (2, 4):  # grey + alpha, BGRA
+        alpha = image[:, :, -1]
+        if alpha.min() != alpha.max():
+            return alpha != 0
+        image = image[:, :, :-1]
+    return image.any(axis=2)
 
 
 class LazyImages(Sequence):
