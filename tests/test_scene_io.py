@@ -385,7 +385,8 @@ def _angles_only(content, angle_x, angle_y=None):
         (3.14159265, r"0 < camera_angle_x <= 3\.1241 .*got 3\.14159265$"),  # fx ~ 1e-7 pixels was accepted
         (np.pi, r"0 < camera_angle_x <= 3\.1241 .*got 3\.14159"),
         (60, r"got 60\.0 \(it is in radians, not degrees\)$"),
-        (1e-320, r"camera_angle_x = 1e-320 is too small to give a focal length: write fl_x"),
+        # subnormal: "too small" here; 0 once a JIT backend has set flush-to-zero in this process (then 0 < angle fails)
+        (1e-320, r"(camera_angle_x = 1e-320 is too small to give a focal length: write fl_x|got 0\.0$)"),
     ],
 )
 def test_nerf_camera_angle_must_be_a_pinhole_field_of_view(nerf_folder, angle, match):
