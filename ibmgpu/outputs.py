@@ -48,14 +48,15 @@ def _new_file_mode(path: Path) -> int:
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` to write to; on success it becomes ``path`` (mode of a plain write).
 
-    On any exception (or interrupt) the temporary file is removed and ``path`` is left as it was.
+    On any exception (or interrupt) the temporary file is removed and ``path`` is left as it was. The folder must
+    exist (it is not created: a folder removed meanwhile is an error, as for a plain write); a symbolic link is
+    written through to its target. OSErrors come out as :class:`WriteError` naming ``path``.
 
     Example:
         ``with atomic_path("mesh.ply") as temporary: mesh.export(temporary)``
     """
     path = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)  # write through a link
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
         prefix = f".{path.stem[:64]}."
         descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=path.suffix[:16] or ".tmp")
     except OSError as error:
@@ -64,11 +65,13 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     temporary = Path(name)
     _open_temporaries.add(temporary)
     try:
-        yield temporary
         try:
+            yield temporary
             os.chmod(temporary, _new_file_mode(path))
             os.replace(temporary, path)
-        except OSError as error:
+        except WriteError:
+            raise
+        except OSError as error:  # full disk, folder gone, ...: name the destination, not the temporary
             raise WriteError(error.errno, error.strerror, str(path)) from None
     finally:
         _open_temporaries.discard(temporary)
@@ -134,6 +137,8 @@ def check_output(path: str | Path, allowed: Iterable[str], option: str = "--out"
         )
     if path.is_dir():
         raise InputError(f"{option} {path}: is a folder; give a file name inside it")
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))  # the file written is the link's target
     if len(os.fsencode(path.name)) > NAME_MAX - 12:
         raise InputError(
             f"{option}: the file name is {len(os.fsencode(path.name))} bytes long, over the "
