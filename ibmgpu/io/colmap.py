@@ -278,6 +278,7 @@ def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequen
     """Write ``cameras.txt`` (one PINHOLE camera per view), ``images.txt`` and an empty ``points3D.txt``."""
     check_writable(cameras, names, "write_colmap", skew=False)
     model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)  # a model is a folder of its own (sparse/0, ...)
     camera_lines = [
         "# Camera list with one line of data per camera:",
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
