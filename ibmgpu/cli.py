@@ -84,21 +84,25 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
-def parse_views(text: str | None, n_views: int, option: str = "--views") -> list[int] | None:
-    """``"0,3,5"`` or ``"0-7,9"`` -> view indices (checked against the scene; ranges ascending, no repeats)."""
+VIEW_ITEM = re.compile(r"^([0-9]+)(?:-([0-9]+))?$")
+
+
+def parse_views(text: str | None, n_views: int, option: str = "--views", of: str = "the scene has") -> list[int] | None:
+    """``"0,3,5"`` or ``"0-7,9"`` -> view indices (checked against ``n_views``; ranges ascending, no repeats).
+
+    ``of`` names what the indices count in messages ("the scene has", "the views used are")."""
     if text is None:
         return None
     views: list[int] = []
     for part in text.split(","):
-        try:
-            first, _, last = part.strip().partition("-") if not part.strip().startswith("-") else (part, "", "")
-            first, last = int(first), int(last or first)
-        except ValueError:
-            raise InputError(f"{option} must be a list like 0,3,5 or 0-7, got {text!r}") from None
+        match = VIEW_ITEM.match(part.strip())
+        if match is None:
+            raise InputError(f"{option} must be a list like 0,3,5 or 0-7 (ASCII digits), got {text!r}")
+        first, last = int(match.group(1)), int(match.group(2) or match.group(1))
         if last < first:
             raise InputError(f"{option} {text!r}: the range {part} runs backwards; write {last}-{first}")
-        if first < 0 or last >= n_views:  # checked before the range is expanded: 0-100000000 is one bad range
-            raise InputError(f"{option} {part.strip()} does not exist: the scene has views 0..{n_views - 1}")
+        if last >= n_views:  # checked before the range is expanded: 0-100000000 is one bad range
+            raise InputError(f"{option} {part.strip()} does not exist: {of} views 0..{n_views - 1}")
         views.extend(range(first, last + 1))
     repeated = sorted({v for v in views if views.count(v) > 1})
     if repeated:
@@ -228,9 +232,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     created = [p for p in (out_dir, *out_dir.parents) if not p.exists()]
     out_dir.mkdir(parents=True, exist_ok=True)
     try:
+        stem = "dino_hull" if Path(args.scene) == bundled_scene_path() else f"{Path(scene.root).name}_hull"
         outputs = [
-            check_output(out_dir / "dino_hull.ply", MESH_SUFFIXES),
-            check_output(out_dir / "dino_hull.npz", (".npz",)),
+            check_output(out_dir / f"{stem}.ply", MESH_SUFFIXES),
+            check_output(out_dir / f"{stem}.npz", (".npz",)),
         ]
         check_outputs({"--out (mesh)": outputs[0], "--out (grid)": outputs[1]}, run_inputs(args, scene))
         run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
@@ -271,7 +276,7 @@ def cmd_photo(args: argparse.Namespace) -> int:
 
         image = run.scene.images[0]
         save_png(np.hstack([render_voxels(run.volume, run.scene.cameras[0]), image]), render)
-        print(f"wrote {render} (the result from view 0, beside view 0's image)")
+        print(f"wrote {render} (the result seen from {run.scene.names[0]}, beside that image)")
     return 0
 
 
@@ -287,13 +292,17 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     check_outputs({"--out": out}, run_inputs(args, scene))
     views = parse_views(args.views, len(scene))
     n_used = len(scene) if views is None else len(views)
-    sources = parse_views(args.sources, n_used, "--sources")
-    if not args.fuse and not 0 <= args.ref < n_used:
-        raise InputError(f"--ref {args.ref} does not exist: the views used are 0..{n_used - 1}")
+    of = "the scene has" if views is None else f"--views {args.views} gives"
+    sources = parse_views(args.sources, n_used, "--sources", of)
+    if args.fuse and args.ref is not None:
+        raise InputError("--ref does not apply with --fuse (every view is a reference)")
+    ref = 0 if args.ref is None else args.ref
+    if not 0 <= ref < n_used:
+        raise InputError(f"--ref {ref} does not exist: {of} views 0..{n_used - 1} (indices into the views used)")
     fuse = options_from(args, FusionOptions) if args.fuse else None
     run = scene_stereo(
         scene,
-        refs=None if args.fuse else [args.ref],
+        refs=None if args.fuse else [ref],
         sources=sources,
         views=views,
         silhouettes=None if args.silhouettes is None else silhouette_options(args),
@@ -355,7 +364,7 @@ def cmd_graphcut(args: argparse.Namespace) -> int:
         save_png(
             np.hstack([render_shaded(hull_run.volume, camera), render_shaded(result.volume, camera), images[0]]), render
         )
-        print(f"wrote {render} (view 0: the hull, the cut, the image)")
+        print(f"wrote {render} (seen from {hull_run.scene.names[0]}: the hull, the cut, the image)")
     return 0
 
 
@@ -541,6 +550,15 @@ def _finite(text: str) -> float:
     return value
 
 
+class _DefaultsShown(argparse.ArgumentDefaultsHelpFormatter):
+    """Help that shows each option's default, except where there is none to show (None, or a required option)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.required or action.default is argparse.SUPPRESS:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def add_options(parser, *rows: tuple) -> None:
     """Add options from rows ``(flag, kind, default, help)``: ``kind`` is a parser of the value (e.g.
     :func:`_finite`), ``bool`` for a flag, or a tuple of the allowed choices; ``flag`` may be ``"--lambda=balloon"``
@@ -550,6 +568,8 @@ def add_options(parser, *rows: tuple) -> None:
         extra = {"dest": dest} if dest else {}
         if shape:
             extra.update(nargs=shape[0], metavar=shape[1])
+        elif dest and kind is not bool:
+            extra["metavar"] = flag.lstrip("-").upper()  # the option's name, not the field's
         if kind is bool:
             parser.add_argument(flag, action="store_true", help=text, **extra)
         elif isinstance(kind, tuple):
@@ -565,8 +585,9 @@ def build_parser() -> argparse.ArgumentParser:
     from .stereo import FusionOptions, PlaneSweepOptions
     from .visual_hull import HullOptions
 
-    formatter = argparse.ArgumentDefaultsHelpFormatter
+    formatter = _DefaultsShown
     parser = argparse.ArgumentParser(prog="ibmgpu", description=__doc__.splitlines()[0], formatter_class=formatter)
+    parser.add_argument("--version", action="version", version=f"ibmgpu {_version('ibmgpu')}")
     verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
     hull, photo = _defaults(HullOptions), _defaults(ConsistencyOptions)
     sweep, fusion = _defaults(PlaneSweepOptions), _defaults(FusionOptions)
@@ -661,7 +682,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.set_defaults(silhouettes=None)  # none unless asked for (or the scene has masks)
     add_options(
         sub,
-        ("--ref", int, 0, "reference view (an index into the views used)"),
+        ("--ref", int, None, "reference view, an index into the views used (default: 0)"),
         ("--sources", str, None, "source views, e.g. 1,2 (default: the two nearest cameras)"),
         ("--depth-range", _finite, None, "plane depths (default: the box from the silhouettes or --bbox)", 2,
          ("NEAR", "FAR")),
@@ -710,7 +731,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = verb("demo", "reconstruct the bundled dinoSparseRing scene", cmd_demo)
     scene_options(sub, scene_required=False)
     hull_options(sub)
-    sub.add_argument("--out", default="out/demo", help="output folder (dino_hull.ply, dino_hull.npz)")
+    sub.add_argument(
+        "--out", default="out/demo", help="output folder (dino_hull.ply and .npz; SCENE_hull.* for another scene)"
+    )
 
     verb("info", "versions, backends and devices found", cmd_info)
     sub = verb("bench", "run the perf/ benchmarks; every argument goes to perf/run.py (see its --help)", None)

@@ -24,6 +24,7 @@ Log = Callable[[str], None]
 # A hull in a box drawn around the silhouettes fills a good share of it (the Middlebury rings: 25-40 %); one below
 # this share means silhouettes that disagree with each other or with the cameras.
 COLLAPSED_HULL_SHARE = 0.002
+COLLAPSED_HULL_VOXELS = 8  # fewer voxels than this is no shape at any resolution
 
 
 def _quiet(_message: str) -> None:
@@ -88,7 +89,9 @@ def scene_silhouettes(
     method = options.method
     if method in ("auto", "masks") and scene.masks is not None:
         log(f"silhouettes: the scene's masks/ folder ({len(scene)} masks)")
-        return [np.asarray(scene.masks[v]) for v in range(len(scene))], "masks"
+        masks = [np.asarray(scene.masks[v]) for v in range(len(scene))]
+        check_plausible(masks, "masks", scene.names)
+        return masks, "masks"
     if method == "masks":
         raise InputError(f"the scene {scene.root} has no masks/ folder; choose a silhouette method instead")
     if method == "auto":
@@ -197,7 +200,7 @@ def scene_hull(
         volume = visual_hull(scene.cameras, masks, grid, backend=name, device=device, **hull_options)
     seconds = time.perf_counter() - started
     share = volume.n_occupied / grid.n_voxels
-    if bbox is None and share < COLLAPSED_HULL_SHARE:
+    if bbox is None and (share < COLLAPSED_HULL_SHARE or volume.n_occupied < COLLAPSED_HULL_VOXELS):
         raise InputError(
             f"the visual hull collapsed: {volume.n_occupied} voxels, {share:.2%} of the box around the silhouettes "
             f"({method} silhouettes); they disagree with each other or with the cameras. Check them (another "
@@ -366,29 +369,45 @@ def scene_stereo(
     for index in [*refs, *(sources or [])]:
         if not 0 <= index < len(scene):
             raise InputError(f"view {index} does not exist: the views used are 0..{len(scene) - 1}")
+    if sources and fuse is None and refs[0] in sources:
+        raise InputError(
+            f"the sources {list(sources)} include the reference view {refs[0]}: a view is not its own source"
+        )
+    partners = {
+        ref: [s for s in sources if s != ref] if sources else nearest_views(scene.cameras, ref, 2) for ref in refs
+    }
+    alone = [ref for ref, chosen in partners.items() if not chosen]
+    if alone:
+        raise InputError(
+            f"the sources {list(sources)} leave reference view(s) {alone} without a source (with --fuse "
+            "the sources serve every reference: give at least two, or leave them to the nearest cameras)"
+        )
+    log(
+        f"sources: {'as given' if sources else 'the two nearest cameras'}"
+        + (f" ({partners[refs[0]]})" if len(refs) == 1 else "")
+    )
     box = None
     if depth_range is None:
         if masks is None and bbox is None:
             raise InputError("give a depth range (near, far), a box, or silhouettes to bound the scene")
         box = reconstruction_box(scene.cameras, masks, bbox, log=log)
+        log(
+            f"depth range: from the box {np.round(box[0], 5).tolist()} - {np.round(box[1], 5).tolist()} "
+            f"({'--bbox' if bbox is not None else 'around the silhouettes'}), per reference"
+        )
     # one reference decodes only its views (the lazy sequence); several decode every view once
     images = scene.images if len(refs) == 1 else [scene.images[v] for v in range(len(scene))]
     maps = []
     started = time.perf_counter()
     sweeps = bar(progress and len(refs) > 1, "plane sweeps", "view", len(refs))
     for ref in refs:
-        if sources and fuse is None and ref in sources:
-            raise InputError(
-                f"the sources {list(sources)} include the reference view {ref}: a view is not its own source"
-            )
-        partners = [s for s in sources if s != ref] if sources else nearest_views(scene.cameras, ref, 2)
         near_far = depth_range if box is None else depth_range_of_box(scene.cameras[ref], *box)
         maps.append(
             plane_sweep(
                 scene.cameras,
                 images,
                 ref=ref,
-                sources=partners,
+                sources=partners[ref],
                 depth_range=near_far,
                 masks=masks,
                 backend=backend,
