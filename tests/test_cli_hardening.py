@@ -2,19 +2,21 @@
 errors (exit 2 for bad input, 1 for a failed write or a bug, 130 for Ctrl-C), normal file modes, no debris."""
 
 import os
+import shutil
 import signal
 import stat
 import subprocess
 import sys
 import time
 
+import cv2
 import numpy as np
 import pytest
 
 import ibmgpu
 from ibmgpu import pipelines
 from ibmgpu.cli import main
-from ibmgpu.outputs import atomic_path, write_text
+from ibmgpu.outputs import atomic_path, write_bytes, write_text
 from ibmgpu.synthetic import make_scene
 
 
@@ -312,3 +314,29 @@ def test_the_good_silhouette_list_is_used(shared_data, tmp_path, capsys):
     assert hull_of(shared_data / "dinoSparseRing", tmp_path / "h.npz") == 0
     printed = capsys.readouterr().out
     assert "good silhouettes" in printed and "15 views" in printed
+
+
+def test_second_probe_cases(sphere, tmp_path, capsys):
+    """Inverted mask files, sources that leave a reference alone, --ref with --fuse, half-written view ranges."""
+    inverted = tmp_path / "inverted"
+    shutil.copytree(sphere, inverted)
+    for mask in (inverted / "masks").iterdir():
+        write_bytes(mask, cv2.imencode(".png", 255 - cv2.imread(str(mask), cv2.IMREAD_GRAYSCALE))[1].tobytes())
+    cases = [
+        (["hull", inverted, "--bbox", "-1", "-1", "-1", "1", "1", "1", "--out", tmp_path / "i.ply"], "masks"),
+        (["stereo", sphere, "--fuse", "--sources", "1", "--out", tmp_path / "f.ply"], "without a source"),
+        (["stereo", sphere, "--fuse", "--ref", "3", "--out", tmp_path / "f.ply"], "--ref does not apply"),
+        (["hull", sphere, "--views", "0-", "--out", tmp_path / "h.ply"], "must be a list like"),
+        (["hull", sphere, "--views", "1_0", "--out", tmp_path / "h.ply"], "must be a list like"),
+    ]
+    for arguments, message in cases:
+        assert main([*map(str, arguments), "--quiet"]) == 2, arguments
+        assert message in capsys.readouterr().err, arguments
+    assert not any(p.suffix in (".ply",) for p in tmp_path.iterdir())
+
+
+def test_a_one_voxel_hull_is_refused(shared_data, tmp_path, capsys):
+    """A wrong chroma key leaves masks of ~96 % object: the hull of one voxel is refused, not written."""
+    assert hull_of(shared_data / "oxford_dinosaur", tmp_path / "k.ply", "--key", "0", "0", "255") == 2
+    err = capsys.readouterr().err
+    assert ("collapsed" in err or "backdrop" in err) and not (tmp_path / "k.ply").exists(), err
