@@ -19,17 +19,37 @@ from .camera import Camera
 from .errors import InputError
 from .optimize import levenberg_marquardt
 from .projective import dlt_rows, homogeneous, homography_dlt, normalising_transform, null_vector
+from .views import check_flag, check_number
+
+
+def _image_size(value) -> tuple[int, int]:
+    """(width, height) as two whole numbers >= 1, else InputError."""
+    wanted = "image_size must be (width, height): two whole numbers of pixels >= 1"
+    if isinstance(value, str | bytes) or not hasattr(value, "__len__") or len(value) != 2:
+        raise InputError(f"{wanted}, got {value!r}")
+    try:
+        return tuple(check_number(v, "image_size", at_least=1, whole=True) for v in value)
+    except InputError:
+        raise InputError(f"{wanted}, got {value!r}") from None
 
 
 def resection_dlt(X: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """(3, 4) projection matrix from N >= 6 world points (N, 3) and their pixels (N, 2), normalised DLT.
 
+    The sign of P (known only up to scale from the DLT) is chosen so that most points have positive depth
+    ``P[2] @ [X, 1]``: the points are in front of the camera it describes.
+
     Raises:
         ValueError: fewer than 6 points, or coplanar / collinear points (P is then not determined).
     """
-    X, pixels = np.asarray(X, np.float64), np.asarray(pixels, np.float64)
+    try:
+        X, pixels = np.asarray(X, np.float64), np.asarray(pixels, np.float64)
+    except (TypeError, ValueError):
+        raise InputError("X must be (N, 3) world points and pixels (N, 2) pixels, arrays of numbers") from None
     if X.ndim != 2 or X.shape[1] != 3 or pixels.shape != (len(X), 2):
         raise InputError(f"need (N, 3) points and (N, 2) pixels, got {X.shape} and {pixels.shape}")
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(pixels))):
+        raise InputError("the points and pixels must be finite (no NaN or infinity)")
     if len(X) < 6:
         raise InputError(f"resection needs at least 6 correspondences, got {len(X)}")
     centred = X - X.mean(axis=0)
@@ -41,7 +61,9 @@ def resection_dlt(X: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     xn = homogeneous(pixels) @ Tx.T
     A = dlt_rows(Xn, xn)
     P = np.linalg.inv(Tx) @ null_vector(A, 12, "resection").reshape(3, 4) @ TX
-    return P / np.linalg.norm(P[2, :3])
+    P = P / np.linalg.norm(P[2, :3])
+    depths = homogeneous(X) @ P[2]
+    return -P if np.count_nonzero(depths > 0) < np.count_nonzero(depths < 0) else P
 
 
 # ---- rotations, distortion, projection ------------------------------------------------------------------------
@@ -93,6 +115,7 @@ def distort(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
 def undistort_points(pixels: np.ndarray, K: np.ndarray, dist: np.ndarray, iterations: int = 50) -> np.ndarray:
     """(N, 2) pixels with the lens distortion removed (same K): the model inverted by fixed-point iteration."""
     pixels = np.asarray(pixels, np.float64)
+    iterations = check_number(iterations, "iterations", at_least=0, at_most=100_000, whole=True)
     distorted = (pixels - K[:2, 2]) / np.diag(K)[:2]
     distorted[:, 0] -= K[0, 1] / K[0, 0] * distorted[:, 1]
     xy = distorted.copy()
@@ -224,6 +247,9 @@ def calibrate_planar(
     Per view the normalised-DLT homography, K by the closed form, each pose from its homography, then one
     Levenberg-Marquardt over K, the five distortion coefficients and every pose on the reprojection error.
     """
+    image_size = _image_size(image_size)
+    skew = check_flag(skew, "skew")
+    max_iterations = check_number(max_iterations, "max_iterations", at_least=1, whole=True)
     board = np.asarray(board, np.float64)
     if board.ndim != 2 or board.shape[1] != 3 or np.any(np.abs(board[:, 2]) > 0):
         raise InputError("the board must be (M, 3) points on the plane z = 0")
@@ -254,6 +280,9 @@ def calibrate_planar(
 
 def chessboard_points(columns: int, rows: int, square: float = 1.0) -> np.ndarray:
     """(columns * rows, 3) inner-corner positions of a chessboard on z = 0, in OpenCV's corner order."""
+    columns = check_number(columns, "columns", at_least=1, whole=True, unit="(inner corners)")
+    rows = check_number(rows, "rows", at_least=1, whole=True, unit="(inner corners)")
+    square = check_number(square, "square", above=0, unit="(the square's side)")
     grid = np.mgrid[0:columns, 0:rows].T.reshape(-1, 2)
     return np.hstack([grid * square, np.zeros((len(grid), 1))]).astype(np.float64)
 
@@ -262,6 +291,8 @@ def find_chessboard(image: np.ndarray, columns: int, rows: int) -> np.ndarray | 
     """(columns * rows, 2) sub-pixel inner corners (integer pixel centres), or None when the board is not found."""
     import cv2
 
+    columns = check_number(columns, "columns", at_least=2, whole=True, unit="(inner corners)")
+    rows = check_number(rows, "rows", at_least=2, whole=True, unit="(inner corners)")
     grey = image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     found, corners = cv2.findChessboardCorners(grey, (columns, rows))
     if not found:
@@ -279,11 +310,14 @@ def calibrate_from_points(
 ) -> Calibration:
     """One camera from N >= 6 non-coplanar world points (N, 3) and their pixels (N, 2): DLT, RQ into K [R | t],
     then Levenberg-Marquardt over K, R (axis-angle), t and (when ``distortion``) k1, k2, p1, p2, k3."""
-    P = resection_dlt(X, pixels)
-    width, height = image_size
+    width, height = _image_size(image_size)
+    distortion = check_flag(distortion, "distortion")
+    P = resection_dlt(X, pixels)  # oriented: the points in front
     start = Camera.from_P(P, width=width, height=height)
     if start.cheirality < 0:
-        raise InputError("the points are behind the camera the DLT found: check the correspondences")
+        raise InputError(
+            "the DLT found a mirror-image camera (left-handed frame) for these points: check the correspondences"
+        )
     n_dist = N_DISTORTION if distortion else 0
     X, pixels = np.asarray(X, np.float64), np.asarray(pixels, np.float64)
 
@@ -305,7 +339,7 @@ def calibrate_from_points(
     K, dist, R, t = unpack(result.x)
     r = residuals(result.x).reshape(-1, 2)
     rms = float(np.sqrt(np.mean(np.sum(r**2, axis=1))))
-    return Calibration(K, dist, [R], [t], rms, [r], tuple(image_size))
+    return Calibration(K, dist, [R], [t], rms, [r], (width, height))
 
 
 @dataclass

@@ -17,6 +17,7 @@ from .errors import InputError
 from .kernels.contract import MODEL_KINDS, TRIANGULATION_METHODS
 from .kernels.numpy.geometry import model_errors
 from .projective import homogeneous, homography_dlt, normalising_transform, null_vector
+from .views import as_array, check_choice, check_number
 
 Model = Literal["fundamental", "homography"]
 MINIMAL = {"fundamental": 8, "homography": 4}
@@ -31,6 +32,37 @@ def _check_pairs(x1, x2, minimum: int, what: str) -> tuple[np.ndarray, np.ndarra
     if not (np.all(np.isfinite(x1)) and np.all(np.isfinite(x2))):
         raise InputError("correspondences must be finite")
     return x1, x2
+
+
+def _matrix(value, name: str, shape: tuple[int, int], hint: str = "") -> np.ndarray:
+    """``value`` as a finite float64 array of ``shape``, else InputError naming ``name`` (and ``hint``)."""
+    hint = f" ({hint})" if hint else ""
+    if value is None or isinstance(value, str | bytes):
+        raise InputError(f"{name} must be a {shape[0]}x{shape[1]} array of numbers{hint}, got {value!r}")
+    array = as_array(value, name)
+    if array.dtype.kind not in "biuf":
+        raise InputError(f"{name} must be a {shape[0]}x{shape[1]} array of numbers{hint}, got {array.dtype} values")
+    array = array.astype(np.float64)
+    if array.shape != shape:
+        raise InputError(f"{name} must have shape {shape}{hint}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise InputError(f"{name} contains NaN or infinity: pass a finite {shape[0]}x{shape[1]} matrix")
+    return array
+
+
+def _intrinsics(value, name: str) -> np.ndarray:
+    """A finite, invertible (3, 3) intrinsic matrix, else InputError."""
+    K = _matrix(value, name, (3, 3), "the intrinsic matrix; np.eye(3) for normalised coordinates")
+    if abs(np.linalg.det(K)) <= 1e-12 * max(np.abs(K).max(), 1e-300) ** 3:
+        raise InputError(f"{name} is singular: an intrinsic matrix must be invertible (focal lengths non-zero)")
+    return K
+
+
+def _seed(value):
+    """RANSAC's ``seed``: None, a whole number >= 0, or a NumPy Generator / SeedSequence."""
+    if value is None or isinstance(value, np.random.Generator | np.random.SeedSequence):
+        return value
+    return check_number(value, "seed", at_least=0, whole=True)
 
 
 def fundamental_8point(x1, x2) -> np.ndarray:
@@ -82,14 +114,14 @@ def ransac(
     Raises:
         ValueError: too few or non-finite correspondences, a bad threshold or confidence, no non-degenerate sample.
     """
-    if model not in MINIMAL:
-        raise InputError(f"model must be 'fundamental' or 'homography', got {model!r}")
+    model = check_choice(model, "model", tuple(MINIMAL))
     size = MINIMAL[model]
     x1, x2 = _check_pairs(x1, x2, size, f"RANSAC for a {model}")
-    if not threshold > 0:
-        raise InputError(f"threshold must be positive (pixels), got {threshold}")
-    if not 0 < confidence < 1:
-        raise InputError(f"confidence must be in (0, 1), got {confidence}")
+    threshold = check_number(threshold, "threshold", above=0, unit="(pixels)")
+    confidence = check_number(confidence, "confidence", above=0, below=1)
+    max_iterations = check_number(max_iterations, "max_iterations", at_least=1, whole=True)
+    batch = check_number(batch, "batch", at_least=1, whole=True, unit="(hypotheses scored together)")
+    seed = _seed(seed)
     score = backends.resolve("score_hypotheses", backends.choose_backend(backend, device, "RANSAC"), device)
     rng = np.random.default_rng(seed)
     n = len(x1)
@@ -196,6 +228,11 @@ def recover_pose(E: np.ndarray, x1, x2, K1: np.ndarray, K2: np.ndarray, *, backe
     """The pose (R, t) of camera 2 relative to camera 1 (``x_2 = R x_1 + t``, |t| = 1) among E's four: the one
     that puts the most triangulated correspondences in front of both cameras (cheirality). Returns R, t and the
     (N,) mask of points in front."""
+    E = _matrix(E, "E", (3, 3), "the essential matrix")
+    singular = np.linalg.svd(E, compute_uv=False)
+    if not singular[1] > 1e-9 * singular[0]:
+        raise InputError("E has rank < 2: an essential matrix has two equal non-zero singular values; check E")
+    K1, K2 = _intrinsics(K1, "K1"), _intrinsics(K2, "K2")
     x1, x2 = _check_pairs(x1, x2, 1, "pose recovery")
     P1 = K1 @ np.hstack([np.eye(3), np.zeros((3, 1))])
     best = None
@@ -225,22 +262,47 @@ def triangulate_points(
     device: str = "cpu",
     iterations: int = 10,
 ) -> np.ndarray:
-    """(N, 3) world points from their pixels (N, V, 2) in V views with projections (V, 3, 4).
+    """(N, 3) world points from their pixels (N, V, 2) in V views with projections (V, 3, 4) (or
+    :class:`~ibmgpu.Camera` objects, whose ``P`` is taken).
 
     ``method``: "linear" (DLT), "midpoint" (the point nearest all back-projected rays, least squares), or
     "nonlinear" (``iterations`` Gauss-Newton steps on the reprojection error from the linear solution); one
     kernel thread per point in every case.
     ``visible`` (N, V) bool: which views see each point (default all). NaN for points seen fewer than twice.
     """
-    P = np.asarray(projections, np.float64)
-    pixels = np.asarray(pixels, np.float64)
-    if P.ndim != 3 or P.shape[1:] != (3, 4):
-        raise InputError(f"projections must be (V, 3, 4), got {P.shape}")
+    from .camera import Camera
+
+    if isinstance(projections, Camera | str | bytes) or not hasattr(projections, "__len__"):
+        raise InputError(f"projections must be a sequence of (3, 4) matrices or Cameras, got {projections!r}")
+    if len(projections) < 2:
+        raise InputError(f"triangulation needs at least 2 views, got {len(projections)} projections")
+    P = np.stack(
+        [
+            _matrix(p.P if isinstance(p, Camera) else p, f"projections[{view}]", (3, 4), "a projection matrix")
+            for view, p in enumerate(projections)
+        ]
+    )
+    pixels = as_array(pixels, "pixels")
+    if pixels.dtype.kind not in "iuf":
+        raise InputError(f"pixels must be an (N, V, 2) array of numbers, got {pixels.dtype} values")
+    pixels = pixels.astype(np.float64)
     if pixels.ndim != 3 or pixels.shape[1:] != (len(P), 2):
-        raise InputError(f"pixels must be (N, {len(P)}, 2), got {pixels.shape}")
-    visible = np.ones(pixels.shape[:2], bool) if visible is None else np.asarray(visible, bool)
-    if method not in TRIANGULATION_METHODS:
-        raise InputError(f"method must be linear, midpoint or nonlinear, got {method!r}")
+        raise InputError(f"pixels must be (N, {len(P)}, 2) for {len(P)} views, got {pixels.shape}")
+    if visible is None:
+        visible = np.ones(pixels.shape[:2], bool)
+    else:
+        visible = as_array(visible, "visible")
+        if visible.shape != pixels.shape[:2]:
+            raise InputError(
+                f"visible must be (N, V) = {pixels.shape[:2]} (which views see each point), got {visible.shape}"
+            )
+        if visible.dtype.kind != "b" and not (visible.dtype.kind in "iuf" and np.isin(visible, (0, 1)).all()):
+            raise InputError("visible must be an (N, V) array of True / False (or 0 / 1)")
+        visible = visible.astype(bool)
+    if not np.all(np.isfinite(pixels[visible])):
+        raise InputError("pixels contain NaN or infinity where visible: mark such views not visible")
+    method = check_choice(method, "method", tuple(TRIANGULATION_METHODS))
+    iterations = check_number(iterations, "iterations", at_least=0, at_most=1000, whole=True)
     name = backends.choose_backend(backend, device, "triangulation")
     triangulate = backends.resolve("triangulate", name, device)
     return triangulate(P, pixels, visible.astype(np.uint8), TRIANGULATION_METHODS[method], int(iterations))
@@ -304,6 +366,11 @@ def rectify_pair(left, right) -> RectifiedPair:
     """
     from .camera import Camera
 
+    for name, camera in (("left", left), ("right", right)):
+        if not isinstance(camera, Camera):
+            raise InputError(f"{name} must be an ibmgpu.Camera (Camera(K, R, t, width=, height=)), got {camera!r}")
+    if left.image_size is None:
+        raise InputError("the left camera has no image size: build it with width= and height=")
     if left.cheirality < 0 or right.cheirality < 0:
         raise InputError("rectification needs proper cameras (a mirror-image calibration has cheirality -1)")
     baseline = right.center - left.center

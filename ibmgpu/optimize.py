@@ -13,6 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import InputError
+
 
 @dataclass
 class LeastSquaresResult:
@@ -49,7 +51,20 @@ def levenberg_marquardt(
     Stops when the relative cost decrease or the relative step falls under ``tolerance``, or after
     ``max_iterations`` accepted steps.
     """
-    x = np.asarray(x0, dtype=np.float64).copy()
+    from .views import check_callback, check_number
+
+    if residuals is None:
+        raise InputError("residuals must be a function of x returning the (M,) residual vector, got None")
+    check_callback(residuals, "residuals")
+    check_callback(jacobian, "jacobian")
+    max_iterations = check_number(max_iterations, "max_iterations", at_least=1, whole=True)
+    tolerance = check_number(tolerance, "tolerance", at_least=0)
+    try:
+        x = np.asarray(x0, dtype=np.float64).ravel().copy()
+    except (TypeError, ValueError):
+        raise InputError(f"x0 must be a vector of numbers, got {type(x0).__name__}") from None
+    if not np.all(np.isfinite(x)):
+        raise InputError("x0 must be finite (no NaN or infinity)")
     r = residuals(x)
     cost = float(r @ r)
     mu = 1e-3
@@ -63,6 +78,8 @@ def levenberg_marquardt(
                 dx = np.linalg.solve(A + mu * np.diag(scale), -g)
             except np.linalg.LinAlgError:
                 mu *= 10
+                if mu > 1e16:
+                    return LeastSquaresResult(x, cost, iteration, False)
                 continue
             candidate = x + dx
             r_new = residuals(candidate)

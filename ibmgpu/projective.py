@@ -54,6 +54,8 @@ def homography_dlt(source: np.ndarray, target: np.ndarray) -> np.ndarray:
         raise InputError(f"point pairs must be two (N, 2) arrays of one shape, got {source.shape}, {target.shape}")
     if len(source) < 4:
         raise InputError(f"a homography needs at least 4 point pairs, got {len(source)}")
+    if not (np.all(np.isfinite(source)) and np.all(np.isfinite(target))):
+        raise InputError("homography point pairs must be finite (no NaN or infinity)")
     Ts, Tt = normalising_transform(source), normalising_transform(target)
     s = homogeneous(source) @ Ts.T
     t = homogeneous(target) @ Tt.T

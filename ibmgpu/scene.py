@@ -251,7 +251,15 @@ def load_scene(path: str | Path, *, camera_file: str | None = None, allow_trunca
         SceneFormatError: an unknown layout or any malformed, missing, truncated or wrongly sized file, naming it
             (and the line).
     """
-    folder = Path(path)
+    if not isinstance(path, str | bytes | os.PathLike):
+        raise InputError(f"path must be a scene folder or camera file (a str or pathlib.Path), got {path!r}")
+    if camera_file is not None and not isinstance(camera_file, str | bytes | os.PathLike):
+        raise InputError(f"camera_file must be a file name in the scene folder (a str) or None, got {camera_file!r}")
+    from .views import check_flag
+
+    allow_truncated = check_flag(allow_truncated, "allow_truncated")
+    folder = Path(os.fsdecode(path))  # bytes paths too
+    camera_file = None if camera_file is None else os.fsdecode(camera_file)
     if folder.is_file():
         folder, camera_file = folder.parent, folder.name
         if camera_file in ("cameras.txt", "images.txt") and scene_root(folder) != folder:  # sparse/0/images.txt

@@ -202,3 +202,23 @@ def test_calibrate_verb_writes_a_scene_load_scene_reads(shared_data, opencv_cali
     assert main(["calibrate", str(tmp_path / "left*.jpg"), "--out", str(tmp_path / "bad.json"), "--quiet"]) == 2
     assert "no 9x6 chessboard found in left99.jpg" in capsys.readouterr().err
     assert not (tmp_path / "bad.json").exists()
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_resection_of_exact_points_recovers_the_camera_whatever_the_dlt_sign(seed):
+    """The DLT's null vector has an arbitrary sign: P is oriented so the points are in front before RQ (it used
+    to refuse about 60 % of exact, noise-free input as "behind the camera")."""
+    rng = np.random.default_rng(seed)
+    K = np.array([[50.0, 0.0, 24.0], [0.0, 50.0, 18.0], [0.0, 0.0, 1.0]])
+    R, t = look_at(rng.normal(size=3) * 0.5 + [0.0, 0.0, -3.0], [0.0, 0.0, 0.0])
+    if seed < 10:  # the exact case of the report: camera at the origin looking down +z
+        R, t = np.eye(3), np.array([0.0, 0.0, 3.0])
+    X = rng.uniform(-0.3, 0.3, (30, 3))
+    P = resection_dlt(X, project(K, np.zeros(5), R, t, X))
+    assert np.all(np.c_[X, np.ones(len(X))] @ P[2] > 0)  # oriented: every point in front
+    result = calibrate_from_points(X, project(K, np.zeros(5), R, t, X), (48, 36))
+    np.testing.assert_allclose(result.K, K, atol=1e-6)
+    np.testing.assert_allclose(result.rotations[0], R, atol=1e-6)
+    np.testing.assert_allclose(result.translations[0], t, atol=1e-6)
+    np.testing.assert_allclose(result.dist, 0, atol=1e-6)
+    assert result.rms < 1e-6

@@ -189,7 +189,7 @@ class TestBadInput:
         line = np.stack([np.arange(20.0), 3 * np.arange(20.0) + 1], axis=1)
         with pytest.raises(ValueError, match="degenerate|RANSAC found no"):
             ransac("homography", line, line + 1)
-        with pytest.raises(ValueError, match="threshold must be positive"):
+        with pytest.raises(ValueError, match="threshold must be > 0"):
             ransac("fundamental", rng.normal(size=(20, 2)), rng.normal(size=(20, 2)), threshold=0)
         with pytest.raises(ValueError, match="pixels must be"):
             triangulate_points([np.eye(3, 4)] * 2, np.zeros((5, 3, 2)))
