@@ -42,6 +42,10 @@ GRID_BYTES_PER_VOXEL = 32
 GRAPH_BYTES_PER_BAND_VOXEL = 240
 # at sigma 1e-3 rho is already a step (0.46 at NCC 0.999, 1 below 0.995); smaller only nears 0 / 0 (sigma^2 = 0)
 MIN_SIGMA = 1e-3
+# beyond this rho is 0 for every NCC above -1 + 1e-6 (tan^2 / sigma^2 underflows): only an overflow would follow
+MAX_SIGMA = 100.0
+# below this share of band voxels with a photo-consistency score the cut is balloon against area alone: refused
+MIN_SCORED_SHARE = 0.05
 DEFAULT_OFFSET_SHARE = 0.25  # of the hull's deepest voxel depth, when no offset is given
 GRAPH_CUT_STAGES = ("distance", "photo-consistency", "n-links", "max-flow")  # what ``progress`` reports
 
@@ -58,8 +62,8 @@ class GraphCutOptions:
             longest side of its occupied box), so it does not depend on the scene's scale or the resolution:
             against the area term a blob of radius r (same unit) with rho ~ 1 survives when r > 2 / lambda;
             0 gives the minimal surface. Default 50: keeps the thin parts of the Middlebury rings.
-        sigma: sharpness of the NCC -> rho map (smaller: only near-perfect agreement is cheap); at least
-            ``MIN_SIGMA``.
+        sigma: sharpness of the NCC -> rho map (smaller: only near-perfect agreement is cheap); in
+            [``MIN_SIGMA``, ``MAX_SIGMA``].
         max_angle_deg: a view sees a voxel when the direction to it is within this angle of the hull normal.
         max_pair_angle_deg: a voxel's score correlates its most frontal view with the views within this angle of
             it (as seen from the voxel): wide baselines do not correlate.
@@ -83,7 +87,7 @@ class GraphCutOptions:
             if grid is not None and self.offset < grid.voxel_size:
                 raise InputError(f"offset must be at least one voxel ({grid.voxel_size:.4g}), got {self.offset}")
         check_number(self.balloon, "the ballooning term lambda", at_least=0)
-        check_number(self.sigma, "sigma", at_least=MIN_SIGMA)
+        check_number(self.sigma, "sigma", at_least=MIN_SIGMA, at_most=MAX_SIGMA)
         check_number(self.max_angle_deg, "max_angle_deg", above=0, below=90, unit="degrees")
         check_number(self.max_pair_angle_deg, "max_pair_angle_deg", above=0, below=180, unit="degrees")
         connectivity = self.connectivity
@@ -339,9 +343,10 @@ def graph_cut_energy(
 
     with stage("photo-consistency"):
         near_band = _dilate(band)
-        score, _ = backends.resolve("photo_consistency", name, device)(
+        score, used = backends.resolve("photo_consistency", name, device)(
             *view_arguments(cameras, stack, grid), distance, _voxel_list(near_band), *options.kernel_arguments()
         )
+        _check_evidence(np.asarray(used)[band[near_band]], cameras, hull, options)
         rho = np.ones(grid.shape, np.float32)
         rho[near_band] = consistency_cost(score, options.sigma)
 
@@ -375,6 +380,44 @@ def volumetric_graph_cut(
     cut_value = cut_energy(inside, energy.weights, energy.offsets, energy.band, energy.balloon_per_voxel)
     crop = (slice(1, -1),) * 3
     return GraphCutResult(Volume(hull.grid, inside[crop], score=energy.rho[crop]), flow, cut_value, energy, timings)
+
+
+def neighbour_angles(cameras: Sequence[Camera], target: np.ndarray) -> np.ndarray:
+    """Each view's angle (degrees) to its nearest other view, as seen from ``target`` (a world point)."""
+    directions = np.stack([np.asarray(camera.center, np.float64) - target for camera in cameras])
+    directions /= np.maximum(np.linalg.norm(directions, axis=1, keepdims=True), 1e-300)
+    cosines = np.clip(directions @ directions.T, -1.0, 1.0)
+    np.fill_diagonal(cosines, -1.0)
+    return np.degrees(np.arccos(cosines.max(axis=1)))
+
+
+def _check_evidence(used: np.ndarray, cameras: Sequence[Camera], hull: Volume, options: GraphCutOptions) -> None:
+    """InputError when (almost) no band voxel got a photo-consistency score (``used``: partner views per band
+    voxel): every rho would be the "no score" cost and the cut only the balloon against the area."""
+    if used.size == 0:
+        return
+    share = float(np.count_nonzero(used > 0)) / used.size
+    if share >= MIN_SCORED_SHARE:
+        return
+    lo, hi = hull.occupied_bbox()
+    angles = neighbour_angles(cameras, (np.asarray(lo, np.float64) + np.asarray(hi, np.float64)) / 2)
+    closest = float(np.median(angles)) if len(angles) > 1 else float("nan")
+    if closest > options.max_pair_angle_deg:
+        cause = (
+            f"the views are too far apart for the pair angle: neighbouring views are about {closest:.0f} degrees "
+            f"apart as seen from the hull, over max_pair_angle_deg {options.max_pair_angle_deg:g}; raise "
+            f"--pair-angle (max_pair_angle_deg) above {closest:.0f}"
+        )
+    else:
+        cause = (
+            "no two views see the band's patches within the pair and view angles (or the images are flat there); "
+            f"raise --pair-angle (max_pair_angle_deg, now {options.max_pair_angle_deg:g}) or max_angle_deg "
+            f"(now {options.max_angle_deg:g}), or add views"
+        )
+    raise InputError(
+        f"only {share:.1%} of the graph cut's {used.size} band voxels got a photo-consistency score, so the cut "
+        f"would be the balloon against the area alone: {cause}"
+    )
 
 
 def _dilate(mask: np.ndarray) -> np.ndarray:

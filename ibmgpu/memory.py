@@ -33,13 +33,16 @@ def memory_budget() -> int:
         return _budget_override
     if "IBMGPU_MEMORY_BUDGET" in os.environ:
         text = os.environ["IBMGPU_MEMORY_BUDGET"]
+        # ASCII only: float() also reads Arabic-Indic and full-width digits ("٣٠٠"), which no one means as bytes
+        plain = text.strip()
         try:
-            nbytes = float(text)
+            nbytes = float(plain) if plain.isascii() and "_" not in plain else float("nan")
         except ValueError:
             nbytes = float("nan")
         if not (math.isfinite(nbytes) and nbytes >= 1):
             raise InputError(
-                f"IBMGPU_MEMORY_BUDGET must be a positive number of bytes (e.g. 4e9), got {text!r}; fix or unset it"
+                f"IBMGPU_MEMORY_BUDGET must be a positive number of bytes in ASCII digits (e.g. 4e9), got {text!r}; "
+                "fix or unset it"
             )
         return int(nbytes)
     return int(DEFAULT_FRACTION * available_memory())
@@ -70,12 +73,18 @@ def format_bytes(nbytes: float) -> str:
     raise AssertionError("unreachable")
 
 
-def check_allocation(nbytes: int, what: str, budget: int | None = None) -> None:
-    """Raise MemoryBudgetError when ``nbytes`` (an estimate for ``what``) exceeds the budget."""
+DEFAULT_ADVICE = "lower the resolution, shrink the box, use fewer views"
+
+
+def check_allocation(nbytes: int, what: str, budget: int | None = None, advice: str | None = None) -> None:
+    """Raise MemoryBudgetError when ``nbytes`` (an estimate for ``what``) exceeds the budget.
+
+    ``advice`` says what shrinks this allocation (default: resolution, box, views, which fits the voxel grids); the
+    message always ends with how to raise the budget.
+    """
     budget = memory_budget() if budget is None else budget
     if nbytes > budget:
         raise MemoryBudgetError(
             f"{what} needs about {format_bytes(nbytes)}, over the memory budget of {format_bytes(budget)}; "
-            "lower the resolution, shrink the box, use fewer views, or raise the budget "
-            "(ibmgpu.set_memory_budget or IBMGPU_MEMORY_BUDGET)"
+            f"{advice or DEFAULT_ADVICE}, or raise the budget (ibmgpu.set_memory_budget or IBMGPU_MEMORY_BUDGET)"
         )

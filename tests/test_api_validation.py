@@ -406,7 +406,7 @@ class TestHullSwitchesAndBudget:
         from ibmgpu.memory import memory_budget
 
         ibmgpu.set_memory_budget(None)
-        for text in ("1G", "nan", "-1", ""):
+        for text in ("1G", "nan", "-1", "", "\u0663\u0660\u0660", "\uff13\uff10\uff10", "1_000"):
             monkeypatch.setenv("IBMGPU_MEMORY_BUDGET", text)
             refused(r"IBMGPU_MEMORY_BUDGET must be a positive number of bytes", memory_budget)
         monkeypatch.setenv("IBMGPU_MEMORY_BUDGET", "4e9")

@@ -184,3 +184,25 @@ def test_real_rings_give_closed_surfaces_inside_the_hull(shared_data, name):
         f"{np.median(ious):.3f}, lowest {np.min(ious):.3f}"
     )
     assert np.all(overshoot >= -5.0) and np.median(ious) >= 0.8
+
+
+def test_views_too_far_apart_for_the_pair_angle_are_refused():
+    """An 8-view ring (45 degrees apart) pairs no views at the default 40-degree pair angle: no band voxel gets a
+    score and the cut would be balloon against area alone, so it is refused, naming the option."""
+    from ibmgpu.errors import InputError
+    from ibmgpu.synthetic import make_scene
+
+    scene = make_scene("dented_box", 8, width=48, height=36)
+    hull = visual_hull(scene.cameras, scene.masks, scene.grid(24))
+    with pytest.raises(InputError, match=r"too far apart for the pair angle.*about 4\d degrees.*raise --pair-angle"):
+        volumetric_graph_cut(scene.cameras, scene.images, hull, GraphCutOptions(), backend="numpy")
+    result = volumetric_graph_cut(scene.cameras, scene.images, hull, GraphCutOptions(max_pair_angle_deg=60))
+    assert 0 < result.volume.n_occupied <= hull.n_occupied
+
+
+@pytest.mark.parametrize("sigma", [1e200, 101.0, float("inf")])
+def test_sigma_has_an_upper_bound(sigma):
+    from ibmgpu.errors import InputError
+
+    with pytest.raises(InputError, match=r"sigma must be"):
+        GraphCutOptions(sigma=sigma).validate()
