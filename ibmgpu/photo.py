@@ -149,6 +149,8 @@ class _Sweeper:
         self._splat(self.views, voxels, active_views)
         ncc, ncc_views = self._ncc(self.views, voxels, active_views) if self.options.test == "ncc" else (None, None)
         mean, spread, _, n_views = self._consistency(self.views, voxels, active_views)  # clears the splat buffers
+        # how many were judged at all (seen by min_views views); the rest pass unjudged
+        self.judged = int(np.count_nonzero((n_views if ncc_views is None else ncc_views) >= self.options.min_views))
         colours = np.clip(np.round(mean), 0, 255).astype(np.uint8)
         return self.options.consistent(spread, n_views, ncc, ncc_views), colours, spread, n_views
 
@@ -261,6 +263,8 @@ def sweep_layers(candidates: np.ndarray, direction: np.ndarray) -> tuple[np.ndar
 
 
 SWEEPS = ("+x", "-x", "+y", "-y", "+z", "-z")
+# space carving from a hull (masks or initial) that removes more than this share of it has collapsed: refused
+MAX_CARVED_SHARE = 0.95
 
 
 def _initial_occupancy(cameras, masks, grid, backend, device) -> np.ndarray:
@@ -315,6 +319,11 @@ def space_carving(
 
     Returns:
         (photo hull :class:`Volume` with colours, :class:`CarvingReport`).
+
+    Raises:
+        InputError: bad options; carving that removed every voxel; a run that judged no voxel (no sweep saw one
+        from ``min_views`` views behind its plane); carving from a hull (``masks`` or ``initial``) that removed
+        more than :data:`MAX_CARVED_SHARE` of it (the threshold is too strict).
     """
     cameras, grid = check_cameras(cameras, "space carving"), require_grid(grid)
     options = make_options(ConsistencyOptions, consistency, "space_carving")
@@ -328,10 +337,13 @@ def space_carving(
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
     record = _ColourRecord(grid)
     report = CarvingReport()
+    start = int(np.count_nonzero(occupancy))
+    judged_in_all = 0
     for round_index in range(1, max_rounds + 1):
         carved_this_round = 0
         for direction in SWEEPS:
-            tested, carved = _carving_pass(sweeper, occupancy, record, grid, direction)
+            tested, carved, judged = _carving_pass(sweeper, occupancy, record, grid, direction)
+            judged_in_all += judged
             report.passes.append((round_index, direction, tested, carved))
             carved_this_round += carved
             if progress is not None:
@@ -342,6 +354,19 @@ def space_carving(
         raise InputError(
             "space carving removed every voxel: the threshold is too strict for these images (raise "
             "threshold) or the cameras do not agree with the images"
+        )
+    if report.tested and judged_in_all == 0:
+        raise InputError(
+            f"space carving judged none of the {report.tested} voxels it tested: no sweep saw one from "
+            f"min_views={options.min_views} views in its half-space (cameras behind the sweep plane), so the start "
+            "volume would come back unchanged; lower --min-views (min_views), or add views"
+        )
+    left = int(np.count_nonzero(occupancy))
+    if (masks is not None or initial is not None) and left < (1 - MAX_CARVED_SHARE) * start:
+        raise InputError(
+            f"space carving removed {1 - left / start:.1%} of the {start} starting voxels ({left} left), more than "
+            f"{MAX_CARVED_SHARE:.0%}: the threshold is too strict for these images: raise --threshold (threshold, "
+            f"now {options.threshold:g})"
         )
     return Volume(grid, occupancy, record.colors, record.score), report
 
@@ -385,13 +410,14 @@ class _ColourRecord:
 def _carving_pass(
     sweeper: _Sweeper, occupancy: np.ndarray, record: _ColourRecord, grid: VoxelGrid, direction: str
 ) -> tuple[int, int]:
-    """One plane sweep; updates ``occupancy`` and ``record`` in place; returns (voxels tested, voxels carved)."""
+    """One plane sweep; updates ``occupancy`` and ``record`` in place; returns (voxels tested, voxels carved, voxels
+    judged: seen by ``min_views`` active views)."""
     axis = "xyz".index(direction[1])
     forward = direction[0] == "+"
     n = grid.shape[axis]
     indices = range(n) if forward else range(n - 1, -1, -1)
     sweeper.reset()
-    tested = carved = 0
+    tested = carved = judged = 0
     for index in indices:
         # cameras behind the sweep plane: below this slice's near face when sweeping forward, above its far face
         near_face = grid.from_index_space(np.full(3, index if forward else index + 1))[axis]
@@ -401,6 +427,7 @@ def _carving_pass(
         if len(surface) and active.any():
             consistent, layer_colors, spread, n_views = sweeper.layer(surface, active)
             tested += len(surface)
+            judged += sweeper.judged
             bad = surface[~consistent]
             carved += len(bad)
             occupancy[tuple(bad.T)] = False
@@ -409,4 +436,4 @@ def _carving_pass(
             remaining = np.argwhere(np.take(occupancy, index, axis=axis))
             if len(remaining):
                 sweeper.occlude(np.insert(remaining, axis, index, axis=1).astype(np.int32), active)
-    return tested, carved
+    return tested, carved, judged

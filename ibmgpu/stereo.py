@@ -49,6 +49,8 @@ Cost = Literal["sssd", "ssad", "sncc"]
 # scratch for the planes processed together (measured on an H100, running window sums, 256 planes: 256 MB = 6 planes
 # per chunk 0.143 s with Warp, 4 GB = 100 planes 0.212 s; the CPU is no faster with more)
 SWEEP_SCRATCH_BYTES = 256 << 20
+SGM_VOLUMES = 6  # cost volumes alive at once in a sweep with semi-global aggregation (plane_sweep's estimate)
+MAX_SMOOTHNESS = 1.0e6  # p1, p2 bound: float32 holds them, and their sums along a path, with margin
 NCC_MIN_WINDOW = 3  # a correlation over one pixel is undefined (zero variance): every cost would be NaN
 # far / near above this (1e6: a 1 mm near plane with a 1 km far one) bounds no scene: a slip or a degenerate box;
 # and near planes next to a camera centre make the corner homographies singular
@@ -187,8 +189,8 @@ def semi_global_aggregation(volume: np.ndarray, p1: float, p2: float) -> np.ndar
     count as the volume's largest finite cost. The winner of the aggregated volume (:func:`refine_winner`) is the
     smooth depth map that fills untextured regions from their borders.
     """
-    if not (p1 >= 0 and p2 >= p1):
-        raise InputError(f"SGM needs 0 <= p1 <= p2, got p1={p1}, p2={p2}")
+    if not (0 <= p1 <= p2 <= MAX_SMOOTHNESS):
+        raise InputError(f"SGM needs 0 <= p1 <= p2 <= {MAX_SMOOTHNESS:g}, got p1={p1}, p2={p2}")
     C = np.asarray(volume, np.float32)
     finite = np.isfinite(C)
     C = np.where(finite, C, C[finite].max() if finite.any() else 0.0).astype(np.float32)
@@ -273,9 +275,9 @@ class PlaneSweepOptions:
             )
         check_choice(self.windows, "windows", WINDOW_METHODS)
         if self.smoothness is not None:
-            meaning = "None or (p1, p2), 0 <= p1 <= p2 in cost units"
+            meaning = f"None or (p1, p2), 0 <= p1 <= p2 <= {MAX_SMOOTHNESS:g} in cost units"
             p1, p2 = check_numbers(self.smoothness, "smoothness", 2, meaning)
-            if not 0 <= p1 <= p2:
+            if not 0 <= p1 <= p2 <= MAX_SMOOTHNESS:
                 raise InputError(f"smoothness must be {meaning}, got {self.smoothness!r}")
         check_flag(self.keep_volume, "keep_volume")
 
@@ -409,13 +411,18 @@ def plane_sweep(
     name = backends.choose_backend(backend, device, "plane sweep")
     direct = uses_direct_windows(windows, device) and name != "numpy"
     scratch_per_plane = sweep_scratch_bytes(height, width, len(sources), COST_CODES[cost], direct)
-    volumes = 4 if smoothness is not None else 1 if keep_volume else 0  # the aggregation's working copies
-    check_allocation(
-        volumes * n_planes * plane_bytes + scratch_per_plane + 8 * plane_bytes,
-        f"plane sweep of {n_planes} planes x {width}x{height} ({'volume kept' if volumes else 'reduced on the fly'})",
-    )
+    # the aggregation's working copies, measured (peak memory of a 640x480 x 200-plane SGM sweep of
+    # templeSparseRing: 1.71 GB): the swept volume, its finite copy, the sum over paths and one path's L on the
+    # host, and the compiled backends' volume on the device with its transfer copy
+    volumes = SGM_VOLUMES if smoothness is not None else 1 if keep_volume else 0
     scratch = min(SWEEP_SCRATCH_BYTES, memory_budget() // 4)
     chunk = int(max(1, min(n_planes, scratch // scratch_per_plane)))
+    check_allocation(
+        volumes * n_planes * plane_bytes + chunk * scratch_per_plane + 8 * plane_bytes,
+        f"plane sweep of {n_planes} planes x {width}x{height} ({'volume kept' if volumes else 'reduced on the fly'})",
+        advice="use fewer planes (n_planes), a smaller window or image"
+        + (", or no smoothness (SGM keeps the whole cost volume)" if smoothness is not None else ""),
+    )
     sweep_winner = backends.resolve("sweep_winner", name, device)
     homographies = plane_homographies(reference, source_cameras, depths)
     state, index, volume = sweep_winner(
@@ -492,6 +499,12 @@ def _check_plane_count(n_planes: int, reference: Camera, sources: Sequence[Camer
     is allocated)."""
     travel = epipolar_travel(reference, sources, near, far)
     useful = max(2, int(np.ceil(PLANES_PER_PIXEL * travel)))
+    if n_planes > useful and travel < 1:
+        raise InputError(
+            f"a match moves at most {travel:.2g} px in the sources over depths {near:g} - {far:g}: the source "
+            "cameras are identical to the reference, or the baseline is too small for this depth range; use "
+            "sources with a wider baseline or a wider depth range (no plane count can tell depths apart here)"
+        )
     if n_planes > useful:
         raise InputError(
             f"{n_planes} planes for a depth range over which a match moves at most {travel:.1f} px in the sources: "

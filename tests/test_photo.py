@@ -286,3 +286,18 @@ def test_sweep_layers_are_one_voxel_thick_in_depth_order(rng, direction):
         axis = int(np.flatnonzero(d)[0])
         for layer in layers:
             assert len(set(np.unravel_index(flat[layer], candidates.shape)[axis])) == 1
+
+    def test_min_views_no_sweep_reaches_is_refused(self):
+        """An 8-view ring: no sweep has 6 views behind its plane, so nothing is judged and the hull would come
+        back unchanged as a "photo hull"."""
+        scene = make_scene("dented_box", 8, width=48, height=36)
+        with pytest.raises(ibmgpu.errors.InputError, match=r"judged none of the \d+ voxels.*min_views=6"):
+            ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), masks=scene.masks, min_views=6)
+
+    def test_carving_that_collapses_the_hull_is_refused(self):
+        scene = make_scene("dented_box", 8, width=48, height=36)
+        options = dict(masks=scene.masks, backend="numpy")
+        with pytest.raises(ibmgpu.errors.InputError, match=r"removed 9\d\.\d% of the \d+ starting.*raise --threshold"):
+            ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), threshold=18, **options)
+        carved, report = ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), threshold=40, **options)
+        assert report.carved > 0 and carved.n_occupied > 0.05 * (carved.n_occupied + report.carved)

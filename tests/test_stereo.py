@@ -334,3 +334,33 @@ class TestBadInput:
         unlimited = plane_sweep(cameras, images, **options)
         np.testing.assert_array_equal(on_the_fly.depth, unlimited.depth)
         assert np.isfinite(unlimited.depth).mean() > 0.1
+
+    @pytest.mark.parametrize("smoothness", [(1e300, 1e300), (0.1, 1e7), (2e6, 3e6)])
+    def test_smoothness_beyond_float32_is_refused(self, smoothness):
+        from ibmgpu.stereo import PlaneSweepOptions, semi_global_aggregation
+
+        with pytest.raises(ibmgpu.errors.InputError, match=r"smoothness must be .*<= 1e\+06"):
+            PlaneSweepOptions(smoothness=smoothness).validate()
+        with pytest.raises(ibmgpu.errors.InputError, match=r"SGM needs"):
+            semi_global_aggregation(np.zeros((3, 4, 4), np.float32), *smoothness)
+
+    def test_sgm_memory_estimate_counts_the_measured_volumes(self, textured):
+        from ibmgpu.stereo import SGM_VOLUMES
+
+        cameras, images = textured.cameras, list(textured.images)
+        volume = 64 * 120 * 90 * 4
+        ibmgpu.set_memory_budget(int(5 * volume))  # four volumes fitted the old estimate; SGM needs six
+        try:
+            with pytest.raises(
+                ibmgpu.MemoryBudgetError, match=r"use fewer planes \(n_planes\), a smaller window or image.*smoothness"
+            ) as error:
+                plane_sweep(cameras, images, ref=0, sources=[1, 23], depth_range=(2.4, 3.1), n_planes=64,
+                            smoothness=(0.1, 0.5))  # fmt: skip
+        finally:
+            ibmgpu.set_memory_budget(None)
+        assert SGM_VOLUMES == 6 and "shrink the box" not in str(error.value)
+
+    def test_identical_cameras_are_named_not_the_plane_count(self, textured):
+        cameras, images = list(textured.cameras), list(textured.images)
+        with pytest.raises(ibmgpu.errors.InputError, match=r"identical to the reference, or the baseline is too small"):
+            plane_sweep([cameras[0], cameras[0]], [images[0], images[0]], ref=0, depth_range=(2.4, 3.1), n_planes=8)
