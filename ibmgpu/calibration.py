@@ -18,7 +18,7 @@ import numpy as np
 from .camera import Camera
 from .errors import InputError
 from .optimize import levenberg_marquardt
-from .projective import dlt_rows, homogeneous, homography_dlt, normalising_transform, null_vector
+from .projective import homogeneous, homography_dlt, normalised_dlt, null_vector
 from .views import check_flag, check_number
 
 
@@ -56,11 +56,7 @@ def resection_dlt(X: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     singular = np.linalg.svd(centred, compute_uv=False)
     if singular[2] <= 1e-9 * singular[0]:
         raise InputError("the 3D points are coplanar (or collinear): DLT resection needs points spanning 3D")
-    TX, Tx = normalising_transform(X), normalising_transform(pixels)
-    Xn = homogeneous(X) @ TX.T
-    xn = homogeneous(pixels) @ Tx.T
-    A = dlt_rows(Xn, xn)
-    P = np.linalg.inv(Tx) @ null_vector(A, 12, "resection").reshape(3, 4) @ TX
+    P = normalised_dlt(X, pixels, (3, 4), "resection")
     P = P / np.linalg.norm(P[2, :3])
     depths = homogeneous(X) @ P[2]
     return -P if np.count_nonzero(depths > 0) < np.count_nonzero(depths < 0) else P

@@ -15,7 +15,7 @@ from .errors import InputError
 from .grid import Volume, VoxelGrid, require_grid, require_volume
 from .memory import check_allocation
 from .outputs import write_with
-from .views import check_number
+from .views import as_points, check_number
 
 MESH_SUFFIXES = (".ply", ".obj", ".glb")
 # Peak memory of meshing, measured (ru_maxrss) on spheres 128^3-512^3, random 64^3-128^3 and slabs 128^3-256^3:
@@ -156,12 +156,7 @@ def save_points(points, path: str | Path, colors=None) -> None:
     path = Path(path)
     if path.suffix.lower() != ".ply":
         raise InputError(f"point cloud file {path}: points are written as .ply")
-    try:
-        points = np.asarray(points, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"points must be an (N, 3) array of numbers, got {type(points).__name__}") from None
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise InputError(f"points must have shape (N, 3), got {points.shape}")
+    points = as_points(points)
     if len(points) == 0:
         raise InputError(f"point cloud file {path}: no points to write (the point cloud is empty)")
     if not np.all(np.isfinite(points)):

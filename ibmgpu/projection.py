@@ -11,7 +11,7 @@ from . import backends
 from .camera import Camera, stack_projections
 from .errors import InputError
 from .memory import check_allocation
-from .views import check_cameras
+from .views import as_points, check_cameras
 
 Backend = Literal["numpy", "warp", "taichi", "auto"]
 
@@ -41,12 +41,7 @@ def project_points(
             raise InputError(f"cameras must be a list of Camera or a (V, 3, 4) array, got shape {P.shape}")
     else:
         P = stack_projections(check_cameras(cameras, "project_points", sized=False))
-    try:
-        X = np.ascontiguousarray(points, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(f"points must be an (N, 3) array of numbers, got {type(points).__name__}") from None
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise InputError(f"points must have shape (N, 3), got {X.shape}")
+    X = as_points(points)
     if not (np.all(np.isfinite(P)) and np.all(np.isfinite(X))):
         raise InputError("cameras and points must be finite (found NaN or infinity)")
     check_allocation(P.shape[0] * X.shape[0] * 3 * 8, f"projection of {X.shape[0]} points through {P.shape[0]} views")

@@ -47,6 +47,15 @@ def dlt_rows(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     )
 
 
+def normalised_dlt(source: np.ndarray, target: np.ndarray, shape: tuple[int, int], what: str) -> np.ndarray:
+    """The ``shape`` matrix M with ``target ~ M source`` (rows of homogeneous points, ``source`` (N, d) and ``target``
+    (N, 2)) by Hartley-normalised DLT: normalise both sets, solve the stacked cross-product rows, undo the
+    normalisations. ``what`` names the estimate in the error for a degenerate configuration."""
+    Ts, Tt = normalising_transform(source), normalising_transform(target)
+    A = dlt_rows(homogeneous(source) @ Ts.T, homogeneous(target) @ Tt.T)
+    return np.linalg.inv(Tt) @ null_vector(A, shape[0] * shape[1], what).reshape(shape) @ Ts
+
+
 def homography_dlt(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(3, 3) homography ``target ~ H source`` from N >= 4 point pairs (N, 2), normalised DLT, ``H[2, 2] = 1``."""
     source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
@@ -56,9 +65,5 @@ def homography_dlt(source: np.ndarray, target: np.ndarray) -> np.ndarray:
         raise InputError(f"a homography needs at least 4 point pairs, got {len(source)}")
     if not (np.all(np.isfinite(source)) and np.all(np.isfinite(target))):
         raise InputError("homography point pairs must be finite (no NaN or infinity)")
-    Ts, Tt = normalising_transform(source), normalising_transform(target)
-    s = homogeneous(source) @ Ts.T
-    t = homogeneous(target) @ Tt.T
-    A = dlt_rows(s, t)
-    H = np.linalg.inv(Tt) @ null_vector(A, 9, "a homography (three collinear points?)").reshape(3, 3) @ Ts
+    H = normalised_dlt(source, target, (3, 3), "a homography (three collinear points?)")
     return H / H[2, 2]

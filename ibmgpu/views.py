@@ -125,6 +125,17 @@ def as_array(value, name: str) -> np.ndarray:
         raise InputError(f"{name} is not an array (got {type(value).__name__})") from None
 
 
+def as_points(points, name: str = "points") -> np.ndarray:
+    """(N, 3) contiguous float64 world points, or InputError naming ``name`` (not numbers, or another shape)."""
+    try:
+        points = np.ascontiguousarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be an (N, 3) array of numbers, got {type(points).__name__}") from None
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise InputError(f"{name} must have shape (N, 3), got {points.shape}")
+    return points
+
+
 # what every image-based pass says of an image that is not 8-bit
 EIGHT_BIT = (
     "takes 8-bit (uint8) images; convert it to 8 bits first (e.g. 16-bit: image >> 8; float 0..1: "
