@@ -239,11 +239,18 @@ class Volume:
         ``score``), via a temporary file and a rename.
 
         Raises:
-            InputError: ``path`` is a folder, or cannot be written (naming it and the reason).
+            InputError: ``path`` is a folder or does not end in ``.npz``.
+            ibmgpu.outputs.WriteError: (an OSError naming ``path``) it cannot be written: the folder is missing or a
+            file, the disk is full, ...
         """
         path = Path(path)
         if path.is_dir():
             raise InputError(f"{path}: is a folder; give the grid a file name such as {path / 'volume.npz'}")
+        if path.suffix.lower() != ".npz":
+            raise InputError(
+                f"{path}: a grid file is an .npz (a zip of arrays, what Volume.load reads); name it "
+                f"{path.with_suffix('.npz').name}"
+            )
         arrays = {
             "occupancy": self.occupancy,
             "origin": self.grid.origin.astype(np.float64),
@@ -258,10 +265,7 @@ class Volume:
             with open(temporary, "wb") as f:
                 np.savez_compressed(f, **arrays)
 
-        try:
-            write_with(path, write)
-        except OSError as error:
-            raise InputError(f"{path}: cannot write the grid file ({error.strerror or error})") from None
+        write_with(path, write)  # OSErrors come out as WriteError naming path
 
     @classmethod
     def load(cls, path: str | Path) -> Volume:
@@ -371,8 +375,9 @@ def require_volume(volume, name: str) -> Volume:
     )
 
 
-def _box_of_halfspaces(planes: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray]:
-    """Exact axis-aligned box of the polyhedron ``{X : a X + d >= 0}`` by six linear programs."""
+def _box_of_halfspaces(planes: np.ndarray, what: str, unbounded_hint: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """Exact axis-aligned box of the polyhedron ``{X : a X + d >= 0}`` by six linear programs (``unbounded_hint``:
+    the cause to name when it is unbounded, else "pass an explicit bbox")."""
     from scipy.optimize import linprog
 
     normals = planes[:, :3]
@@ -385,7 +390,10 @@ def _box_of_halfspaces(planes: np.ndarray, what: str) -> tuple[np.ndarray, np.nd
             cost[axis] = sign
             result = linprog(cost, A_ub=A_ub, b_ub=b_ub, bounds=[(None, None)] * 3, method="highs")
             if result.status == 3:
-                raise InputError(f"{what} is unbounded along axis {'xyz'[axis]}; pass an explicit bbox (--bbox)")
+                raise InputError(
+                    f"{what} is unbounded along axis {'xyz'[axis]}"
+                    + (f": {unbounded_hint}" if unbounded_hint else "; pass an explicit bbox (--bbox)")
+                )
             if result.status != 0:
                 raise InputError(f"{what} is empty (the views share no common volume); pass an explicit bbox (--bbox)")
             out[axis] = result.x[axis]
@@ -429,7 +437,7 @@ def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> 
     """
     if len(cameras) != len(masks) or not cameras:
         raise InputError(f"silhouette_box: {len(cameras)} cameras but {len(masks)} masks")
-    planes = []
+    planes, touching_views = [], []
     for view, camera in enumerate(cameras):
         mask = np.asarray(masks[view], dtype=bool)
         if mask.shape != (camera.height, camera.width):
@@ -442,5 +450,15 @@ def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> 
         touches = [cols[0] == 0, cols[-1] == camera.width - 1, rows[0] == 0, rows[-1] == camera.height - 1]
         planes.extend(plane for plane, touching in zip(sides, touches, strict=True) if not touching)
         planes.append(camera.P[2])  # in front of the camera
-    lo, hi = _box_of_halfspaces(np.array(planes), "the intersection of the silhouette cones")
+        if any(touches):
+            touching_views.append(view)
+    hint = ""
+    if touching_views:
+        shown = ", ".join(map(str, touching_views[:8])) + (", ..." if len(touching_views) > 8 else "")
+        hint = (
+            f"the silhouettes touch the image border in {len(touching_views)} of {len(cameras)} views ({shown}), so "
+            "those sides impose nothing and the cones do not close (speckle or noise in the masks?); clean the "
+            "masks or give the box (--bbox)"
+        )
+    lo, hi = _box_of_halfspaces(np.array(planes), "the intersection of the silhouette cones", hint)
     return grown_box(lo, hi, margin)

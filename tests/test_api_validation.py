@@ -355,8 +355,9 @@ class TestPhotoAndGraphCut:
     @pytest.mark.parametrize(
         ("options", "message"),
         [
-            ({"sigma": "1"}, r"sigma must be a number >= 0.001, got '1'"),
-            ({"sigma": 1e-300}, r"sigma must be >= 0.001, got 1e-300"),
+            ({"sigma": "1"}, r"sigma must be a number in \[0.001, 100\], got '1'"),
+            ({"sigma": 1e-300}, r"sigma must be in \[0.001, 100\], got 1e-300"),
+            ({"sigma": 1e200}, r"sigma must be in \[0.001, 100\], got 1e\+200"),
             ({"sigma": None}, r"sigma must be a number"),
             ({"balloon": "big"}, r"the ballooning term lambda must be a number >= 0"),
             ({"offset": "a"}, r"offset \(a depth, world units, or None\) must be a number > 0"),

@@ -292,9 +292,6 @@ def test_volume_save_to_a_folder_is_an_input_error(tmp_path):
     volume = Volume(VoxelGrid((0, 0, 0), 1.0, (2, 2, 2)), np.zeros((2, 2, 2), bool))
     with pytest.raises(ibmgpu.InputError, match=rf"^{re.escape(str(tmp_path))}: is a folder; give the grid a file"):
         volume.save(tmp_path)
-    (tmp_path / "file").write_text("")
-    with pytest.raises(ibmgpu.InputError, match=r"file/v\.npz: cannot write the grid file"):
-        volume.save(tmp_path / "file" / "v.npz")  # its folder is a file
 
 
 @pytest.mark.parametrize("margin", [float("nan"), -1.0, float("inf"), True, "0.1"])
@@ -303,3 +300,34 @@ def test_box_margins_must_be_fractions(margin):
 
     with pytest.raises(ibmgpu.InputError, match="margin must be a fraction"):
         grown_box(np.zeros(3), np.ones(3), margin)
+
+
+def test_volume_save_needs_npz_and_lets_write_errors_through(tmp_path):
+    from ibmgpu.outputs import WriteError
+
+    volume = Volume(VoxelGrid((0, 0, 0), 1.0, (2, 2, 2)), np.zeros((2, 2, 2), bool))
+    with pytest.raises(ibmgpu.InputError, match=r"v\.txt: a grid file is an \.npz .*name it v\.npz"):
+        volume.save(tmp_path / "v.txt")
+    assert not (tmp_path / "v.txt").exists()
+    (tmp_path / "file").write_text("")
+    with pytest.raises(WriteError) as error:
+        volume.save(tmp_path / "file" / "v.npz")  # its folder is a file: an OSError naming the path, not bad input
+    assert not isinstance(error.value, ValueError) and "file/v.npz" in str(error.value)
+
+
+def test_silhouette_box_names_masks_touching_the_border():
+    from ibmgpu.grid import silhouette_box
+    from ibmgpu.synthetic import make_scene
+
+    scene = make_scene("sphere", 6, width=48, height=36)
+    masks = [np.array(mask, bool) for mask in scene.masks]
+    lo, hi = silhouette_box(scene.cameras, masks)  # clean masks close the cones
+    assert np.all(hi > lo)
+    for mask in masks:  # speckle in opposite corners of every view
+        mask[0, 0] = mask[-1, -1] = True
+    with pytest.raises(
+        ibmgpu.InputError,
+        match=r"unbounded along axis .: the silhouettes touch the image border in 6 of 6 views \(0, 1, 2, 3, 4, 5\)"
+        r".*clean the masks or give the box \(--bbox\)",
+    ):
+        silhouette_box(scene.cameras, masks)

@@ -417,3 +417,71 @@ def test_numbers_of_thousands_of_digits_are_format_errors(colmap_folder, tmp_pat
     (oxford / "viff.xml").write_text(text.replace("viff001_matrix", f"viff{many}_matrix"))
     with pytest.raises(SceneFormatError, match=r"viff\.xml:4: viff999999999\.\.\._matrix: a matrix number of 5000"):
         ibmgpu.load_scene(oxford)
+
+
+def _opencv_cameras_txt(folder, k1, k2=0.0):
+    """cameras.txt with each PINHOLE camera rewritten as OPENCV with the given k1, k2; the lines of the cameras."""
+    lines = (folder / "cameras.txt").read_text().splitlines()
+    numbers = []
+    for number, line in enumerate(lines, 1):
+        if line and not line.startswith("#"):
+            tokens = line.split()
+            assert tokens[1] == "PINHOLE"
+            lines[number - 1] = " ".join([tokens[0], "OPENCV", *tokens[2:], repr(k1), repr(k2), "0", "0"])
+            numbers.append(number)
+    (folder / "cameras.txt").write_text("\n".join(lines) + "\n")
+    return numbers
+
+
+@pytest.mark.parametrize(
+    ("k1", "k2", "match"),
+    [
+        (1e6, 0.0, r"outside the photographed one"),
+        (-50.0, 0.0, r"stops increasing at normalised radius"),
+        (0.0, -1e4, r"stops increasing"),
+    ],
+)
+def test_colmap_distortion_that_is_no_lens_is_refused(colmap_folder, k1, k2, match):
+    numbers = _opencv_cameras_txt(colmap_folder, k1, k2)
+    with pytest.raises(
+        SceneFormatError, match=rf"cameras\.txt:{numbers[0]}: camera \d+ \(OPENCV\): distortion .*{match}"
+    ):
+        ibmgpu.load_scene(colmap_folder)
+
+
+def test_colmap_plausible_distortion_is_read(colmap_folder):
+    _opencv_cameras_txt(colmap_folder, -0.1, 0.01)  # barrel distortion: the factor falls, the radius still grows
+    scene = ibmgpu.load_scene(colmap_folder)
+    assert scene.images[0].shape[2] == 3
+
+
+def test_nerf_and_cameras_json_distortion_is_checked(tmp_path):
+    cameras = small_cameras(2)
+    names = ["a.png", "b.png"]
+    write_blank_images(tmp_path, names, cameras)
+    write_nerf(tmp_path / "transforms.json", cameras, names)
+    data = json.loads((tmp_path / "transforms.json").read_text())
+    data["frames"][1]["k1"] = -50
+    (tmp_path / "transforms.json").write_text(json.dumps(data))
+    with pytest.raises(SceneFormatError, match=r"transforms\.json:1: frame 1: distortion k1=-50 .*not a lens"):
+        ibmgpu.load_scene(tmp_path)
+    other = tmp_path / "json"
+    write_cameras_json(other, cameras, names)
+    content = json.loads((other / "cameras.json").read_text())
+    content["dist"] = [1e6, 0, 0, 0, 0]
+    (other / "cameras.json").write_text(json.dumps(content, indent=1))
+    with pytest.raises(SceneFormatError, match=r"cameras\.json: camera: distortion k1=1e\+06 .*outside"):
+        ibmgpu.load_scene(other)
+
+
+def test_twelve_bit_data_in_sixteen_bit_images_is_scaled_by_twelve_bits(tmp_path):
+    from ibmgpu.io.images import read_rgb
+
+    ramp = (np.arange(40 * 30).reshape(30, 40) * 4095 // (40 * 30 - 1)).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "twelve.png"), ramp)
+    image = read_rgb(tmp_path / "twelve.png")
+    assert image.max() == 255 and image.dtype == np.uint8  # not 15 (the top 8 of 16 bits)
+    np.testing.assert_array_equal(image[..., 0], ramp >> 4)
+    full = ramp * 16 + 15
+    cv2.imwrite(str(tmp_path / "sixteen.png"), full)
+    np.testing.assert_array_equal(read_rgb(tmp_path / "sixteen.png")[..., 0], full >> 8)

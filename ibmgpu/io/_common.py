@@ -244,6 +244,64 @@ class Undistorter:
         return resampled.astype(bool)
 
 
+MIN_UNDISTORTED_INSIDE = 0.5  # share of an undistorted image that must come from inside the photographed one
+
+
+def check_distortion(K, coefficients, width: int, height: int, path, line: int | None = None, where: str = "") -> None:
+    """SceneFormatError (naming ``path`` and ``line``) for lens distortion (OpenCV ``k1 k2 p1 p2 [k3]``) that cannot
+    be a lens over this image.
+
+    The distorted radius ``r (1 + k1 r^2 + k2 r^4 + k3 r^6)`` must be positive and increasing in the undistorted
+    radius r from the centre out to the image's farthest corner (normalised coordinates): otherwise two radii map
+    to one pixel and the undistortion folds the image (``k1=-50``). And at least
+    :data:`MIN_UNDISTORTED_INSIDE` of the undistorted image must come from inside the photographed one
+    (``k1=1e6`` sends every pixel outside: a black image that later passes blame on the masks).
+    """
+    k = np.zeros(5)
+    values = np.asarray(coefficients, dtype=np.float64).ravel()[:5]
+    k[: len(values)] = values
+    if not np.any(k):
+        return
+    k1, k2, p1, p2, k3 = k
+    shown_k = " ".join(f"{name}={value:g}" for name, value in zip(("k1", "k2", "p1", "p2", "k3"), k, strict=True))
+    if not np.all(np.isfinite(k)):
+        raise SceneFormatError(f"{where}distortion {shown_k} must be finite numbers", path, line)
+    K = np.asarray(K, dtype=np.float64)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    corners_u, corners_v = (np.array([0.0, width - 1.0]) - cx) / fx, (np.array([0.0, height - 1.0]) - cy) / fy
+    r_max = float(np.sqrt(np.max(corners_u**2) + np.max(corners_v**2)))
+    r = np.linspace(0.0, r_max, 2001)
+    r2 = r * r
+    factor = 1 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    slope = 1 + 3 * k1 * r2 + 5 * k2 * r2**2 + 7 * k3 * r2**3  # d/dr of r * factor
+    bad = (factor <= 0) | (slope <= 0)
+    if bad.any():
+        first = float(r[np.argmax(bad)])
+        raise SceneFormatError(
+            f"{where}distortion {shown_k} is not a lens over this {width}x{height} image: the distorted radius stops "
+            f"increasing at normalised radius {first:.3g} (the corners are at {r_max:.3g}), so the undistortion "
+            "would fold the image; check the coefficients (their order is k1 k2 p1 p2 [k3]) and the focal length",
+            path,
+            line,
+        )
+    u, v = np.meshgrid(np.linspace(0, width - 1, 64), np.linspace(0, height - 1, 48))
+    x, y = (u - cx) / fx, (v - cy) / fy
+    q = x * x + y * y
+    radial = 1 + k1 * q + k2 * q**2 + k3 * q**3
+    xd = x * radial + 2 * p1 * x * y + p2 * (q + 2 * x * x)
+    yd = y * radial + p1 * (q + 2 * y * y) + 2 * p2 * x * y
+    ud, vd = fx * xd + cx, fy * yd + cy
+    inside = float(np.mean((ud >= -0.5) & (ud <= width - 0.5) & (vd >= -0.5) & (vd <= height - 0.5)))
+    if inside < MIN_UNDISTORTED_INSIDE:
+        raise SceneFormatError(
+            f"{where}distortion {shown_k} sends {1 - inside:.0%} of the undistorted {width}x{height} image outside "
+            "the photographed one (it would come out black): check the coefficients (their order is k1 k2 p1 p2 "
+            "[k3]) and the focal length",
+            path,
+            line,
+        )
+
+
 def undistortion_transforms(K, coefficients, width, height) -> tuple[Callable | None, Callable | None]:
     """(image transform, mask transform) for a view, or (None, None) when there is no distortion."""
     undistorter = Undistorter(K, coefficients, width, height)

@@ -26,6 +26,7 @@ from ._common import (
     SceneRecord,
     UniqueViews,
     camera_image_size,
+    check_distortion,
     json_key_lines,
     make_camera,
     parse_json,
@@ -126,6 +127,7 @@ def read_calibration(path) -> SceneRecord:
         if np.any(size <= 0) or np.any(size != np.round(size)):
             raise SceneFormatError(f'{where}: "image_size" must be two whole numbers > 0, got {size.tolist()}', path)
         width, height = (int(v) for v in size)
+        check_distortion(K, dist, width, height, path, where=f"{where}: ")
         for index, view in enumerate(views[number]):
             label, line = f"{where} view {index}", next(lines)
             if not isinstance(view, dict) or not isinstance(view.get("image"), str):

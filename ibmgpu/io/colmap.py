@@ -27,6 +27,7 @@ from ._common import (
     SceneRecord,
     UniqueViews,
     camera_image_size,
+    check_distortion,
     check_writable,
     fmt,
     is_float,
@@ -165,6 +166,7 @@ def _read_cameras(path: Path) -> dict[int, tuple]:
         unique.add(camera_id, str(camera_id), number)
         fx, fy, cx, cy, distortion = unpack(parse_floats(tokens[4:], path, number, f"{model} parameters"))
         K = np.array([[fx, 0, cx - PIXEL_CENTRE_OFFSET], [0, fy, cy - PIXEL_CENTRE_OFFSET], [0, 0, 1]])
+        check_distortion(K, distortion, width, height, path, number, where=f"camera {camera_id} ({model}): ")
         intrinsics[camera_id] = (K, np.array(distortion, dtype=np.float64), width, height, number)
     if not intrinsics:
         raise SceneFormatError("no cameras in file", path)

@@ -31,6 +31,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_END = struct.pack(">I4sI", 0, b"IEND", zlib.crc32(b"IEND"))
 _JPEG_START, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
 _JPEG_SIZE_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame segments
+TWELVE_BIT_SHIFT = 4  # read_rgb: a 16-bit image whose values all fit 12 bits holds 12-bit data
 _PART, _LARGEST_PART = 1 << 16, 1 << 24  # bytes read from a file's start or end for its header or ending
 _warned_truncated: set[str] = set()
 
@@ -234,10 +235,17 @@ def _decode(path: Path, *, allow_truncated: bool, what: str) -> np.ndarray:
 
 
 def read_rgb(path: str | Path, *, allow_truncated: bool = False) -> np.ndarray:
-    """(H, W, 3) uint8 RGB image (grey images are replicated, alpha dropped, 16-bit scaled to 8-bit)."""
+    """(H, W, 3) uint8 RGB image (grey images are replicated, alpha dropped, 16-bit scaled to 8-bit).
+
+    16-bit files: cameras often store 12-bit data in them (0..4095), which the top 8 bits would make almost black.
+    An image whose largest value is below 4096 is read as 12-bit data (shifted right by 4 bits), any other as
+    16-bit (shifted right by 8). So every image of a 12-bit camera gets the same scale; a 16-bit image darker
+    than 1/16 of full scale is read as 12-bit too (brighter by 16x): keep the views of one scene in one format.
+    """
     image = _decode(path, allow_truncated=allow_truncated, what="image")
     if image.dtype == np.uint16:
-        image = (image >> 8).astype(np.uint8)
+        shift = TWELVE_BIT_SHIFT if int(image.max()) < 1 << 12 else 8
+        image = (image >> shift).astype(np.uint8)
     if image.ndim == 2:
         return np.repeat(image[:, :, None], 3, axis=2)
     if image.shape[2] == 4:

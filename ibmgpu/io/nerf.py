@@ -26,6 +26,7 @@ from ._common import (
     SceneRecord,
     UniqueViews,
     camera_image_size,
+    check_distortion,
     check_writable,
     json_key_lines,
     make_camera,
@@ -168,6 +169,7 @@ def read_nerf(json_file: str | Path) -> SceneRecord:
         t = -R @ c2w_cv[:3, 3]
         camera = make_camera(K, R, t, width, height, json_file, line, where=where)
         distortion = [number(key, 0.0) for key in ("k1", "k2", "p1", "p2")]
+        check_distortion(K, distortion, width, height, json_file, line, where=where)
         image_transform, mask_transform = undistortion_transforms(K, distortion, width, height)
         record.names.append(name)
         record.cameras.append(camera)
