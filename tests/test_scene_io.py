@@ -319,18 +319,27 @@ NUMBER_SYNTAX = {  # id: (file, edit of its text, the error expected)
 }
 
 
+def scene_with_camera_file(folder, file_name: str):
+    """A 3-view scene in ``folder`` whose cameras are in ``file_name`` (a Middlebury ``*_par.txt``, NeRF
+    ``transforms.json`` or a COLMAP model file): (that file's path, the cameras)."""
+    cameras, names = make_cameras(3), ["a.png", "b.png", "c.png"]
+    if file_name.endswith("_par.txt"):
+        write_blank_images(folder, names, cameras)
+        write_middlebury(folder / file_name, cameras, names)
+    elif file_name == "transforms.json":
+        write_blank_images(folder, names, cameras)
+        write_nerf(folder / file_name, cameras, names)
+    else:
+        write_blank_images(folder / "images", names, cameras)
+        write_colmap(folder, cameras, names)
+    return folder / file_name, cameras
+
+
 @pytest.mark.parametrize("case", sorted(NUMBER_SYNTAX))
 def test_python_only_number_syntax_is_refused(tmp_path, case):
     # float() and int() read "1_000" as 1000 and full-width digits as digits: no camera file means either
     file_name, edit, match = NUMBER_SYNTAX[case]
-    cameras, names = make_cameras(3), ["a.png", "b.png", "c.png"]
-    if file_name.endswith("_par.txt"):
-        write_blank_images(tmp_path, names, cameras)
-        write_middlebury(tmp_path / file_name, cameras, names)
-    else:
-        write_blank_images(tmp_path / "images", names, cameras)
-        write_colmap(tmp_path, cameras, names)
-    path = tmp_path / file_name
+    path = scene_with_camera_file(tmp_path, file_name)[0]
     text = path.read_text()
     path.write_text(edit(text))
     assert path.read_text() != text
@@ -340,17 +349,7 @@ def test_python_only_number_syntax_is_refused(tmp_path, case):
 
 @pytest.mark.parametrize("file_name", ["s_par.txt", "cameras.txt", "images.txt", "transforms.json"])
 def test_a_leading_byte_order_mark_is_ignored(tmp_path, file_name):
-    cameras, names = make_cameras(3), ["a.png", "b.png", "c.png"]
-    if file_name == "s_par.txt":
-        write_blank_images(tmp_path, names, cameras)
-        write_middlebury(tmp_path / file_name, cameras, names)
-    elif file_name == "transforms.json":
-        write_blank_images(tmp_path, names, cameras)
-        write_nerf(tmp_path / file_name, cameras, names)
-    else:
-        write_blank_images(tmp_path / "images", names, cameras)
-        write_colmap(tmp_path, cameras, names)
-    path = tmp_path / file_name
+    path, cameras = scene_with_camera_file(tmp_path, file_name)
     path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())  # what Windows editors write as "UTF-8"
     assert_same_cameras(ibmgpu.load_scene(tmp_path).cameras, cameras)
 
