@@ -28,6 +28,7 @@ from . import backends
 from .errors import BackendUnavailableError, InputError, MemoryBudgetError
 from .mesh import MAX_SMOOTH_ITERATIONS, MESH_SUFFIXES
 from .outputs import WriteError, check_output, check_outputs, install_signal_handlers, report_write_error
+from .pipelines import Execution
 
 DEMO_SCENE = "dinoSparseRing"
 # The published tight bounding box of the bundled dino (its README.txt).
@@ -164,8 +165,6 @@ def hull_arguments(args: argparse.Namespace, scene) -> dict:
 
 def execution(args: argparse.Namespace):
     """The :class:`ibmgpu.pipelines.Execution` of the parsed ``--backend``, ``--device``, ``--quiet``."""
-    from .pipelines import Execution
-
     return Execution(backend=args.backend, device=args.device, progress=not args.quiet, log=log)
 
 
@@ -401,103 +400,46 @@ def _image_list(patterns: list[str]) -> list[Path]:
     return paths
 
 
-def _detect_corners(paths: list[Path], columns: int, rows: int, quiet: bool) -> list[np.ndarray]:
-    from .calibration import find_chessboard
-    from .io.images import read_rgb
-
-    corners, missing = [], []
-    from .pipelines import bar
-
-    progress = bar(not quiet, "chessboard corners", "view", len(paths))
-    for path in paths:
-        if progress is not None:
-            progress.update(1)
-        found = find_chessboard(read_rgb(path), columns, rows)
-        (missing.append(path.name) if found is None else corners.append(found))
-    if missing:
-        raise InputError(f"no {columns}x{rows} chessboard found in {', '.join(missing)}: remove them or fix --board")
-    return corners
-
-
-def _residual_picture(path: Path, image_path: Path, corners: np.ndarray, residuals: np.ndarray, rms: float) -> None:
-    """The worst view: detected corners (green) and residuals x 20 (red)."""
-    import cv2
-
-    from .io.images import read_rgb
-    from .render import save_png
-
-    image = np.ascontiguousarray(read_rgb(image_path))
-    for (u, v), (du, dv) in zip(corners, residuals, strict=True):
-        centre = (round(u), round(v))
-        cv2.circle(image, centre, 3, (0, 200, 0), 1, cv2.LINE_AA)
-        cv2.line(image, centre, (round(u + 20 * du), round(v + 20 * dv)), (230, 0, 0), 1, cv2.LINE_AA)
-    label = f"{image_path.name}: RMS {rms:.3f} px (residuals x20)"
-    cv2.putText(image, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1, cv2.LINE_AA)
-    save_png(image, path)
-
-
 def cmd_calibrate(args: argparse.Namespace) -> int:
     """Chessboard images -> Zhang calibration (or a stereo pair) -> cameras.json (+ a residual picture)."""
-    from .calibration import calibrate_planar, calibrate_stereo, chessboard_points
     from .io.calibration_json import write_calibration
-    from .io.images import image_size
+    from .pipelines import calibrate_images, residual_picture
 
     out = check_output(args.out, (".json",))
     render = check_output(args.render, (".png",), "--render") if args.render else None
     if not (np.isfinite(args.square) and 1e-9 <= args.square <= 1e9):
         raise InputError(f"--square must be a length in 1e-9..1e9 (the unit of the poses), got {args.square}")
     columns, rows = _board_size(args.board)
-    board = chessboard_points(columns, rows, args.square)
+    right_paths = None
     if args.stereo:
         if args.images:
             raise InputError("give either IMAGES or --stereo LEFT RIGHT, not both")
-        left_paths, right_paths = _image_list([args.stereo[0]]), _image_list([args.stereo[1]])
-        if len(left_paths) != len(right_paths):
-            raise InputError(f"--stereo: {len(left_paths)} left images but {len(right_paths)} right images")
-        shared = {p.resolve() for p in left_paths} & {p.resolve() for p in right_paths}
-        if shared:
-            raise InputError(f"--stereo: {len(shared)} images are both left and right (e.g. {sorted(shared)[0]})")
-        paths = left_paths
+        paths, right_paths = _image_list([args.stereo[0]]), _image_list([args.stereo[1]])
     else:
         paths = _image_list(args.images)
-    if len(paths) < 3:
-        raise InputError(f"calibration needs at least 3 views of the board, got {len(paths)}")
-    inputs = paths + (right_paths if args.stereo else [])
-    check_outputs({"--out": out, "--render": render}, inputs)
-    sizes = {image_size(p) for p in inputs}
-    if len(sizes) > 1:
-        raise InputError(f"the images have different sizes: {sorted(sizes)}")
-    size = sizes.pop()
-    left = _detect_corners(paths, columns, rows, args.quiet)
+    check_outputs({"--out": out, "--render": render}, paths + (right_paths or []))
+    run = calibrate_images(
+        paths, (columns, rows, args.square), right_paths=right_paths,
+        execution=Execution(progress=not args.quiet, log=log),
+    )  # fmt: skip
     board_info = {"columns": columns, "rows": rows, "square": args.square}
-    if args.stereo:
-        right = _detect_corners(right_paths, columns, rows, args.quiet)
-        pair = calibrate_stereo(board, left, right, size)
+    if run.pair is not None:
+        pair = run.pair
         write_calibration(out, pair, paths, board_info, right_image_paths=right_paths)
-        calibration = pair.left
         print(
             f"left RMS {pair.left.rms:.4f} px, right RMS {pair.right.rms:.4f} px, pair RMS {pair.rms:.4f} px; "
             f"t = {np.round(pair.t, 4).tolist()} (baseline {np.linalg.norm(pair.t):.4f} board units)"
         )
-        if pair.rms > max(1.0, 3 * max(pair.left.rms, pair.right.rms)):
-            log(
-                f"warning: the pair's RMS ({pair.rms:.2f} px) is far above each camera's: the left and right images "
-                "may not show the board at the same moments (they pair in sorted order)"
-            )
     else:
-        calibration = calibrate_planar(board, left, size)
-        write_calibration(out, calibration, paths, board_info)
-    K = calibration.K
+        write_calibration(out, run.calibration, paths, board_info)
+    K, calibration = run.calibration.K, run.calibration
     print(
         f"{len(paths)} views: RMS {calibration.rms:.4f} px; fx {K[0, 0]:.3f} fy {K[1, 1]:.3f} cx {K[0, 2]:.3f} "
         f"cy {K[1, 2]:.3f}; dist {np.round(calibration.dist, 5).tolist()}"
     )
     print(f"wrote {out}")
     if render is not None:
-        worst = int(np.argmax([np.mean(np.sum(r**2, axis=1)) for r in calibration.residuals]))
-        residual = calibration.residuals[worst]
-        rms = float(np.sqrt(np.mean(np.sum(residual**2, axis=1))))
-        _residual_picture(render, paths[worst], left[worst], residual, rms)
+        worst = residual_picture(render, paths, run.corners, calibration.residuals)
         print(f"wrote {render} (the worst view, {paths[worst].name})")
     return 0
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -456,8 +457,6 @@ def scene_graphcut(hull_run: HullRun, options, *, execution: Execution = DEFAULT
 
 def scene_files(scene: Scene) -> list:
     """Every file a scene was read from: its images, masks and camera files (the outputs must not be these)."""
-    from pathlib import Path
-
     files = list(scene.images.paths) + (list(scene.masks.paths) if scene.masks is not None else [])
     root = Path(scene.root)
     patterns = (
@@ -484,8 +483,6 @@ def write_volume(volume: Volume, path, *, cameras=None, images=None, smooth: int
     Returns:
         a one-line summary of what was written.
     """
-    from pathlib import Path
-
     from .mesh import save_mesh, save_points, vertex_colors_from_views
 
     path = Path(path)
@@ -519,3 +516,98 @@ def volume_colors_at(volume: Volume, points: np.ndarray) -> np.ndarray:
         return np.full((len(points), 3), 160, np.uint8)
     _, nearest = cKDTree(volume.grid.index_to_world(index)).query(points)
     return volume.colors[tuple(index[nearest].T)]
+
+
+@dataclass
+class CalibrationRun:
+    """Zhang calibration from chessboard photographs.
+
+    Attributes:
+        calibration: the (left) camera's :class:`ibmgpu.calibration` result (K, dist, poses, residuals, rms).
+        pair: the stereo pair's result (left, right, R, t, rms) when right images were given, else None.
+        corners: (M, 2) detected corners per (left) image, in the board's point order.
+    """
+
+    calibration: object
+    pair: object | None
+    corners: list[np.ndarray]
+
+
+def detect_chessboards(paths: Sequence, columns: int, rows: int, *, progress: bool = False) -> list[np.ndarray]:
+    """(columns * rows, 2) inner corners of the chessboard in each image; every image must show the whole board."""
+    from .calibration import find_chessboard
+    from .io.images import read_rgb
+
+    corners, missing = [], []
+    views = bar(progress, "chessboard corners", "view", len(paths))
+    for path in paths:
+        found = find_chessboard(read_rgb(path), columns, rows)
+        (missing.append(path.name) if found is None else corners.append(found))
+        if views is not None:
+            views.update(1)
+    if views is not None:
+        views.close()
+    if missing:
+        raise InputError(
+            f"no {columns}x{rows} chessboard found in {', '.join(missing)}: remove them or fix the board size"
+        )
+    return corners
+
+
+def calibrate_images(
+    paths: Sequence, board: tuple[int, int, float], *, right_paths: Sequence | None = None,
+    execution: Execution = DEFAULT_EXECUTION,
+) -> CalibrationRun:  # fmt: skip
+    """Chessboard images -> corners -> Zhang's calibration (a stereo pair when ``right_paths`` are given, paired in
+    order with ``paths``).
+
+    Args:
+        paths: at least 3 images of the board (one size). board: (columns, rows, square side) of inner corners.
+    """
+    from .calibration import calibrate_planar, calibrate_stereo, chessboard_points
+    from .io.images import image_size
+
+    columns, rows, square = board
+    if right_paths is not None:
+        if len(paths) != len(right_paths):
+            raise InputError(f"stereo: {len(paths)} left images but {len(right_paths)} right images")
+        shared = {Path(p).resolve() for p in paths} & {Path(p).resolve() for p in right_paths}
+        if shared:
+            raise InputError(f"stereo: {len(shared)} images are both left and right (e.g. {sorted(shared)[0]})")
+    if len(paths) < 3:
+        raise InputError(f"calibration needs at least 3 views of the board, got {len(paths)}")
+    sizes = {image_size(p) for p in [*paths, *(right_paths or [])]}
+    if len(sizes) > 1:
+        raise InputError(f"the images have different sizes: {sorted(sizes)}")
+    size, points = sizes.pop(), chessboard_points(columns, rows, square)
+    left = detect_chessboards(paths, columns, rows, progress=execution.progress)
+    if right_paths is None:
+        return CalibrationRun(calibrate_planar(points, left, size), None, left)
+    right = detect_chessboards(right_paths, columns, rows, progress=execution.progress)
+    pair = calibrate_stereo(points, left, right, size)
+    if pair.rms > max(1.0, 3 * max(pair.left.rms, pair.right.rms)):
+        execution.log(
+            f"warning: the pair's RMS ({pair.rms:.2f} px) is far above each camera's: the left and right images "
+            "may not show the board at the same moments (they pair in sorted order)"
+        )
+    return CalibrationRun(pair.left, pair, left)
+
+
+def residual_picture(path, paths: Sequence, corners: list[np.ndarray], residuals: list[np.ndarray]) -> int:
+    """Write a PNG of the worst view: detected corners (green) and their residuals x 20 (red). Returns its index."""
+    import cv2
+
+    from .io.images import read_rgb
+    from .render import save_png
+
+    worst = int(np.argmax([np.mean(np.sum(r**2, axis=1)) for r in residuals]))
+    rms = float(np.sqrt(np.mean(np.sum(residuals[worst] ** 2, axis=1))))
+    image = np.ascontiguousarray(read_rgb(paths[worst]))
+    for (u, v), (du, dv) in zip(corners[worst], residuals[worst], strict=True):
+        centre = (round(u), round(v))
+        cv2.circle(image, centre, 3, (0, 200, 0), 1, cv2.LINE_AA)
+        cv2.line(image, centre, (round(u + 20 * du), round(v + 20 * dv)), (230, 0, 0), 1, cv2.LINE_AA)
+    label = f"{Path(paths[worst]).name}: RMS {rms:.3f} px (residuals x20)"
+    cv2.putText(image, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 0), 1, cv2.LINE_AA)
+    save_png(image, path)
+    return worst
