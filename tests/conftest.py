@@ -7,13 +7,14 @@ test (it never skips silently), so a CUDA run proves CUDA ran.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ibmgpu import backends
+
+from .scenes import unavailable
 
 SHARED_DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 
@@ -59,10 +60,7 @@ def backend_device(request) -> tuple[str, str]:
 def shared_data() -> Path:
     """``../shared/data``; missing data fails under CI (``CI=true``) and skips elsewhere."""
     if not SHARED_DATA.is_dir():
-        message = f"real data folder {SHARED_DATA} is missing (clone ../shared beside the repository)"
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(message)
-        pytest.skip(message)
+        unavailable(f"real data folder {SHARED_DATA} is missing (clone ../shared beside the repository)")
     return SHARED_DATA
 
 

@@ -1,11 +1,20 @@
 """Helpers that build small scene folders on disk for the reader tests."""
 
+import os
 from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from ibmgpu.synthetic import ring_cameras
+
+
+def unavailable(message: str):
+    """What a test does when something it needs is missing: fail under CI (``CI=true``), skip elsewhere."""
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        pytest.fail(message)
+    pytest.skip(message)
 
 
 def write_blank_images(folder: Path, names, cameras) -> None:

@@ -8,7 +8,6 @@ plain Python attributes. A backend that cannot be imported fails under CI (``CI=
 
 import importlib
 import inspect
-import os
 import pkgutil
 import subprocess
 import sys
@@ -17,6 +16,8 @@ import pytest
 from ibmgpu.kernels import contract
 
 from ibmgpu import backends
+
+from .scenes import unavailable
 
 POSITIONAL = inspect.Parameter.POSITIONAL_OR_KEYWORD
 KEYWORD = inspect.Parameter.KEYWORD_ONLY
@@ -28,10 +29,7 @@ def kernel_module(backend: str, module: str):
     try:
         return importlib.import_module(f"ibmgpu.kernels.{backend}.{module}")
     except ImportError as error:
-        message = f"the {backend} kernels cannot be imported here: {error}"
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail(message)
-        pytest.skip(message)
+        unavailable(f"the {backend} kernels cannot be imported here: {error}")
 
 
 def implementation(operation: str, backend: str):

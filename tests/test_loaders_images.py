@@ -17,7 +17,7 @@ from ibmgpu.io.images import image_size, read_mask, read_rgb
 from ibmgpu.io.middlebury import write_middlebury
 from ibmgpu.io.nerf import write_nerf
 
-from .scenes import small_cameras, write_blank_images, write_cameras_json, write_oxford
+from .scenes import small_cameras, unavailable, write_blank_images, write_cameras_json, write_oxford
 
 NAMES = ["a.png", "b.png", "c.png"]
 
@@ -67,7 +67,7 @@ def test_scenes_in_a_folder_whose_name_is_not_utf8_load_and_decode(tmp_path):
     try:
         shutil.copytree(sources, parent)
     except OSError as error:  # e.g. macOS file systems accept UTF-8 names only
-        pytest.skip(f"this file system refuses a non-UTF-8 name: {error}")
+        unavailable(f"this file system refuses a non-UTF-8 name: {error}")
     folders = sorted(os.path.join(parent, name) for name in os.listdir(parent))
     result = subprocess.run([sys.executable, "-c", LOAD_ALL, *folders], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, f"exit {result.returncode}: {result.stderr[-2000:]}"
