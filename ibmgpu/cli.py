@@ -478,10 +478,6 @@ def _int_in(low: int, high: int | None = None):
     return parse
 
 
-def _int_at_least(low: int):
-    return _int_in(low)
-
-
 def _finite(text: str) -> float:
     try:
         value = float(text)
@@ -534,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
     hull, photo = _defaults(HullOptions), _defaults(ConsistencyOptions)
     sweep, fusion = _defaults(PlaneSweepOptions), _defaults(FusionOptions)
     cut, silhouette = _defaults(GraphCutOptions), _defaults(SilhouetteOptions)
-    positive, whole = _int_at_least(1), _int_at_least(0)
+    positive, whole = _int_in(1), _int_in(0)
     max_rounds = inspect.signature(space_carving).parameters["max_rounds"].default
     methods = ("auto", "masks", "threshold", "chroma", "background")
 
@@ -628,7 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("--sources", str, None, "source views, e.g. 1,2 (default: the two nearest cameras)"),
         ("--depth-range", _finite, None, "plane depths (default: the box from the silhouettes or --bbox)", 2,
          ("NEAR", "FAR")),
-        ("--planes=n_planes", _int_at_least(2), sweep["n_planes"], "planes, uniform in inverse depth"),
+        ("--planes=n_planes", _int_in(2), sweep["n_planes"], "planes, uniform in inverse depth"),
         ("--cost", ("sssd", "ssad", "sncc"), sweep["cost"], "matching cost"),
         ("--window", positive, sweep["window"], "odd window side, pixels"),
         ("--sgm=smoothness", _finite, None, "semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 "

@@ -44,6 +44,13 @@ def _new_file_mode(path: Path) -> int:
         return 0o666 & ~_umask()
 
 
+def destination(path: str | Path) -> Path:
+    """The file a write to ``path`` replaces: the target of a symbolic link (written through, as a plain write
+    would), else ``path``."""
+    path = Path(path)
+    return Path(os.path.realpath(path)) if path.is_symlink() else path
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` to write to; on success it becomes ``path`` (mode of a plain write).
@@ -55,7 +62,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     Example:
         ``with atomic_path("mesh.ply") as temporary: mesh.export(temporary)``
     """
-    path = Path(os.path.realpath(path)) if Path(path).is_symlink() else Path(path)  # write through a link
+    path = destination(path)
     try:
         prefix = f".{path.stem[:64]}."
         descriptor, name = tempfile.mkstemp(dir=path.parent, prefix=prefix, suffix=path.suffix[:16] or ".tmp")
@@ -137,8 +144,7 @@ def check_output(path: str | Path, allowed: Iterable[str], option: str = "--out"
         )
     if path.is_dir():
         raise InputError(f"{option} {path}: is a folder; give a file name inside it")
-    if path.is_symlink():
-        path = Path(os.path.realpath(path))  # the file written is the link's target
+    path = destination(path)
     if len(os.fsencode(path.name)) > NAME_MAX - 12:
         raise InputError(
             f"{option}: the file name is {len(os.fsencode(path.name))} bytes long, over the "
