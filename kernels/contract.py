@@ -76,6 +76,10 @@ OPERATIONS: dict[str, Operation] = {
     "edge_weights": Operation("graphcut", ("rho", "offsets", "factors")),
     "score_hypotheses": Operation("geometry", ("models", "x1", "x2", "kind", "threshold")),
     "triangulate": Operation("geometry", ("P", "pixels", "visible", "method", "iterations")),
+    "match_descriptors": Operation("matching", ("query", "train")),
+    "reprojection_jacobians": Operation(
+        "bundle", ("poses", "intrinsics", "points", "pose_index", "intrinsic_index", "point_index", "pixels")
+    ),
 }
 
 # ---- visual_hull ----------------------------------------------------------------------------------------------
@@ -181,3 +185,14 @@ TRIANGULATION_METHODS = {"linear": LINEAR, "midpoint": MIDPOINT, "nonlinear": NO
 SINGULAR = 1.0e-12  # a 3 x 3 normal matrix is singular when |det| <= SINGULAR * |trace|^3
 AT_INFINITY = 1.0e-12  # a homography maps x1 to infinity when |(H x1)_3| <= AT_INFINITY
 SCORE_BLOCK = 256  # correspondences per thread of the compiled score kernels (partial sums added by atomics)
+
+
+# ---- matching -------------------------------------------------------------------------------------------------
+
+NO_MATCH = -1  # match_descriptors' index where a query has no (second) nearest train descriptor (M < 2)
+
+# ---- bundle ---------------------------------------------------------------------------------------------------
+
+POSE_PARAMETERS = 6  # reprojection_jacobians' pose row: axis-angle rotation (3), translation (3)
+INTRINSIC_PARAMETERS = 5  # an intrinsics row: f, cx, cy, k1, k2 (COLMAP RADIAL in ibmgpu's pixel convention)
+POINT_PARAMETERS = 3
