@@ -9,7 +9,8 @@ Conventions converted on the way in and out:
 - Distortion (SIMPLE_RADIAL, RADIAL, OPENCV) is undone when images and masks are decoded: the scene's cameras are
   pinhole with the same K, so every kernel sees ideal perspective images of the original size.
   Supported models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV; others raise with the list.
-The writer writes PINHOLE cameras (our cameras are pinhole; undistorted images go with them).
+The writer writes PINHOLE cameras (our cameras are pinhole; undistorted images go with them), or RADIAL ones with
+the lens distortion of structure from motion, POINTS2D lines and ``points3D.txt`` with tracks as COLMAP does.
 """
 
 from __future__ import annotations
@@ -276,29 +277,181 @@ def read_colmap(model_dir: str | Path, image_dir: str | Path | None = None) -> S
     return SceneRecord(names, cameras, paths, image_transforms, mask_transforms)
 
 
-def write_colmap(model_dir: str | Path, cameras: Sequence[Camera], names: Sequence[str]) -> None:
-    """Write ``cameras.txt`` (one PINHOLE camera per view), ``images.txt`` and an empty ``points3D.txt``."""
+def _camera_params(camera: Camera, distortion: np.ndarray | None) -> tuple[str, list[float]]:
+    """COLMAP model and parameters of a camera: PINHOLE without ``distortion``, RADIAL (one focal length) with
+    ``(k1, k2)``, OPENCV (``k1 k2 0 0``) when a distorted camera's fx and fy differ; principal point shifted into
+    COLMAP's pixel convention."""
+    K = camera.K
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2] + PIXEL_CENTRE_OFFSET, K[1, 2] + PIXEL_CENTRE_OFFSET
+    if distortion is None:
+        return "PINHOLE", [fx, fy, cx, cy]
+    k1, k2 = distortion
+    if fx == fy:
+        return "RADIAL", [fx, cx, cy, k1, k2]
+    return "OPENCV", [fx, fy, cx, cy, k1, k2, 0.0, 0.0]
+
+
+def _check_model(cameras, names, distortion, keypoints, keypoint_points, points, colors):
+    """The model's arrays as float64 / int64 / uint8, checked against each other; InputError naming what is wrong."""
+    views = len(cameras)
+    for name in names:
+        if name != name.strip() or "\n" in name or "\r" in name or not name:
+            raise InputError(
+                f"write_colmap: image name {name!r} cannot be written to images.txt (empty, a line break, or "
+                "white space at either end)"
+            )
+    if distortion is not None:
+        distortion = np.asarray(distortion, dtype=np.float64)
+        if distortion.shape != (views, 2) or not np.all(np.isfinite(distortion)):
+            raise InputError(f"write_colmap: distortion must be ({views}, 2) finite k1, k2, got {distortion.shape}")
+        for camera, name, (k1, k2) in zip(cameras, names, distortion, strict=True):
+            check_distortion(
+                camera.K, [k1, k2, 0, 0], camera.width, camera.height, None, where=f"write_colmap: {name}: "
+            )
+    if points is None:
+        points, colors = np.zeros((0, 3)), np.zeros((0, 3), np.uint8)
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+        raise InputError(f"write_colmap: points must be (P, 3) finite world points, got shape {points.shape}")
+    colors = np.asarray(colors) if colors is not None else None
+    if colors is None or colors.shape != points.shape or colors.dtype != np.uint8:
+        shown_colors = "none" if colors is None else f"{colors.dtype} {colors.shape}"
+        raise InputError(f"write_colmap: colors must be uint8 of shape {points.shape}, got {shown_colors}")
+    if keypoints is None:
+        if keypoint_points is not None:
+            raise InputError("write_colmap: keypoint_points needs the keypoints they belong to")
+        keypoints = [np.zeros((0, 2))] * views
+    if keypoint_points is None:
+        keypoint_points = [np.full(len(k), -1, np.int64) for k in keypoints]
+    if len(keypoints) != views or len(keypoint_points) != views:
+        raise InputError(
+            f"write_colmap: {views} cameras but {len(keypoints)} keypoint arrays and {len(keypoint_points)} "
+            "keypoint_points arrays"
+        )
+    checked_keypoints, checked_ids = [], []
+    for name, pixels, ids in zip(names, keypoints, keypoint_points, strict=True):
+        pixels, ids = np.asarray(pixels, dtype=np.float64).reshape(-1, 2), np.asarray(ids)
+        if not np.all(np.isfinite(pixels)):
+            raise InputError(f"write_colmap: the keypoints of {name} contain NaN or infinity")
+        if ids.shape != (len(pixels),) or (ids.size and not np.issubdtype(ids.dtype, np.integer)):
+            raise InputError(
+                f"write_colmap: keypoint_points of {name} must be ({len(pixels)},) integers, got {ids.dtype} "
+                f"{ids.shape}"
+            )
+        ids = ids.astype(np.int64)
+        if ids.size and (ids.min() < -1 or ids.max() >= len(points)):
+            raise InputError(
+                f"write_colmap: keypoint_points of {name} must be -1 or a point index 0..{len(points) - 1}, got "
+                f"{ids.min()}..{ids.max()}"
+            )
+        checked_keypoints.append(pixels)
+        checked_ids.append(ids)
+    return distortion, checked_keypoints, checked_ids, points, colors
+
+
+def _point_errors(cameras, distortion, keypoints, keypoint_points, points) -> np.ndarray:
+    """(P,) mean distance in pixels between each point's projection (through the lens) and its keypoints; -1 for
+    a point no keypoint sees (COLMAP's "undefined")."""
+    from ..calibration import project
+
+    total, count = np.zeros(len(points)), np.zeros(len(points))
+    for view, (camera, pixels, ids) in enumerate(zip(cameras, keypoints, keypoint_points, strict=True)):
+        seen = ids >= 0
+        if not seen.any():
+            continue
+        lens = np.zeros(2) if distortion is None else distortion[view]
+        projected = project(camera.K, lens, camera.R, camera.t, points[ids[seen]])
+        np.add.at(total, ids[seen], np.linalg.norm(projected - pixels[seen], axis=1))
+        np.add.at(count, ids[seen], 1)
+    return np.where(count > 0, total / np.maximum(count, 1), -1.0)
+
+
+def write_colmap(
+    model_dir: str | Path,
+    cameras: Sequence[Camera],
+    names: Sequence[str],
+    *,
+    distortion: np.ndarray | None = None,
+    shared_intrinsics: bool = False,
+    keypoints: Sequence[np.ndarray] | None = None,
+    keypoint_points: Sequence[np.ndarray] | None = None,
+    points: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+) -> None:
+    """Write a COLMAP text model: ``cameras.txt``, ``images.txt`` (pose and POINTS2D lines) and ``points3D.txt``.
+
+    With only ``cameras`` and ``names``: one PINHOLE camera per view, empty POINTS2D lines, no points. Image ids
+    are 1.. in the order given (the reader returns the views in that order); point ids are point index + 1.
+
+    Args:
+        model_dir: the model folder (created if missing; ``sparse`` or ``sparse/0`` of a scene folder).
+        cameras: V pinhole cameras with image sizes, no skew.
+        names: V image names (relative to the scene's ``images/``).
+        distortion: (V, 2) float64 RADIAL ``k1, k2`` of each view (normalised coordinates, applied before K), or
+            None for PINHOLE cameras. A distorted camera is written RADIAL (one focal length), or OPENCV
+            ``fx fy cx cy k1 k2 0 0`` when its fx and fy differ.
+        shared_intrinsics: write one camera for views whose model, size and parameters are identical (as COLMAP
+            does for photos of one lens), instead of one camera per view.
+        keypoints: V arrays (K_i, 2) float64 keypoint pixels, ibmgpu's convention (written +0.5 for COLMAP's).
+        keypoint_points: V arrays (K_i,) int64: the index into ``points`` each keypoint observes, -1 for none.
+            The tracks of ``points3D.txt`` are these, as (IMAGE_ID, POINT2D_IDX).
+        points: (P, 3) float64 world points; colors: (P, 3) uint8 RGB (required with ``points``). Each point's
+            ERROR is its mean reprojection error (pixels, through the lens) over its track, -1 for an empty track.
+
+    Raises:
+        InputError: arrays that disagree, names images.txt cannot hold, distortion that is no lens over the image.
+    """
     check_writable(cameras, names, "write_colmap", skew=False)
+    names = [str(name) for name in names]
+    distortion, keypoints, keypoint_points, points, colors = _check_model(
+        cameras, names, distortion, keypoints, keypoint_points, points, colors
+    )
     model_dir = Path(model_dir)
     model_dir.mkdir(parents=True, exist_ok=True)  # a model is a folder of its own (sparse/0, ...)
+    camera_ids, camera_rows = [], []  # per view; the distinct rows (model, width, height, params)
+    for view, camera in enumerate(cameras):
+        model, params = _camera_params(camera, None if distortion is None else distortion[view])
+        row = (model, camera.width, camera.height, *map(fmt, params))
+        if not (shared_intrinsics and row in camera_rows):
+            camera_rows.append(row)
+        camera_ids.append(camera_rows.index(row) + 1 if shared_intrinsics else len(camera_rows))
     camera_lines = [
         "# Camera list with one line of data per camera:",
         "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]",
-        f"# Number of cameras: {len(cameras)}",
+        f"# Number of cameras: {len(camera_rows)}",
+        *(" ".join(map(str, (index, *row))) for index, row in enumerate(camera_rows, 1)),
     ]
+    observations = sum(int(np.count_nonzero(ids >= 0)) for ids in keypoint_points)
     image_lines = [
         "# Image list with two lines of data per image:",
         "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
         "#   POINTS2D[] as (X, Y, POINT3D_ID)",
-        f"# Number of images: {len(cameras)}, mean observations per image: 0",
+        f"# Number of images: {len(cameras)}, mean observations per image: {observations / len(cameras):g}",
     ]
-    for index, (camera, name) in enumerate(zip(cameras, names, strict=True), 1):
-        K = camera.K
-        params = [K[0, 0], K[1, 1], K[0, 2] + PIXEL_CENTRE_OFFSET, K[1, 2] + PIXEL_CENTRE_OFFSET]
-        camera_lines.append(" ".join([str(index), "PINHOLE", str(camera.width), str(camera.height), *map(fmt, params)]))
+    for index, (camera, name, pixels, ids) in enumerate(
+        zip(cameras, names, keypoints, keypoint_points, strict=True), 1
+    ):
         pose = [*rotation_to_quaternion(camera.R), *camera.t]
-        image_lines.append(" ".join([str(index), *map(fmt, pose), str(index), name]))
-        image_lines.append("")
+        image_lines.append(" ".join([str(index), *map(fmt, pose), str(camera_ids[index - 1]), name]))
+        shifted = pixels + PIXEL_CENTRE_OFFSET
+        image_lines.append(
+            " ".join(
+                f"{fmt(x)} {fmt(y)} {point + 1 if point >= 0 else -1}"
+                for (x, y), point in zip(shifted, ids, strict=True)
+            )
+        )
+    errors = _point_errors(cameras, distortion, keypoints, keypoint_points, points)
+    tracks = [[] for _ in points]
+    for index, ids in enumerate(keypoint_points, 1):
+        for feature in np.flatnonzero(ids >= 0):
+            tracks[ids[feature]].append(f"{index} {feature}")
+    point_lines = [
+        "# 3D point list with one line of data per point:",
+        "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)",
+        f"# Number of points: {len(points)}, mean track length: {observations / max(len(points), 1):g}",
+    ]
+    for index, (point, color, error, track) in enumerate(zip(points, colors, errors, tracks, strict=True), 1):
+        point_lines.append(" ".join([str(index), *map(fmt, point), *map(str, color), fmt(error), *track]))
     write_text(model_dir / "cameras.txt", "\n".join(camera_lines) + "\n")
     write_text(model_dir / "images.txt", "\n".join(image_lines) + "\n")
-    write_text(model_dir / "points3D.txt", "# 3D point list (empty: written by ibmgpu)\n")
+    write_text(model_dir / "points3D.txt", "\n".join(point_lines) + "\n")
