@@ -217,8 +217,9 @@ def _metric_matrix(affine: np.ndarray, model: Model) -> np.ndarray:
     if singular[needed - 1] < _METRIC_RANK * singular[0]:
         raise InputError(
             f"the frames' motion does not determine the metric upgrade ({model}: the constraint system has rank < "
-            f"{needed}, singular values {np.array2string(singular, precision=3)}); the views need rotations about "
-            "more than one axis, or more frames"
+            f"{needed}, singular values {np.array2string(singular, precision=3)}): the frames hold fewer than three "
+            "distinct viewing directions (repeated frames, or frames that differ only by a rotation in the image "
+            "plane, add no depth information); add frames seen from other directions"
         )
     if model == "orthographic":
         solution = np.linalg.lstsq(system / column_norms, right, rcond=None)[0] / column_norms
