@@ -60,6 +60,7 @@ class Similarity(NamedTuple):
 
 
 def _check_spread(centred: np.ndarray, name: str) -> None:
+    """InputError naming ``name`` unless the centred (N, 3) points span a plane or more (not all on one line)."""
     singular = np.linalg.svd(centred, compute_uv=False)
     if singular[0] == 0 or singular[1] < _COLLINEAR * singular[0]:
         what = "all the same point" if singular[0] == 0 else "collinear"
@@ -224,11 +225,12 @@ def align_cameras(
         raise InputError("the reference cameras' centres coincide: their spread (the error unit) is 0")
     views = np.flatnonzero(used)
     estimated_centres = np.array([estimated[view].center for view in views])
-    try:
-        similarity = similarity_transform(estimated_centres, reference_centres[views], with_scale=with_scale)
-    except InputError as error:
-        message = str(error).replace("source", "the estimated cameras' centre").replace("target", "the reference")
-        raise InputError(f"cannot align the cameras: {message}") from None
+    for name, centres in (
+        ("the estimated cameras'", estimated_centres),
+        ("the matching reference cameras'", reference_centres[views]),
+    ):
+        _check_spread(centres - centres.mean(axis=0), f"cannot align the cameras: {name} centre")
+    similarity = similarity_transform(estimated_centres, reference_centres[views], with_scale=with_scale)
 
     aligned: list[Camera | None] = [None] * len(estimated)
     rotation_error = np.full(len(estimated), np.nan)
