@@ -1,10 +1,11 @@
 """Output files: one atomic writer for every file the toolkit writes, and the checks made before any work starts.
 
 Every output is written to a hidden temporary file in its destination folder and renamed over the destination
-when complete, so a reader sees either the old file or the new one, never half of one. The new file gets the mode
-a plain ``open(path, "w")`` would give it (the existing file's mode, else ``0o666`` less the umask), not the
-``0o600`` of a temporary file. Temporaries still open when the process is interrupted (an exception, SIGINT, or
-SIGTERM once :func:`install_signal_handlers` ran) are removed.
+when complete, so a reader sees either the old file or the new one, never half of one; a folder of outputs
+(:func:`atomic_folder`) is filled under a hidden temporary name and renamed into place the same way. The new file
+gets the mode a plain ``open(path, "w")`` would give it (the existing file's mode, else ``0o666`` less the umask),
+not the ``0o600`` of a temporary file. Temporaries still open when the process is interrupted (an exception,
+SIGINT, or SIGTERM once :func:`install_signal_handlers` ran) are removed.
 
 :func:`check_outputs` refuses, before minutes of computation, an output whose folder is missing or not writable,
 that is an existing folder, that repeats another output, or that is one of the run's own inputs.
@@ -14,6 +15,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import secrets
+import shutil
 import signal
 import stat
 import sys
@@ -24,6 +27,7 @@ from pathlib import Path
 from .errors import InputError
 
 _open_temporaries: set[Path] = set()
+_open_folders: set[Path] = set()  # temporary output folders being filled, and replaced folders being removed
 NAME_MAX = 255  # bytes in a file name on the usual file systems; a temporary name needs ~12 more than its stem
 
 
@@ -103,11 +107,106 @@ def write_with(path: str | Path, writer: Callable[[Path], object]) -> None:
 
 
 def remove_temporaries() -> None:
-    """Delete every temporary file still being written (called on signals)."""
+    """Delete every temporary file and folder still being written (called on signals)."""
     for temporary in list(_open_temporaries):
         with contextlib.suppress(OSError):
             temporary.unlink()
         _open_temporaries.discard(temporary)
+    for folder in list(_open_folders):
+        shutil.rmtree(folder, ignore_errors=True)
+        _open_folders.discard(folder)
+
+
+def check_output_folder(path: str | Path, *, overwrite: bool = False, option: str = "--out") -> Path:
+    """Check an output folder before any work: its parent exists and is writable, it is not a file, and it does
+    not exist yet unless ``overwrite`` (then it is replaced as a whole). A symbolic link is followed (its target
+    is the folder written), as for files.
+
+    Returns:
+        The folder :func:`atomic_folder` will write.
+
+    Raises:
+        InputError: naming ``option``, the path and the fix.
+    """
+    path = destination(path)
+    if len(os.fsencode(path.name)) > NAME_MAX - 40:
+        raise InputError(
+            f"{option}: the folder name is {len(os.fsencode(path.name))} bytes long, over the "
+            f"{NAME_MAX - 40} this tool can write atomically; use a shorter name"
+        )
+    parent = path.parent
+    if not parent.is_dir():
+        raise InputError(f"{option} {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {path}: folder {parent} is not writable")
+    if os.path.lexists(path) and not path.is_dir():
+        raise InputError(f"{option} {path}: is a file, not a folder; remove it or choose another name")
+    if path.is_dir() and not overwrite:
+        raise InputError(
+            f"{option} {path}: the folder exists; pass --overwrite to replace it (all of its content), "
+            "or choose another name"
+        )
+    return path
+
+
+def _replace_folder(temporary: Path, path: Path, overwrite: bool, option: str) -> None:
+    """Rename the finished ``temporary`` folder to ``path``; an existing ``path`` (with ``overwrite``) is renamed
+    aside first, put back if the rename in fails, and removed once the new folder is in place."""
+    if not os.path.lexists(path):
+        os.rename(temporary, path)
+        return
+    check_output_folder(path, overwrite=overwrite, option=option)  # it appeared meanwhile, or became a file
+    aside = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.old"
+    os.rename(path, aside)
+    try:
+        os.rename(temporary, path)
+    except BaseException:
+        os.rename(aside, path)
+        raise
+    _open_folders.add(aside)
+    try:
+        shutil.rmtree(aside, ignore_errors=True)
+    finally:
+        _open_folders.discard(aside)
+
+
+@contextlib.contextmanager
+def atomic_folder(path: str | Path, *, overwrite: bool = False, option: str = "--out") -> Iterator[Path]:
+    """Yield a new, empty temporary folder beside ``path`` to fill; on success it becomes ``path``.
+
+    The temporary folder is hidden and carries the process id (``.NAME.PID.XXXXXXXX.tmp``), in ``path``'s parent
+    so the final step is a rename. With ``overwrite`` an existing folder is renamed aside, the new one renamed
+    in, and the old one removed: a reader finds the old folder or the whole new one (for the instant between
+    the two renames, none), never a half-written one. On any exception (KeyboardInterrupt and SystemExit
+    included; SIGTERM once :func:`install_signal_handlers` ran) the temporary folder is removed and ``path`` is
+    left as it was. The folder gets the mode of a plain ``mkdir`` (``0o777`` less the umask).
+
+    Raises:
+        InputError: what :func:`check_output_folder` refuses (checked on entry, and again before the rename).
+        WriteError: the folder could not be created, filled or renamed (OSErrors inside the block too), naming
+            ``path``.
+
+    Example:
+        ``with atomic_folder("scene", overwrite=True) as folder: write_text(folder / "a.txt", "...")``
+    """
+    path = check_output_folder(path, overwrite=overwrite, option=option)
+    try:
+        temporary = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp"))
+    except OSError as error:
+        raise WriteError(error.errno, error.strerror, str(path)) from None
+    _open_folders.add(temporary)
+    try:
+        try:
+            os.chmod(temporary, 0o777 & ~_umask())
+            yield temporary
+            _replace_folder(temporary, path, overwrite, option)
+        except WriteError:
+            raise
+        except OSError as error:  # full disk, parent gone, ...: name the destination, not the temporary
+            raise WriteError(error.errno, error.strerror, str(path)) from None
+    finally:
+        _open_folders.discard(temporary)
+        shutil.rmtree(temporary, ignore_errors=True)
 
 
 def install_signal_handlers() -> None:
