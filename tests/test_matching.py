@@ -7,6 +7,8 @@ is as near as the reference's within the float32 tolerance of a squared distance
 where the two candidates' distances are within float32 rounding of each other.
 """
 
+import importlib
+
 import cv2
 import numpy as np
 import pytest
@@ -62,11 +64,14 @@ def test_kernels_match_the_reference(backend_device, rng, shape):
     assert_same_neighbours(*found, *expected, query, train)
 
 
-def test_kernels_match_the_reference_exactly_on_integer_descriptors(backend_device, rng):
+@pytest.mark.parametrize("chunk", [None, 37])
+def test_kernels_match_the_reference_exactly_on_integer_descriptors(backend_device, rng, monkeypatch, chunk):
     """SIFT-like uint8 values: every distance is an integer below 2^24, exact in float32 and float64, so the
     neighbours and the tie rule (lower index first) must agree exactly; few values and repeated train rows make
-    ties common."""
+    ties common. ``chunk``: the CPU kernels' train rows per launch forced down so that ties straddle launches."""
     backend, device = backend_device
+    if chunk is not None:
+        monkeypatch.setattr(importlib.import_module(f"ibmgpu.kernels.{backend}.matching"), "TRAIN_CHUNK", chunk)
     query = rng.integers(0, 4, size=(300, 128)).astype(np.float32)
     train = rng.integers(0, 4, size=(90, 128)).astype(np.float32)
     # repeated rows (ties), the first 20 queries' own rows at 120..139 (distance 0), a zero row

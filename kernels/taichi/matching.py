@@ -13,6 +13,10 @@ import taichi as ti
 from ..contract import NO_MATCH
 
 MATCH_BLOCK = 16  # train rows per step of an iteration
+# on the CPU a call takes the train rows a chunk at a time, 1 MiB of 128-D descriptors, which stays in a core's
+# 2 MiB L2 while every query passes over it (8k x 8k: 21 Mpairs/s with all rows at once, 45 in chunks); a GPU's
+# L2 (50 MB on an H100) holds them all: one call
+TRAIN_CHUNK = 2048
 pair = ti.types.vector(2, ti.f32)
 index_pair = ti.types.vector(2, ti.i32)
 
@@ -33,16 +37,19 @@ def keep_two(distance: ti.f32, j: ti.i32, best: pair, nearest: index_pair):
 def match_kernel(
     query: ti.types.ndarray(dtype=ti.f32, ndim=2),
     train: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    first: ti.i32,
+    stop: ti.i32,
     indices: ti.types.ndarray(dtype=ti.i32, ndim=2),
     distances: ti.types.ndarray(dtype=ti.f32, ndim=2),
 ):
-    n_train, n_dims = train.shape[0], train.shape[1]
-    blocked = n_train // MATCH_BLOCK * MATCH_BLOCK
+    """Train rows first .. stop - 1 against every query, merged into the best two so far in indices/distances."""
+    n_dims = train.shape[1]
+    blocked = first + (stop - first) // MATCH_BLOCK * MATCH_BLOCK
     for i in range(query.shape[0]):
-        best = pair(ti.math.inf, ti.math.inf)
-        nearest = index_pair(NO_MATCH, NO_MATCH)
-        for block in range(n_train // MATCH_BLOCK):
-            start = block * MATCH_BLOCK
+        best = pair(distances[i, 0], distances[i, 1])
+        nearest = index_pair(indices[i, 0], indices[i, 1])
+        for block in range((stop - first) // MATCH_BLOCK):
+            start = first + block * MATCH_BLOCK
             sums = ti.Vector([0.0] * MATCH_BLOCK, ti.f32)
             for k in range(n_dims):
                 q = query[i, k]
@@ -51,7 +58,7 @@ def match_kernel(
                     sums[r] += difference * difference
             for r in ti.static(range(MATCH_BLOCK)):
                 best, nearest = keep_two(sums[r], start + r, best, nearest)
-        for j in range(blocked, n_train):
+        for j in range(blocked, stop):
             distance = ti.f32(0.0)
             for k in range(n_dims):
                 difference = query[i, k] - train[j, k]
@@ -66,8 +73,10 @@ def match_descriptors(query, train, *, device="cpu"):
     n = len(query)
     indices = np.full((n, 2), NO_MATCH, np.int32)
     distances = np.full((n, 2), np.inf, np.float32)
-    if n and len(train):  # no launch on empty arrays (nothing to search, or no one asking)
-        match_kernel(
-            np.ascontiguousarray(query, np.float32), np.ascontiguousarray(train, np.float32), indices, distances
-        )
+    if n == 0 or len(train) == 0:  # no launch on empty arrays (nothing to search, or no one asking)
+        return indices, distances
+    query, train = np.ascontiguousarray(query, np.float32), np.ascontiguousarray(train, np.float32)
+    chunk = TRAIN_CHUNK if device == "cpu" else len(train)
+    for first in range(0, len(train), chunk):  # in increasing order: ties keep the lower index
+        match_kernel(query, train, first, min(first + chunk, len(train)), indices, distances)
     return indices, distances

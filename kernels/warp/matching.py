@@ -14,6 +14,10 @@ from ..contract import NO_MATCH
 from ._common import to_device
 
 MATCH_BLOCK = 16  # train rows per step of a thread
+# on the CPU a launch takes the train rows a chunk at a time, 1 MiB of 128-D descriptors, which stays in a core's
+# 2 MiB L2 while every query passes over it (8k x 8k: 16 Mpairs/s with all rows at once, 33 in chunks); a GPU's
+# L2 (50 MB on an H100) holds them all: one launch
+TRAIN_CHUNK = 2048
 block_sums = wp.types.vector(length=MATCH_BLOCK, dtype=wp.float32)
 
 
@@ -31,16 +35,18 @@ def keep_two(distance: float, j: int, best: wp.vec2, nearest: wp.vec2i):
 def match_kernel(
     query: wp.array2d(dtype=wp.float32),
     train: wp.array2d(dtype=wp.float32),
+    first: int,
+    stop: int,
     indices: wp.array2d(dtype=wp.int32),
     distances: wp.array2d(dtype=wp.float32),
 ):
+    """Train rows first .. stop - 1 against query row i, merged into the best two so far in indices/distances."""
     i = wp.tid()
-    n_train = train.shape[0]
     n_dims = train.shape[1]
-    best = wp.vec2(wp.inf, wp.inf)
-    nearest = wp.vec2i(NO_MATCH, NO_MATCH)
-    start = int(0)
-    while start + MATCH_BLOCK <= n_train:
+    best = wp.vec2(distances[i, 0], distances[i, 1])
+    nearest = wp.vec2i(indices[i, 0], indices[i, 1])
+    start = first
+    while start + MATCH_BLOCK <= stop:
         sums = block_sums()
         for k in range(n_dims):
             q = query[i, k]
@@ -50,7 +56,7 @@ def match_kernel(
         for r in range(MATCH_BLOCK):
             best, nearest = keep_two(sums[r], start + r, best, nearest)
         start += MATCH_BLOCK
-    for j in range(start, n_train):
+    for j in range(start, stop):
         distance = float(0.0)
         for k in range(n_dims):
             difference = query[i, k] - train[j, k]
@@ -66,13 +72,11 @@ def match_descriptors(query, train, *, device="cpu"):
     n = len(query)
     if n == 0 or len(train) == 0:  # no launch: nothing to search (or no one asking)
         return np.full((n, 2), NO_MATCH, np.int32), np.full((n, 2), np.inf, np.float32)
-    indices = wp.empty((n, 2), dtype=wp.int32, device=device)
-    distances = wp.empty((n, 2), dtype=wp.float32, device=device)
-    wp.launch(
-        match_kernel,
-        dim=n,
-        inputs=[to_device(query, wp.float32, device), to_device(train, wp.float32, device)],
-        outputs=[indices, distances],
-        device=device,
-    )
+    indices = wp.full((n, 2), NO_MATCH, dtype=wp.int32, device=device)
+    distances = wp.full((n, 2), wp.inf, dtype=wp.float32, device=device)
+    query, train = to_device(query, wp.float32, device), to_device(train, wp.float32, device)
+    chunk = TRAIN_CHUNK if device == "cpu" else train.shape[0]
+    for first in range(0, train.shape[0], chunk):  # in increasing order: ties keep the lower index
+        stop = min(first + chunk, train.shape[0])
+        wp.launch(match_kernel, dim=n, inputs=[query, train, first, stop], outputs=[indices, distances], device=device)
     return indices.numpy(), distances.numpy()
