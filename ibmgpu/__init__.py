@@ -17,6 +17,9 @@ from .photo import CarvingReport, ConsistencyOptions, space_carving, voxel_color
 from .projection import project_points
 from .scene import Scene, load_scene
 from .stereo import DepthMap, fuse_depth_maps, plane_sweep
+from .structure_from_motion.factorization import Factorization, factorization
+from .structure_from_motion.pipeline import sfm
+from .structure_from_motion.reconstruction import Reconstruction
 from .visual_hull import HullOptions, OctreeHull, visual_hull, visual_hull_octree
 
 __version__ = "0.1.0"
@@ -63,4 +66,8 @@ __all__ = [
     "rectify_pair",
     "recover_pose",
     "triangulate_points",
+    "Factorization",
+    "Reconstruction",
+    "factorization",
+    "sfm",
 ]

@@ -444,6 +444,33 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sfm(args: argparse.Namespace) -> int:
+    """A folder of photos -> structure from motion -> a scene folder that every verb reads (COLMAP model)."""
+    from .io.images import folder_images
+    from .outputs import check_output_folder
+    from .structure_from_motion.incremental import IncrementalOptions
+    from .structure_from_motion.pipeline import sfm
+    from .structure_from_motion.scene_folder import write_scene
+
+    backends.choose_backend(args.backend, args.device)
+    paths = folder_images(args.images)
+    if not paths:
+        raise InputError(f"no images (.png, .jpg, ...) in {args.images}")
+    out = check_output_folder(args.out, overwrite=args.overwrite)
+    options = IncrementalOptions(**options_from(args, IncrementalOptions))
+    result = sfm(
+        paths, focal=args.focal, masks=args.masks, order=args.order, options=options, execution=execution(args)
+    )
+    write_scene(result, out, paths, link=args.link, overwrite=args.overwrite)
+    errors = result.reprojection_error[result.registered]
+    print(
+        f"registered {len(result.registered)} of {len(result.names)} images, {len(result.points)} points, "
+        f"mean reprojection error {np.nanmean(errors):.3f} px; focal {result.focal_source}"
+    )
+    print(f"wrote {out} (sparse/ COLMAP model, sparse/points.ply, images/, sfm.json)")
+    return 0
+
+
 def cmd_bench(bench_args: list[str]) -> int:
     """Run the benchmarks in ``perf/`` (needs a source checkout); every argument goes to ``perf/run.py``."""
     runner = Path(__file__).resolve().parent.parent / "perf" / "run.py"
@@ -521,6 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .photo import ConsistencyOptions, space_carving
     from .silhouettes import SilhouetteOptions
     from .stereo import FusionOptions, PlaneSweepOptions
+    from .structure_from_motion.incremental import IncrementalOptions
     from .visual_hull import HullOptions
 
     formatter = _DefaultsShown
@@ -666,6 +694,26 @@ def build_parser() -> argparse.ArgumentParser:
         ("--out", str, None, "cameras.json (load_scene reads it)"),
     )
 
+    sub = verb("sfm", "structure from motion: a folder of photos -> a calibrated scene folder", cmd_sfm)
+    sub.add_argument("images", help="folder of photos (.png, .jpg, ...) of one object or scene")
+    mapper = _defaults(IncrementalOptions)
+    add_options(
+        sub,
+        ("--focal", _finite, None, "focal length in pixels of every image, held fixed (default: EXIF, else a prior; "
+         "refined by bundle adjustment)"),
+        ("--masks", str, None, "folder of masks (same file names): features on the object only"),
+        ("--order", ("ring", "video", "unordered"), "unordered", "how the photos were taken (picks the pairs to "
+         "match when there are many)"),
+        ("--max-error", _finite, mapper["max_error"], "reprojection error (px) above which an observation is out"),
+        ("--min-angle", _finite, mapper["min_angle"], "smallest triangulation angle of a new point, °"),
+        ("--link", bool, False, "link the images into SCENE_DIR/images instead of copying them"),
+        ("--overwrite", bool, False, "replace an existing SCENE_DIR (written aside, then swapped in)"),
+        ("--backend", (*backends.BACKENDS, "auto"), "auto", "kernel backend (auto: the fastest measured here)"),
+        ("--device", str, "cpu", "cpu, cuda or cuda:N"),
+        ("--quiet", bool, False, "no progress bars"),
+        ("--out", str, None, "SCENE_DIR to write (must not exist unless --overwrite)"),
+    )  # fmt: skip
+
     sub = verb("demo", "reconstruct the bundled dinoSparseRing scene", cmd_demo)
     scene_options(sub, scene_required=False)
     hull_options(sub)
@@ -676,7 +724,7 @@ def build_parser() -> argparse.ArgumentParser:
     verb("info", "versions, backends and devices found", cmd_info)
     sub = verb("bench", "run the perf/ benchmarks; every argument goes to perf/run.py (see its --help)", None)
     sub.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of perf/run.py")
-    for name in ("hull", "color", "carve", "stereo", "graphcut", "calibrate"):
+    for name in ("hull", "color", "carve", "stereo", "graphcut", "calibrate", "sfm"):
         _require_out(verbs.choices[name])
     return parser
 

@@ -1,0 +1,429 @@
+"""Incremental reconstruction (Snavely et al. 2006; Schoenberger & Frahm 2016, "Structure-from-Motion Revisited").
+
+One model grows from a two-view seed:
+
+1. **initial pair**: among the verified pairs with most inliers, the first whose relative pose (E from F and the
+   focal prior, four poses with cheirality) triangulates enough points with enough parallax (median angle at least
+   ``seed_angle``) and that a homography does not explain (``homography_share`` under ``max_homography_share``);
+2. **next image**: the unregistered image that sees the most triangulated tracks; its pose by EPnP inside RANSAC
+   (OpenCV's ``solvePnPRansac``) on the undistorted pixels, refined by our Levenberg-Marquardt on the reprojection
+   error (``ibmgpu.optimize``);
+3. **triangulation** of every track seen by at least two registered images and not triangulated yet (linear, in
+   normalised coordinates, by the project's kernel), kept when it is in front of its cameras, its rays meet at
+   ``min_angle`` or more and it reprojects within ``max_error``;
+4. **local bundle adjustment** of the new image and its best-connected registered neighbours, then filtering of
+   the observations over ``max_error`` and of points left with fewer than two;
+5. **global bundle adjustment** whenever the model has grown by ``global_growth`` since the last one, and at the
+   end with the intrinsics free; re-triangulation of the tracks that failed before.
+
+When no further image registers, the images left may start a new model; models that share points are merged by
+the similarity that maps one's points onto the other's (Umeyama inside RANSAC).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..geometry import essential_from_fundamental, recover_pose, triangulate_points
+from ..optimize import levenberg_marquardt
+from .tracks import Tracks, VerifiedPair
+
+
+@dataclass(frozen=True)
+class IncrementalOptions:
+    """Tunables of the incremental reconstruction (pixels unless stated).
+
+    Attributes:
+        max_error: reprojection error above which an observation is an outlier (COLMAP's mapper: 4 px).
+        min_angle: degrees between two rays of a newly triangulated point (COLMAP: 1.5).
+        seed_angle: median triangulation angle (degrees) the initial pair must reach.
+        max_homography_share: an initial pair whose F inliers a homography explains more than this is refused.
+        pnp_min_inliers: 2D-3D inliers a new image needs to register.
+        local_neighbours: registered images adjusted together with a new one in local bundle adjustment.
+        global_growth: relative growth of the model that triggers a global bundle adjustment.
+        loss_scale: robust (Huber) loss scale of bundle adjustment.
+    """
+
+    max_error: float = 4.0
+    min_angle: float = 1.5
+    seed_angle: float = 3.0
+    max_homography_share: float = 0.8
+    pnp_min_inliers: int = 15
+    local_neighbours: int = 6
+    global_growth: float = 0.25
+    loss_scale: float = 2.0
+
+
+# ---- camera model (RADIAL, ibmgpu's pixel convention) ---------------------------------------------------------
+
+
+def rotation_matrix(omega: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation of an axis-angle vector (Rodrigues)."""
+    return cv2.Rodrigues(np.asarray(omega, np.float64).reshape(3, 1))[0]
+
+
+def axis_angle(R: np.ndarray) -> np.ndarray:
+    """(3,) axis-angle vector of a rotation matrix."""
+    return cv2.Rodrigues(np.asarray(R, np.float64))[0].ravel()
+
+
+def project(pose: np.ndarray, intrinsics: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and depths (N,) of world points X (N, 3) under ``pose`` (6,) = axis-angle, t and
+    ``intrinsics`` (5,) = f, cx, cy, k1, k2."""
+    Xc = X @ rotation_matrix(pose[:3]).T + pose[3:]
+    z = Xc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = Xc[:, :2] / z[:, None]
+    r2 = np.sum(xy**2, axis=1, keepdims=True)
+    f, cx, cy, k1, k2 = intrinsics
+    return f * xy * (1 + k1 * r2 + k2 * r2**2) + (cx, cy), z
+
+
+def normalised(pixels: np.ndarray, intrinsics: np.ndarray, iterations: int = 20) -> np.ndarray:
+    """(N, 2) undistorted normalised coordinates of measured pixels (the radial model inverted by fixed point)."""
+    f, cx, cy, k1, k2 = intrinsics
+    distorted = (pixels - (cx, cy)) / f
+    xy = distorted.copy()
+    if k1 or k2:
+        for _ in range(iterations):
+            r2 = np.sum(xy**2, axis=1, keepdims=True)
+            xy = distorted / (1 + k1 * r2 + k2 * r2**2)
+    return xy
+
+
+def intrinsic_matrix(intrinsics: np.ndarray) -> np.ndarray:
+    f, cx, cy = intrinsics[:3]
+    return np.array([[f, 0, cx], [0, f, cy], [0, 0, 1.0]])
+
+
+# ---- the model --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Model:
+    """One growing reconstruction over the images of a scene.
+
+    Attributes:
+        poses: (V, 6) axis-angle + translation per image (meaningful where ``registered``).
+        registered: (V,) bool.
+        intrinsics: (C, 5) f, cx, cy, k1, k2 per camera group; group: (V,) int64 group of each image.
+        points: (T, 3) per track (meaningful where ``triangulated``); triangulated: (T,) bool.
+        inlier: (O,) bool per track observation (``tracks``' order): used by the model.
+        order: images in the order they registered.
+    """
+
+    poses: np.ndarray
+    registered: np.ndarray
+    intrinsics: np.ndarray
+    group: np.ndarray
+    points: np.ndarray
+    triangulated: np.ndarray
+    inlier: np.ndarray
+    order: list[int] = field(default_factory=list)
+
+    def observation_mask(self, tracks: Tracks) -> np.ndarray:
+        """(O,) observations that enter the model: inlier, of a registered image and a triangulated track."""
+        return self.inlier & self.registered[tracks.image] & self.triangulated[tracks.track]
+
+
+class Incremental:
+    """The incremental mapper over fixed features, tracks and verified pairs (see the module docstring)."""
+
+    def __init__(
+        self,
+        keypoints: Sequence[np.ndarray],
+        tracks: Tracks,
+        pairs: Sequence[VerifiedPair],
+        intrinsics: np.ndarray,
+        group: np.ndarray,
+        options: IncrementalOptions,
+        *,
+        adjust: Callable,
+        log: Callable[[str], None] = print,
+        free_intrinsics: tuple[str, ...] = ("f", "k1", "k2"),
+    ):
+        self.keypoints = keypoints
+        self.tracks = tracks
+        self.pairs = sorted(pairs, key=lambda p: -len(p.matches))
+        self.options = options
+        self.adjust = adjust  # bundle adjustment: (model, free poses or None for all, intrinsics free?) -> None
+        self.log = log
+        self.free_intrinsics = free_intrinsics
+        n_views = len(keypoints)
+        self.initial_intrinsics = np.array(intrinsics, np.float64)
+        self.group = np.asarray(group, np.int64)
+        self.pixels = (
+            np.concatenate([keypoints[v][f][None] for v, f in zip(tracks.image, tracks.feature, strict=True)])
+            if len(tracks.image)
+            else np.zeros((0, 2))
+        )
+        self.connections = np.zeros((n_views, n_views), np.int64)
+        for pair in pairs:
+            self.connections[pair.i, pair.j] = self.connections[pair.j, pair.i] = len(pair.matches)
+        self.failed_seeds: set[tuple[int, int]] = set()
+
+    # -- the model's state --
+
+    def new_model(self) -> Model:
+        n_views, n_tracks = len(self.keypoints), self.tracks.count
+        return Model(
+            np.zeros((n_views, 6)),
+            np.zeros(n_views, bool),
+            self.initial_intrinsics.copy(),
+            self.group,
+            np.zeros((n_tracks, 3)),
+            np.zeros(n_tracks, bool),
+            np.ones(len(self.tracks.track), bool),
+        )
+
+    def errors(self, model: Model, where: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Reprojection errors (pixels) and depths of the observations ``where`` (indices) under the model."""
+        tracks = self.tracks
+        errors, depths = np.empty(len(where)), np.empty(len(where))
+        images = tracks.image[where]
+        for view in np.unique(images):
+            rows = where[images == view]
+            pix, z = project(model.poses[view], model.intrinsics[model.group[view]], model.points[tracks.track[rows]])
+            mask = images == view
+            errors[mask] = np.linalg.norm(pix - self.pixels[rows], axis=1)
+            depths[mask] = z
+        return errors, depths
+
+    # -- step 1: the seed --
+
+    def seed(self, model: Model, available: np.ndarray) -> bool:
+        """Register an initial pair among ``available`` images; False when none qualifies."""
+        options = self.options
+        for pair in self.pairs:
+            key = (pair.i, pair.j)
+            if key in self.failed_seeds or not (available[pair.i] and available[pair.j]):
+                continue
+            if len(pair.matches) < 2 * options.pnp_min_inliers or pair.homography_share > options.max_homography_share:
+                continue
+            if self._try_seed(model, pair):
+                self.log(
+                    f"initial pair: images {pair.i} and {pair.j} ({len(pair.matches)} verified matches, "
+                    f"{int(model.triangulated.sum())} points)"
+                )
+                return True
+            self.failed_seeds.add(key)
+        return False
+
+    def _try_seed(self, model: Model, pair: VerifiedPair) -> bool:
+        options = self.options
+        Ki = model.intrinsics[model.group[pair.i]]
+        Kj = model.intrinsics[model.group[pair.j]]
+        xi = self.keypoints[pair.i][pair.matches[:, 0]]
+        xj = self.keypoints[pair.j][pair.matches[:, 1]]
+        E = essential_from_fundamental(pair.F, intrinsic_matrix(Ki), intrinsic_matrix(Kj))
+        R, t, front = recover_pose(E, xi, xj, intrinsic_matrix(Ki), intrinsic_matrix(Kj), backend="numpy")
+        if front.sum() < 2 * options.pnp_min_inliers:
+            return False
+        model.poses[pair.i] = 0.0
+        model.poses[pair.j] = np.concatenate([axis_angle(R), t])
+        model.registered[[pair.i, pair.j]] = True
+        added = self.triangulate(model)
+        angles = self._angles(model, np.flatnonzero(model.triangulated))
+        if added < 2 * options.pnp_min_inliers or np.median(angles) < options.seed_angle:
+            self._reset(model)
+            return False
+        self.adjust(model, None, False)
+        self.filter(model)
+        if model.triangulated.sum() < 2 * options.pnp_min_inliers:
+            self._reset(model)
+            return False
+        model.order = [pair.i, pair.j]
+        return True
+
+    def _reset(self, model: Model) -> None:
+        fresh = self.new_model()
+        for name in ("poses", "registered", "intrinsics", "points", "triangulated", "inlier"):
+            setattr(model, name, getattr(fresh, name))
+        model.order = []
+
+    # -- step 2: registration --
+
+    def next_images(self, model: Model, available: np.ndarray) -> list[int]:
+        """Unregistered available images, most triangulated tracks seen first (those that see none left out)."""
+        tracks = self.tracks
+        seen = (
+            model.triangulated[tracks.track] & model.inlier & available[tracks.image] & ~model.registered[tracks.image]
+        )
+        counts = np.bincount(tracks.image[seen], minlength=len(self.keypoints))
+        return [int(v) for v in np.argsort(-counts, kind="stable") if counts[v] >= self.options.pnp_min_inliers]
+
+    def register(self, model: Model, view: int) -> bool:
+        """Pose of ``view`` from its 2D-3D correspondences; True when it registered."""
+        options = self.options
+        tracks = self.tracks
+        rows = np.flatnonzero((tracks.image == view) & model.triangulated[tracks.track] & model.inlier)
+        if len(rows) < options.pnp_min_inliers:
+            return False
+        intr = model.intrinsics[model.group[view]]
+        world = model.points[tracks.track[rows]]
+        normal = normalised(self.pixels[rows], intr)
+        K = intrinsic_matrix(intr)
+        image_points = normal * intr[0] + intr[1:3]
+        ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+            world.astype(np.float64),
+            image_points.astype(np.float64),
+            K,
+            None,
+            iterationsCount=2000,
+            reprojectionError=options.max_error,
+            confidence=0.9999,
+            flags=cv2.SOLVEPNP_EPNP,
+        )
+        if not ok or inliers is None or len(inliers) < options.pnp_min_inliers:
+            return False
+        inliers = inliers.ravel()
+        pose0 = np.concatenate([rvec.ravel(), tvec.ravel()])
+
+        def residuals(pose):
+            return (project(pose, intr, world[inliers])[0] - self.pixels[rows[inliers]]).ravel()
+
+        pose = levenberg_marquardt(residuals, pose0, max_iterations=30, tolerance=1e-10).x
+        error, depth = project(pose, intr, world)
+        error = np.linalg.norm(error - self.pixels[rows], axis=1)
+        good = (error < options.max_error) & (depth > 0)
+        if good.sum() < options.pnp_min_inliers:
+            return False
+        model.poses[view] = pose
+        model.registered[view] = True
+        model.order.append(view)
+        model.inlier[rows[~good]] = False
+        return True
+
+    # -- step 3: triangulation --
+
+    def _angles(self, model: Model, track_ids: np.ndarray) -> np.ndarray:
+        """Largest angle (degrees) between the rays of each track's registered inlier observations."""
+        tracks = self.tracks
+        angles = np.zeros(len(track_ids))
+        where = {t: i for i, t in enumerate(track_ids)}
+        mask = np.isin(tracks.track, track_ids) & model.registered[tracks.image] & model.inlier
+        rows = np.flatnonzero(mask)
+        centres = {}
+        for view in np.unique(tracks.image[rows]):
+            R = rotation_matrix(model.poses[view, :3])
+            centres[view] = -R.T @ model.poses[view, 3:]
+        by_track: dict[int, list[int]] = {}
+        for row in rows:
+            by_track.setdefault(int(tracks.track[row]), []).append(int(tracks.image[row]))
+        for track, views in by_track.items():
+            X = model.points[track]
+            rays = np.array([X - centres[v] for v in views])
+            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+            cosines = np.clip(rays @ rays.T, -1, 1)
+            angles[where[track]] = np.degrees(np.arccos(cosines.min()))
+        return angles
+
+    def triangulate(self, model: Model, retry: bool = False) -> int:
+        """Triangulate the tracks seen by two or more registered images that have no point yet (``retry``: also
+        observations once filtered out, as re-triangulation); returns how many points were added."""
+        options = self.options
+        tracks = self.tracks
+        usable = model.registered[tracks.image] & (model.inlier | retry) & ~model.triangulated[tracks.track]
+        counts = np.bincount(tracks.track[usable], minlength=tracks.count)
+        candidates = np.flatnonzero(counts >= 2)
+        if len(candidates) == 0:
+            return 0
+        views = np.flatnonzero(model.registered)
+        column = {int(v): c for c, v in enumerate(views)}
+        index = {int(t): n for n, t in enumerate(candidates)}
+        pixels = np.zeros((len(candidates), len(views), 2))
+        visible = np.zeros((len(candidates), len(views)), bool)
+        rows = np.flatnonzero(usable & (counts[tracks.track] >= 2))
+        for view in np.unique(tracks.image[rows]):
+            these = rows[tracks.image[rows] == view]
+            normal = normalised(self.pixels[these], model.intrinsics[model.group[view]])
+            n = [index[int(t)] for t in tracks.track[these]]
+            pixels[n, column[int(view)]] = normal
+            visible[n, column[int(view)]] = True
+        P = np.stack([np.hstack([rotation_matrix(model.poses[v, :3]), model.poses[v, 3:, None]]) for v in views])
+        X = triangulate_points(P, pixels, visible, backend="numpy")
+        finite = np.isfinite(X).all(axis=1)
+        model.points[candidates[finite]] = X[finite]
+        model.triangulated[candidates[finite]] = True
+        if retry:
+            model.inlier[rows] = True
+        # keep the points in front of all their cameras, reprojecting within max_error, with enough parallax
+        new = candidates[finite]
+        obs = np.flatnonzero(np.isin(tracks.track, new) & model.registered[tracks.image] & model.inlier)
+        errors, depths = self.errors(model, obs)
+        bad_obs = (errors > options.max_error) | (depths <= 0)
+        bad_tracks = np.unique(tracks.track[obs[bad_obs]])
+        model.inlier[obs[bad_obs]] = False
+        angles = self._angles(model, new)
+        views_left = np.bincount(tracks.track[obs[~bad_obs]], minlength=tracks.count)[new]
+        drop = (angles < options.min_angle) | (views_left < 2)
+        model.triangulated[new[drop]] = False
+        if retry:  # observations of dropped tracks go back to their earlier state: unused
+            model.inlier[np.isin(tracks.track, new[drop]) & usable] = False
+        del bad_tracks
+        return int((~drop).sum())
+
+    # -- step 4: filtering --
+
+    def filter(self, model: Model) -> int:
+        """Drop observations over ``max_error`` or behind their camera, then points with fewer than two
+        observations; returns the observations dropped."""
+        tracks = self.tracks
+        obs = np.flatnonzero(model.observation_mask(tracks))
+        errors, depths = self.errors(model, obs)
+        bad = (errors > self.options.max_error) | (depths <= 0)
+        model.inlier[obs[bad]] = False
+        left = np.bincount(tracks.track[obs[~bad]], minlength=tracks.count)
+        model.triangulated &= left >= 2
+        return int(bad.sum())
+
+    def local_window(self, model: Model, view: int) -> list[int]:
+        """``view`` and its best-connected registered neighbours."""
+        links = self.connections[view] * model.registered
+        links[view] = 0
+        neighbours = [
+            int(v) for v in np.argsort(-links, kind="stable")[: self.options.local_neighbours] if links[v] > 0
+        ]
+        return [view, *neighbours]
+
+    # -- the whole loop --
+
+    def run(self, available: np.ndarray, progress: Callable[[int], None] | None = None) -> Model | None:
+        """Grow one model over the ``available`` images; None when no initial pair qualifies."""
+        model = self.new_model()
+        if not self.seed(model, available):
+            return None
+        last_global = int(model.registered.sum())
+        if progress:
+            progress(2)
+        while True:
+            registered_any = False
+            for view in self.next_images(model, available):
+                if not self.register(model, view):
+                    continue
+                registered_any = True
+                self.triangulate(model)
+                count = int(model.registered.sum())
+                # the focal length and distortion are free from the third image on (two views cannot fix them)
+                self.adjust(model, self.local_window(model, view), count >= 3)
+                self.filter(model)
+                if count >= (1 + self.options.global_growth) * last_global:
+                    self.adjust(model, None, True)
+                    self.filter(model)
+                    self.triangulate(model, retry=True)
+                    last_global = count
+                if progress:
+                    progress(1)
+                break  # the ranking changes with every new image
+            if not registered_any:
+                break
+        self.adjust(model, None, True)
+        self.filter(model)
+        self.triangulate(model, retry=True)
+        self.adjust(model, None, True)
+        self.filter(model)
+        return model

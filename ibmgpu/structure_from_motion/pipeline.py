@@ -1,0 +1,325 @@
+"""``ibmgpu.sfm``: photographs -> :class:`Reconstruction`, the stages of this package in order.
+
+images -> features (SIFT, RootSIFT) -> pairs to match -> descriptor matching (kernel) -> geometric verification
+(F RANSAC) -> tracks (union-find) -> incremental reconstruction with bundle adjustment -> merged model.
+
+Camera groups: the images of one size share one camera (focal, principal point, k1, k2), as photos from one
+camera do; images of another size get their own. The focal length of a group comes from ``focal`` (given: held
+fixed), else from the EXIF of its photos (a prior, refined by bundle adjustment), else from a prior of
+:data:`FOCAL_PRIOR` times the longer side (refined); which one is said in ``Reconstruction.focal_source``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from ..camera import Camera
+from ..errors import InputError
+from ..io.images import folder_images, read_mask, read_rgb
+from ..pipelines import DEFAULT_EXECUTION, Execution, bar
+from ..views import check_number
+from .features import exif_focal_pixels, extract_features
+from .incremental import Incremental, IncrementalOptions, Model, axis_angle, project, rotation_matrix
+from .matching import match_pair, plan_pairs
+from .reconstruction import Observations, Reconstruction
+from .tracks import build_tracks, verify_pair
+
+Order = Literal["ring", "video", "unordered"]
+
+FOCAL_PRIOR = 1.2  # focal prior / longer image side without EXIF (COLMAP's default prior, a ~45 degree view)
+MIN_FEATURES = 50  # an image with fewer keypoints cannot register (PnP needs 15 inliers among its matches)
+VERIFY_THRESHOLD = 1.5  # pixels (Sampson distance) per 1000 pixels of image diagonal, at least 1.5 px
+MIN_PAIR_INLIERS = 20  # verified matches a pair needs to enter the view graph
+
+
+def _load(images, masks) -> tuple[list[str], list[np.ndarray], list[Path | None], list[np.ndarray] | None]:
+    """Names, RGB arrays, paths (None for arrays) and masks of the ``images`` argument (a folder, paths or arrays)."""
+    if isinstance(images, str | Path):
+        folder = Path(images)
+        paths = folder_images(folder)
+        if not paths:
+            raise InputError(f"no images (.png, .jpg, ...) in {folder}")
+    elif isinstance(images, Sequence) and images and all(isinstance(p, str | Path) for p in images):
+        paths = [Path(p) for p in images]
+    else:
+        paths = None
+    if paths is not None:
+        names = [p.name for p in paths]
+        arrays = [read_rgb(p) for p in paths]
+    else:
+        if not isinstance(images, Sequence):
+            raise InputError(
+                "images must be a folder, a list of image paths or a list of (H, W, 3) arrays, "
+                f"got {type(images).__name__}"
+            )
+        arrays = [np.asarray(a) for a in images]
+        for index, array in enumerate(arrays):
+            if array.dtype != np.uint8 or array.ndim != 3 or array.shape[2] != 3:
+                raise InputError(
+                    f"images[{index}] must be an (H, W, 3) uint8 RGB array, got {array.dtype} {array.shape}"
+                )
+        names = [f"image{index:04d}.png" for index in range(len(arrays))]
+        paths = [None] * len(arrays)
+    if len(arrays) < 2:
+        raise InputError(f"structure from motion needs at least 2 images, got {len(arrays)}")
+    if len(set(names)) != len(names):
+        raise InputError("two images have the same file name; give every image its own name")
+    mask_arrays = None
+    if masks is not None:
+        if isinstance(masks, str | Path):
+            folder = Path(masks)
+            mask_arrays = []
+            for name in names:
+                candidates = [folder / name, *sorted(folder.glob(Path(name).stem + ".*"))]
+                found = next((c for c in candidates if c.is_file()), None)
+                if found is None:
+                    raise InputError(f"no mask for {name} in {folder} (same file name, any image format)")
+                mask_arrays.append(read_mask(found))
+        else:
+            mask_arrays = [np.asarray(m, bool) for m in masks]
+        for name, array, mask in zip(names, arrays, mask_arrays, strict=True):
+            if mask.shape != array.shape[:2]:
+                raise InputError(
+                    f"the mask of {name} is {mask.shape[1]}x{mask.shape[0]}, "
+                    f"the image {array.shape[1]}x{array.shape[0]}"
+                )
+    return names, arrays, paths, mask_arrays
+
+
+def _camera_groups(arrays, paths, focal, log) -> tuple[np.ndarray, np.ndarray, list[str], bool]:
+    """Intrinsics (C, 5), each image's group (V,), the focal source of each group, whether the focal is fixed."""
+    sizes = [(a.shape[1], a.shape[0]) for a in arrays]
+    distinct = sorted(set(sizes), key=sizes.index)
+    group = np.array([distinct.index(s) for s in sizes])
+    intrinsics, sources = [], []
+    for index, (width, height) in enumerate(distinct):
+        members = np.flatnonzero(group == index)
+        if focal is not None:
+            f, source = float(focal), f"given ({focal:g} px, held fixed)"
+        else:
+            exif = [exif_focal_pixels(paths[m], width, height) for m in members if paths[m] is not None]
+            exif = [value for value in exif if value]
+            if exif:
+                f, source = float(np.median(exif)), f"exif ({np.median(exif):.1f} px, refined by bundle adjustment)"
+            else:
+                f = FOCAL_PRIOR * max(width, height)
+                source = f"prior {FOCAL_PRIOR} x longer side ({f:.1f} px, refined by bundle adjustment)"
+        intrinsics.append([f, (width - 1) / 2, (height - 1) / 2, 0.0, 0.0])
+        sources.append(source)
+        log(f"camera {index} ({width}x{height}, {len(members)} images): focal {source}")
+    if len(distinct) > 1:
+        log(f"images of {len(distinct)} sizes: one camera per size")
+    return np.array(intrinsics), group, sources, focal is not None
+
+
+def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: bool, execution: Execution):
+    """The ``adjust(model, free_views, intrinsics_free)`` callback of :class:`Incremental`: bundle adjustment of
+    the model's observations; ``free_views`` None adjusts every pose but the first registered (the gauge)."""
+    from .bundle import BundleProblem, bundle_adjust
+
+    def adjust(model: Model, free_views, intrinsics_free: bool) -> None:
+        rows = np.flatnonzero(model.observation_mask(tracks))
+        if len(rows) == 0:
+            return
+        views = np.flatnonzero(model.registered)
+        if free_views is None:
+            fixed = [model.order[0]] if model.order else [int(views[0])]
+            # the scale gauge: the second image's distance to the first stays (two poses fixed would also fix it,
+            # but the relative pose of the seed is the least certain; see bundle.py)
+            fixed_poses = np.isin(views, fixed)
+        else:
+            fixed_poses = ~np.isin(views, free_views)
+        point_ids = np.unique(tracks.track[rows])
+        view_slot = np.full(len(model.registered), -1)
+        view_slot[views] = np.arange(len(views))
+        point_slot = np.full(tracks.count, -1)
+        point_slot[point_ids] = np.arange(len(point_ids))
+        free = ("f", "k1", "k2") if intrinsics_free and not fixed_focal else (("k1", "k2") if intrinsics_free else ())
+        problem = BundleProblem(
+            poses=model.poses[views],
+            intrinsics=model.intrinsics,
+            points=model.points[point_ids],
+            pose_index=view_slot[tracks.image[rows]].astype(np.int32),
+            intrinsic_index=model.group[tracks.image[rows]].astype(np.int32),
+            point_index=point_slot[tracks.track[rows]].astype(np.int32),
+            pixels=pixels[rows],
+        )
+        result = bundle_adjust(
+            problem,
+            loss="huber",
+            loss_scale=options.loss_scale,
+            fixed_poses=np.flatnonzero(fixed_poses),
+            free_intrinsics=free,
+            backend=execution.backend,
+            device=execution.device,
+        )
+        model.poses[views] = result.poses
+        model.intrinsics[:] = result.intrinsics
+        model.points[point_ids] = result.points
+
+    return adjust
+
+
+def sfm(
+    images,
+    *,
+    focal: float | None = None,
+    masks=None,
+    order: Order = "unordered",
+    options: IncrementalOptions | None = None,
+    execution: Execution = DEFAULT_EXECUTION,
+) -> Reconstruction:
+    """Cameras and sparse points from uncalibrated photographs (structure from motion).
+
+    Args:
+        images: a folder of images, a list of image paths, or a list of (H, W, 3) uint8 RGB arrays.
+        focal: the focal length in pixels of every image (held fixed); None: EXIF, else a prior, refined.
+        masks: a folder of masks (same names) or a list of (H, W) bool; features are taken on the object only.
+        order: how the images were taken: "ring" (a closed loop in order), "video" (a sequence), "unordered".
+        options: :class:`IncrementalOptions`.
+        execution: backend, device, progress bars and the log of the choices.
+
+    Returns:
+        The :class:`Reconstruction`; images that could not be registered have ``cameras[i] = None`` and a reason
+        in ``unregistered``.
+
+    Raises:
+        InputError: fewer than two images, unreadable or inconsistent input, or no pair of images that overlaps.
+    """
+    log = execution.log
+    options = options or IncrementalOptions()
+    if focal is not None:
+        focal = check_number(focal, "focal", above=0, unit="(pixels)")
+    if order not in ("ring", "video", "unordered"):
+        raise InputError(f"order must be one of ring, video, unordered, got {order!r}")
+    names, arrays, paths, mask_arrays = _load(images, masks)
+    n_views = len(arrays)
+    intrinsics, group, sources, fixed_focal = _camera_groups(arrays, paths, focal, log)
+    choices: dict[str, object] = {"order": order}
+
+    progress = bar(execution.progress, "features", "image", n_views)
+    features, contrast = extract_features(arrays, mask_arrays, progress=progress.update if progress else None)
+    if progress:
+        progress.close()
+    choices["contrast_threshold"] = contrast
+    counts = [len(f) for f in features]
+    log(
+        f"features: SIFT contrast threshold {contrast} (chosen from the images), "
+        f"{int(np.median(counts))} per image (median)"
+    )
+    unregistered: dict[str, str] = {}
+    usable = np.array([c >= MIN_FEATURES for c in counts])
+    for v in np.flatnonzero(~usable):
+        unregistered[names[v]] = f"only {counts[v]} features (at least {MIN_FEATURES} needed)"
+        log(f"warning: {names[v]} has only {counts[v]} features; it is left out")
+
+    plan = plan_pairs([f.descriptors for f in features], order=order)
+    pairs = [(i, j) for i, j in plan.pairs if usable[i] and usable[j]]
+    choices["pairs"] = plan.scheme
+    log(f"pairs: {plan.scheme}; {len(pairs)} pairs to match")
+    diagonal = max(float(np.hypot(a.shape[0], a.shape[1])) for a in arrays)
+    threshold = max(VERIFY_THRESHOLD, VERIFY_THRESHOLD * diagonal / 1000)
+    choices["verification_threshold_px"] = round(threshold, 3)
+    verified = []
+    progress = bar(execution.progress, "matching", "pair", len(pairs))
+    for i, j in pairs:
+        matches = match_pair(
+            features[i].descriptors, features[j].descriptors, backend=execution.backend, device=execution.device
+        )
+        pair = verify_pair(
+            i, j, features[i].pixels, features[j].pixels, matches, threshold=threshold, min_inliers=MIN_PAIR_INLIERS
+        )
+        if pair is not None:
+            verified.append(pair)
+        if progress:
+            progress.update()
+    if progress:
+        progress.close()
+    log(
+        f"verified pairs: {len(verified)} of {len(pairs)} "
+        f"(F RANSAC at {threshold:.2f} px, >= {MIN_PAIR_INLIERS} inliers)"
+    )
+    if not verified:
+        raise InputError("no two images overlap (no pair has enough verified matches): are these photos of one object?")
+    linked = np.zeros(n_views, bool)
+    for pair in verified:
+        linked[[pair.i, pair.j]] = True
+    for v in np.flatnonzero(usable & ~linked):
+        unregistered[names[v]] = "no verified matches with any other image (no overlap)"
+        log(f"warning: {names[v]} shares no verified matches with any other image; it is left out")
+
+    tracks = build_tracks(verified, counts)
+    log(f"tracks: {tracks.count} (seen in 2 or more images)")
+    keypoints = [f.pixels for f in features]
+    mapper = Incremental(keypoints, tracks, verified, intrinsics, group, options, adjust=None, log=log)
+    mapper.adjust = _bundle_adjuster(tracks, mapper.pixels, options, fixed_focal, execution)
+    available = usable & linked
+    progress = bar(execution.progress, "registration", "image", int(available.sum()))
+    model = mapper.run(available, progress.update if progress else None)
+    if progress:
+        progress.close()
+    if model is None:
+        raise InputError("no pair of images qualifies as the initial pair (too few matches or too little parallax)")
+    for v in np.flatnonzero(available & ~model.registered):
+        unregistered[names[v]] = "could not be registered (too few 2D-3D matches with the model)"
+        log(f"warning: {names[v]} could not be registered")
+    choices["focal_px"] = [round(float(f), 3) for f in model.intrinsics[:, 0]]
+    return _result(names, arrays, features, tracks, mapper.pixels, model, unregistered, "; ".join(sources), choices)
+
+
+def _result(
+    names, arrays, features, tracks, pixels, model: Model, unregistered, focal_source, choices
+) -> Reconstruction:
+    rows = np.flatnonzero(model.observation_mask(tracks))
+    point_ids = np.unique(tracks.track[rows])
+    slot = np.full(tracks.count, -1)
+    slot[point_ids] = np.arange(len(point_ids))
+    observations = Observations(
+        slot[tracks.track[rows]].astype(np.int64), tracks.image[rows], tracks.feature[rows], pixels[rows]
+    )
+    colours = np.zeros((len(point_ids), 3))
+    np.add.at(
+        colours,
+        observations.point,
+        np.array(
+            [features[v].colors[f] for v, f in zip(observations.image, observations.feature, strict=True)], np.float64
+        ).reshape(-1, 3),
+    )
+    colours /= np.maximum(np.bincount(observations.point, minlength=len(point_ids)), 1)[:, None]
+    cameras, distortion = [], np.zeros((len(names), 2))
+    errors = np.full(len(names), np.nan)
+    for v, array in enumerate(arrays):
+        if not model.registered[v]:
+            cameras.append(None)
+            continue
+        intr = model.intrinsics[model.group[v]]
+        K = np.array([[intr[0], 0, intr[1]], [0, intr[0], intr[2]], [0, 0, 1.0]])
+        cameras.append(
+            Camera(K, rotation_matrix(model.poses[v, :3]), model.poses[v, 3:], array.shape[1], array.shape[0])
+        )
+        distortion[v] = intr[3:5]
+        mine = observations.image == v
+        if mine.any():
+            projected, _ = project(model.poses[v], intr, model.points[point_ids[observations.point[mine]]])
+            errors[v] = float(np.mean(np.linalg.norm(projected - observations.pixel[mine], axis=1)))
+    return Reconstruction(
+        names,
+        [(a.shape[1], a.shape[0]) for a in arrays],
+        cameras,
+        distortion,
+        [f.pixels for f in features],
+        model.points[point_ids].copy(),
+        np.clip(np.rint(colours), 0, 255).astype(np.uint8),
+        observations,
+        errors,
+        unregistered,
+        focal_source,
+        choices,
+    )
+
+
+__all__ = ["sfm", "axis_angle"]

@@ -1,0 +1,133 @@
+"""Geometric verification of matched pairs, the view graph, and tracks by union-find.
+
+A pair's matches are kept when the project's fundamental-matrix RANSAC (``ibmgpu.geometry.ransac``) finds at least
+``min_inliers`` of them consistent with one epipolar geometry; a homography RANSAC on the same matches measures
+how much of the pair a plane (or a pure rotation) explains, which the initial pair must avoid (COLMAP's H / F
+inlier ratio). The verified matches of all pairs are joined into tracks: connected components of the graph whose
+nodes are (image, keypoint) and whose edges are verified matches (union-find with path halving). A component that
+holds two keypoints of one image is inconsistent; it keeps the first keypoint of each image (by keypoint index)
+and drops the other ones.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import ransac
+
+
+@dataclass
+class VerifiedPair:
+    """Images ``i < j``; ``matches`` (K, 2) int64 keypoint indices (into i, into j) of the F inliers; ``F`` (3, 3)
+    with ``x_j^T F x_i = 0``; ``homography_share`` = H inliers / F inliers (near 1: too little parallax)."""
+
+    i: int
+    j: int
+    matches: np.ndarray
+    F: np.ndarray
+    homography_share: float
+
+
+def verify_pair(
+    i: int, j: int, x1: np.ndarray, x2: np.ndarray, matches: np.ndarray, *, threshold: float, min_inliers: int, seed=0
+) -> VerifiedPair | None:
+    """The F-consistent subset of ``matches`` between keypoints ``x1`` (K1, 2) and ``x2`` (K2, 2), or None when
+    fewer than ``min_inliers`` agree (or RANSAC finds no model)."""
+    if len(matches) < max(min_inliers, 8):
+        return None
+    a, b = x1[matches[:, 0]], x2[matches[:, 1]]
+    try:
+        fit = ransac("fundamental", a, b, threshold=threshold, seed=seed, max_iterations=2000, backend="numpy")
+    except InputError:
+        return None
+    inliers = fit.inliers
+    if inliers.sum() < min_inliers:
+        return None
+    try:
+        plane = ransac("homography", a, b, threshold=threshold, seed=seed, max_iterations=500, backend="numpy")
+        share = float(plane.inliers.sum() / inliers.sum())
+    except InputError:
+        share = 0.0
+    return VerifiedPair(i, j, matches[inliers], fit.model, share)
+
+
+class UnionFind:
+    """Disjoint sets over 0..n-1 (union by size, path halving)."""
+
+    def __init__(self, n: int):
+        self.parent = np.arange(n)
+        self.size = np.ones(n, np.int64)
+
+    def find(self, a: int) -> int:
+        parent = self.parent
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return int(a)
+
+    def union(self, a: int, b: int) -> None:
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return
+        if self.size[ra] < self.size[rb]:
+            ra, rb = rb, ra
+        self.parent[rb] = ra
+        self.size[ra] += self.size[rb]
+
+    def roots(self) -> np.ndarray:
+        return np.array([self.find(a) for a in range(len(self.parent))])
+
+
+@dataclass
+class Tracks:
+    """T tracks as parallel arrays of their O observations (sorted by track).
+
+    Attributes:
+        track: (O,) int64 track id in 0..T-1; image: (O,) int64; feature: (O,) int64 keypoint index in that image.
+        count: T.
+    """
+
+    track: np.ndarray
+    image: np.ndarray
+    feature: np.ndarray
+    count: int
+
+    def of_image(self, image: int) -> tuple[np.ndarray, np.ndarray]:
+        """(track ids, keypoint indices) of the tracks that image ``image`` observes."""
+        where = self.image == image
+        return self.track[where], self.feature[where]
+
+
+def build_tracks(pairs: Sequence[VerifiedPair], keypoint_counts: Sequence[int]) -> Tracks:
+    """Tracks from verified matches; components with at most one image are dropped."""
+    offsets = np.concatenate([[0], np.cumsum(keypoint_counts)])
+    sets = UnionFind(int(offsets[-1]))
+    for pair in pairs:
+        for a, b in pair.matches:
+            sets.union(int(offsets[pair.i] + a), int(offsets[pair.j] + b))
+    used = (
+        np.unique(
+            np.concatenate(
+                [np.concatenate([offsets[p.i] + p.matches[:, 0], offsets[p.j] + p.matches[:, 1]]) for p in pairs]
+            )
+        )
+        if pairs
+        else np.zeros(0, np.int64)
+    )
+    roots = np.array([sets.find(int(node)) for node in used], np.int64)
+    image = np.searchsorted(offsets, used, side="right") - 1
+    feature = used - offsets[image]
+    # one keypoint per image and track: the lowest keypoint index (``used`` is sorted, so the first occurrence)
+    order = np.lexsort((feature, image, roots))
+    roots, image, feature = roots[order], image[order], feature[order]
+    first = np.ones(len(roots), bool)
+    first[1:] = (roots[1:] != roots[:-1]) | (image[1:] != image[:-1])
+    roots, image, feature = roots[first], image[first], feature[first]
+    ids, track, views = np.unique(roots, return_inverse=True, return_counts=True)
+    keep = views[track] >= 2
+    kept_ids, track = np.unique(track[keep], return_inverse=True)
+    return Tracks(track.astype(np.int64), image[keep].astype(np.int64), feature[keep].astype(np.int64), len(kept_ids))
