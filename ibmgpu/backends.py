@@ -37,6 +37,12 @@ AUTO_ORDER: dict[str, tuple[str, ...]] = {
     "cpu": ("taichi", "warp", "numpy"),
     "cuda": ("warp", "taichi"),
 }
+# operations whose measured CPU order differs: descriptor matching is one matrix product, where the NumPy reference's
+# BLAS (float64 GEMM in tiles, 35-56 Mpairs/s on this 2-core VM) beats the brute-force kernels (22-45 Mpairs/s;
+# perf/results/matching-*-cpu.md)
+AUTO_ORDER_BY_OPERATION: dict[str, dict[str, tuple[str, ...]]] = {
+    "match_descriptors": {"cpu": ("numpy", "taichi", "warp")},
+}
 
 
 @dataclass(frozen=True)
@@ -166,7 +172,8 @@ def choose_backend(backend: str, device: str | Device, operation: str | None = N
     if backend != "auto":
         start_backend(backend, dev)
         return backend
-    for candidate in AUTO_ORDER[dev.kind]:
+    order = AUTO_ORDER_BY_OPERATION.get(operation or "", {}).get(dev.kind, AUTO_ORDER[dev.kind])
+    for candidate in order:
         try:
             start_backend(candidate, dev)
         except BackendUnavailableError:

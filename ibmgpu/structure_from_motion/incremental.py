@@ -226,6 +226,7 @@ class Incremental:
         model.poses[pair.i] = 0.0
         model.poses[pair.j] = np.concatenate([axis_angle(R), t])
         model.registered[[pair.i, pair.j]] = True
+        model.order = [pair.i, pair.j]
         added = self.triangulate(model)
         angles = self._angles(model, np.flatnonzero(model.triangulated))
         if added < 2 * options.pnp_min_inliers or np.median(angles) < options.seed_angle:
@@ -236,7 +237,6 @@ class Incremental:
         if model.triangulated.sum() < 2 * options.pnp_min_inliers:
             self._reset(model)
             return False
-        model.order = [pair.i, pair.j]
         return True
 
     def _reset(self, model: Model) -> None:

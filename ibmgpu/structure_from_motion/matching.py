@@ -75,7 +75,7 @@ def _check_magnitude(arrays: Sequence[np.ndarray], names: str) -> None:
 
 
 def _matcher(backend: str, device: str):
-    return backends.resolve("match_descriptors", backends.choose_backend(backend, device, "matching"), device)
+    return backends.resolve("match_descriptors", backends.choose_backend(backend, device, "match_descriptors"), device)
 
 
 def _ratio_and_mutual(match, descriptors1, descriptors2, ratio: float, mutual: bool) -> np.ndarray:

@@ -23,7 +23,7 @@ from ..io.images import folder_images, read_mask, read_rgb
 from ..pipelines import DEFAULT_EXECUTION, Execution, bar
 from ..views import check_number
 from .features import exif_focal_pixels, extract_features
-from .incremental import Incremental, IncrementalOptions, Model, axis_angle, project, rotation_matrix
+from .incremental import Incremental, IncrementalOptions, Model, project, rotation_matrix
 from .matching import match_pair, plan_pairs
 from .reconstruction import Observations, Reconstruction
 from .tracks import build_tracks, verify_pair
@@ -90,55 +90,31 @@ def _load(images, masks) -> tuple[list[str], list[np.ndarray], list[Path | None]
     return names, arrays, paths, mask_arrays
 
 
-def _camera_groups(arrays, paths, focal, log) -> tuple[np.ndarray, np.ndarray, list[str], bool]:
-    """Intrinsics (C, 5), each image's group (V,), the focal source of each group, whether the focal is fixed."""
-    sizes = [(a.shape[1], a.shape[0]) for a in arrays]
-    distinct = sorted(set(sizes), key=sizes.index)
-    group = np.array([distinct.index(s) for s in sizes])
-    intrinsics, sources = [], []
-    for index, (width, height) in enumerate(distinct):
-        members = np.flatnonzero(group == index)
-        if focal is not None:
-            f, source = float(focal), f"given ({focal:g} px, held fixed)"
-        else:
-            exif = [exif_focal_pixels(paths[m], width, height) for m in members if paths[m] is not None]
-            exif = [value for value in exif if value]
-            if exif:
-                f, source = float(np.median(exif)), f"exif ({np.median(exif):.1f} px, refined by bundle adjustment)"
-            else:
-                f = FOCAL_PRIOR * max(width, height)
-                source = f"prior {FOCAL_PRIOR} x longer side ({f:.1f} px, refined by bundle adjustment)"
-        intrinsics.append([f, (width - 1) / 2, (height - 1) / 2, 0.0, 0.0])
-        sources.append(source)
-        log(f"camera {index} ({width}x{height}, {len(members)} images): focal {source}")
-    if len(distinct) > 1:
-        log(f"images of {len(distinct)} sizes: one camera per size")
-    return np.array(intrinsics), group, sources, focal is not None
-
-
 def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: bool, execution: Execution):
-    """The ``adjust(model, free_views, intrinsics_free)`` callback of :class:`Incremental`: bundle adjustment of
-    the model's observations; ``free_views`` None adjusts every pose but the first registered (the gauge)."""
-    from .bundle import BundleProblem, bundle_adjust
+    """The ``adjust(model, window, intrinsics_free)`` callback of :class:`Incremental`: bundle adjustment of the
+    model. ``window`` None: global, every pose free but the first registered image's (the gauge; the scale is held
+    by the distance to the farthest camera, see :class:`~.bundle.Fixed`); else local: the poses of ``window`` and
+    the points they see are free, the other poses that see those points hold them in place."""
+    from .bundle import BundleProblem, Fixed, bundle_adjust
 
-    def adjust(model: Model, free_views, intrinsics_free: bool) -> None:
+    def adjust(model: Model, window, intrinsics_free: bool) -> None:
         rows = np.flatnonzero(model.observation_mask(tracks))
+        if window is not None:
+            seen = np.unique(tracks.track[rows[np.isin(tracks.image[rows], window)]])
+            rows = rows[np.isin(tracks.track[rows], seen)]
         if len(rows) == 0:
             return
         views = np.flatnonzero(model.registered)
-        if free_views is None:
-            fixed = [model.order[0]] if model.order else [int(views[0])]
-            # the scale gauge: the second image's distance to the first stays (two poses fixed would also fix it,
-            # but the relative pose of the seed is the least certain; see bundle.py)
-            fixed_poses = np.isin(views, fixed)
-        else:
-            fixed_poses = ~np.isin(views, free_views)
+        fixed = [model.order[0]] if window is None else [v for v in views if v not in window]
         point_ids = np.unique(tracks.track[rows])
         view_slot = np.full(len(model.registered), -1)
         view_slot[views] = np.arange(len(views))
         point_slot = np.full(tracks.count, -1)
         point_slot[point_ids] = np.arange(len(point_ids))
-        free = ("f", "k1", "k2") if intrinsics_free and not fixed_focal else (("k1", "k2") if intrinsics_free else ())
+        if not intrinsics_free:
+            held = ("f", "cx", "cy", "k1", "k2")
+        else:
+            held = ("f", "cx", "cy") if fixed_focal else ("cx", "cy")
         problem = BundleProblem(
             poses=model.poses[views],
             intrinsics=model.intrinsics,
@@ -152,8 +128,8 @@ def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: b
             problem,
             loss="huber",
             loss_scale=options.loss_scale,
-            fixed_poses=np.flatnonzero(fixed_poses),
-            free_intrinsics=free,
+            fix=Fixed(poses=tuple(int(view_slot[v]) for v in fixed), intrinsics=held),
+            max_iterations=50 if window is None else 20,
             backend=execution.backend,
             device=execution.device,
         )
@@ -162,6 +138,30 @@ def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: b
         model.points[point_ids] = result.points
 
     return adjust
+
+
+def _camera_prior(sizes, focal, exif_focals, log) -> tuple[np.ndarray, np.ndarray, str, bool]:
+    """Intrinsics (C, 5) of one camera per image size, each image's group (V,), the focal source, whether the focal
+    is held fixed; ``exif_focals``: per image the EXIF focal in pixels or None."""
+    distinct = sorted(set(sizes), key=sizes.index)
+    group = np.array([distinct.index(s) for s in sizes])
+    intrinsics, sources = [], []
+    for index, (width, height) in enumerate(distinct):
+        members = np.flatnonzero(group == index)
+        exif = [exif_focals[m] for m in members if exif_focals[m]]
+        if focal is not None:
+            f, source = float(focal), f"given ({focal:g} px, held fixed)"
+        elif exif:
+            f, source = float(np.median(exif)), f"exif ({np.median(exif):.1f} px, refined by bundle adjustment)"
+        else:
+            f = FOCAL_PRIOR * max(width, height)
+            source = f"prior {FOCAL_PRIOR} x longer side ({f:.1f} px, refined by bundle adjustment)"
+        intrinsics.append([f, (width - 1) / 2, (height - 1) / 2, 0.0, 0.0])
+        sources.append(source)
+        log(f"camera {index} ({width}x{height}, {len(members)} images): focal {source}")
+    if len(distinct) > 1:
+        log(f"images of {len(distinct)} sizes: one camera per size")
+    return np.array(intrinsics), group, "; ".join(sources), focal is not None
 
 
 def sfm(
@@ -191,56 +191,115 @@ def sfm(
         InputError: fewer than two images, unreadable or inconsistent input, or no pair of images that overlaps.
     """
     log = execution.log
-    options = options or IncrementalOptions()
-    if focal is not None:
-        focal = check_number(focal, "focal", above=0, unit="(pixels)")
     if order not in ("ring", "video", "unordered"):
         raise InputError(f"order must be one of ring, video, unordered, got {order!r}")
     names, arrays, paths, mask_arrays = _load(images, masks)
-    n_views = len(arrays)
-    intrinsics, group, sources, fixed_focal = _camera_groups(arrays, paths, focal, log)
-    choices: dict[str, object] = {"order": order}
+    sizes = [(a.shape[1], a.shape[0]) for a in arrays]
+    exif = [None if p is None else exif_focal_pixels(p, *size) for p, size in zip(paths, sizes, strict=True)]
 
-    progress = bar(execution.progress, "features", "image", n_views)
+    progress = bar(execution.progress, "features", "image", len(arrays))
     features, contrast = extract_features(arrays, mask_arrays, progress=progress.update if progress else None)
     if progress:
         progress.close()
-    choices["contrast_threshold"] = contrast
     counts = [len(f) for f in features]
     log(
         f"features: SIFT contrast threshold {contrast} (chosen from the images), "
         f"{int(np.median(counts))} per image (median)"
     )
+    plan = plan_pairs([f.descriptors for f in features], order=order)
+    usable = np.array([c >= MIN_FEATURES for c in counts])
+    pairs = [(i, j) for i, j in plan.pairs if usable[i] and usable[j]]
+    log(f"pairs: {plan.scheme}; {len(pairs)} pairs to match")
+    matches = {}
+    progress = bar(execution.progress, "matching", "pair", len(pairs))
+    for i, j in pairs:
+        matches[i, j] = match_pair(
+            features[i].descriptors, features[j].descriptors, backend=execution.backend, device=execution.device
+        )
+        if progress:
+            progress.update()
+    if progress:
+        progress.close()
+    return reconstruct_from_matches(
+        [f.pixels for f in features],
+        matches,
+        sizes,
+        names=names,
+        colors=[f.colors for f in features],
+        focal=focal,
+        exif_focals=exif,
+        options=options,
+        execution=execution,
+        choices={"order": order, "contrast_threshold": contrast, "pairs": plan.scheme},
+    )
+
+
+def reconstruct_from_matches(
+    keypoints: Sequence[np.ndarray],
+    matches: dict[tuple[int, int], np.ndarray],
+    image_sizes: Sequence[tuple[int, int]],
+    *,
+    names: Sequence[str] | None = None,
+    colors: Sequence[np.ndarray] | None = None,
+    focal: float | None = None,
+    exif_focals: Sequence[float | None] | None = None,
+    options: IncrementalOptions | None = None,
+    execution: Execution = DEFAULT_EXECUTION,
+    choices: dict | None = None,
+) -> Reconstruction:
+    """Structure from motion from matched keypoints on: verification, tracks, incremental reconstruction.
+
+    Args:
+        keypoints: V (K_i, 2) float64 keypoint pixels (pixel centres at integer coordinates).
+        matches: (i, j) with i < j -> (M, 2) int keypoint indices (into i, into j), putative (outliers allowed).
+        image_sizes: V (width, height).
+        names, colors: image names (default image0000.png, ...) and V (K_i, 3) uint8 keypoint colours (default grey).
+        focal, exif_focals, options, execution: as for :func:`sfm`.
+        choices: automatic choices made before (stored with the result).
+    """
+    log = execution.log
+    options = options or IncrementalOptions()
+    if focal is not None:
+        focal = check_number(focal, "focal", above=0, unit="(pixels)")
+    n_views = len(keypoints)
+    if n_views < 2:
+        raise InputError(f"structure from motion needs at least 2 images, got {n_views}")
+    if len(image_sizes) != n_views:
+        raise InputError(f"image_sizes has {len(image_sizes)} entries for {n_views} images")
+    names = list(names) if names is not None else [f"image{v:04d}.png" for v in range(n_views)]
+    if colors is None:
+        colors = [np.full((len(k), 3), 128, np.uint8) for k in keypoints]
+    sizes = [(int(w), int(h)) for w, h in image_sizes]
+    intrinsics, group, focal_source, fixed_focal = _camera_prior(
+        sizes, focal, exif_focals if exif_focals is not None else [None] * n_views, log
+    )
+    choices = dict(choices or {})
+    counts = [len(k) for k in keypoints]
     unregistered: dict[str, str] = {}
     usable = np.array([c >= MIN_FEATURES for c in counts])
     for v in np.flatnonzero(~usable):
         unregistered[names[v]] = f"only {counts[v]} features (at least {MIN_FEATURES} needed)"
         log(f"warning: {names[v]} has only {counts[v]} features; it is left out")
 
-    plan = plan_pairs([f.descriptors for f in features], order=order)
-    pairs = [(i, j) for i, j in plan.pairs if usable[i] and usable[j]]
-    choices["pairs"] = plan.scheme
-    log(f"pairs: {plan.scheme}; {len(pairs)} pairs to match")
-    diagonal = max(float(np.hypot(a.shape[0], a.shape[1])) for a in arrays)
+    diagonal = max(float(np.hypot(w, h)) for w, h in sizes)
     threshold = max(VERIFY_THRESHOLD, VERIFY_THRESHOLD * diagonal / 1000)
     choices["verification_threshold_px"] = round(threshold, 3)
     verified = []
-    progress = bar(execution.progress, "matching", "pair", len(pairs))
-    for i, j in pairs:
-        matches = match_pair(
-            features[i].descriptors, features[j].descriptors, backend=execution.backend, device=execution.device
-        )
-        pair = verify_pair(
-            i, j, features[i].pixels, features[j].pixels, matches, threshold=threshold, min_inliers=MIN_PAIR_INLIERS
-        )
-        if pair is not None:
-            verified.append(pair)
+    progress = bar(execution.progress, "verification", "pair", len(matches))
+    for (i, j), found in sorted(matches.items()):
+        if usable[i] and usable[j]:
+            found = np.asarray(found, np.int64).reshape(-1, 2)
+            pair = verify_pair(
+                i, j, keypoints[i], keypoints[j], found, threshold=threshold, min_inliers=MIN_PAIR_INLIERS
+            )
+            if pair is not None:
+                verified.append(pair)
         if progress:
             progress.update()
     if progress:
         progress.close()
     log(
-        f"verified pairs: {len(verified)} of {len(pairs)} "
+        f"verified pairs: {len(verified)} of {len(matches)} "
         f"(F RANSAC at {threshold:.2f} px, >= {MIN_PAIR_INLIERS} inliers)"
     )
     if not verified:
@@ -254,7 +313,6 @@ def sfm(
 
     tracks = build_tracks(verified, counts)
     log(f"tracks: {tracks.count} (seen in 2 or more images)")
-    keypoints = [f.pixels for f in features]
     mapper = Incremental(keypoints, tracks, verified, intrinsics, group, options, adjust=None, log=log)
     mapper.adjust = _bundle_adjuster(tracks, mapper.pixels, options, fixed_focal, execution)
     available = usable & linked
@@ -268,11 +326,11 @@ def sfm(
         unregistered[names[v]] = "could not be registered (too few 2D-3D matches with the model)"
         log(f"warning: {names[v]} could not be registered")
     choices["focal_px"] = [round(float(f), 3) for f in model.intrinsics[:, 0]]
-    return _result(names, arrays, features, tracks, mapper.pixels, model, unregistered, "; ".join(sources), choices)
+    return _result(names, sizes, keypoints, colors, tracks, mapper.pixels, model, unregistered, focal_source, choices)
 
 
 def _result(
-    names, arrays, features, tracks, pixels, model: Model, unregistered, focal_source, choices
+    names, sizes, keypoints, colors, tracks, pixels, model: Model, unregistered, focal_source, choices
 ) -> Reconstruction:
     rows = np.flatnonzero(model.observation_mask(tracks))
     point_ids = np.unique(tracks.track[rows])
@@ -286,21 +344,19 @@ def _result(
         colours,
         observations.point,
         np.array(
-            [features[v].colors[f] for v, f in zip(observations.image, observations.feature, strict=True)], np.float64
+            [colors[v][f] for v, f in zip(observations.image, observations.feature, strict=True)], np.float64
         ).reshape(-1, 3),
     )
     colours /= np.maximum(np.bincount(observations.point, minlength=len(point_ids)), 1)[:, None]
     cameras, distortion = [], np.zeros((len(names), 2))
     errors = np.full(len(names), np.nan)
-    for v, array in enumerate(arrays):
+    for v, (width, height) in enumerate(sizes):
         if not model.registered[v]:
             cameras.append(None)
             continue
         intr = model.intrinsics[model.group[v]]
         K = np.array([[intr[0], 0, intr[1]], [0, intr[0], intr[2]], [0, 0, 1.0]])
-        cameras.append(
-            Camera(K, rotation_matrix(model.poses[v, :3]), model.poses[v, 3:], array.shape[1], array.shape[0])
-        )
+        cameras.append(Camera(K, rotation_matrix(model.poses[v, :3]), model.poses[v, 3:], width, height))
         distortion[v] = intr[3:5]
         mine = observations.image == v
         if mine.any():
@@ -308,10 +364,10 @@ def _result(
             errors[v] = float(np.mean(np.linalg.norm(projected - observations.pixel[mine], axis=1)))
     return Reconstruction(
         names,
-        [(a.shape[1], a.shape[0]) for a in arrays],
+        sizes,
         cameras,
         distortion,
-        [f.pixels for f in features],
+        list(keypoints),
         model.points[point_ids].copy(),
         np.clip(np.rint(colours), 0, 255).astype(np.uint8),
         observations,
@@ -322,4 +378,4 @@ def _result(
     )
 
 
-__all__ = ["sfm", "axis_angle"]
+__all__ = ["reconstruct_from_matches", "sfm"]
