@@ -16,7 +16,15 @@ from . import backends
 from .errors import InputError
 from .kernels.contract import MODEL_KINDS, TRIANGULATION_METHODS
 from .kernels.numpy.geometry import model_errors
-from .projective import homogeneous, homography_dlt, normalising_transform, null_vector
+from .projective import (
+    homogeneous,
+    homography_dlt,
+    homography_dlt_batch,
+    normalising_transform,
+    normalising_transforms,
+    null_vector,
+    null_vectors,
+)
 from .views import as_array, check_choice, check_number
 
 Model = Literal["fundamental", "homography"]
@@ -78,8 +86,36 @@ def fundamental_8point(x1, x2) -> np.ndarray:
     return F / np.linalg.norm(F)
 
 
+def fundamental_8point_batch(x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fundamental_8point` for B samples of N >= 8 pairs at once, ``x1`` and ``x2`` (B, N, 2), in batched
+    NumPy (one SVD for the systems, one for rank 2): (B, 3, 3) F with ``|F| = 1`` and a (B,) mask, False where
+    :func:`fundamental_8point` would refuse the sample (coincident points, a rank-deficient system) or the result is
+    not finite; those rows of F are meaningless."""
+    x1, x2 = np.asarray(x1, np.float64), np.asarray(x2, np.float64)
+    T1, ok1 = normalising_transforms(x1)
+    T2, ok2 = normalising_transforms(x2)
+    a = homogeneous(x1) @ np.swapaxes(T1, -1, -2)
+    b = homogeneous(x2) @ np.swapaxes(T2, -1, -2)
+    A = np.einsum("...ni,...nj->...nij", b, a).reshape(*a.shape[:-1], 9)
+    f, ok = null_vectors(A, 9)
+    U, singular, Vt = np.linalg.svd(f.reshape(*f.shape[:-1], 3, 3))
+    singular[..., 2] = 0.0
+    F = np.swapaxes(T2, -1, -2) @ ((U * singular[..., None, :]) @ Vt) @ T1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        F = F / np.linalg.norm(F, axis=(-2, -1), keepdims=True)
+    ok &= ok1 & ok2 & np.all(np.isfinite(F), axis=(-2, -1))
+    return F, ok
+
+
 def _fit(model: Model, x1, x2) -> np.ndarray:
     return fundamental_8point(x1, x2) if model == "fundamental" else homography_dlt(x1, x2)
+
+
+def _fit_batch(model: Model, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """The non-degenerate models of B minimal samples (B, s, 2), in sample order: (M <= B, 3, 3)."""
+    fit = fundamental_8point_batch if model == "fundamental" else homography_dlt_batch
+    models, ok = fit(x1, x2)
+    return models[ok]
 
 
 @dataclass
@@ -127,17 +163,14 @@ def ransac(
     n = len(x1)
     best, best_key, needed, drawn = None, (-1, -np.inf), max_iterations, 0
     while drawn < min(needed, max_iterations):
-        models = []
-        for _ in range(min(batch, max_iterations - drawn)):
-            sample = rng.choice(n, size, replace=False)
-            try:
-                models.append(_fit(model, x1[sample], x2[sample]))
-            except ValueError:
-                pass  # a degenerate sample: drawn, not scored
-        drawn += min(batch, max_iterations - drawn)
-        if not models:
+        count = min(batch, max_iterations - drawn)
+        # the draws of the one-at-a-time loop (same stream for a seed, ~12 us each); the fits are batched
+        samples = np.stack([rng.choice(n, size, replace=False) for _ in range(count)])
+        models = _fit_batch(model, x1[samples], x2[samples])  # degenerate samples: drawn, not scored
+        drawn += count
+        if not len(models):
             continue
-        counts, costs = score(np.array(models), x1, x2, MODEL_KINDS[model], threshold)
+        counts, costs = score(models, x1, x2, MODEL_KINDS[model], threshold)
         i = int(np.lexsort((costs, -counts))[0])  # most inliers, then lowest cost
         if (counts[i], -costs[i]) > best_key:
             best, best_key = models[i], (int(counts[i]), -float(costs[i]))

@@ -219,3 +219,31 @@ def test_rectified_pair_has_equal_rows(rng):
     np.testing.assert_allclose(disparity, pair.left.K[0, 0] * np.linalg.norm(t) / depth, rtol=1e-6)
     with pytest.raises(ValueError, match="share a centre"):
         rectify_pair(left, Camera(K, R2, -R2 @ left.center, width=640, height=480))
+
+
+def test_batched_minimal_fits_equal_the_single_fits(rng):
+    from ibmgpu.geometry import fundamental_8point_batch
+    from ibmgpu.projective import homography_dlt, homography_dlt_batch
+
+    x1, x2, *_ = _two_views(rng, n=200, outliers=0.3)
+    for size, batch_fit, single_fit in (
+        (8, fundamental_8point_batch, fundamental_8point),
+        (4, homography_dlt_batch, homography_dlt),
+    ):
+        samples = np.stack([rng.choice(len(x1), size, replace=False) for _ in range(64)])
+        s1, s2 = x1[samples], x2[samples]
+        s1[3] = s1[3, :1]  # coincident points: refused by the single fit
+        s2[5, :, 1] = 2.0 * s2[5, :, 0] + 1.0  # collinear targets: a rank-deficient system
+        models, ok = batch_fit(s1, s2)
+        for i in range(len(samples)):
+            try:
+                single = single_fit(s1[i], s2[i])
+            except ValueError:
+                assert not ok[i]
+                continue
+            assert ok[i]
+            batched = models[i] / np.linalg.norm(models[i])
+            single = single / np.linalg.norm(single)
+            sign = np.sign(np.vdot(batched, single))
+            np.testing.assert_allclose(sign * batched, single, atol=1e-10, rtol=0)
+        assert not ok[3] and ok.sum() >= len(samples) - 2
