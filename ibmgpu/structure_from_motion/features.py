@@ -22,7 +22,7 @@ import numpy as np
 
 from ..errors import InputError
 
-CONTRAST_LADDER = (0.04, 0.02, 0.01, 0.005, 0.0025)  # OpenCV's default first, then halvings
+CONTRAST_LADDER = (0.04, 0.02, 0.01, 0.005, 0.0025, 0.00125)  # OpenCV's default first, then halvings
 FEATURES_PER_MEGAPIXEL = 6000  # the median image must keep this many (temple: 0.01, dino: 0.0025)
 OCTAVE_LAYERS = 3  # OpenCV's nOctaveLayers; a keypoint passes contrastThreshold c when response * 3 >= c
 MASK_MARGIN = 8  # pixels a mask is dilated by before it selects keypoints (a descriptor sees past the outline)

@@ -32,6 +32,8 @@ from ..geometry import essential_from_fundamental, recover_pose, triangulate_poi
 from ..optimize import levenberg_marquardt
 from .tracks import Tracks, VerifiedPair
 
+MIN_VIEWS_FOR_INTRINSICS = 4  # registered images before bundle adjustment refines the focal length and distortion
+
 
 @dataclass(frozen=True)
 class IncrementalOptions:
@@ -52,7 +54,7 @@ class IncrementalOptions:
     min_angle: float = 1.5
     seed_angle: float = 3.0
     max_homography_share: float = 0.8
-    pnp_min_inliers: int = 15
+    pnp_min_inliers: int = 12
     local_neighbours: int = 6
     global_growth: float = 0.25
     loss_scale: float = 2.0
@@ -408,11 +410,13 @@ class Incremental:
                 registered_any = True
                 self.triangulate(model)
                 count = int(model.registered.sum())
-                # the focal length and distortion are free from the third image on (two views cannot fix them)
-                self.adjust(model, self.local_window(model, view), count >= 3)
+                # local adjustment holds the intrinsics: a few views of a narrow lens trade the focal length for
+                # depth freely (seen on dinoSparseRing: 3150 -> 11900 px with 4 views); global ones refine them
+                # from MIN_VIEWS_FOR_INTRINSICS views on
+                self.adjust(model, self.local_window(model, view), False)
                 self.filter(model)
                 if count >= (1 + self.options.global_growth) * last_global:
-                    self.adjust(model, None, True)
+                    self.adjust(model, None, count >= MIN_VIEWS_FOR_INTRINSICS)
                     self.filter(model)
                     self.triangulate(model, retry=True)
                     last_global = count

@@ -33,7 +33,9 @@ Order = Literal["ring", "video", "unordered"]
 FOCAL_PRIOR = 1.2  # focal prior / longer image side without EXIF (COLMAP's default prior, a ~45 degree view)
 MIN_FEATURES = 50  # an image with fewer keypoints cannot register (PnP needs 15 inliers among its matches)
 VERIFY_THRESHOLD = 1.5  # pixels (Sampson distance) per 1000 pixels of image diagonal, at least 1.5 px
-MIN_PAIR_INLIERS = 20  # verified matches a pair needs to enter the view graph
+MAX_FOCAL_RESTARTS = 3  # new passes of the incremental reconstruction from a refined focal length
+FOCAL_RESTART_CHANGE = 0.02  # relative change of the focal length during a pass that calls for another
+MIN_PAIR_INLIERS = 15  # verified matches a pair needs to enter the view graph (COLMAP: 15)
 
 
 def _load(images, masks) -> tuple[list[str], list[np.ndarray], list[Path | None], list[np.ndarray] | None]:
@@ -316,10 +318,28 @@ def reconstruct_from_matches(
     mapper = Incremental(keypoints, tracks, verified, intrinsics, group, options, adjust=None, log=log)
     mapper.adjust = _bundle_adjuster(tracks, mapper.pixels, options, fixed_focal, execution)
     available = usable & linked
-    progress = bar(execution.progress, "registration", "image", int(available.sum()))
-    model = mapper.run(available, progress.update if progress else None)
-    if progress:
-        progress.close()
+    model = None
+    for attempt in range(1, MAX_FOCAL_RESTARTS + 2):
+        progress = bar(execution.progress, f"registration (pass {attempt})", "image", int(available.sum()))
+        found = mapper.run(available, progress.update if progress else None)
+        if progress:
+            progress.close()
+        if found is None:
+            break
+        if model is None or found.registered.sum() >= model.registered.sum():
+            model = found
+        prior, refined = mapper.initial_intrinsics[:, 0], found.intrinsics[:, 0]
+        change = np.max(np.abs(refined / prior - 1))
+        if fixed_focal or change <= FOCAL_RESTART_CHANGE or attempt > MAX_FOCAL_RESTARTS:
+            break
+        # a focal prior far off (a narrow lens: 3300 px for 640 px images) bends the first views' geometry; the
+        # model refines it, and a new pass from the refined focal registers what the first could not
+        log(
+            f"focal refined from {', '.join(f'{f:.1f}' for f in prior)} to {', '.join(f'{f:.1f}' for f in refined)} "
+            f"px ({found.registered.sum()} images registered): restarting the reconstruction from it"
+        )
+        mapper.initial_intrinsics = found.intrinsics.copy()
+        mapper.failed_seeds.clear()
     if model is None:
         raise InputError("no pair of images qualifies as the initial pair (too few matches or too little parallax)")
     for v in np.flatnonzero(available & ~model.registered):
