@@ -110,3 +110,54 @@ def test_fewer_than_two_images_is_an_error():
         ibmgpu.sfm([np.zeros((48, 64, 3), np.uint8)])
     with pytest.raises(InputError, match="at least 2 images"):
         reconstruct_from_matches([np.zeros((5, 2))], {}, [(64, 48)])
+
+
+# ---- real data: templeSparseRing through the sfm verb, then a hull on the scene it writes ---------------------------
+
+
+@pytest.fixture(scope="module")
+def temple_sfm(tmp_path_factory, shared_data):
+    """``ibmgpu sfm`` on the 16 temple photos (their folder holds other files too: a folder of links to them)."""
+    from ibmgpu.cli import main
+
+    photos = tmp_path_factory.mktemp("temple_photos")
+    for image in sorted((shared_data / "templeSparseRing").glob("*.png")):
+        (photos / image.name).symlink_to(image)
+    out = tmp_path_factory.mktemp("temple_sfm") / "scene"
+    assert main(["sfm", str(photos), "--out", str(out), "--quiet"]) == 0
+    return out, ibmgpu.load_scene(shared_data / "templeSparseRing")
+
+
+def test_sfm_registers_every_temple_view_next_to_the_calibration(temple_sfm):
+    """The given calibration is the truth; pycolmap 4.2.1 with defaults registers 13 of 16 here (issue 14)."""
+    out, given = temple_sfm
+    scene = ibmgpu.load_scene(out)
+    assert sorted(scene.names) == sorted(given.names)
+    by_name = dict(zip(scene.names, scene.cameras, strict=True))
+    alignment = align_cameras([by_name[name] for name in given.names], given.cameras)
+    summary = alignment.summary()
+    print("temple sfm against the calibration:", summary)
+    assert alignment.median_center_error < 0.01  # share of the ring radius
+    assert alignment.median_rotation_error_deg < 1.5
+    assert alignment.median_focal_error < 0.06
+    assert (out / "sparse" / "points.ply").is_file() and (out / "sfm.json").is_file()
+
+
+def test_hull_on_the_sfm_scene_agrees_with_the_calibrated_hull(temple_sfm):
+    """The issue's check: the hull from the SfM cameras, mapped back by the alignment, against the hull from the
+    given cameras (IoU >= 0.9 at 96^3). The SfM cameras are moved into the calibration's frame by the alignment and
+    carve the calibrated hull's grid (no resampling of one grid onto a rotated one)."""
+    from ibmgpu.pipelines import scene_hull
+    from ibmgpu.silhouettes import SilhouetteOptions
+
+    out, given = temple_sfm
+    scene = ibmgpu.load_scene(out)
+    order = [scene.names.index(name) for name in given.names]
+    ours = scene_hull(scene, resolution=96, silhouettes=SilhouetteOptions())
+    truth = scene_hull(given, resolution=96, silhouettes=SilhouetteOptions(), views=list(range(len(given))))
+    alignment = align_cameras([scene.cameras[i] for i in order], given.cameras)
+    mapped = ibmgpu.visual_hull(alignment.aligned, [ours.masks[i] for i in order], truth.volume.grid)
+    a, b = mapped.occupancy, truth.volume.occupancy
+    iou = (a & b).sum() / (a | b).sum()
+    print(f"hull IoU {iou:.3f} ({a.sum()} / {b.sum()} voxels)")
+    assert iou >= 0.9

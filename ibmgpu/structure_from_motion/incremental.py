@@ -22,6 +22,7 @@ the similarity that maps one's points onto the other's (Umeyama inside RANSAC).
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -33,6 +34,15 @@ from ..optimize import levenberg_marquardt
 from .tracks import Tracks, VerifiedPair
 
 MIN_VIEWS_FOR_INTRINSICS = 4  # registered images before bundle adjustment refines the focal length and distortion
+MIN_VIEWS_FOR_PRINCIPAL_POINT = 8  # registered images before the final adjustment refines the principal point too
+# the intrinsic parameters a bundle adjustment refines (names of ``bundle.INTRINSIC_NAMES``)
+HELD: tuple[str, ...] = ()
+FOCAL = ("f",)
+PRINCIPAL = ("f", "cx", "cy")
+DISTORTION = ("k1", "k2")
+# radial distortion is kept only where it explains the residuals: the mean reprojection error must fall by this share
+# (free k1, k2 on undistorted photos trade against the focal length: Middlebury's temple 1.0 % -> 1.6 % focal error)
+DISTORTION_GAIN = 0.1
 
 
 @dataclass(frozen=True)
@@ -152,7 +162,7 @@ class Incremental:
         self.tracks = tracks
         self.pairs = sorted(pairs, key=lambda p: -len(p.matches))
         self.options = options
-        self.adjust = adjust  # bundle adjustment: (model, free poses or None for all, intrinsics free?) -> None
+        self.adjust = adjust  # bundle adjustment: (model, free images or None for all, free intrinsics) -> None
         self.log = log
         self.free_intrinsics = free_intrinsics
         n_views = len(keypoints)
@@ -167,6 +177,7 @@ class Incremental:
         for pair in pairs:
             self.connections[pair.i, pair.j] = self.connections[pair.j, pair.i] = len(pair.matches)
         self.failed_seeds: set[tuple[int, int]] = set()
+        self.distortion_kept = False
 
     # -- the model's state --
 
@@ -234,7 +245,7 @@ class Incremental:
         if added < 2 * options.pnp_min_inliers or np.median(angles) < options.seed_angle:
             self._reset(model)
             return False
-        self.adjust(model, None, False)
+        self.adjust(model, None, HELD)
         self.filter(model)
         if model.triangulated.sum() < 2 * options.pnp_min_inliers:
             self._reset(model)
@@ -413,10 +424,10 @@ class Incremental:
                 # local adjustment holds the intrinsics: a few views of a narrow lens trade the focal length for
                 # depth freely (seen on dinoSparseRing: 3150 -> 11900 px with 4 views); global ones refine them
                 # from MIN_VIEWS_FOR_INTRINSICS views on
-                self.adjust(model, self.local_window(model, view), False)
+                self.adjust(model, self.local_window(model, view), HELD)
                 self.filter(model)
                 if count >= (1 + self.options.global_growth) * last_global:
-                    self.adjust(model, None, count >= MIN_VIEWS_FOR_INTRINSICS)
+                    self.adjust(model, None, FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD)
                     self.filter(model)
                     self.triangulate(model, retry=True)
                     last_global = count
@@ -425,9 +436,35 @@ class Incremental:
                 break  # the ranking changes with every new image
             if not registered_any:
                 break
-        self.adjust(model, None, True)
+        count = int(model.registered.sum())
+        lens = FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD
+        self.adjust(model, None, lens)
         self.filter(model)
         self.triangulate(model, retry=True)
-        self.adjust(model, None, True)
+        # the principal point last, where enough views surround the scene to fix it (Middlebury's temple: 17 px off
+        # the image centre, 0.64 degrees of every camera's rotation)
+        lens = PRINCIPAL if count >= MIN_VIEWS_FOR_PRINCIPAL_POINT else lens
+        self.adjust(model, None, lens)
         self.filter(model)
+        if lens != HELD:
+            model = self.with_distortion_if_it_pays(model, lens)
         return model
+
+    def mean_error(self, model: Model) -> float:
+        """Mean reprojection error (pixels) of the model's observations."""
+        return float(np.mean(self.errors(model, np.flatnonzero(model.observation_mask(self.tracks)))[0]))
+
+    def with_distortion_if_it_pays(self, model: Model, lens: tuple[str, ...]) -> Model:
+        """The model adjusted with k1, k2 free too when that lowers the mean reprojection error by
+        :data:`DISTORTION_GAIN`, else the model as it is (the choice is logged)."""
+        trial = copy.deepcopy(model)
+        self.adjust(trial, None, lens + DISTORTION)
+        before, after = self.mean_error(model), self.mean_error(trial)
+        kept = after < (1 - DISTORTION_GAIN) * before
+        self.log(
+            f"radial distortion: mean error {before:.3f} px without, {after:.3f} px with k1, k2 "
+            f"({', '.join(f'{k:.4g}' for k in trial.intrinsics[0, 3:5])}): {'kept' if kept else 'not kept'} "
+            f"(kept when it gains {DISTORTION_GAIN:.0%})"
+        )
+        self.distortion_kept = kept
+        return trial if kept else model

@@ -93,13 +93,13 @@ def _load(images, masks) -> tuple[list[str], list[np.ndarray], list[Path | None]
 
 
 def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: bool, execution: Execution):
-    """The ``adjust(model, window, intrinsics_free)`` callback of :class:`Incremental`: bundle adjustment of the
+    """The ``adjust(model, window, free_intrinsics)`` callback of :class:`Incremental`: bundle adjustment of the
     model. ``window`` None: global, every pose free but the first registered image's (the gauge; the scale is held
     by the distance to the farthest camera, see :class:`~.bundle.Fixed`); else local: the poses of ``window`` and
     the points they see are free, the other poses that see those points hold them in place."""
-    from .bundle import BundleProblem, Fixed, bundle_adjust
+    from .bundle import INTRINSIC_NAMES, BundleProblem, Fixed, bundle_adjust
 
-    def adjust(model: Model, window, intrinsics_free: bool) -> None:
+    def adjust(model: Model, window, free_intrinsics: tuple[str, ...]) -> None:
         rows = np.flatnonzero(model.observation_mask(tracks))
         if window is not None:
             seen = np.unique(tracks.track[rows[np.isin(tracks.image[rows], window)]])
@@ -113,10 +113,7 @@ def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: b
         view_slot[views] = np.arange(len(views))
         point_slot = np.full(tracks.count, -1)
         point_slot[point_ids] = np.arange(len(point_ids))
-        if not intrinsics_free:
-            held = ("f", "cx", "cy", "k1", "k2")
-        else:
-            held = ("f", "cx", "cy") if fixed_focal else ("cx", "cy")
+        held = tuple(name for name in INTRINSIC_NAMES if name not in free_intrinsics or (fixed_focal and name == "f"))
         problem = BundleProblem(
             poses=model.poses[views],
             intrinsics=model.intrinsics,
@@ -346,6 +343,7 @@ def reconstruct_from_matches(
         unregistered[names[v]] = "could not be registered (too few 2D-3D matches with the model)"
         log(f"warning: {names[v]} could not be registered")
     choices["focal_px"] = [round(float(f), 3) for f in model.intrinsics[:, 0]]
+    choices["radial_distortion"] = "estimated (k1, k2)" if mapper.distortion_kept else "none (did not lower the error)"
     return _result(names, sizes, keypoints, colors, tracks, mapper.pixels, model, unregistered, focal_source, choices)
 
 
