@@ -42,6 +42,9 @@ TOLERANCES: dict[tuple[str, str], dict[str, float]] = {
     # models, triangulated points ~1 world unit after 10 Gauss-Newton steps
     ("sampson_cost", "float64"): {"atol": 0.0, "rtol": 1e-9},
     ("points", "float64"): {"atol": 1e-9, "rtol": 0.0},
+    # bundle adjustment's residuals (pixels) and Jacobians (pixels per radian / world unit / intrinsic unit, up to
+    # ~1e3) in float64, the same formulas in another order: seen 2.3e-13 absolute, 1.3e-13 relative
+    ("reprojection_jacobian", "float64"): {"atol": 1e-9, "rtol": 1e-10},
     # descriptor matching's squared distances sum (q_k - t_k)^2 in float32: at most (D + 2) roundings of 6e-8
     # relative each, 7.8e-6 for D = 128 (typically sqrt(D) of them); the float64 reference is ~1e-14 relative
     ("squared_distance", "float32"): {"atol": 0.0, "rtol": 1e-5},
