@@ -222,10 +222,13 @@ def bench_bundle(
     ``median_s`` is the time per iteration (a residual + Jacobian evaluation and its solves; scipy: total time per
     Jacobian evaluation ``njev``), ``first_call_s`` the whole first run (kernel compile included); ``extra`` holds
     the iterations, the median total time to the optimum and the final cost. Work: observations per iteration.
-    Both run with the first pose fixed and the scale free (scipy cannot anchor it), from the same start.
+    Both start from the same perturbed poses and points with the first pose fixed; ours holds the scale by its
+    default anchor, scipy leaves it free (it cannot anchor it): the optimum's cost is the same (the scale is a
+    symmetry), and ``tests/test_bundle.py`` checks the optima agree.
     """
     names = (["numpy"] if device == "cpu" else []) + harness.runnable_backends(device)
-    fix = Fixed(poses=(0,), scale_anchor=None)
+    fix = Fixed()
+    scipy_fix = Fixed(poses=(0,), scale_anchor=None)
     timings = []
     for n_cameras, n_points in sizes:
         ring = ring_problem(np.random.default_rng(0), n_cameras=n_cameras, n_points=n_points)
@@ -253,7 +256,7 @@ def bench_bundle(
                 flush=True,
             )
         if with_scipy and device == "cpu":
-            runs = [scipy_bundle_adjust(ring.start, fix, loss, 2.0) for _ in range(max(1, repeats - 1))]
+            runs = [scipy_bundle_adjust(ring.start, scipy_fix, loss, 2.0) for _ in range(max(1, repeats - 1))]
             seconds = [run[4] for run in runs]
             result = runs[-1][3]
             extra = {

@@ -230,6 +230,22 @@ def test_solver_on_each_backend_matches_numpy(backend_device):
           f"{reference.time_per_iteration_s * 1e3:.1f}")  # fmt: skip
 
 
+def test_dense_and_sparse_solves_agree(monkeypatch):
+    """The reduced camera system three ways: dense products + dense Cholesky (this problem's default), sparse
+    products + dense Cholesky, sparse products + sparse LU: the same optimum."""
+    from ibmgpu.structure_from_motion import bundle
+
+    ring = ring_problem(np.random.default_rng(8), n_cameras=6, n_points=80)
+    results = [bundle_adjust(ring.start, backend="numpy", **TIGHT)]
+    monkeypatch.setattr(bundle, "DENSE_FILL", 2.0)  # never dense
+    results.append(bundle_adjust(ring.start, backend="numpy", **TIGHT))
+    monkeypatch.setattr(bundle, "DENSE_CAMERA_LIMIT", 0)  # spsolve
+    results.append(bundle_adjust(ring.start, backend="numpy", **TIGHT))
+    for result in results[1:]:
+        np.testing.assert_allclose(result.final_cost, results[0].final_cost, rtol=1e-12)
+        np.testing.assert_allclose(result.points, results[0].points, atol=1e-8)
+
+
 def test_observations_behind_a_camera_are_left_out():
     ring = _noise_free(seed=7)
     problem = ring.truth

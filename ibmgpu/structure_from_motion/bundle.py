@@ -16,10 +16,11 @@ Each iteration, in order (the loop is :func:`bundle_adjust`):
    Cauchy too);
 3. the damped normal equations ``(H + mu D) delta = -g``, ``D = diag(H)`` (Marquardt's scaling, floored at
    ``MIN_DIAGONAL``), are reduced to the camera block (free pose and intrinsic parameters) by the Schur complement:
-   the points' 3 x 3 blocks are inverted in a batch, ``S = U - W V^-1 W^T`` is accumulated sparsely (scipy.sparse)
-   and solved by dense Cholesky up to ``DENSE_CAMERA_LIMIT`` unknowns (a few hundred cameras: S is dense when
-   intrinsics are shared), by sparse LU (``scipy.sparse.linalg.spsolve``) beyond; the points follow by
-   back-substitution;
+   the points' 3 x 3 blocks are inverted in a batch, ``S = U - W V^-1 W^T`` is accumulated from sparse blocks
+   (``np.bincount`` over a structure found once; W V^-1 W^T by chunked dense products when W is dense, as with
+   shared intrinsics and long tracks, else by a scipy.sparse product) and solved by dense Cholesky up to
+   ``DENSE_CAMERA_LIMIT`` unknowns (a few hundred cameras: S is dense when intrinsics are shared), by sparse LU
+   (``scipy.sparse.linalg.spsolve``) beyond; the points follow by back-substitution;
 4. the step is kept when the cost drops, with Nielsen's update of ``mu`` from the gain ratio (actual over
    predicted decrease); otherwise ``mu`` grows and the step is solved again. A step that puts any observation used
    in the cost behind its camera (depth <= 0) is rejected.
@@ -57,6 +58,9 @@ from ..views import check_callback, check_choice, check_number
 INTRINSIC_NAMES = ("f", "cx", "cy", "k1", "k2")  # the columns of an intrinsics row
 LOSSES = ("huber", "cauchy", "squared")
 DENSE_CAMERA_LIMIT = 3000  # reduced camera systems with up to this many unknowns are solved by dense Cholesky
+DENSE_FILL = 0.25  # W V^-1 W^T by dense products when W has at least this fill (and at most DENSE_W_ENTRIES)
+DENSE_W_ENTRIES = 1 << 24  # 128 MiB of float64
+CHUNK_ENTRIES = 1 << 20  # entries of W per dense product (8 MiB)
 MIN_DIAGONAL = 1.0e-6  # Marquardt's scaling D = max(diag(H), MIN_DIAGONAL): a parameter no residual sees stays put
 MAX_REJECTIONS = 12  # consecutive rejected steps (mu grows by 2, 4, 8, ... each) before giving up on a decrease
 # bytes of working memory per observation: the kernel's residuals and Jacobians, the weighted camera blocks
@@ -370,14 +374,15 @@ class _System:
             weights=np.einsum("oki,ok->oi", J_point[observed], r[observed]).ravel(),
             minlength=3 * n_p,
         )
-        blocks = np.einsum("oki,okj->oij", J_camera, J_camera)[layout.u_pairs]
+        J_camera_t = J_camera.transpose(0, 2, 1)
+        blocks = (J_camera_t @ J_camera)[layout.u_pairs]
         self.u_data = np.bincount(layout.u_slot, weights=blocks, minlength=len(layout.u_keys))
         self.V = np.bincount(
             (9 * point[:, None] + np.arange(9)).ravel(),
-            weights=np.einsum("oki,okj->oij", J_point[observed], J_point[observed]).reshape(-1),
+            weights=(J_point[observed].transpose(0, 2, 1) @ J_point[observed]).reshape(-1),
             minlength=9 * n_p,
         ).reshape(n_p, 3, 3)
-        cross = np.einsum("oki,okj->oij", J_camera, J_point)[layout.w_entries]  # (entries, 3)
+        cross = (J_camera_t @ J_point)[layout.w_entries]  # (entries, 3)
         self.w_blocks = np.stack(
             [np.bincount(layout.w_slot, weights=cross[:, k], minlength=len(layout.w_point)) for k in range(3)], axis=1
         )
@@ -390,6 +395,18 @@ class _System:
         self.W = scipy.sparse.csr_matrix(
             (self.w_blocks.ravel(), layout.w_indices, layout.w_indptr), shape=(n_c, 3 * n_p)
         )
+        rows, cols = layout.u_keys // max(n_c, 1), layout.u_keys % max(n_c, 1)
+        self.U = scipy.sparse.csr_matrix((self.u_data, (rows, cols)), shape=(n_c, n_c))
+        # W V^-1 W^T: dense BLAS over chunks of W when W is dense enough (shared intrinsics, long tracks) and fits,
+        # else a sparse product; S is dense (and U with it) for the dense Cholesky of up to DENSE_CAMERA_LIMIT
+        self.dense = n_c <= DENSE_CAMERA_LIMIT
+        self.dense_chunks = None
+        if self.dense:
+            self.U = self.U.toarray()
+            if self.W.nnz >= DENSE_FILL * n_c * 3 * n_p and n_c * 3 * n_p <= DENSE_W_ENTRIES:
+                W = self.W.toarray().reshape(n_c, n_p, 3).transpose(1, 0, 2)  # (n_p, n_c, 3)
+                step = max(1, CHUNK_ENTRIES // (3 * max(n_c, 1)))
+                self.dense_chunks = [(first, W[first : first + step].copy()) for first in range(0, n_p, step)]
 
     @property
     def gradient(self) -> np.ndarray:
@@ -402,22 +419,24 @@ class _System:
         n_c, n_p = layout.n_camera, layout.n_points
         V = self.V + mu * np.einsum("pi,ij->pij", self.D_point, np.eye(3))
         V_inverse = np.linalg.inv(V) if n_p else V
-        Y = scipy.sparse.csr_matrix(
-            (np.einsum("nk,nkl->nl", self.w_blocks, V_inverse[layout.w_point]).ravel(), self.W.indices, self.W.indptr),
-            shape=self.W.shape,
-        )  # W V^-1
-        rhs = -self.g_camera + Y @ self.g_point
-        reduction = Y @ self.W.T
-        rows, cols = layout.u_keys // max(n_c, 1), layout.u_keys % max(n_c, 1)
-        U = scipy.sparse.csr_matrix((self.u_data, (rows, cols)), shape=(n_c, n_c))
-        S = U + scipy.sparse.diags(mu * self.D_camera) - reduction
+        rhs = -self.g_camera + self.W @ np.einsum("pij,pj->pi", V_inverse, self.g_point.reshape(n_p, 3)).ravel()
+        S = self.U + np.diag(mu * self.D_camera) if self.dense else self.U + scipy.sparse.diags(mu * self.D_camera)
+        if self.dense_chunks is not None:  # W V^-1 W^T by BLAS over chunks of points (each (chunk, n_c, 3))
+            for first, chunk in self.dense_chunks:
+                reduced = chunk @ V_inverse[first : first + len(chunk)]
+                S -= np.tensordot(reduced, chunk, axes=([0, 2], [0, 2]))
+        else:  # sparse: Y = W V^-1 on W's structure, then Y W^T
+            reduced = np.einsum("nk,nkl->nl", self.w_blocks, V_inverse[layout.w_point]).ravel()
+            Y = scipy.sparse.csr_matrix((reduced, self.W.indices, self.W.indptr), shape=self.W.shape)
+            S = S - Y @ self.W.T
         try:
             if n_c == 0:
                 step_camera = np.zeros(0)
             elif n_c <= DENSE_CAMERA_LIMIT:
-                step_camera = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S.toarray()), rhs)
+                S = S if self.dense else S.toarray()
+                step_camera = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, overwrite_a=True), rhs)
             else:
-                step_camera = scipy.sparse.linalg.spsolve(S.tocsc(), rhs)
+                step_camera = scipy.sparse.linalg.spsolve(scipy.sparse.csc_matrix(S), rhs)
         except (np.linalg.LinAlgError, ValueError):
             return None
         if not np.all(np.isfinite(step_camera)):
