@@ -38,11 +38,10 @@ MIN_VIEWS_FOR_PRINCIPAL_POINT = 8  # registered images before the final adjustme
 # the intrinsic parameters a bundle adjustment refines (names of ``bundle.INTRINSIC_NAMES``)
 HELD: tuple[str, ...] = ()
 FOCAL = ("f",)
-PRINCIPAL = ("f", "cx", "cy")
+PRINCIPAL_POINT = ("cx", "cy")
 DISTORTION = ("k1", "k2")
-# radial distortion is kept only where it explains the residuals: the mean reprojection error must fall by this share
-# (free k1, k2 on undistorted photos trade against the focal length: Middlebury's temple 1.0 % -> 1.6 % focal error)
-DISTORTION_GAIN = 0.1
+# the principal point and distortion are kept free only where the information criterion prefers them (free k1, k2 on
+# undistorted photos trade against the focal length: Middlebury's temple 1.0 % -> 1.6 % focal error)
 
 
 @dataclass(frozen=True)
@@ -441,30 +440,38 @@ class Incremental:
         self.adjust(model, None, lens)
         self.filter(model)
         self.triangulate(model, retry=True)
-        # the principal point last, where enough views surround the scene to fix it (Middlebury's temple: 17 px off
-        # the image centre, 0.64 degrees of every camera's rotation)
-        lens = PRINCIPAL if count >= MIN_VIEWS_FOR_PRINCIPAL_POINT else lens
-        self.adjust(model, None, lens)
-        self.filter(model)
+        # the principal point and the radial distortion last, each kept only where it explains the residuals: free,
+        # they trade against the rotations and the focal length (a ring at one elevation leaves the principal point's
+        # height to the pitch: 19 px and 1.4 degrees on a synthetic ring), yet Middlebury's temple has its principal
+        # point 17 px off the image centre (0.64 degrees of every rotation)
         if lens != HELD:
-            model = self.with_distortion_if_it_pays(model, lens)
+            if count >= MIN_VIEWS_FOR_PRINCIPAL_POINT:
+                model, lens = self.refined_if_it_pays(model, lens, PRINCIPAL_POINT, "principal point")
+            model, lens = self.refined_if_it_pays(model, lens, DISTORTION, "radial distortion k1, k2")
+            self.distortion_kept = "k1" in lens
         return model
 
-    def mean_error(self, model: Model) -> float:
-        """Mean reprojection error (pixels) of the model's observations."""
-        return float(np.mean(self.errors(model, np.flatnonzero(model.observation_mask(self.tracks)))[0]))
+    def squared_errors(self, model: Model) -> np.ndarray:
+        """Squared reprojection errors (pixels^2) of the model's observations."""
+        return self.errors(model, np.flatnonzero(model.observation_mask(self.tracks)))[0] ** 2
 
-    def with_distortion_if_it_pays(self, model: Model, lens: tuple[str, ...]) -> Model:
-        """The model adjusted with k1, k2 free too when that lowers the mean reprojection error by
-        :data:`DISTORTION_GAIN`, else the model as it is (the choice is logged)."""
+    def refined_if_it_pays(
+        self, model: Model, lens: tuple[str, ...], extra: tuple[str, ...], what: str
+    ) -> tuple[Model, tuple[str, ...]]:
+        """The model adjusted with the intrinsics ``extra`` free too, and the free intrinsics, when the Bayesian
+        information criterion prefers it: the sum of squared errors must fall by more than ``ln(n)`` noise variances
+        per parameter added (n observations, the variance from the held model's residuals); else the model as it is.
+        The choice is logged."""
         trial = copy.deepcopy(model)
-        self.adjust(trial, None, lens + DISTORTION)
-        before, after = self.mean_error(model), self.mean_error(trial)
-        kept = after < (1 - DISTORTION_GAIN) * before
+        self.adjust(trial, None, lens + extra)
+        held, refined = self.squared_errors(model), self.squared_errors(trial)
+        n = len(held)
+        variance = held.sum() / max(2 * n - 6 * int(model.registered.sum()) - 3 * int(model.triangulated.sum()), 1)
+        gain = (held.sum() - refined.sum()) / variance
+        needed = len(extra) * model.intrinsics.shape[0] * np.log(2 * n)
+        kept = gain > needed
         self.log(
-            f"radial distortion: mean error {before:.3f} px without, {after:.3f} px with k1, k2 "
-            f"({', '.join(f'{k:.4g}' for k in trial.intrinsics[0, 3:5])}): {'kept' if kept else 'not kept'} "
-            f"(kept when it gains {DISTORTION_GAIN:.0%})"
+            f"{what}: squared error falls by {gain:.1f} noise variances when refined ({needed:.1f} needed, the "
+            f"information criterion): {'refined' if kept else 'held'}"
         )
-        self.distortion_kept = kept
-        return trial if kept else model
+        return (trial, lens + extra) if kept else (model, lens)
