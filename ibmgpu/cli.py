@@ -457,6 +457,14 @@ def cmd_sfm(args: argparse.Namespace) -> int:
     if not paths:
         raise InputError(f"no images (.png, .jpg, ...) in {args.images}")
     out = check_output_folder(args.out, overwrite=args.overwrite)
+    inputs = {"the images": Path(args.images), **({"the masks": Path(args.masks)} if args.masks else {})}
+    for what, folder in inputs.items():  # the output folder is written anew: refuse before any work
+        if folder.resolve().is_relative_to(out.resolve()) or out.resolve() == folder.resolve():
+            raise InputError(f"--out {out} holds {what} ({folder}), and is written anew: choose another --out")
+    if args.masks and not Path(args.masks).is_dir():
+        raise InputError(f"--masks {args.masks}: the folder does not exist")
+    if args.focal is not None and not 1 <= args.focal <= 1e6:
+        raise InputError(f"--focal must be a focal length in pixels in 1..1e6, got {args.focal:g}")
     options = IncrementalOptions(**options_from(args, IncrementalOptions))
     result = sfm(
         paths, focal=args.focal, masks=args.masks, order=args.order, options=options, execution=execution(args)
@@ -465,7 +473,8 @@ def cmd_sfm(args: argparse.Namespace) -> int:
     errors = result.reprojection_error[result.registered]
     print(
         f"registered {len(result.registered)} of {len(result.names)} images, {len(result.points)} points, "
-        f"mean reprojection error {np.nanmean(errors):.3f} px; focal {result.focal_source}"
+        f"mean reprojection error {np.nanmean(errors):.3f} px; focal {result.choices['focal_px']} px "
+        f"(from: {result.focal_source})"
     )
     print(f"wrote {out} (sparse/ COLMAP model, sparse/points.ply, images/, sfm.json)")
     return 0

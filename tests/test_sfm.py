@@ -161,3 +161,23 @@ def test_hull_on_the_sfm_scene_agrees_with_the_calibrated_hull(temple_sfm):
     iou = (a & b).sum() / (a | b).sum()
     print(f"hull IoU {iou:.3f} ({a.sum()} / {b.sum()} voxels)")
     assert iou >= 0.9
+
+
+def test_the_sfm_verb_refuses_bad_input_before_any_work(tmp_path, capsys):
+    from ibmgpu.cli import main
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for index in range(2):
+        (photos / f"p{index}.png").write_bytes(b"")  # never read: each refusal comes first
+    out = tmp_path / "scene"
+    masks = out / "masks"
+    masks.mkdir(parents=True)
+    assert main(["sfm", str(photos), "--masks", str(masks), "--out", str(out), "--overwrite"]) == 2
+    assert "holds the masks" in capsys.readouterr().err
+    assert masks.is_dir()  # the user's masks are still there
+    assert main(["sfm", str(photos), "--out", str(tmp_path / "new"), "--max-error", "-1"]) == 2
+    assert "max_error" in capsys.readouterr().err
+    assert main(["sfm", str(photos), "--out", str(tmp_path / "new"), "--focal", "1e30"]) == 2
+    assert "--focal" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()

@@ -68,6 +68,18 @@ class IncrementalOptions:
     global_growth: float = 0.25
     loss_scale: float = 2.0
 
+    def __post_init__(self):
+        from ..views import check_number
+
+        check_number(self.max_error, "max_error", above=0, at_most=100, unit="(pixels)")
+        check_number(self.min_angle, "min_angle", at_least=0, below=60, unit="(degrees)")
+        check_number(self.seed_angle, "seed_angle", at_least=0, below=60, unit="(degrees)")
+        check_number(self.max_homography_share, "max_homography_share", above=0, at_most=1)
+        check_number(self.pnp_min_inliers, "pnp_min_inliers", at_least=4, whole=True)
+        check_number(self.local_neighbours, "local_neighbours", at_least=0, whole=True)
+        check_number(self.global_growth, "global_growth", above=0)
+        check_number(self.loss_scale, "loss_scale", above=0, unit="(pixels)")
+
 
 # ---- camera model (RADIAL, ibmgpu's pixel convention) ---------------------------------------------------------
 

@@ -259,7 +259,7 @@ def reconstruct_from_matches(
     log = execution.log
     options = options or IncrementalOptions()
     if focal is not None:
-        focal = check_number(focal, "focal", above=0, unit="(pixels)")
+        focal = check_number(focal, "focal", at_least=1, at_most=1e6, unit="(pixels)")
     n_views = len(keypoints)
     if n_views < 2:
         raise InputError(f"structure from motion needs at least 2 images, got {n_views}")
