@@ -31,7 +31,7 @@ import numpy as np
 
 from ..geometry import essential_from_fundamental, recover_pose, triangulate_points
 from ..optimize import levenberg_marquardt
-from .tracks import Tracks, VerifiedPair
+from .tracks import Tracks, VerifiedPair, homography_share
 
 MIN_VIEWS_FOR_INTRINSICS = 4  # registered images before bundle adjustment refines the focal length and distortion
 MIN_VIEWS_FOR_PRINCIPAL_POINT = 8  # registered images before the final adjustment refines the principal point too
@@ -167,7 +167,7 @@ class Incremental:
         *,
         adjust: Callable,
         log: Callable[[str], None] = print,
-        free_intrinsics: tuple[str, ...] = ("f", "k1", "k2"),
+        verify_threshold: float = 1.5,
     ):
         self.keypoints = keypoints
         self.tracks = tracks
@@ -175,7 +175,7 @@ class Incremental:
         self.options = options
         self.adjust = adjust  # bundle adjustment: (model, free images or None for all, free intrinsics) -> None
         self.log = log
-        self.free_intrinsics = free_intrinsics
+        self.verify_threshold = verify_threshold  # pixels, the verification's: for the homography of a seed
         n_views = len(keypoints)
         self.initial_intrinsics = np.array(intrinsics, np.float64)
         self.group = np.asarray(group, np.int64)
@@ -226,7 +226,10 @@ class Incremental:
             key = (pair.i, pair.j)
             if key in self.failed_seeds or not (available[pair.i] and available[pair.j]):
                 continue
-            if len(pair.matches) < 2 * options.pnp_min_inliers or pair.homography_share > options.max_homography_share:
+            if len(pair.matches) < 2 * options.pnp_min_inliers:
+                continue
+            x1, x2 = self.keypoints[pair.i], self.keypoints[pair.j]
+            if homography_share(pair, x1, x2, threshold=self.verify_threshold) > options.max_homography_share:
                 continue
             if self._try_seed(model, pair):
                 self.log(

@@ -86,8 +86,11 @@ def _ratio_and_mutual(match, descriptors1, descriptors2, ratio: float, mutual: b
     queries = np.flatnonzero(keep)
     nearest = indices[queries, 0].astype(np.int64)
     if mutual and len(queries):
-        back, _ = match(descriptors2, descriptors1)
-        agree = back[nearest, 0] == queries
+        # only the train descriptors some query chose need their own nearest (a third of them on SIFT pairs): the
+        # reverse pass matches those rows alone
+        chosen, slot = np.unique(nearest, return_inverse=True)
+        back, _ = match(np.ascontiguousarray(descriptors2[chosen]), descriptors1)
+        agree = back[slot, 0] == queries
         queries, nearest = queries[agree], nearest[agree]
     return np.stack([queries.astype(np.int64), nearest], axis=1).reshape(-1, 2)
 

@@ -23,13 +23,14 @@ from ..geometry import ransac
 @dataclass
 class VerifiedPair:
     """Images ``i < j``; ``matches`` (K, 2) int64 keypoint indices (into i, into j) of the F inliers; ``F`` (3, 3)
-    with ``x_j^T F x_i = 0``; ``homography_share`` = H inliers / F inliers (near 1: too little parallax)."""
+    with ``x_j^T F x_i = 0``; ``homography_share`` = H inliers / F inliers (near 1: too little parallax), None until
+    :func:`homography_share` computes it."""
 
     i: int
     j: int
     matches: np.ndarray
     F: np.ndarray
-    homography_share: float
+    homography_share: float | None = None
 
 
 def verify_pair(
@@ -47,12 +48,20 @@ def verify_pair(
     inliers = fit.inliers
     if inliers.sum() < min_inliers:
         return None
-    try:
-        plane = ransac("homography", a, b, threshold=threshold, seed=seed, max_iterations=500, backend="numpy")
-        share = float(plane.inliers.sum() / inliers.sum())
-    except InputError:
-        share = 0.0
-    return VerifiedPair(i, j, matches[inliers], fit.model, share)
+    return VerifiedPair(i, j, matches[inliers], fit.model)
+
+
+def homography_share(pair: VerifiedPair, x1: np.ndarray, x2: np.ndarray, *, threshold: float, seed=0) -> float:
+    """H inliers / F inliers of a verified pair (computed once, kept in ``pair.homography_share``); only candidate
+    initial pairs need it."""
+    if pair.homography_share is None:
+        a, b = x1[pair.matches[:, 0]], x2[pair.matches[:, 1]]
+        try:
+            plane = ransac("homography", a, b, threshold=threshold, seed=seed, max_iterations=500, backend="numpy")
+            pair.homography_share = float(plane.inliers.sum() / len(pair.matches))
+        except InputError:
+            pair.homography_share = 0.0
+    return pair.homography_share
 
 
 class UnionFind:
