@@ -301,3 +301,12 @@ def test_images_without_descriptors_are_left_out_of_retrieval(rng):
 def test_pair_selection_refuses_bad_input(descriptors, options, message):
     with pytest.raises(InputError, match=message):
         plan_pairs(descriptors, **options)
+
+
+def test_exhaustive_pairs_stop_at_the_work_budget(rng):
+    """Few images with many descriptors are matched by the sparse plan once all pairs exceed the budget."""
+    descriptors = [rng.random((50, 8), dtype=np.float32) for _ in range(6)]
+    everything = plan_pairs(descriptors, exhaustive_work=15 * 50 * 50)
+    assert len(everything.pairs) == 15 and everything.scheme.startswith("exhaustive")
+    sparse = plan_pairs(descriptors, exhaustive_work=15 * 50 * 50 - 1, retrieved=2)
+    assert not sparse.scheme.startswith("exhaustive") and len(sparse.pairs) < 15

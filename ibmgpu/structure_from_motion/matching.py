@@ -30,6 +30,10 @@ ORDERS = ("ring", "video", "unordered")
 # and 10 retrieved images per image could give there (N (5 + 10) = 600, fewer after the overlap of the two), and
 # no pair is missed; below that size a vocabulary from a few images' descriptors retrieves poorly anyway.
 EXHAUSTIVE_UP_TO = 40
+# ... and only while their descriptor pairs stay under this: at the CPU's 35-55 Mpairs/s about 40 s of matching
+# (templeSparseRing: 120 pairs x 2300^2 = 0.6e9 is matched exhaustively; the Oxford dinosaur's 630 x 3300^2 = 6.9e9 is
+# not)
+EXHAUSTIVE_WORK = 2.0e9
 NEIGHBOURS = 5  # images after each one in capture order (COLMAP's sequential matcher overlaps 10)
 RETRIEVED = 10  # most similar images per image by the global descriptor
 VOCABULARY_WORDS = 64  # k-means words of the VLAD vocabulary (D x 64 values per image: 8192 floats for SIFT)
@@ -220,6 +224,7 @@ def plan_pairs(
     *,
     order: Order = "unordered",
     exhaustive_up_to: int = EXHAUSTIVE_UP_TO,
+    exhaustive_work: float = EXHAUSTIVE_WORK,
     neighbours: int = NEIGHBOURS,
     retrieved: int = RETRIEVED,
     seed: int = 0,
@@ -230,7 +235,8 @@ def plan_pairs(
         descriptors: N (K_i, D) descriptor arrays, one per image in capture order, the same D.
         order: "video" (consecutive frames overlap), "ring" (also the last and the first: a closed loop around
             the object) or "unordered" (no order to use).
-        exhaustive_up_to: every pair when N is at most this.
+        exhaustive_up_to: every pair when N is at most this ...
+        exhaustive_work: ... and all pairs together hold at most this many descriptor pairs (sum of K_i K_j).
         neighbours: for "video" and "ring", each image is paired with the next ``neighbours`` in capture order.
         retrieved: each image is paired with its ``retrieved`` most similar images by VLAD (module docstring).
         seed: of the vocabulary's samples and k-means start.
@@ -253,11 +259,16 @@ def plan_pairs(
         raise InputError(f"pair selection needs at least 2 images' descriptors, got {len(descriptors)}")
     checked = [check_descriptors(descriptors[0], "descriptors[0]")]
     checked += [check_descriptors(d, f"descriptors[{i}]", checked[0].shape[1]) for i, d in enumerate(descriptors)][1:]
+    exhaustive_work = check_number(exhaustive_work, "exhaustive_work", at_least=0, unit="(descriptor pairs)")
     n = len(checked)
-    if n <= exhaustive_up_to:
+    counts = np.array([len(d) for d in checked], np.float64)
+    work = (counts.sum() ** 2 - np.sum(counts**2)) / 2  # sum over i < j of K_i K_j
+    if n <= exhaustive_up_to and work <= exhaustive_work:
         pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
         return PairPlan(
-            pairs, f"exhaustive: all {len(pairs)} pairs of {n} images (N <= exhaustive_up_to = {exhaustive_up_to})"
+            pairs,
+            f"exhaustive: all {len(pairs)} pairs of {n} images (N <= {exhaustive_up_to}, "
+            f"{work:.2g} <= {exhaustive_work:.2g} descriptor pairs)",
         )
     sequential = order != "unordered" and neighbours > 0
     if not (sequential or retrieved > 0):
@@ -281,6 +292,7 @@ def select_pairs(
     *,
     order: Order = "unordered",
     exhaustive_up_to: int = EXHAUSTIVE_UP_TO,
+    exhaustive_work: float = EXHAUSTIVE_WORK,
     neighbours: int = NEIGHBOURS,
     retrieved: int = RETRIEVED,
     seed: int = 0,
@@ -290,6 +302,7 @@ def select_pairs(
         descriptors,
         order=order,
         exhaustive_up_to=exhaustive_up_to,
+        exhaustive_work=exhaustive_work,
         neighbours=neighbours,
         retrieved=retrieved,
         seed=seed,
