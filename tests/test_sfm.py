@@ -181,3 +181,69 @@ def test_the_sfm_verb_refuses_bad_input_before_any_work(tmp_path, capsys):
     assert main(["sfm", str(photos), "--out", str(tmp_path / "new"), "--focal", "1e30"]) == 2
     assert "--focal" in capsys.readouterr().err
     assert not (tmp_path / "new").exists()
+
+
+def test_two_partial_models_merge_by_the_similarity_of_their_shared_points(rng):
+    """Two models of overlapping halves of a ring, the second in a frame moved by a random similarity, merge into
+    the true cameras (the merge alone: both models are built from the truth)."""
+    from ibmgpu.geometry import fundamental_from_projections
+    from ibmgpu.structure_from_motion.alignment import Similarity
+    from ibmgpu.structure_from_motion.incremental import Incremental, IncrementalOptions, axis_angle
+    from ibmgpu.structure_from_motion.tracks import VerifiedPair, build_tracks
+
+    cameras, points, keypoints, matches = synthetic_matches(rng, distractors=0)
+    pairs = [
+        VerifiedPair(i, j, found, fundamental_from_projections(cameras[i].P, cameras[j].P))
+        for (i, j), found in matches.items()
+    ]
+    tracks = build_tracks(pairs, [len(k) for k in keypoints])
+    intrinsics = np.array([[FOCAL, (WIDTH - 1) / 2, (HEIGHT - 1) / 2, 0.0, 0.0]])
+    mapper = Incremental(
+        [k for k in keypoints], tracks, pairs, intrinsics, np.zeros(len(cameras), np.int64), IncrementalOptions(),
+        adjust=lambda *_: None, log=lambda _: None,
+    )  # fmt: skip
+    # each track's true point: the keypoint of its first observation back-projected is where the truth put it
+    truth = np.zeros((tracks.count, 3))
+    for view, camera in enumerate(cameras):
+        pixels, _ = camera.project(points)
+        rows = np.flatnonzero(tracks.image == view)
+        nearest = np.argmin(np.linalg.norm(pixels[None] - mapper.pixels[rows][:, None], axis=2), axis=1)
+        truth[tracks.track[rows]] = points[nearest]
+    moved = Similarity(2.5, random_rotation(rng), rng.normal(size=3))
+
+    def model_of(views, similarity=None):
+        model = mapper.new_model()
+        for view in views:
+            R, t = cameras[view].R, cameras[view].t
+            if similarity is not None:  # the camera in the moved frame: X' = s Q X + c
+                R, t = (
+                    R @ similarity.rotation.T,
+                    similarity.scale * t - R @ similarity.rotation.T @ similarity.translation,
+                )
+            model.poses[view] = np.concatenate([axis_angle(R), t])
+        model.registered[list(views)] = True
+        model.order = list(views)
+        seen = np.bincount(tracks.track[model.registered[tracks.image]], minlength=tracks.count) >= 2
+        model.triangulated = seen
+        model.points = truth if similarity is None else similarity.apply(truth)
+        return model
+
+    first, second = model_of(range(0, 8)), model_of(range(5, 12), moved)
+    merged = mapper.merge(first, second)
+    assert merged is not None and merged.registered.all()
+    from ibmgpu.structure_from_motion.pipeline import _result
+
+    result = _result(
+        [f"{v}" for v in range(len(cameras))], [(WIDTH, HEIGHT)] * len(cameras), keypoints,
+        [np.zeros((len(k), 3), np.uint8) for k in keypoints], tracks, mapper.pixels, merged, {}, "", {},
+    )  # fmt: skip
+    alignment = align_cameras(result.cameras, cameras)
+    assert alignment.max_center_error < 1e-9
+    assert alignment.max_rotation_error_deg < 1e-7
+
+
+def random_rotation(rng) -> np.ndarray:
+    """A random rotation matrix."""
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))
+    return q if np.linalg.det(q) > 0 else -q

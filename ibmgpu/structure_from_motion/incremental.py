@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from ..geometry import essential_from_fundamental, recover_pose, triangulate_points
 from ..optimize import levenberg_marquardt
 from .tracks import Tracks, VerifiedPair, homography_share
@@ -37,6 +38,10 @@ MIN_VIEWS_FOR_INTRINSICS = 4  # registered images before bundle adjustment refin
 MIN_VIEWS_FOR_PRINCIPAL_POINT = 8  # registered images before the final adjustment refines the principal point too
 # the intrinsic parameters a bundle adjustment refines (names of ``bundle.INTRINSIC_NAMES``)
 HELD: tuple[str, ...] = ()
+MAX_PARTIAL_MODELS = 3  # further models grown from the images a model left, each merged into it
+MIN_SHARED_POINTS = 12  # points two models must share (and agree on) to be merged
+MERGE_RANSAC_ITERATIONS = 500  # similarity hypotheses from 3 shared points
+MERGE_TOLERANCE = 0.02  # a shared point agrees within this share of the model's median point spread
 FOCAL = ("f",)
 PRINCIPAL_POINT = ("cx", "cy")
 DISTORTION = ("k1", "k2")
@@ -420,13 +425,37 @@ class Incremental:
     # -- the whole loop --
 
     def run(self, available: np.ndarray, progress: Callable[[int], None] | None = None) -> Model | None:
-        """Grow one model over the ``available`` images; None when no initial pair qualifies."""
+        """Grow a model over the ``available`` images; where it stops short, grow further models from the images
+        left and merge each into it by the similarity of their shared points (then grow on). None when no initial
+        pair qualifies."""
         model = self.new_model()
         if not self.seed(model, available):
             return None
-        last_global = int(model.registered.sum())
         if progress:
             progress(2)
+        self.grow(model, available, progress)
+        for _ in range(MAX_PARTIAL_MODELS):
+            left = available & ~model.registered
+            if left.sum() < 2:
+                break
+            other = self.new_model()
+            if not self.seed(other, left):
+                break
+            self.grow(other, available, None)
+            merged = self.merge(model, other)
+            if merged is None:
+                self.log(
+                    f"a second model of {int(other.registered.sum())} images shares too few points with the first "
+                    "to merge; it is dropped"
+                )
+                break
+            model = merged
+            self.grow(model, available, progress)
+        return self.finish(model)
+
+    def grow(self, model: Model, available: np.ndarray, progress: Callable[[int], None] | None) -> None:
+        """Register images one by one while any can (steps 2-5 of the module docstring)."""
+        last_global = int(model.registered.sum())
         while True:
             registered_any = False
             for view in self.next_images(model, available):
@@ -450,6 +479,58 @@ class Incremental:
                 break  # the ranking changes with every new image
             if not registered_any:
                 break
+
+    def merge(self, model: Model, other: Model) -> Model | None:
+        """``other`` brought into ``model``'s frame by the similarity (Umeyama inside RANSAC) that maps the points both
+        triangulated onto each other, its images and points added, then adjusted together; None when fewer than
+        :data:`MIN_SHARED_POINTS` shared points agree."""
+        from .alignment import similarity_transform
+
+        shared = np.flatnonzero(model.triangulated & other.triangulated)
+        if len(shared) < MIN_SHARED_POINTS:
+            return None
+        source, target = other.points[shared], model.points[shared]
+        rng = np.random.default_rng(0)
+        best, best_inliers = None, np.zeros(len(shared), bool)
+        spread = np.median(np.linalg.norm(target - np.median(target, axis=0), axis=1))
+        for _ in range(MERGE_RANSAC_ITERATIONS):
+            sample = rng.choice(len(shared), 3, replace=False)
+            try:
+                similarity = similarity_transform(source[sample], target[sample])
+            except InputError:  # a degenerate (collinear) sample
+                continue
+            inliers = np.linalg.norm(similarity.apply(source) - target, axis=1) < MERGE_TOLERANCE * spread
+            if inliers.sum() > best_inliers.sum():
+                best, best_inliers = similarity, inliers
+        if best is None or best_inliers.sum() < MIN_SHARED_POINTS:
+            return None
+        similarity = similarity_transform(source[best_inliers], target[best_inliers])
+        merged = copy.deepcopy(model)
+        rotation = similarity.rotation
+        for view in np.flatnonzero(other.registered & ~model.registered):
+            R = rotation_matrix(other.poses[view, :3]) @ rotation.T
+            t = similarity.scale * other.poses[view, 3:] - R @ similarity.translation
+            merged.poses[view] = np.concatenate([axis_angle(R), t])
+            merged.registered[view] = True
+            merged.order.append(int(view))
+        new_points = other.triangulated & ~model.triangulated
+        merged.points[new_points] = similarity.apply(other.points[new_points])
+        merged.triangulated |= new_points
+        tracks = self.tracks
+        from_other = other.registered[tracks.image] & ~model.registered[tracks.image]
+        merged.inlier = np.where(from_other | new_points[tracks.track], other.inlier, model.inlier)
+        self.log(
+            f"merged a second model of {int(other.registered.sum())} images by the similarity of "
+            f"{int(best_inliers.sum())} of {len(shared)} shared points: {int(merged.registered.sum())} images"
+        )
+        count = int(merged.registered.sum())
+        self.adjust(merged, None, FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD)
+        self.filter(merged)
+        self.triangulate(merged, retry=True)
+        return merged
+
+    def finish(self, model: Model) -> Model:
+        """The final global adjustments (module docstring, step 5)."""
         count = int(model.registered.sum())
         lens = FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD
         self.adjust(model, None, lens)
