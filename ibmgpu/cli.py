@@ -456,6 +456,8 @@ def cmd_sfm(args: argparse.Namespace) -> int:
     paths = folder_images(args.images)
     if not paths:
         raise InputError(f"no images (.png, .jpg, ...) in {args.images}")
+    if not args.out.strip():
+        raise InputError("--out must name a folder, got an empty string")
     out = check_output_folder(args.out, overwrite=args.overwrite)
     inputs = {"the images": Path(args.images), **({"the masks": Path(args.masks)} if args.masks else {})}
     for what, folder in inputs.items():  # the output folder is written anew: refuse before any work
@@ -467,8 +469,9 @@ def cmd_sfm(args: argparse.Namespace) -> int:
         raise InputError(f"--focal must be a focal length in pixels in 1..1e6, got {args.focal:g}")
     options = IncrementalOptions(**options_from(args, IncrementalOptions))
     result = sfm(
-        paths, focal=args.focal, masks=args.masks, order=args.order, options=options, execution=execution(args)
-    )
+        paths, focal=args.focal, masks=args.masks, order=args.order, options=options,
+        allow_truncated=args.allow_truncated, execution=execution(args),
+    )  # fmt: skip
     write_scene(result, out, paths, link=args.link, overwrite=args.overwrite)
     errors = result.reprojection_error[result.registered]
     print(
@@ -717,6 +720,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("--min-angle", _finite, mapper["min_angle"], "smallest triangulation angle of a new point, °"),
         ("--link", bool, False, "link the images into SCENE_DIR/images instead of copying them"),
         ("--overwrite", bool, False, "replace an existing SCENE_DIR (written aside, then swapped in)"),
+        ("--allow-truncated", bool, False, "decode truncated image files (with a warning)"),
         ("--backend", (*backends.BACKENDS, "auto"), "auto", "kernel backend (auto: the fastest measured here)"),
         ("--device", str, "cpu", "cpu, cuda or cuda:N"),
         ("--quiet", bool, False, "no progress bars"),

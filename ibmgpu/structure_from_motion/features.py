@@ -122,7 +122,7 @@ def extract_features(
     Args:
         images: V (H, W, 3) uint8 RGB.
         masks: V (H, W) bool or None (None for all, or per image).
-        progress: called with each image's index after it is done (a progress bar's update).
+        progress: called (no arguments) after each image (a progress bar's update).
     """
     if contrast_threshold is not None and not 0 < contrast_threshold < 1:
         raise InputError(f"contrast_threshold must be in (0, 1), got {contrast_threshold}")
@@ -132,7 +132,7 @@ def extract_features(
     for index, image in enumerate(images):
         detected.append(detect(image, None if masks is None else masks[index]))
         if progress is not None:
-            progress(index)
+            progress()
     if contrast_threshold is None:
         contrast_threshold = choose_contrast_threshold(detected, [im.shape[0] * im.shape[1] for im in images])
     return [keep_strongest(f, contrast_threshold, max_features) for f in detected], contrast_threshold

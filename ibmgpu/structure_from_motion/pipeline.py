@@ -38,7 +38,9 @@ FOCAL_RESTART_CHANGE = 0.02  # relative change of the focal length during a pass
 MIN_PAIR_INLIERS = 15  # verified matches a pair needs to enter the view graph (COLMAP: 15)
 
 
-def _load(images, masks) -> tuple[list[str], list[np.ndarray], list[Path | None], list[np.ndarray] | None]:
+def _load(
+    images, masks, allow_truncated: bool = False
+) -> tuple[list[str], list[np.ndarray], list[Path | None], list[np.ndarray] | None]:
     """Names, RGB arrays, paths (None for arrays) and masks of the ``images`` argument (a folder, paths or arrays)."""
     if isinstance(images, str | Path):
         folder = Path(images)
@@ -51,7 +53,7 @@ def _load(images, masks) -> tuple[list[str], list[np.ndarray], list[Path | None]
         paths = None
     if paths is not None:
         names = [p.name for p in paths]
-        arrays = [read_rgb(p) for p in paths]
+        arrays = [read_rgb(p, allow_truncated=allow_truncated) for p in paths]
     else:
         if not isinstance(images, Sequence):
             raise InputError(
@@ -170,6 +172,7 @@ def sfm(
     masks=None,
     order: Order = "unordered",
     options: IncrementalOptions | None = None,
+    allow_truncated: bool = False,
     execution: Execution = DEFAULT_EXECUTION,
 ) -> Reconstruction:
     """Cameras and sparse points from uncalibrated photographs (structure from motion).
@@ -180,6 +183,7 @@ def sfm(
         masks: a folder of masks (same names) or a list of (H, W) bool; features are taken on the object only.
         order: how the images were taken: "ring" (a closed loop in order), "video" (a sequence), "unordered".
         options: :class:`IncrementalOptions`.
+        allow_truncated: decode truncated image files (with a warning) instead of refusing them.
         execution: backend, device, progress bars and the log of the choices.
 
     Returns:
@@ -192,7 +196,7 @@ def sfm(
     log = execution.log
     if order not in ("ring", "video", "unordered"):
         raise InputError(f"order must be one of ring, video, unordered, got {order!r}")
-    names, arrays, paths, mask_arrays = _load(images, masks)
+    names, arrays, paths, mask_arrays = _load(images, masks, allow_truncated)
     sizes = [(a.shape[1], a.shape[0]) for a in arrays]
     exif = [None if p is None else exif_focal_pixels(p, *size) for p, size in zip(paths, sizes, strict=True)]
 
@@ -302,7 +306,13 @@ def reconstruct_from_matches(
         f"(F RANSAC at {threshold:.2f} px, >= {MIN_PAIR_INLIERS} inliers)"
     )
     if not verified:
-        raise InputError("no two images overlap (no pair has enough verified matches): are these photos of one object?")
+        putative = max((len(found) for found in matches.values()), default=0)
+        raise InputError(
+            f"no two images overlap: no pair has {MIN_PAIR_INLIERS} matches that agree on one epipolar geometry "
+            f"(the most putative matches of a pair: {putative}; features per image: {min(counts)}-{max(counts)}). "
+            "Photos of one object from different viewpoints are needed: identical photos, or ones taken from one "
+            "spot, have no parallax"
+        )
     linked = np.zeros(n_views, bool)
     for pair in verified:
         linked[[pair.i, pair.j]] = True
