@@ -247,3 +247,23 @@ def random_rotation(rng) -> np.ndarray:
     q, r = np.linalg.qr(rng.normal(size=(3, 3)))
     q *= np.sign(np.diag(r))
     return q if np.linalg.det(q) > 0 else -q
+
+
+def test_the_focal_length_comes_from_exif(tmp_path):
+    """FocalLengthIn35mmFilm (36 mm across the long side) and FocalLength with the focal-plane resolution, written
+    by Pillow, read back as pixels."""
+    from PIL import Image
+
+    from ibmgpu.structure_from_motion.features import exif_focal_pixels
+
+    photo = Image.fromarray(np.zeros((300, 400, 3), np.uint8))
+    film = Image.Exif()
+    film.get_ifd(0x8769)[0xA405] = 28  # 28 mm equivalent
+    photo.save(tmp_path / "film.jpg", exif=film)
+    assert exif_focal_pixels(tmp_path / "film.jpg", 400, 300) == pytest.approx(28 / 36 * 400)
+    sensor = Image.Exif()
+    sensor.get_ifd(0x8769).update({0x920A: 5.0, 0xA20E: 800.0, 0xA210: 3})  # 5 mm, 800 pixels per cm
+    photo.save(tmp_path / "sensor.jpg", exif=sensor)
+    assert exif_focal_pixels(tmp_path / "sensor.jpg", 400, 300) == pytest.approx(5.0 * 800.0 / 10.0)
+    photo.save(tmp_path / "none.jpg")
+    assert exif_focal_pixels(tmp_path / "none.jpg", 400, 300) is None
