@@ -32,12 +32,15 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import essential_from_fundamental, recover_pose, triangulate_points
 from ..optimize import levenberg_marquardt
+from .alignment import Similarity, similarity_transform
 from .tracks import Tracks, VerifiedPair, homography_share
 
 MIN_VIEWS_FOR_INTRINSICS = 4  # registered images before bundle adjustment refines the focal length and distortion
 MIN_VIEWS_FOR_PRINCIPAL_POINT = 8  # registered images before the final adjustment refines the principal point too
 # the intrinsic parameters a bundle adjustment refines (names of ``bundle.INTRINSIC_NAMES``)
 HELD: tuple[str, ...] = ()
+PAIR_MIN_POINTS = 5  # 2D-3D points that must agree with a pose found from a verified pair (register_by_pair)
+PAIR_MIN_EPIPOLAR = 0.9  # share of that pair's matches in front of both cameras under its relative pose
 MAX_PARTIAL_MODELS = 3  # further models grown from the images a model left, each merged into it
 MIN_SHARED_POINTS = 12  # points two models must share (and agree on) to be merged
 MERGE_RANSAC_ITERATIONS = 500  # similarity hypotheses from 3 shared points
@@ -286,9 +289,15 @@ class Incremental:
             model.triangulated[tracks.track] & model.inlier & available[tracks.image] & ~model.registered[tracks.image]
         )
         counts = np.bincount(tracks.image[seen], minlength=len(self.keypoints))
-        return [int(v) for v in np.argsort(-counts, kind="stable") if counts[v] >= self.options.pnp_min_inliers]
+        enough = min(self.options.pnp_min_inliers, PAIR_MIN_POINTS)  # what either way of registering needs
+        return [int(v) for v in np.argsort(-counts, kind="stable") if counts[v] >= enough]
 
     def register(self, model: Model, view: int) -> bool:
+        """Pose of ``view`` from its 2D-3D correspondences (EPnP RANSAC), else from its best verified pair with a
+        registered image (:meth:`register_by_pair`); True when it registered."""
+        return self.register_by_pnp(model, view) or self.register_by_pair(model, view)
+
+    def register_by_pnp(self, model: Model, view: int) -> bool:
         """Pose of ``view`` from its 2D-3D correspondences; True when it registered."""
         options = self.options
         tracks = self.tracks
@@ -319,15 +328,76 @@ class Incremental:
             return (project(pose, intr, world[inliers])[0] - self.pixels[rows[inliers]]).ravel()
 
         pose = levenberg_marquardt(residuals, pose0, max_iterations=30, tolerance=1e-10).x
-        error, depth = project(pose, intr, world)
+        return self._accept(model, view, rows, pose, options.pnp_min_inliers)
+
+    def _accept(self, model: Model, view: int, rows: np.ndarray, pose: np.ndarray, needed: int) -> bool:
+        """Register ``view`` at ``pose`` when ``needed`` of its 2D-3D observations ``rows`` reproject within
+        ``max_error`` in front of it (the others are marked outliers)."""
+        intr = model.intrinsics[model.group[view]]
+        error, depth = project(pose, intr, model.points[self.tracks.track[rows]])
         error = np.linalg.norm(error - self.pixels[rows], axis=1)
-        good = (error < options.max_error) & (depth > 0)
-        if good.sum() < options.pnp_min_inliers:
+        good = (error < self.options.max_error) & (depth > 0)
+        if good.sum() < needed:
             return False
         model.poses[view] = pose
         model.registered[view] = True
         model.order.append(view)
         model.inlier[rows[~good]] = False
+        return True
+
+    def register_by_pair(self, model: Model, view: int) -> bool:
+        """Pose of ``view`` from the relative pose of its verified pair with the most matches to a registered image
+        (E from F and the intrinsics, four poses with cheirality), its scale along the baseline from the 2D-3D
+        correspondences (linear least squares), refined by LM on them. For the weak links of a ring of a
+        low-texture object, where a new image sees too few points of three-view tracks for PnP (dinoSparseRing:
+        12-13) but shares 25-30 verified matches with its neighbour. Registered when :data:`PAIR_MIN_POINTS` points
+        reproject within ``max_error`` and :data:`PAIR_MIN_EPIPOLAR` of the pair's matches stay in front of both
+        cameras."""
+        tracks = self.tracks
+        rows = np.flatnonzero((tracks.image == view) & model.triangulated[tracks.track] & model.inlier)
+        if len(rows) < PAIR_MIN_POINTS:
+            return False
+        links = [p for p in self.pairs if view in (p.i, p.j) and model.registered[p.j if p.i == view else p.i]]
+        if not links:
+            return False
+        pair = links[0]  # the most matches (self.pairs is sorted)
+        other = pair.j if pair.i == view else pair.i
+        mine, theirs = (
+            (pair.matches[:, 0], pair.matches[:, 1]) if pair.i == view else (pair.matches[:, 1], pair.matches[:, 0])
+        )
+        intr_v, intr_o = model.intrinsics[model.group[view]], model.intrinsics[model.group[other]]
+        x_v = normalised(self.keypoints[view][mine], intr_v)
+        x_o = normalised(self.keypoints[other][theirs], intr_o)
+        # the pair's F is between pixels; in normalised coordinates of the other image (1) and this one (2) E = F's
+        F = pair.F if pair.i == other else pair.F.T  # x_view^T F x_other = 0
+        E = essential_from_fundamental(F, intrinsic_matrix(intr_o), intrinsic_matrix(intr_v))
+        try:
+            R_rel, t_rel, front = recover_pose(E, x_o, x_v, np.eye(3), np.eye(3), backend="numpy")
+        except InputError:
+            return False
+        if front.mean() < PAIR_MIN_EPIPOLAR:
+            return False
+        R_o, t_o = rotation_matrix(model.poses[other, :3]), model.poses[other, 3:]
+        R_v, base = R_rel @ R_o, R_rel @ t_o
+        world = model.points[tracks.track[rows]]
+        target = normalised(self.pixels[rows], intr_v)
+        A = world @ R_v.T + base  # the camera-frame point without the baseline term s t_rel
+        # (A + s t)_x - u (A + s t)_z = 0 and likewise for v: linear in s
+        a = np.concatenate([t_rel[0] - target[:, 0] * t_rel[2], t_rel[1] - target[:, 1] * t_rel[2]])
+        b = np.concatenate([target[:, 0] * A[:, 2] - A[:, 0], target[:, 1] * A[:, 2] - A[:, 1]])
+        scale = float(a @ b / (a @ a)) if a @ a > 0 else 0.0
+        if not scale > 0:
+            return False
+        pose0 = np.concatenate([axis_angle(R_v), base + scale * t_rel])
+        intr = intr_v
+
+        def residuals(pose):
+            return (project(pose, intr, world)[0] - self.pixels[rows]).ravel()
+
+        pose = levenberg_marquardt(residuals, pose0, max_iterations=30, tolerance=1e-10).x
+        if not self._accept(model, view, rows, pose, PAIR_MIN_POINTS):
+            return False
+        self.log(f"image {view} registered from its pair with image {other} ({len(pair.matches)} matches)")
         return True
 
     # -- step 3: triangulation --
@@ -481,30 +551,17 @@ class Incremental:
                 break
 
     def merge(self, model: Model, other: Model) -> Model | None:
-        """``other`` brought into ``model``'s frame by the similarity (Umeyama inside RANSAC) that maps the points both
-        triangulated onto each other, its images and points added, then adjusted together; None when fewer than
-        :data:`MIN_SHARED_POINTS` shared points agree."""
-        from .alignment import similarity_transform
-
+        """``other`` brought into ``model``'s frame by a similarity, its images and points added, then adjusted
+        together. The similarity maps the points both triangulated onto each other (Umeyama inside RANSAC); where
+        fewer than :data:`MIN_SHARED_POINTS` agree, it puts an image both registered at one pose. None when neither
+        holds."""
         shared = np.flatnonzero(model.triangulated & other.triangulated)
-        if len(shared) < MIN_SHARED_POINTS:
+        similarity = self._similarity_from_points(model, other, shared)
+        how = f"{len(shared)} shared points"
+        if similarity is None:
+            similarity, how = self._similarity_from_a_camera(model, other)
+        if similarity is None:
             return None
-        source, target = other.points[shared], model.points[shared]
-        rng = np.random.default_rng(0)
-        best, best_inliers = None, np.zeros(len(shared), bool)
-        spread = np.median(np.linalg.norm(target - np.median(target, axis=0), axis=1))
-        for _ in range(MERGE_RANSAC_ITERATIONS):
-            sample = rng.choice(len(shared), 3, replace=False)
-            try:
-                similarity = similarity_transform(source[sample], target[sample])
-            except InputError:  # a degenerate (collinear) sample
-                continue
-            inliers = np.linalg.norm(similarity.apply(source) - target, axis=1) < MERGE_TOLERANCE * spread
-            if inliers.sum() > best_inliers.sum():
-                best, best_inliers = similarity, inliers
-        if best is None or best_inliers.sum() < MIN_SHARED_POINTS:
-            return None
-        similarity = similarity_transform(source[best_inliers], target[best_inliers])
         merged = copy.deepcopy(model)
         rotation = similarity.rotation
         for view in np.flatnonzero(other.registered & ~model.registered):
@@ -520,14 +577,59 @@ class Incremental:
         from_other = other.registered[tracks.image] & ~model.registered[tracks.image]
         merged.inlier = np.where(from_other | new_points[tracks.track], other.inlier, model.inlier)
         self.log(
-            f"merged a second model of {int(other.registered.sum())} images by the similarity of "
-            f"{int(best_inliers.sum())} of {len(shared)} shared points: {int(merged.registered.sum())} images"
+            f"merged a second model of {int(other.registered.sum())} images by the similarity of {how}: "
+            f"{int(merged.registered.sum())} images"
         )
         count = int(merged.registered.sum())
         self.adjust(merged, None, FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD)
         self.filter(merged)
         self.triangulate(merged, retry=True)
         return merged
+
+    def _similarity_from_points(self, model: Model, other: Model, shared: np.ndarray):
+        """Umeyama inside RANSAC on the points both models triangulated; None when fewer than
+        :data:`MIN_SHARED_POINTS` agree."""
+        if len(shared) < MIN_SHARED_POINTS:
+            return None
+        source, target = other.points[shared], model.points[shared]
+        rng = np.random.default_rng(0)
+        best_inliers = np.zeros(len(shared), bool)
+        spread = np.median(np.linalg.norm(target - np.median(target, axis=0), axis=1))
+        for _ in range(MERGE_RANSAC_ITERATIONS):
+            sample = rng.choice(len(shared), 3, replace=False)
+            try:
+                similarity = similarity_transform(source[sample], target[sample])
+            except InputError:  # a degenerate (collinear) sample
+                continue
+            inliers = np.linalg.norm(similarity.apply(source) - target, axis=1) < MERGE_TOLERANCE * spread
+            if inliers.sum() > best_inliers.sum():
+                best_inliers = inliers
+        if best_inliers.sum() < MIN_SHARED_POINTS:
+            return None
+        return similarity_transform(source[best_inliers], target[best_inliers])
+
+    def _similarity_from_a_camera(self, model: Model, other: Model):
+        """The similarity that puts an image both models registered at the same pose, its scale the ratio of the
+        median depths of the points each model sees in that image (the same object seen from the same place); with
+        the image of the most such points. (None, "") when the models share no image."""
+        tracks = self.tracks
+        best = None
+        for view in np.flatnonzero(model.registered & other.registered):
+            depths = []
+            for m in (model, other):
+                rows = np.flatnonzero((tracks.image == view) & m.triangulated[tracks.track] & m.inlier)
+                depths.append(project(m.poses[view], m.intrinsics[m.group[view]], m.points[tracks.track[rows]])[1])
+            count = min(len(d) for d in depths)
+            if count >= MIN_SHARED_POINTS and (best is None or count > best[1]):
+                best = (int(view), count, float(np.median(depths[0]) / np.median(depths[1])))
+        if best is None:
+            return None, ""
+        view, count, scale = best
+        R_a, R_b = rotation_matrix(model.poses[view, :3]), rotation_matrix(other.poses[view, :3])
+        rotation = R_a.T @ R_b  # X_model = s Q X_other + c with Q = R_a^T R_b
+        centre_a, centre_b = -R_a.T @ model.poses[view, 3:], -R_b.T @ other.poses[view, 3:]
+        similarity = Similarity(scale, rotation, centre_a - scale * rotation @ centre_b)
+        return similarity, f"image {view}, registered by both (scale from {count}+ points' depths)"
 
     def finish(self, model: Model) -> Model:
         """The final global adjustments (module docstring, step 5)."""

@@ -339,8 +339,7 @@ def reconstruct_from_matches(
             model = found
         prior, refined = mapper.initial_intrinsics[:, 0], found.intrinsics[:, 0]
         change = np.max(np.abs(refined / prior - 1))
-        complete = found.registered.sum() == available.sum()  # nothing left that a better start could add
-        if fixed_focal or complete or change <= FOCAL_RESTART_CHANGE or attempt > MAX_FOCAL_RESTARTS:
+        if fixed_focal or change <= FOCAL_RESTART_CHANGE or attempt > MAX_FOCAL_RESTARTS:
             break
         # a focal prior far off (a narrow lens: 3300 px for 640 px images) bends the first views' geometry; the
         # model refines it, and a new pass from the refined focal registers what the first could not
