@@ -183,11 +183,10 @@ def test_the_sfm_verb_refuses_bad_input_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "new").exists()
 
 
-def test_two_partial_models_merge_by_the_similarity_of_their_shared_points(rng):
-    """Two models of overlapping halves of a ring, the second in a frame moved by a random similarity, merge into
-    the true cameras (the merge alone: both models are built from the truth)."""
+def truth_models(rng):
+    """A mapper over noise-free synthetic tracks, and ``model_of(views, similarity=None)``: a model of those views
+    built from the truth (optionally in a frame moved by ``similarity``); the cameras."""
     from ibmgpu.geometry import fundamental_from_projections
-    from ibmgpu.structure_from_motion.alignment import Similarity
     from ibmgpu.structure_from_motion.incremental import Incremental, IncrementalOptions, axis_angle
     from ibmgpu.structure_from_motion.tracks import VerifiedPair, build_tracks
 
@@ -199,47 +198,77 @@ def test_two_partial_models_merge_by_the_similarity_of_their_shared_points(rng):
     tracks = build_tracks(pairs, [len(k) for k in keypoints])
     intrinsics = np.array([[FOCAL, (WIDTH - 1) / 2, (HEIGHT - 1) / 2, 0.0, 0.0]])
     mapper = Incremental(
-        [k for k in keypoints], tracks, pairs, intrinsics, np.zeros(len(cameras), np.int64), IncrementalOptions(),
+        list(keypoints), tracks, pairs, intrinsics, np.zeros(len(cameras), np.int64), IncrementalOptions(),
         adjust=lambda *_: None, log=lambda _: None,
     )  # fmt: skip
-    # each track's true point: the keypoint of its first observation back-projected is where the truth put it
-    truth = np.zeros((tracks.count, 3))
+    truth = np.zeros((tracks.count, 3))  # each track's true point: the one its keypoints are projections of
     for view, camera in enumerate(cameras):
         pixels, _ = camera.project(points)
         rows = np.flatnonzero(tracks.image == view)
         nearest = np.argmin(np.linalg.norm(pixels[None] - mapper.pixels[rows][:, None], axis=2), axis=1)
         truth[tracks.track[rows]] = points[nearest]
-    moved = Similarity(2.5, random_rotation(rng), rng.normal(size=3))
 
     def model_of(views, similarity=None):
         model = mapper.new_model()
         for view in views:
             R, t = cameras[view].R, cameras[view].t
             if similarity is not None:  # the camera in the moved frame: X' = s Q X + c
-                R, t = (
-                    R @ similarity.rotation.T,
-                    similarity.scale * t - R @ similarity.rotation.T @ similarity.translation,
-                )
+                Q, c = similarity.rotation, similarity.translation
+                R, t = R @ Q.T, similarity.scale * t - R @ Q.T @ c
             model.poses[view] = np.concatenate([axis_angle(R), t])
         model.registered[list(views)] = True
         model.order = list(views)
-        seen = np.bincount(tracks.track[model.registered[tracks.image]], minlength=tracks.count) >= 2
-        model.triangulated = seen
-        model.points = truth if similarity is None else similarity.apply(truth)
+        model.triangulated = np.bincount(tracks.track[model.registered[tracks.image]], minlength=tracks.count) >= 2
+        model.points = truth.copy() if similarity is None else similarity.apply(truth)
         return model
 
-    first, second = model_of(range(0, 8)), model_of(range(5, 12), moved)
-    merged = mapper.merge(first, second)
-    assert merged is not None and merged.registered.all()
+    return cameras, mapper, model_of
+
+
+def cameras_of(mapper, model, n_views):
     from ibmgpu.structure_from_motion.pipeline import _result
 
-    result = _result(
-        [f"{v}" for v in range(len(cameras))], [(WIDTH, HEIGHT)] * len(cameras), keypoints,
-        [np.zeros((len(k), 3), np.uint8) for k in keypoints], tracks, mapper.pixels, merged, {}, "", {},
-    )  # fmt: skip
-    alignment = align_cameras(result.cameras, cameras)
-    assert alignment.max_center_error < 1e-9
-    assert alignment.max_rotation_error_deg < 1e-7
+    sizes, tracks = [(WIDTH, HEIGHT)] * n_views, mapper.tracks
+    colors = [np.zeros((len(k), 3), np.uint8) for k in mapper.keypoints]
+    names = [f"{v}" for v in range(n_views)]
+    return _result(names, sizes, mapper.keypoints, colors, tracks, mapper.pixels, model, {}, "", {}).cameras
+
+
+@pytest.mark.parametrize("shared_points", [True, False])
+def test_two_partial_models_merge_into_the_true_cameras(rng, shared_points):
+    """Two models of overlapping halves of a ring, the second in a frame moved by a random similarity, merge into
+    the true cameras (the merge alone: both models are built from the truth): by their shared points, or, when they
+    share none, by an image both registered."""
+    from ibmgpu.structure_from_motion.alignment import Similarity
+
+    cameras, mapper, model_of = truth_models(rng)
+    first = model_of(range(0, 8))
+    second = model_of(range(5, 12), Similarity(2.5, random_rotation(rng), rng.normal(size=3)))
+    if not shared_points:  # the models keep disjoint halves of the points
+        half = rng.random(mapper.tracks.count) < 0.5
+        first.triangulated &= half
+        second.triangulated &= ~half
+    merged = mapper.merge(first, second)
+    assert merged is not None and merged.registered.all()
+    alignment = align_cameras(cameras_of(mapper, merged, len(cameras)), cameras)
+    # shared points give the similarity exactly; one shared camera gives its scale from the median depths of
+    # different points of the same ball (its two halves), so the second half's cameras move by that ratio's error
+    # and the similarity fitted to all centres tilts a little
+    assert alignment.max_center_error < (1e-9 if shared_points else 0.02)
+    assert alignment.max_rotation_error_deg < (1e-7 if shared_points else 0.2)
+
+
+def test_an_image_with_too_few_points_for_pnp_registers_from_its_pair(rng):
+    """Image 6 sees only 6 triangulated points (PnP needs 12): its verified pair with image 5 gives the pose."""
+    cameras, mapper, model_of = truth_models(rng)
+    model = model_of(range(0, 6))
+    tracks = mapper.tracks
+    seen_by_6 = np.unique(tracks.track[(tracks.image == 6) & model.triangulated[tracks.track]])
+    model.triangulated[seen_by_6[6:]] = False
+    assert not mapper.register_by_pnp(model, 6)
+    assert mapper.register(model, 6)
+    alignment = align_cameras(cameras_of(mapper, model, len(cameras))[:7], cameras[:7])
+    assert alignment.max_center_error < 1e-6 and alignment.max_rotation_error_deg < 1e-5
 
 
 def random_rotation(rng) -> np.ndarray:
