@@ -296,3 +296,19 @@ def test_the_focal_length_comes_from_exif(tmp_path):
     assert exif_focal_pixels(tmp_path / "sensor.jpg", 400, 300) == pytest.approx(5.0 * 800.0 / 10.0)
     photo.save(tmp_path / "none.jpg")
     assert exif_focal_pixels(tmp_path / "none.jpg", 400, 300) is None
+
+
+@pytest.mark.parametrize(
+    "name, centre_share",
+    [
+        ("dinoSparseRing", 0.02),  # matte, low texture: 4 weak links of 23-31 matches (pycolmap 4.2.1: 3 of 16)
+        ("oxford_dinosaur", 0.01),  # its P's K has skew -78.6 and fy / fx 0.71: only the centres are a truth
+    ],
+)
+def test_sfm_registers_every_view_of_the_other_rings(shared_data, name, centre_share):
+    given = ibmgpu.load_scene(shared_data / name)
+    result = ibmgpu.sfm([shared_data / name / image for image in given.names])
+    assert len(result.registered) == len(given)
+    alignment = align_cameras(result.cameras, given.cameras)
+    print(name, alignment.summary())
+    assert alignment.median_center_error < centre_share
