@@ -39,6 +39,10 @@ MIN_VIEWS_FOR_INTRINSICS = 4  # registered images before bundle adjustment refin
 MIN_VIEWS_FOR_PRINCIPAL_POINT = 8  # registered images before the final adjustment refines the principal point too
 # the intrinsic parameters a bundle adjustment refines (names of ``bundle.INTRINSIC_NAMES``)
 HELD: tuple[str, ...] = ()
+# a BIC difference over 10 is "very strong" evidence (Kass & Raftery 1995): the principal point of a ring at one
+# elevation trades against the pitch (dinoSparseRing: a gain of 27 against 18, the principal point 153 px off and
+# 2.75 degrees of rotation when refined), while Middlebury's temple gains 350 against 20
+STRONG_EVIDENCE = 10.0
 PAIR_MIN_POINTS = 5  # 2D-3D points that must agree with a pose found from a verified pair (register_by_pair)
 PAIR_MIN_EPIPOLAR = 0.9  # share of that pair's matches in front of both cameras under its relative pose
 MAX_PARTIAL_MODELS = 3  # further models grown from the images a model left, each merged into it
@@ -657,9 +661,9 @@ class Incremental:
         self, model: Model, lens: tuple[str, ...], extra: tuple[str, ...], what: str
     ) -> tuple[Model, tuple[str, ...]]:
         """The model adjusted with the intrinsics ``extra`` free too, and the free intrinsics, when the Bayesian
-        information criterion prefers it: the sum of squared errors must fall by more than ``ln(n)`` noise variances
-        per parameter added (n observations, the variance from the held model's residuals); else the model as it is.
-        The choice is logged."""
+        information criterion prefers it strongly: the sum of squared errors must fall by ``ln(n)`` noise variances
+        per parameter added (n residuals, the variance from the held model's) plus :data:`STRONG_EVIDENCE`; else the
+        model as it is. The choice is logged."""
         trial = copy.deepcopy(model)
         self.adjust(trial, None, lens + extra)
         held, refined = self.squared_errors(model), self.squared_errors(trial)
@@ -667,9 +671,9 @@ class Incremental:
         variance = held.sum() / max(2 * n - 6 * int(model.registered.sum()) - 3 * int(model.triangulated.sum()), 1)
         gain = (held.sum() - refined.sum()) / variance
         needed = len(extra) * model.intrinsics.shape[0] * np.log(2 * n)
-        kept = gain > needed
+        kept = gain - needed > STRONG_EVIDENCE
         self.log(
-            f"{what}: squared error falls by {gain:.1f} noise variances when refined ({needed:.1f} needed, the "
-            f"information criterion): {'refined' if kept else 'held'}"
+            f"{what}: squared error falls by {gain:.1f} noise variances when refined (the information criterion asks "
+            f"{needed:.1f} + {STRONG_EVIDENCE}): {'refined' if kept else 'held'}"
         )
         return (trial, lens + extra) if kept else (model, lens)
