@@ -449,7 +449,7 @@ def cmd_sfm(args: argparse.Namespace) -> int:
     from .io.images import folder_images
     from .outputs import check_output_folder
     from .structure_from_motion.incremental import IncrementalOptions
-    from .structure_from_motion.pipeline import sfm
+    from .structure_from_motion.pipeline import mask_files, sfm
     from .structure_from_motion.scene_folder import write_scene
 
     backends.choose_backend(args.backend, args.device)
@@ -472,14 +472,15 @@ def cmd_sfm(args: argparse.Namespace) -> int:
         paths, focal=args.focal, masks=args.masks, order=args.order, options=options,
         allow_truncated=args.allow_truncated, execution=execution(args),
     )  # fmt: skip
-    write_scene(result, out, paths, link=args.link, overwrite=args.overwrite)
+    masks = mask_files(args.masks, [p.name for p in paths]) if args.masks else None
+    write_scene(result, out, paths, link=args.link, overwrite=args.overwrite, mask_paths=masks)
     errors = result.reprojection_error[result.registered]
     print(
         f"registered {len(result.registered)} of {len(result.names)} images, {len(result.points)} points, "
         f"mean reprojection error {np.nanmean(errors):.3f} px; focal {result.choices['focal_px']} px "
         f"(from: {result.focal_source})"
     )
-    print(f"wrote {out} (sparse/ COLMAP model, sparse/points.ply, images/, sfm.json)")
+    print(f"wrote {out} (sparse/ COLMAP model, sparse/points.ply, images/{', masks/' if masks else ''}, sfm.json)")
     return 0
 
 

@@ -433,3 +433,22 @@ def test_inputs_inside_the_output_folder_are_refused(tmp_path):
     with pytest.raises(InputError, match="inside the output folder"):
         write_scene(reconstruction, tmp_path / "input", paths, overwrite=True)
     assert all(path.is_file() for path in paths)
+
+
+def test_masks_go_into_the_scene_where_the_loader_finds_them(tmp_path):
+    """Masks given as JPEG-named files of another format come back as the scene's masks (the renders' own
+    silhouettes are the truth)."""
+    synthetic = make_scene("sphere", n_views=5)
+    reconstruction, paths, _ = build(tmp_path, images=synthetic.images)
+    mask_folder = tmp_path / "user_masks"
+    mask_folder.mkdir()
+    mask_paths = []
+    for path, mask in zip(paths, synthetic.masks, strict=True):
+        target = mask_folder / (path.stem + ".bmp")
+        target.write_bytes(cv2.imencode(".bmp", mask.astype(np.uint8) * 200)[1].tobytes())
+        mask_paths.append(target)
+    out = write_scene(reconstruction, tmp_path / "scene", paths, mask_paths=mask_paths)
+    scene = ibmgpu.load_scene(out)
+    assert scene.masks is not None
+    for index, view in enumerate(v for v in range(5) if v != UNREGISTERED):
+        np.testing.assert_array_equal(scene.masks[index], synthetic.masks[view])

@@ -12,6 +12,7 @@ fixed), else from the EXIF of its photos (a prior, refined by bundle adjustment)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Literal
 
@@ -36,6 +37,21 @@ VERIFY_THRESHOLD = 1.5  # pixels (Sampson distance) per 1000 pixels of image dia
 MAX_FOCAL_RESTARTS = 3  # new passes of the incremental reconstruction from a refined focal length
 FOCAL_RESTART_CHANGE = 0.02  # relative change of the focal length during a pass that calls for another
 MIN_PAIR_INLIERS = 15  # verified matches a pair needs to enter the view graph (COLMAP: 15)
+
+
+def mask_files(folder: str | Path, names: Sequence[str]) -> list[Path]:
+    """The mask file of each image name in ``folder``: the same file name, else the same stem in any format."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"masks folder {folder} does not exist")
+    found = []
+    for name in names:
+        candidates = [folder / name, *sorted(folder.glob(glob_escape(Path(name).stem) + ".*"))]
+        path = next((c for c in candidates if c.is_file()), None)
+        if path is None:
+            raise InputError(f"no mask for {name} in {folder} (same file name, or the same stem in any format)")
+        found.append(path)
+    return found
 
 
 def _load(
@@ -75,14 +91,7 @@ def _load(
     mask_arrays = None
     if masks is not None:
         if isinstance(masks, str | Path):
-            folder = Path(masks)
-            mask_arrays = []
-            for name in names:
-                candidates = [folder / name, *sorted(folder.glob(Path(name).stem + ".*"))]
-                found = next((c for c in candidates if c.is_file()), None)
-                if found is None:
-                    raise InputError(f"no mask for {name} in {folder} (same file name, any image format)")
-                mask_arrays.append(read_mask(found))
+            mask_arrays = [read_mask(path) for path in mask_files(masks, names)]
         else:
             mask_arrays = [np.asarray(m, bool) for m in masks]
         for name, array, mask in zip(names, arrays, mask_arrays, strict=True):

@@ -7,6 +7,7 @@ Layout (DESIGN.md, "SfM output")::
     SCENE_DIR/sparse/images.txt       RADIAL cameras (OPENCV where fx != fy), one per distinct set of intrinsics;
     SCENE_DIR/sparse/points3D.txt     poses with every keypoint as a POINTS2D entry; points with their tracks
     SCENE_DIR/sparse/points.ply     the points, coloured (binary PLY)
+    SCENE_DIR/masks/STEM.png        the registered images' masks (0 / 255) when the run was given masks
     SCENE_DIR/sfm.json              the run's automatic choices, focal source, unregistered images and why,
                                     per-image reprojection errors (null where an image has no observation)
 
@@ -31,9 +32,10 @@ import numpy as np
 from ..errors import InputError, SceneFormatError
 from ..io._common import path_key
 from ..io.colmap import write_colmap
-from ..io.images import image_size
+from ..io.images import image_size, read_mask
 from ..mesh import save_points
-from ..outputs import atomic_folder, check_output_folder, write_text
+from ..outputs import atomic_folder, check_output_folder, write_bytes, write_text
+from ..scene import MASK_FOLDER
 from .reconstruction import Reconstruction
 
 IMAGE_FOLDER = "images"
@@ -225,6 +227,7 @@ def write_scene(
     *,
     link: bool = False,
     overwrite: bool = False,
+    mask_paths: Sequence[str | Path] | None = None,
 ) -> Path:
     """Write a reconstruction as a scene folder (module docstring) that :func:`ibmgpu.load_scene` reads.
 
@@ -234,6 +237,8 @@ def write_scene(
         image_paths: N input image files, in ``reconstruction.names`` order (only registered ones are used).
         link: symbolic links to the input images (absolute paths) instead of copies.
         overwrite: replace an existing ``out_dir`` as a whole (after the new folder is complete).
+        mask_paths: N mask files (non-zero = object), in ``reconstruction.names`` order, or None; the registered
+            images' masks go to ``masks/STEM.png`` (0 / 255), where ``load_scene`` finds them.
 
     Returns:
         The scene folder written (a symbolic link given as ``out_dir`` is followed).
@@ -268,4 +273,24 @@ def write_scene(
         save_points(reconstruction.points, folder / MODEL_FOLDER / POINTS_FILE, reconstruction.colors)
         write_text(folder / SUMMARY_FILE, json.dumps(summary(reconstruction), indent=2, allow_nan=False) + "\n")
         _place_images(reconstruction, image_paths, registered, folder / IMAGE_FOLDER, link)
+        if mask_paths is not None:
+            _write_masks(reconstruction, [Path(p) for p in mask_paths], registered, folder / MASK_FOLDER)
     return out_dir
+
+
+def _write_masks(reconstruction: Reconstruction, mask_paths: list[Path], registered: list[int], folder: Path) -> None:
+    """Each registered image's mask as ``folder/STEM.png`` (0 / 255, the image's size)."""
+    import cv2
+
+    for index in registered:
+        mask = read_mask(mask_paths[index])
+        width, height = reconstruction.image_sizes[index]
+        if mask.shape != (height, width):
+            raise InputError(
+                f"write_scene: mask {mask_paths[index]} is {mask.shape[1]}x{mask.shape[0]}, its image "
+                f"{reconstruction.names[index]} {width}x{height}"
+            )
+        target = (folder / reconstruction.names[index]).with_suffix(".png")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        _, encoded = cv2.imencode(".png", mask.astype(np.uint8) * 255)
+        write_bytes(target, encoded.tobytes())
