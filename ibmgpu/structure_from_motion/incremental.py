@@ -7,17 +7,20 @@ One model grows from a two-view seed:
    ``seed_angle``) and that a homography does not explain (``homography_share`` under ``max_homography_share``);
 2. **next image**: the unregistered image that sees the most triangulated tracks; its pose by EPnP inside RANSAC
    (OpenCV's ``solvePnPRansac``) on the undistorted pixels, refined by our Levenberg-Marquardt on the reprojection
-   error (``ibmgpu.optimize``);
+   error (``ibmgpu.optimize``); where it sees too few points for that, from the relative pose of its best verified
+   pair with a registered image, scaled by the points it does see;
 3. **triangulation** of every track seen by at least two registered images and not triangulated yet (linear, in
    normalised coordinates, by the project's kernel), kept when it is in front of its cameras, its rays meet at
    ``min_angle`` or more and it reprojects within ``max_error``;
 4. **local bundle adjustment** of the new image and its best-connected registered neighbours, then filtering of
    the observations over ``max_error`` and of points left with fewer than two;
-5. **global bundle adjustment** whenever the model has grown by ``global_growth`` since the last one, and at the
-   end with the intrinsics free; re-triangulation of the tracks that failed before.
+5. **global bundle adjustment** whenever the model has grown by ``global_growth`` since the last one (the focal
+   length free from :data:`MIN_VIEWS_FOR_INTRINSICS` views), re-triangulation of the tracks that failed before;
+   at the end the principal point and k1, k2 too, each kept only on very strong evidence (:meth:`refined_if_it_pays`).
 
-When no further image registers, the images left may start a new model; models that share points are merged by
-the similarity that maps one's points onto the other's (Umeyama inside RANSAC).
+When no further image registers, the images left start a new model, merged into the first by the similarity that
+maps one's points onto the other's (Umeyama inside RANSAC), or else that puts an image both registered at one pose;
+growth then goes on from the merged model.
 """
 
 from __future__ import annotations
@@ -462,7 +465,6 @@ class Incremental:
         obs = np.flatnonzero(np.isin(tracks.track, new) & model.registered[tracks.image] & model.inlier)
         errors, depths = self.errors(model, obs)
         bad_obs = (errors > options.max_error) | (depths <= 0)
-        bad_tracks = np.unique(tracks.track[obs[bad_obs]])
         model.inlier[obs[bad_obs]] = False
         angles = self._angles(model, new)
         views_left = np.bincount(tracks.track[obs[~bad_obs]], minlength=tracks.count)[new]
@@ -470,7 +472,6 @@ class Incremental:
         model.triangulated[new[drop]] = False
         if retry:  # observations of dropped tracks go back to their earlier state: unused
             model.inlier[np.isin(tracks.track, new[drop]) & usable] = False
-        del bad_tracks
         return int((~drop).sum())
 
     # -- step 4: filtering --
