@@ -117,6 +117,22 @@ def remove_temporaries() -> None:
         _open_folders.discard(folder)
 
 
+def _check_place(path: Path, option: str, what: str, longest: int) -> Path:
+    """``path`` when its name fits ``longest`` bytes (room for the temporary name beside it) and its folder exists
+    and is writable; else InputError naming ``option``."""
+    if len(os.fsencode(path.name)) > longest:
+        raise InputError(
+            f"{option}: the {what} name is {len(os.fsencode(path.name))} bytes long, over the "
+            f"{longest} this tool can write atomically; use a shorter name"
+        )
+    parent = path.parent
+    if not parent.is_dir():
+        raise InputError(f"{option} {path}: folder {parent} does not exist")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"{option} {path}: folder {parent} is not writable")
+    return path
+
+
 def check_output_folder(path: str | Path, *, overwrite: bool = False, option: str = "--out") -> Path:
     """Check an output folder before any work: its parent exists and is writable, it is not a file, and it does
     not exist yet unless ``overwrite`` (then it is replaced as a whole). A symbolic link is followed (its target
@@ -128,17 +144,7 @@ def check_output_folder(path: str | Path, *, overwrite: bool = False, option: st
     Raises:
         InputError: naming ``option``, the path and the fix.
     """
-    path = destination(path)
-    if len(os.fsencode(path.name)) > NAME_MAX - 40:
-        raise InputError(
-            f"{option}: the folder name is {len(os.fsencode(path.name))} bytes long, over the "
-            f"{NAME_MAX - 40} this tool can write atomically; use a shorter name"
-        )
-    parent = path.parent
-    if not parent.is_dir():
-        raise InputError(f"{option} {path}: folder {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{option} {path}: folder {parent} is not writable")
+    path = _check_place(destination(path), option, "folder", NAME_MAX - 40)
     if os.path.lexists(path) and not path.is_dir():
         raise InputError(f"{option} {path}: is a file, not a folder; remove it or choose another name")
     if path.is_dir() and not overwrite:
@@ -243,17 +249,7 @@ def check_output(path: str | Path, allowed: Iterable[str], option: str = "--out"
         )
     if path.is_dir():
         raise InputError(f"{option} {path}: is a folder; give a file name inside it")
-    path = destination(path)
-    if len(os.fsencode(path.name)) > NAME_MAX - 12:
-        raise InputError(
-            f"{option}: the file name is {len(os.fsencode(path.name))} bytes long, over the "
-            f"{NAME_MAX - 12} this tool can write atomically; use a shorter name"
-        )
-    folder = path.parent
-    if not folder.is_dir():
-        raise InputError(f"{option} {path}: folder {folder} does not exist")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise InputError(f"{option} {path}: folder {folder} is not writable")
+    path = _check_place(destination(path), option, "file", NAME_MAX - 12)
     if path.is_file() and not os.access(path, os.W_OK):
         raise InputError(f"{option} {path}: the file exists and is read-only; remove it or choose another name")
     return path
