@@ -312,3 +312,20 @@ def test_sfm_registers_every_view_of_the_other_rings(shared_data, name, centre_s
     alignment = align_cameras(result.cameras, given.cameras)
     print(name, alignment.summary())
     assert alignment.median_center_error < centre_share
+
+
+def test_a_short_baseline_pair_seeds_with_a_relaxed_angle(rng):
+    """Two views 2 degrees apart (a stereo pair): below the 3 degree median angle the seed asks first, so the
+    relaxed round takes it; the pair is exact up to a similarity."""
+    cameras, _, keypoints, matches = synthetic_matches(rng, n_views=180, reach=1)
+    log = []
+    result = reconstruct_from_matches(
+        keypoints[:2], {(0, 1): matches[0, 1]}, [(WIDTH, HEIGHT)] * 2, focal=FOCAL,
+        execution=ibmgpu.pipelines.Execution(log=log.append),
+    )  # fmt: skip
+    assert len(result.registered) == 2
+    assert any("relaxed" in line for line in log)
+    # two cameras: the similarity of their centres leaves the rotation about the baseline; the relative pose is exact
+    R = result.cameras[1].R @ result.cameras[0].R.T
+    truth = cameras[1].R @ cameras[0].R.T
+    assert np.degrees(np.arccos(np.clip((np.trace(R.T @ truth) - 1) / 2, -1, 1))) < 1e-4

@@ -413,12 +413,15 @@ class _System:
         return np.concatenate([self.g_camera, self.g_point])
 
     def solve(self, mu: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """The step (camera (n_c,), points (n_p, 3)) of ``(H + mu D) delta = -g``, or None when the reduced
-        system is not positive definite."""
+        """The step (camera (n_c,), points (n_p, 3)) of ``(H + mu D) delta = -g``, or None when a point block or
+        the reduced system is not positive definite."""
         layout = self.layout
         n_c, n_p = layout.n_camera, layout.n_points
         V = self.V + mu * np.einsum("pi,ij->pij", self.D_point, np.eye(3))
-        V_inverse = np.linalg.inv(V) if n_p else V
+        try:
+            V_inverse = np.linalg.inv(V) if n_p else V
+        except np.linalg.LinAlgError:  # a point block singular at this damping (rays that barely meet): more damping
+            return None
         rhs = -self.g_camera + self.W @ np.einsum("pij,pj->pi", V_inverse, self.g_point.reshape(n_p, 3)).ravel()
         S = self.U + np.diag(mu * self.D_camera) if self.dense else self.U + scipy.sparse.diags(mu * self.D_camera)
         if self.dense_chunks is not None:  # W V^-1 W^T by BLAS over chunks of points (each (chunk, n_c, 3))

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import essential_from_fundamental, recover_pose, triangulate_points
+from ..io._common import check_distortion
 from ..optimize import levenberg_marquardt
 from .alignment import Similarity, similarity_transform
 from .tracks import Tracks, VerifiedPair, homography_share
@@ -42,6 +43,7 @@ MIN_VIEWS_FOR_INTRINSICS = 4  # registered images before bundle adjustment refin
 MIN_VIEWS_FOR_PRINCIPAL_POINT = 8  # registered images before the final adjustment refines the principal point too
 # the intrinsic parameters a bundle adjustment refines (names of ``bundle.INTRINSIC_NAMES``)
 HELD: tuple[str, ...] = ()
+SEED_RELAXATIONS = (1.0, 0.5, 0.25)  # factors on seed_angle for the rounds of seed(), planar pairs from the second
 # a BIC difference over 10 is "very strong" evidence (Kass & Raftery 1995): the principal point of a ring at one
 # elevation trades against the pitch (dinoSparseRing: a gain of 27 against 18, the principal point 153 px off and
 # 2.75 degrees of rotation when refined), while Middlebury's temple gains 350 against 20
@@ -183,6 +185,7 @@ class Incremental:
         adjust: Callable,
         log: Callable[[str], None] = print,
         verify_threshold: float = 1.5,
+        image_sizes: Sequence[tuple[int, int]] | None = None,
     ):
         self.keypoints = keypoints
         self.tracks = tracks
@@ -191,6 +194,8 @@ class Incremental:
         self.adjust = adjust  # bundle adjustment: (model, free images or None for all, free intrinsics) -> None
         self.log = log
         self.verify_threshold = verify_threshold  # pixels, the verification's: for the homography of a seed
+        # (width, height) per image, for the lens test of the distortion; default: the keypoints' extent
+        self.image_sizes = image_sizes or [tuple(np.ceil(k.max(axis=0) + 1).astype(int)) for k in keypoints]
         n_views = len(keypoints)
         self.initial_intrinsics = np.array(intrinsics, np.float64)
         self.group = np.asarray(group, np.int64)
@@ -202,7 +207,7 @@ class Incremental:
         self.connections = np.zeros((n_views, n_views), np.int64)
         for pair in pairs:
             self.connections[pair.i, pair.j] = self.connections[pair.j, pair.i] = len(pair.matches)
-        self.failed_seeds: set[tuple[int, int]] = set()
+        self.failed_seeds: set[tuple[int, int, int]] = set()
         self.distortion_kept = False
 
     # -- the model's state --
@@ -235,43 +240,73 @@ class Incremental:
     # -- step 1: the seed --
 
     def seed(self, model: Model, available: np.ndarray) -> bool:
-        """Register an initial pair among ``available`` images; False when none qualifies."""
+        """Register an initial pair among ``available`` images; False when none qualifies.
+
+        The pairs are tried with most verified matches first, under ``seed_angle`` and ``max_homography_share``;
+        when none qualifies, again with the angle relaxed by :data:`SEED_RELAXATIONS` (a short baseline: a stereo
+        pair) and with pairs that a homography explains posed from that homography (a planar scene: a poster, a
+        chessboard), the relaxation logged."""
         options = self.options
-        for pair in self.pairs:
-            key = (pair.i, pair.j)
-            if key in self.failed_seeds or not (available[pair.i] and available[pair.j]):
-                continue
-            if len(pair.matches) < 2 * options.pnp_min_inliers:
-                continue
-            x1, x2 = self.keypoints[pair.i], self.keypoints[pair.j]
-            if homography_share(pair, x1, x2, threshold=self.verify_threshold) > options.max_homography_share:
-                continue
-            if self._try_seed(model, pair):
-                self.log(
-                    f"initial pair: images {pair.i} and {pair.j} ({len(pair.matches)} verified matches, "
-                    f"{int(model.triangulated.sum())} points)"
-                )
-                return True
-            self.failed_seeds.add(key)
+        for level, factor in enumerate(SEED_RELAXATIONS):
+            angle = max(options.seed_angle * factor, options.min_angle)
+            for pair in self.pairs:
+                key = (pair.i, pair.j, level)
+                if key in self.failed_seeds or not (available[pair.i] and available[pair.j]):
+                    continue
+                if len(pair.matches) < 2 * options.pnp_min_inliers:
+                    continue
+                x1, x2 = self.keypoints[pair.i], self.keypoints[pair.j]
+                planar = homography_share(pair, x1, x2, threshold=self.verify_threshold) > options.max_homography_share
+                if planar and (level == 0 or pair.H is None):
+                    continue
+                if self._try_seed(model, pair, angle, planar):
+                    relaxed = "" if level == 0 else f"; relaxed to a median angle of {angle:g} degrees"
+                    posed = " (posed from its homography: the scene looks planar)" if planar else ""
+                    self.log(
+                        f"initial pair: images {pair.i} and {pair.j} ({len(pair.matches)} verified matches, "
+                        f"{int(model.triangulated.sum())} points){posed}{relaxed}"
+                    )
+                    return True
+                self.failed_seeds.add(key)
         return False
 
-    def _try_seed(self, model: Model, pair: VerifiedPair) -> bool:
-        options = self.options
-        Ki = model.intrinsics[model.group[pair.i]]
-        Kj = model.intrinsics[model.group[pair.j]]
+    def _relative_pose(self, model: Model, pair: VerifiedPair, planar: bool):
+        """(R, t, in front) of image j relative to image i: from E (F and the intrinsics, four poses) or, for a
+        planar pair, from the homography (its decompositions, the one with most points in front of both)."""
+        Ki = intrinsic_matrix(model.intrinsics[model.group[pair.i]])
+        Kj = intrinsic_matrix(model.intrinsics[model.group[pair.j]])
         xi = self.keypoints[pair.i][pair.matches[:, 0]]
         xj = self.keypoints[pair.j][pair.matches[:, 1]]
-        E = essential_from_fundamental(pair.F, intrinsic_matrix(Ki), intrinsic_matrix(Kj))
-        R, t, front = recover_pose(E, xi, xj, intrinsic_matrix(Ki), intrinsic_matrix(Kj), backend="numpy")
+        if not planar:
+            E = essential_from_fundamental(pair.F, Ki, Kj)
+            return recover_pose(E, xi, xj, Ki, Kj, backend="numpy")
+        H = np.linalg.inv(Kj) @ pair.H @ Ki  # between normalised coordinates
+        _, rotations, translations, _ = cv2.decomposeHomographyMat(H / np.cbrt(np.linalg.det(H)), np.eye(3))
+        P1 = Ki @ np.hstack([np.eye(3), np.zeros((3, 1))])
+        best = None
+        for R, t in zip(rotations, translations, strict=True):
+            t = t.ravel() / max(np.linalg.norm(t), 1e-12)
+            X = triangulate_points([P1, Kj @ np.hstack([R, t[:, None]])], np.stack([xi, xj], 1), backend="numpy")
+            front = np.isfinite(X).all(axis=1)
+            front[front] &= (X[front, 2] > 0) & ((X[front] @ R.T + t)[:, 2] > 0)
+            if best is None or front.sum() > best[2].sum():
+                best = (R, t, front)
+        return best
+
+    def _try_seed(self, model: Model, pair: VerifiedPair, angle: float, planar: bool) -> bool:
+        options = self.options
+        R, t, front = self._relative_pose(model, pair, planar)
         if front.sum() < 2 * options.pnp_min_inliers:
             return False
         model.poses[pair.i] = 0.0
         model.poses[pair.j] = np.concatenate([axis_angle(R), t])
         model.registered[[pair.i, pair.j]] = True
         model.order = [pair.i, pair.j]
-        added = self.triangulate(model)
+        # no reprojection test before the seed's adjustment: a focal prior far off (a chessboard's 536 px against
+        # the 768 px prior) leaves every point pixels away until bundle adjustment moves them; filtered after it
+        added = self.triangulate(model, max_error=np.inf)
         angles = self._angles(model, np.flatnonzero(model.triangulated))
-        if added < 2 * options.pnp_min_inliers or np.median(angles) < options.seed_angle:
+        if added < 2 * options.pnp_min_inliers or np.median(angles) < angle:
             self._reset(model)
             return False
         self.adjust(model, None, HELD)
@@ -431,9 +466,10 @@ class Incremental:
             angles[where[track]] = np.degrees(np.arccos(cosines.min()))
         return angles
 
-    def triangulate(self, model: Model, retry: bool = False) -> int:
+    def triangulate(self, model: Model, retry: bool = False, max_error: float | None = None) -> int:
         """Triangulate the tracks seen by two or more registered images that have no point yet (``retry``: also
-        observations once filtered out, as re-triangulation); returns how many points were added."""
+        observations once filtered out, as re-triangulation), keeping observations within ``max_error`` (default
+        the options'); returns how many points were added."""
         options = self.options
         tracks = self.tracks
         usable = model.registered[tracks.image] & (model.inlier | retry) & ~model.triangulated[tracks.track]
@@ -464,7 +500,7 @@ class Incremental:
         new = candidates[finite]
         obs = np.flatnonzero(np.isin(tracks.track, new) & model.registered[tracks.image] & model.inlier)
         errors, depths = self.errors(model, obs)
-        bad_obs = (errors > options.max_error) | (depths <= 0)
+        bad_obs = (errors > (options.max_error if max_error is None else max_error)) | (depths <= 0)
         model.inlier[obs[bad_obs]] = False
         angles = self._angles(model, new)
         views_left = np.bincount(tracks.track[obs[~bad_obs]], minlength=tracks.count)[new]
@@ -673,8 +709,24 @@ class Incremental:
         gain = (held.sum() - refined.sum()) / variance
         needed = len(extra) * model.intrinsics.shape[0] * np.log(2 * n)
         kept = gain - needed > STRONG_EVIDENCE
+        lens_ok = "k1" not in extra or self.distortion_is_a_lens(trial)
         self.log(
             f"{what}: squared error falls by {gain:.1f} noise variances when refined (the information criterion asks "
-            f"{needed:.1f} + {STRONG_EVIDENCE}): {'refined' if kept else 'held'}"
+            f"{needed:.1f} + {STRONG_EVIDENCE}): {'refined' if kept and lens_ok else 'held'}"
+            + ("" if lens_ok else " (the k1, k2 found fold the image: no lens)")
         )
-        return (trial, lens + extra) if kept else (model, lens)
+        return (trial, lens + extra) if kept and lens_ok else (model, lens)
+
+    def distortion_is_a_lens(self, model: Model) -> bool:
+        """Whether every camera's k1, k2 can be a lens over its images (the loader's test, ``check_distortion``:
+        the distorted radius increasing to the corners, most of the undistorted image inside the photographed one);
+        a planar scene's few tilts let bundle adjustment fit k1 = -47, k2 = 6000 (OpenCV's chessboards)."""
+        for group in np.unique(model.group[model.registered]):
+            view = int(np.flatnonzero(model.registered & (model.group == group))[0])
+            width, height = self.image_sizes[view]
+            intrinsics = model.intrinsics[group]
+            try:
+                check_distortion(intrinsic_matrix(intrinsics), [*intrinsics[3:5], 0, 0], width, height, None)
+            except InputError:
+                return False
+        return True

@@ -332,7 +332,16 @@ def reconstruct_from_matches(
     tracks = build_tracks(verified, counts)
     log(f"tracks: {tracks.count} (seen in 2 or more images)")
     mapper = Incremental(
-        keypoints, tracks, verified, intrinsics, group, options, adjust=None, log=log, verify_threshold=threshold
+        keypoints,
+        tracks,
+        verified,
+        intrinsics,
+        group,
+        options,
+        adjust=None,
+        log=log,
+        verify_threshold=threshold,
+        image_sizes=sizes,
     )
     mapper.adjust = _bundle_adjuster(tracks, mapper.pixels, options, fixed_focal, execution)
     available = usable & linked
@@ -356,7 +365,8 @@ def reconstruct_from_matches(
             f"focal refined from {', '.join(f'{f:.1f}' for f in prior)} to {', '.join(f'{f:.1f}' for f in refined)} "
             f"px ({found.registered.sum()} images registered): restarting the reconstruction from it"
         )
-        mapper.initial_intrinsics = found.intrinsics.copy()
+        mapper.initial_intrinsics = mapper.initial_intrinsics.copy()
+        mapper.initial_intrinsics[:, 0] = refined  # the focal length only: the rest is refined again at the end
         mapper.failed_seeds.clear()
     if model is None:
         raise InputError("no pair of images qualifies as the initial pair (too few matches or too little parallax)")

@@ -31,6 +31,7 @@ class VerifiedPair:
     matches: np.ndarray
     F: np.ndarray
     homography_share: float | None = None
+    H: np.ndarray | None = None  # (3, 3) x_j ~ H x_i, the homography RANSAC's model (with homography_share)
 
 
 def verify_pair(
@@ -59,6 +60,7 @@ def homography_share(pair: VerifiedPair, x1: np.ndarray, x2: np.ndarray, *, thre
         try:
             plane = ransac("homography", a, b, threshold=threshold, seed=seed, max_iterations=500, backend="numpy")
             pair.homography_share = float(plane.inliers.sum() / len(pair.matches))
+            pair.H = plane.model
         except InputError:
             pair.homography_share = 0.0
     return pair.homography_share
