@@ -48,6 +48,9 @@ SEED_RELAXATIONS = (1.0, 0.5, 0.25)  # factors on seed_angle for the rounds of s
 # elevation trades against the pitch (dinoSparseRing: a gain of 27 against 18, the principal point 153 px off and
 # 2.75 degrees of rotation when refined), while Middlebury's temple gains 350 against 20
 STRONG_EVIDENCE = 10.0
+# a real camera's principal point lies within this share of the image diagonal of the centre (Middlebury's temple:
+# 17 px of 800, its dino 39 px)
+PRINCIPAL_POINT_REACH = 0.05
 PAIR_MIN_POINTS = 5  # 2D-3D points that must agree with a pose found from a verified pair (register_by_pair)
 PAIR_MIN_EPIPOLAR = 0.9  # share of that pair's matches in front of both cameras under its relative pose
 MAX_PARTIAL_MODELS = 3  # further models grown from the images a model left, each merged into it
@@ -709,13 +712,30 @@ class Incremental:
         gain = (held.sum() - refined.sum()) / variance
         needed = len(extra) * model.intrinsics.shape[0] * np.log(2 * n)
         kept = gain - needed > STRONG_EVIDENCE
-        lens_ok = "k1" not in extra or self.distortion_is_a_lens(trial)
+        lens_ok = ("k1" not in extra or self.distortion_is_a_lens(trial)) and (
+            "cx" not in extra or self.principal_point_is_plausible(trial)
+        )
         self.log(
             f"{what}: squared error falls by {gain:.1f} noise variances when refined (the information criterion asks "
             f"{needed:.1f} + {STRONG_EVIDENCE}): {'refined' if kept and lens_ok else 'held'}"
-            + ("" if lens_ok else " (the k1, k2 found fold the image: no lens)")
+            + ("" if lens_ok else " (what it found cannot be this camera's: see the log's reason)")
         )
         return (trial, lens + extra) if kept and lens_ok else (model, lens)
+
+    def principal_point_is_plausible(self, model: Model) -> bool:
+        """Whether every camera's principal point lies within :data:`PRINCIPAL_POINT_REACH` of the image diagonal
+        of the image centre, as a real camera's does; a ring at one elevation lets it slide along the pitch instead
+        (dinoSparseRing: 153 px, 2.75 degrees of every rotation)."""
+        for group in np.unique(model.group[model.registered]):
+            view = int(np.flatnonzero(model.registered & (model.group == group))[0])
+            width, height = self.image_sizes[view]
+            shift = np.hypot(
+                model.intrinsics[group, 1] - (width - 1) / 2, model.intrinsics[group, 2] - (height - 1) / 2
+            )
+            if shift > PRINCIPAL_POINT_REACH * np.hypot(width, height):
+                self.log(f"the principal point found is {shift:.0f} px off the image centre: not a real camera's")
+                return False
+        return True
 
     def distortion_is_a_lens(self, model: Model) -> bool:
         """Whether every camera's k1, k2 can be a lens over its images (the loader's test, ``check_distortion``:
@@ -727,6 +747,7 @@ class Incremental:
             intrinsics = model.intrinsics[group]
             try:
                 check_distortion(intrinsic_matrix(intrinsics), [*intrinsics[3:5], 0, 0], width, height, None)
-            except InputError:
+            except InputError as error:
+                self.log(f"the k1, k2 found cannot be a lens: {error}")
                 return False
         return True
