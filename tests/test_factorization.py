@@ -66,8 +66,9 @@ def test_shape_matches_the_truth_by_an_independent_rotation_fit():
     centred = points - points.mean(axis=0)
     residuals = []
     for candidate in (result, result.reflected()):
-        _, rssd = Rotation.align_vectors(candidate.shape, centred)
-        residuals.append(rssd)
+        # the residual measured here: scipy's rssd is sqrt of a difference of sums, ~sqrt(eps) |shape| at best
+        rotation, _ = Rotation.align_vectors(candidate.shape, centred)
+        residuals.append(np.linalg.norm(rotation.apply(centred) - candidate.shape))
     assert min(residuals) < 1e-9 * np.sqrt(np.sum(centred**2))
     assert max(residuals) > 1.0  # the other twin is a genuine mirror image, not the same shape
 
