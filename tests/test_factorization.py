@@ -5,6 +5,8 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from ibmgpu.errors import InputError
+from ibmgpu.structure_from_motion.alignment import rotation_angle_deg, similarity_transform
+from ibmgpu.structure_from_motion.bundle import INTRINSIC_NAMES, BundleProblem, Fixed, bundle_adjust
 from ibmgpu.structure_from_motion.factorization import (
     Factorization,
     affine_cameras_from,
@@ -199,3 +201,187 @@ def test_options_are_checked():
         factorization(tracks, model="perspective")
     with pytest.raises(InputError, match="missing must be one of refuse, complete_block"):
         factorization(tracks, missing="ignore")
+
+
+# ---- perspective initialisation ---------------------------------------------------------------------------------
+
+FOCAL, IMAGE_SIZE, NOISE = 800.0, (1000, 800), 0.3
+CENTRE = (np.array(IMAGE_SIZE) - 1.0) / 2.0
+ALL_INTRINSICS_FIXED = Fixed(intrinsics=INTRINSIC_NAMES)
+
+
+def look_at(centre: np.ndarray) -> np.ndarray:
+    """World-to-camera rotation of a camera at ``centre`` looking at the origin, image y along world -y."""
+    z = -centre / np.linalg.norm(centre)
+    x = np.cross([0.0, -1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+def perspective_sequence(seed, distance, *, n_frames=10, n_points=100, arc_deg=40.0, jitter_deg=3.0):
+    """A 1 x 1 x 1 cube of random points seen by a pinhole camera (f = 800 px, principal point at the image centre)
+    moving over an arc at ``distance`` from the cube's centre (rising 25 degrees on the way), each camera turned by
+    a random ~``jitter_deg`` so the object is off-centre; all points seen in all frames, 0.3 px noise.
+
+    Returns tracks (F, P, 2), points (P, 3), rotations (F, 3, 3), translations (F, 3)."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-0.5, 0.5, (n_points, 3))
+    azimuths = np.radians(np.linspace(-arc_deg / 2, arc_deg / 2, n_frames))
+    elevations = np.radians(np.linspace(-10.0, 15.0, n_frames))
+    centres = distance * np.stack(
+        [np.sin(azimuths) * np.cos(elevations), -np.sin(elevations), -np.cos(azimuths) * np.cos(elevations)], axis=1
+    )
+    jitter = Rotation.from_rotvec(rng.normal(scale=np.radians(jitter_deg), size=(n_frames, 3))).as_matrix()
+    rotations = jitter @ np.array([look_at(c) for c in centres])
+    translations = -np.einsum("fij,fj->fi", rotations, centres)
+    camera_points = np.einsum("fij,pj->fpi", rotations, points) + translations[:, None]
+    assert camera_points[..., 2].min() > 0
+    pixels = FOCAL * camera_points[..., :2] / camera_points[..., 2:] + CENTRE
+    return pixels + rng.normal(scale=NOISE, size=pixels.shape), points, rotations, translations
+
+
+def rotation_errors_deg(poses: np.ndarray, points: np.ndarray, true_rotations, true_points) -> np.ndarray:
+    """(F,) angle between each estimated and true rotation once the estimate is moved into the true frame by the
+    similarity fitted to the points (100 points fix it far better than 10 camera centres would)."""
+    similarity = similarity_transform(points, true_points)
+    estimated = Rotation.from_rotvec(poses[:, :3]).as_matrix() @ similarity.rotation.T
+    return rotation_angle_deg(np.swapaxes(true_rotations, 1, 2) @ estimated)
+
+
+def adjust(problem: BundleProblem):
+    return bundle_adjust(problem, loss="squared", fix=ALL_INTRINSICS_FIXED)
+
+
+def initialise(tracks, **options):
+    return factorization(tracks, model="weak_perspective").perspective_initialisation(
+        tracks, FOCAL, image_size=IMAGE_SIZE, **options
+    )
+
+
+@pytest.mark.parametrize(
+    ("distance", "initial_deg", "adjusted_max_deg", "adjusted_median_deg"),
+    [
+        # 10 object sizes away the object spans ~80 px: perspective is weak, and 0.3 px of noise leaves the
+        # rotations' out-of-plane part loose: the optimum itself (adjusting from the *true* cameras) is 0.24-0.36
+        # degree from the truth in the worst frame, 0.11-0.23 in the median one (seeds 0-5), hence 0.5 and 0.3;
+        # initialisation seen 0.4-0.8 degrees
+        (10.0, 3.0, 0.5, 0.3),
+        # 3 object sizes away (the nearest point at 2.1): strong perspective; initialisation seen 0.9-1.6 degrees,
+        # the adjustment 0.07-0.10 degree (worst frame) from the truth
+        (3.0, 3.0, 0.2, 0.1),
+    ],
+)
+@pytest.mark.parametrize("seed", range(3))
+def test_perspective_initialisation_converges_to_the_truth(
+    seed, distance, initial_deg, adjusted_max_deg, adjusted_median_deg
+):
+    tracks, true_points, true_rotations, true_translations = perspective_sequence(seed, distance)
+    init = initialise(tracks)
+    assert init.warnings == ()
+    assert init.poses.shape == (10, 6) and init.points.shape == (100, 3)
+    np.testing.assert_array_equal(init.intrinsics, [FOCAL, *CENTRE, 0.0, 0.0])
+
+    # the initialisation itself is close: within a few degrees (the weak-perspective approximation's error)
+    initial = rotation_errors_deg(init.poses, init.points, true_rotations, true_points)
+    assert initial.max() < initial_deg, initial
+    # and its camera centres lie along the true directions from the object, at the true relative distances
+    true_centres = -np.einsum("fji,fj->fi", true_rotations, true_translations)
+    similarity = similarity_transform(init.points, true_points)
+    centres = similarity.apply(
+        -np.einsum("fji,fj->fi", Rotation.from_rotvec(init.poses[:, :3]).as_matrix(), init.poses[:, 3:])
+    )
+    assert np.linalg.norm(centres - true_centres, axis=1).max() < 0.05 * distance
+
+    result = adjust(init.problem)
+    assert result.converged and result.used.all()
+    adjusted = rotation_errors_deg(result.poses, result.points, true_rotations, true_points)
+    assert adjusted.max() < adjusted_max_deg and np.median(adjusted) < adjusted_median_deg, adjusted
+    rms = np.sqrt(np.mean(result.residual_norms**2))
+    assert rms < 1.1 * NOISE * np.sqrt(2.0)  # 2-D noise RMS 0.42 px; the fit takes a little (seen 0.38-0.39)
+    # the adjustment found the optimum: the one reached from the true cameras and points themselves
+    truth = np.concatenate([Rotation.from_matrix(true_rotations).as_rotvec(), true_translations], axis=1)
+    reference = adjust(
+        BundleProblem(
+            truth,
+            init.problem.intrinsics,
+            true_points,
+            init.problem.pose_index,
+            init.problem.intrinsic_index,
+            init.problem.point_index,
+            init.problem.pixels,
+        )
+    )
+    assert abs(rms - np.sqrt(np.mean(reference.residual_norms**2))) < 1e-6
+    optimum = rotation_errors_deg(reference.poses, reference.points, true_rotations, true_points)
+    np.testing.assert_allclose(adjusted, optimum, atol=1e-3)
+    # the trial adjustment kept inside the initialisation is the same run
+    np.testing.assert_allclose(init.adjusted.poses, result.poses, atol=1e-9)
+    assert init.adjusted_rms[int(init.reflected)] == pytest.approx(rms)
+    assert init.adjusted_rms[1 - int(init.reflected)] > 1.1 * rms  # the mirror image fits worse
+
+
+@pytest.mark.parametrize("seed", [3, 4])  # two sequences where it happens (seen: 7 and 3 of 1000 observations)
+def test_perspective_initialisation_at_one_object_size(seed):
+    """The documented limit: 1 object size away (the nearest corner 0.13 sizes from the camera), weak perspective
+    puts a few observations behind their camera (a warning); the adjustment leaves them out, still converges."""
+    tracks, true_points, true_rotations, _ = perspective_sequence(seed, 1.0)
+    init = initialise(tracks)
+    assert len(init.warnings) == 1 and "observations are behind their camera" in init.warnings[0]
+    assert rotation_errors_deg(init.poses, init.points, true_rotations, true_points).max() < 8.0  # seen 3.9-4.3
+    result = init.adjusted
+    assert result.converged and 0.99 < result.used.mean() < 1.0
+    errors = rotation_errors_deg(result.poses, result.points, true_rotations, true_points)
+    assert errors.max() < 0.1, errors  # seen 0.03-0.04: perspective this strong fixes the rotations well
+    assert np.sqrt(np.nanmean(result.residual_norms**2)) < 1.1 * NOISE * np.sqrt(2.0)
+
+
+def test_distant_objects_leave_the_reflection_uncertain():
+    """100 object sizes away (8 px of object) perspective is below the noise: both twins fit, and it says so."""
+    tracks, *_ = perspective_sequence(0, 100.0)
+    init = initialise(tracks)
+    assert any("Necker reversal is uncertain" in warning for warning in init.warnings)
+    assert max(init.adjusted_rms) < 1.1 * NOISE * np.sqrt(2.0)
+
+
+def test_keep_and_reflect_take_a_twin_without_adjusting():
+    tracks, *_ = perspective_sequence(1, 3.0)
+    result = factorization(tracks, model="weak_perspective")
+    kept = result.perspective_initialisation(tracks, FOCAL, principal_point=CENTRE, reflection="keep")
+    mirrored = result.perspective_initialisation(tracks, FOCAL, principal_point=CENTRE, reflection="reflect")
+    assert kept.adjusted is None and not kept.reflected and mirrored.reflected
+    assert np.isnan(kept.adjusted_rms).all()
+    np.testing.assert_allclose(mirrored.points, result.reflected().shape / FOCAL)
+    np.testing.assert_allclose(kept.points, result.shape / FOCAL)
+    # both twins put the centroid at the same place in every camera: where the tracks' centroid is
+    for init in (kept, mirrored):
+        centroid = init.poses[:, 3:]
+        np.testing.assert_allclose(FOCAL * centroid[:, :2] / centroid[:, 2:] + CENTRE, result.translations)
+        np.testing.assert_allclose(centroid[0, 2] ** 2 + np.sum(centroid[0, :2] ** 2), 1.0)  # frame 0 at distance 1
+
+
+def test_perspective_initialisation_uses_the_complete_block():
+    tracks, *_ = perspective_sequence(2, 3.0)
+    tracks[4, 7] = np.nan
+    result = factorization(tracks, model="weak_perspective", missing="complete_block")
+    init = result.perspective_initialisation(tracks, FOCAL, image_size=IMAGE_SIZE)
+    assert init.problem.n_observations == 10 * 99 and 7 not in init.point_indices
+    np.testing.assert_array_equal(init.problem.pixels.reshape(10, 99, 2), tracks[:, init.point_indices])
+
+
+def test_perspective_initialisation_checks_its_arguments():
+    tracks, *_ = perspective_sequence(0, 3.0, n_frames=4, n_points=10)
+    result = factorization(tracks, model="weak_perspective")
+    with pytest.raises(InputError, match="principal_point=\\(cx, cy\\) or image_size"):
+        result.perspective_initialisation(tracks, FOCAL)
+    with pytest.raises(InputError, match="focal"):
+        result.perspective_initialisation(tracks, -1.0, image_size=IMAGE_SIZE)
+    with pytest.raises(InputError, match="reflection must be one of adjust, keep, reflect"):
+        result.perspective_initialisation(tracks, FOCAL, image_size=IMAGE_SIZE, reflection="guess")
+    with pytest.raises(InputError, match="do not hold the factorization's frames"):
+        result.perspective_initialisation(tracks[:3], FOCAL, image_size=IMAGE_SIZE)
+    holed = tracks.copy()
+    holed[1, 2] = np.nan
+    with pytest.raises(InputError, match="missing \\(NaN\\) entries in the factorization's"):
+        result.perspective_initialisation(holed, FOCAL, image_size=IMAGE_SIZE)
+    with pytest.raises(InputError, match="principal_point"):
+        result.perspective_initialisation(tracks, FOCAL, principal_point=(1.0,))

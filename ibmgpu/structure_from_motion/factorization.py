@@ -18,6 +18,18 @@ Reflection (Necker reversal): an affine camera cannot tell a shape from its mirr
 first frame stays the identity. :func:`factorization` returns one of the two (the one its Cholesky factor gives:
 arbitrary); :meth:`Factorization.reflected` returns the other. Perspective cues (or more than affine cameras) are
 needed to choose.
+
+Initialising a perspective sequence (:meth:`Factorization.perspective_initialisation`): a weak-perspective camera
+of scale ``s_f`` is a perspective camera of focal length ``focal`` whose centroid distance is ``D_f = focal / s_f``
+(up to the scale of the whole scene: frame 0's distance is taken as 1, so the points are ``shape / focal``). The
+affine rotation ``R_f`` is that of a *virtual* camera looking straight at the centroid; the real camera sees the
+centroid at ``t_f``, along the unit ray ``d_f = normalise(((t_f - c) / focal, 1))``, and is that virtual camera
+turned by ``A_f^T``, the smallest rotation taking ``e_z`` to ``d_f`` (the image change this makes near ``t_f`` is
+of second order in the ray's angle, which the affine model does not see): ``R = A_f^T R_f``, ``t = D_f d_f``.
+The Necker reversal is resolved by bundle-adjusting both twins and keeping the one with the smaller reprojection
+error: the unadjusted perspective reprojection error is no test (its residuals are the weak-perspective
+approximation's, of the same order as the perspective cue: in sequences like the tests' it preferred the mirror
+image in 14 of 15 at distances of 1.5 to 3 object sizes, 1 of 5 at 10).
 """
 
 from __future__ import annotations
@@ -26,18 +38,24 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from ..errors import InputError
-from ..views import as_array, check_choice
+from ..views import as_array, check_choice, check_number, check_numbers
+from .bundle import INTRINSIC_NAMES, BundleProblem, BundleResult, Fixed, bundle_adjust
 
 Model = Literal["orthographic", "weak_perspective"]
 Missing = Literal["refuse", "complete_block"]
+Reflection = Literal["adjust", "keep", "reflect"]
 
 _MIN_FRAMES = 3  # two affine views leave a one-parameter family of shapes (Huang & Lee 1989): the metric step fails
 _MIN_POINTS = 4  # four non-coplanar points span the rank-3 space of the centred measurements
 _RANK_GAP = 1e-9  # sigma_3 / sigma_1 below this: the centred measurements have rank < 3 (coplanar points, no motion)
 _METRIC_RANK = 1e-9  # a singular value of the metric constraint system below this share of the largest: degenerate
 _REFLECTION = np.diag([1.0, 1.0, -1.0])
+# the mirror twin's extra squared error after adjustment, in units of the kept one's per-coordinate noise variance,
+# below which the choice is reported as uncertain (a 5-sigma margin for one discrete choice)
+_DECISIVE = 25.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,6 +127,203 @@ class Factorization:
             points=self.points,
             warnings=self.warnings,
         )
+
+    def perspective_initialisation(
+        self,
+        tracks: np.ndarray,
+        focal: float,
+        *,
+        principal_point: tuple[float, float] | None = None,
+        image_size: tuple[int, int] | None = None,
+        reflection: Reflection = "adjust",
+    ) -> PerspectiveInitialisation:
+        """Perspective cameras and points to start bundle adjustment from (the module docstring gives the model).
+
+        Args:
+            tracks: (F', P', 2) float64 pixels, the tracks this factorization was computed from (its
+                :attr:`frames` x :attr:`points` block is used, and must have no missing entry).
+            focal: focal length in pixels (> 0), the same in every frame.
+            principal_point: ``(cx, cy)`` pixels; default the image centre ``((width - 1) / 2, (height - 1) / 2)``
+                (pixel centres at integers), which needs ``image_size``.
+            image_size: ``(width, height)`` pixels, for the default principal point.
+            reflection: how the Necker reversal is resolved. "adjust": bundle-adjust both twins (squared loss,
+                intrinsics fixed, the default gauge) and keep the one with the smaller reprojection RMS; "keep" or
+                "reflect": take this factorization or its :meth:`reflected` twin as they are (no adjustment).
+
+        Returns:
+            :class:`PerspectiveInitialisation`; world frame: origin at the shape's centroid, frame 0's centroid
+            distance 1.
+
+        Raises:
+            InputError: a focal length that is not a positive number, no principal point or image size, tracks that
+                do not hold this factorization's block, or an unknown ``reflection``.
+
+        How far it holds (the tests: a 1 x 1 x 1 cube of 100 points, 10 frames over a 40 degree arc, each camera
+        turned ~3 degrees off the object, focal 800 px, 0.3 px noise): the initial rotations are 0.4-0.8 degrees
+        from the truth at a camera distance of 10 object sizes, 0.9-1.6 at 3 and 3.7-5.7 at 1, and adjustment from
+        them reaches the optimum that adjustment from the true cameras reaches, at every distance tried. The limit
+        met is cheirality: the initial depths are ``D_f`` plus the relief, which stays positive while the object's
+        depth extent is below its distance; at 1 object size (the nearest corner 0.13 sizes away) a few
+        observations start behind their camera (a warning says how many) and bundle adjustment leaves them out,
+        which leaves their points where the initialisation put them if no observation of theirs is used. Far away
+        (100 object sizes) the twins fit equally well and a warning says the reflection is uncertain.
+        """
+        focal = float(check_number(focal, "focal", above=0, unit="pixels"))
+        reflection = check_choice(reflection, "reflection", ("adjust", "keep", "reflect"))
+        centre = _principal_point(principal_point, image_size)
+        pixels = _block(tracks, self.frames, self.points)
+        intrinsics = np.array([focal, centre[0], centre[1], 0.0, 0.0])
+        twins = {"keep": (self,), "reflect": (self.reflected(),), "adjust": (self, self.reflected())}[reflection]
+        trials: list[tuple[np.ndarray, np.ndarray, BundleProblem, BundleResult | None]] = []
+        for twin in twins:
+            poses, points = _perspective_poses(twin, focal, centre)
+            problem = _bundle_problem(poses, intrinsics, points, pixels)
+            adjusted = None
+            if reflection == "adjust":
+                adjusted = bundle_adjust(problem, loss="squared", fix=Fixed(intrinsics=INTRINSIC_NAMES))
+            trials.append((poses, points, problem, adjusted))
+        warnings = list(self.warnings)
+        rms = (np.nan, np.nan)
+        kept = 0 if reflection != "reflect" else 1
+        if reflection == "adjust":
+            rms = tuple(float(np.sqrt(np.nanmean(trial[3].residual_norms ** 2))) for trial in trials)
+            kept = int(rms[1] < rms[0])
+            best, other = trials[kept][3], trials[1 - kept][3]
+            used = int(best.used.sum())
+            variance = 2.0 * best.final_cost / (2 * used)  # per coordinate: cost = 1/2 sum |r|^2
+            if 2.0 * (other.final_cost - best.final_cost) < _DECISIVE * variance:
+                warnings.append(
+                    f"warning: the Necker reversal is uncertain: after adjustment the kept twin's reprojection RMS is "
+                    f"{rms[kept]:.3g} px over {used} observations, the mirror image's {rms[1 - kept]:.3g} px over "
+                    f"{int(other.used.sum())}: the tracks hold little perspective (a distant or shallow object)"
+                )
+            if not best.converged:
+                warnings.append(
+                    f"warning: the adjustment of the kept twin stopped at its iteration limit ({best.iterations}), "
+                    f"reprojection RMS {rms[kept]:.3g} px"
+                )
+        poses, points, problem, adjusted = trials[kept if reflection == "adjust" else 0]
+        behind = int(np.count_nonzero(_depths(poses, points) <= 0))
+        if behind:
+            warnings.append(
+                f"warning: {behind} of {pixels.shape[0] * pixels.shape[1]} observations are behind their camera in "
+                "the initialisation (the object's depth extent is comparable with its distance, beyond weak "
+                "perspective); bundle adjustment leaves them out"
+            )
+        return PerspectiveInitialisation(
+            poses=poses,
+            points=points,
+            intrinsics=intrinsics,
+            problem=problem,
+            reflected=bool(kept),
+            adjusted=adjusted,
+            adjusted_rms=rms,
+            frames=self.frames,
+            point_indices=self.points,
+            warnings=tuple(warnings),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class PerspectiveInitialisation:
+    """Perspective cameras and points from a factorization, in :mod:`bundle`'s conventions (world-to-camera
+    ``x_cam = R X + t``, camera along +z, image y down, pixel centres at integers).
+
+    Attributes:
+        poses: (F, 6) float64 axis-angle rotation (radians) then translation t (world units) of each frame used
+            (row i is input frame ``frames[i]``).
+        points: (P, 3) float64 world points (row j is input point ``point_indices[j]``); world units: frame 0's
+            distance to the points' centroid, the origin.
+        intrinsics: (5,) float64 ``f, cx, cy, k1, k2`` = ``focal, cx, cy, 0, 0``.
+        problem: :class:`BundleProblem` of these poses, one intrinsics row, these points and all F x P observations
+            (frame-major), ready for :func:`bundle_adjust`.
+        reflected: True when the Necker twin (:meth:`Factorization.reflected`) was kept.
+        adjusted: with ``reflection="adjust"``, the kept twin's :class:`BundleResult` (squared loss, intrinsics
+            fixed); else None.
+        adjusted_rms: pixels, the reprojection RMS after adjustment of (this factorization, its twin) over the
+            observations each adjustment used; NaN when not adjusted.
+        frames: (F,) int64 input frames used (the factorization's).
+        point_indices: (P,) int64 input points used (the factorization's ``points``).
+        warnings: the factorization's, then what went less than right here, each starting with "warning:".
+    """
+
+    poses: np.ndarray
+    points: np.ndarray
+    intrinsics: np.ndarray
+    problem: BundleProblem
+    reflected: bool
+    adjusted: BundleResult | None
+    adjusted_rms: tuple[float, float]
+    frames: np.ndarray
+    point_indices: np.ndarray
+    warnings: tuple[str, ...] = field(default=())
+
+
+def _principal_point(principal_point, image_size) -> np.ndarray:
+    """(2,) float64 principal point: the one given, else the centre of ``image_size``."""
+    if principal_point is not None:
+        return np.array(check_numbers(principal_point, "principal_point", 2, "(cx, cy) in pixels"))
+    if image_size is None:
+        raise InputError(
+            "perspective_initialisation needs the principal point: pass principal_point=(cx, cy) or "
+            "image_size=(width, height) for the image centre"
+        )
+    width, height = check_numbers(image_size, "image_size", 2, "(width, height) in pixels")
+    check_number(width, "image_size width", above=0, unit="pixels")
+    check_number(height, "image_size height", above=0, unit="pixels")
+    return np.array([(width - 1.0) / 2.0, (height - 1.0) / 2.0])
+
+
+def _block(tracks, frames: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(F, P, 2) float64 the factorized block of ``tracks``, InputError unless it is there and complete."""
+    tracks = _check_tracks(tracks)
+    if tracks.shape[0] <= frames.max() or tracks.shape[1] <= points.max():
+        raise InputError(
+            f"tracks {tracks.shape} do not hold the factorization's frames (up to {frames.max()}) and points (up to "
+            f"{points.max()}): pass the tracks it was computed from"
+        )
+    block = tracks[np.ix_(frames, points)]
+    if np.isnan(block).any():
+        raise InputError(
+            "tracks has missing (NaN) entries in the factorization's frames x points block: pass the tracks it was "
+            "computed from"
+        )
+    return block
+
+
+def _perspective_poses(twin: Factorization, focal: float, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 6) poses and (P, 3) points of one twin (module docstring: ``R = A_f^T R_f``, ``t = D_f d_f``)."""
+    rays = np.concatenate([(twin.translations - centre) / focal, np.ones((len(twin.scales), 1))], axis=1)
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    # A_f^T: the smallest rotation taking e_z to d_f (Rodrigues with v = e_z x d_f, cos = d_f[2] > 0)
+    v = np.stack([-rays[:, 1], rays[:, 0], np.zeros(len(rays))], axis=1)
+    skew = np.zeros((len(rays), 3, 3))
+    skew[:, 0, 2], skew[:, 1, 2], skew[:, 2, 0], skew[:, 2, 1] = v[:, 1], -v[:, 0], -v[:, 1], v[:, 0]
+    turn = np.eye(3) + skew + skew @ skew / (1.0 + rays[:, 2])[:, None, None]
+    rotations = turn @ twin.rotations
+    distances = 1.0 / twin.scales
+    poses = np.concatenate([Rotation.from_matrix(rotations).as_rotvec(), distances[:, None] * rays], axis=1)
+    return poses, twin.shape / focal
+
+
+def _bundle_problem(poses: np.ndarray, intrinsics: np.ndarray, points: np.ndarray, pixels: np.ndarray) -> BundleProblem:
+    """All F x P observations of ``pixels`` (F, P, 2), frame-major, with one shared intrinsics row."""
+    n_frames, n_points = pixels.shape[:2]
+    return BundleProblem(
+        poses=poses,
+        intrinsics=intrinsics[None],
+        points=points,
+        pose_index=np.repeat(np.arange(n_frames, dtype=np.int32), n_points),
+        intrinsic_index=np.zeros(n_frames * n_points, np.int32),
+        point_index=np.tile(np.arange(n_points, dtype=np.int32), n_frames),
+        pixels=pixels.reshape(-1, 2),
+    )
+
+
+def _depths(poses: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(F, P) camera-frame depths of every point in every pose."""
+    rotations = Rotation.from_rotvec(poses[:, :3]).as_matrix()
+    return np.einsum("fj,pj->fp", rotations[:, 2], points) + poses[:, None, 5]
 
 
 def affine_cameras_from(rotations: np.ndarray, scales: np.ndarray, translations: np.ndarray) -> np.ndarray:
