@@ -164,8 +164,7 @@ def ransac(
     best, best_key, needed, drawn = None, (-1, -np.inf), max_iterations, 0
     while drawn < min(needed, max_iterations):
         count = min(batch, max_iterations - drawn)
-        # the draws of the one-at-a-time loop (same stream for a seed, ~12 us each); the fits are batched
-        samples = np.stack([rng.choice(n, size, replace=False) for _ in range(count)])
+        samples = _draw_samples(rng, n, size, count)
         models = _fit_batch(model, x1[samples], x2[samples])  # degenerate samples: drawn, not scored
         drawn += count
         if not len(models):
@@ -173,27 +172,56 @@ def ransac(
         counts, costs = score(models, x1, x2, MODEL_KINDS[model], threshold)
         i = int(np.lexsort((costs, -counts))[0])  # most inliers, then lowest cost
         if (counts[i], -costs[i]) > best_key:
-            best, best_key = models[i], (int(counts[i]), -float(costs[i]))
-            ratio = counts[i] / n
-            needed = _iterations_needed(ratio, size, confidence)
+            # local optimisation (LO-RANSAC, Chum, Matas & Kittler 2003): a new best sample's model is refitted to
+            # its inliers, and the refit competes in its place (a minimal sample's model is noisy, its refit not)
+            candidate, inliers = _refit_while_growing(model, models[i], x1, x2, threshold)
+            errors = model_errors(candidate[None], x1, x2, MODEL_KINDS[model])[0]
+            key = (int(inliers.sum()), -float(np.minimum(errors, threshold**2).sum()))
+            candidate, key = (candidate, key) if key > (counts[i], -costs[i]) else (models[i], (int(counts[i]), -float(costs[i])))
+            if key > best_key:
+                best, best_key = candidate, key
+                needed = _iterations_needed(best_key[0] / n, size, confidence)
     if best is None or best_key[0] < size:
         raise InputError(f"RANSAC found no {model} supported by {size} correspondences: check the matches")
-    inliers = model_errors(best[None], x1, x2, MODEL_KINDS[model])[0] < threshold**2
-    for _ in range(10):  # refit on the inliers while the consensus grows
-        try:
-            refit = _fit(model, x1[inliers], x2[inliers])
-        except ValueError:
-            break  # the inliers alone are degenerate: keep the sample's model
-        grown = model_errors(refit[None], x1, x2, MODEL_KINDS[model])[0] < threshold**2
-        if grown.sum() < inliers.sum():
-            break
-        best, stable, inliers = refit, np.array_equal(grown, inliers), grown
-        if stable:
-            break
+    best, inliers = _refit_while_growing(model, best, x1, x2, threshold)
     if model == "homography":
         best = refine_homography(best, x1[inliers], x2[inliers])
     errors = model_errors(best[None], x1, x2, MODEL_KINDS[model])[0]
     return RansacResult(best, inliers, drawn, errors)
+
+
+def _refit_while_growing(model: Model, fit: np.ndarray, x1, x2, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """``fit`` refitted to its inliers (under ``threshold`` pixels) while the consensus grows, at most 10 times,
+    and the last model's inliers (N,) bool; a refit that loses inliers, or inliers that are degenerate alone,
+    end it."""
+    inliers = model_errors(fit[None], x1, x2, MODEL_KINDS[model])[0] < threshold**2
+    for _ in range(10):
+        try:
+            refit = _fit(model, x1[inliers], x2[inliers])
+        except ValueError:
+            break
+        grown = model_errors(refit[None], x1, x2, MODEL_KINDS[model])[0] < threshold**2
+        if grown.sum() < inliers.sum():
+            break
+        fit, stable, inliers = refit, np.array_equal(grown, inliers), grown
+        if stable:
+            break
+    return fit, inliers
+
+
+def _draw_samples(rng: np.random.Generator, n: int, size: int, count: int) -> np.ndarray:
+    """``count`` minimal samples (count, size) of distinct indices below ``n``, each uniform over the size-subsets:
+    for ``n`` much larger than ``size`` whole rows of uniform draws, the rows with a repeated index drawn again;
+    else the ``size`` smallest of ``n`` uniform keys per row."""
+    if n < 4 * size:  # repeats would be common: keys (count x n values, n small here)
+        return np.argpartition(rng.random((count, n)), size - 1, axis=1)[:, :size]
+    samples = rng.integers(0, n, (count, size))
+    while True:
+        ordered = np.sort(samples, axis=1)
+        repeated = np.flatnonzero(np.any(ordered[:, 1:] == ordered[:, :-1], axis=1))
+        if not len(repeated):
+            return samples
+        samples[repeated] = rng.integers(0, n, (len(repeated), size))
 
 
 def refine_homography(H: np.ndarray, x1, x2) -> np.ndarray:

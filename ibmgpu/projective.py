@@ -57,6 +57,13 @@ def null_vectors(A: np.ndarray, unknowns: int) -> tuple[np.ndarray, np.ndarray]:
     A = np.asarray(A, dtype=np.float64)
     finite = np.all(np.isfinite(A), axis=(-2, -1))
     A = np.where(finite[..., None, None], A, 0.0)
+    if A.shape[-2] == unknowns - 1:
+        # a minimal system (RANSAC's samples): the last column of the complete QR of A^T spans A's null space, at a
+        # quarter of the SVD's cost; rank < unknowns - 1 shows as a vanishing diagonal entry of R
+        Q, R = np.linalg.qr(np.swapaxes(A, -1, -2), mode="complete")
+        diagonal = np.abs(np.diagonal(R, axis1=-2, axis2=-1))
+        ok = finite & (diagonal.min(axis=-1) > 1e-10 * np.maximum(diagonal.max(axis=-1), 1e-300))
+        return Q[..., :, -1], ok
     _, singular, Vt = np.linalg.svd(A, full_matrices=A.shape[-2] < A.shape[-1])
     if singular.shape[-1] < unknowns - 1:
         return Vt[..., -1, :], np.zeros(A.shape[:-2], bool)
