@@ -14,7 +14,9 @@ the Euclidean distance of RootSIFT vectors compares the descriptors with the Hel
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -128,11 +130,15 @@ def extract_features(
         raise InputError(f"contrast_threshold must be in (0, 1), got {contrast_threshold}")
     if contrast_threshold is not None and contrast_threshold < CONTRAST_LADDER[-1]:
         raise InputError(f"contrast_threshold must be at least {CONTRAST_LADDER[-1]}, got {contrast_threshold}")
+    # one image per core: OpenCV's SIFT releases the GIL but parallelises only parts of its pyramid (16 temple
+    # images: 2.2 s one after another, 1.4 s two at a time on 2 cores)
     detected = []
-    for index, image in enumerate(images):
-        detected.append(detect(image, None if masks is None else masks[index]))
-        if progress is not None:
-            progress()
+    with ThreadPoolExecutor(max_workers=max(1, min(len(images), os.cpu_count() or 1))) as pool:
+        running = [pool.submit(detect, image, None if masks is None else masks[i]) for i, image in enumerate(images)]
+        for future in running:
+            detected.append(future.result())
+            if progress is not None:
+                progress()
     if contrast_threshold is None:
         contrast_threshold = choose_contrast_threshold(detected, [im.shape[0] * im.shape[1] for im in images])
     return [keep_strongest(f, contrast_threshold, max_features) for f in detected], contrast_threshold

@@ -19,6 +19,9 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import ransac
 
+SEARCH_DRAWS = 2000  # RANSAC hypotheses a pair gets to show min_inliers
+CONFIRM_DRAWS = 10_000  # in all, for a pair that did (COLMAP's max_num_trials)
+
 
 @dataclass
 class VerifiedPair:
@@ -35,21 +38,47 @@ class VerifiedPair:
 
 
 def verify_pair(
-    i: int, j: int, x1: np.ndarray, x2: np.ndarray, matches: np.ndarray, *, threshold: float, min_inliers: int, seed=0
+    i: int,
+    j: int,
+    x1: np.ndarray,
+    x2: np.ndarray,
+    matches: np.ndarray,
+    *,
+    threshold: float,
+    min_inliers: int,
+    seed=0,
+    backend: str = "auto",
+    device: str = "cpu",
 ) -> VerifiedPair | None:
     """The F-consistent subset of ``matches`` between keypoints ``x1`` (K1, 2) and ``x2`` (K2, 2), or None when
-    fewer than ``min_inliers`` agree (or RANSAC finds no model)."""
+    fewer than ``min_inliers`` agree (or RANSAC finds no model).
+
+    RANSAC draws :data:`SEARCH_DRAWS` hypotheses; a pair that shows ``min_inliers`` by then but has not reached
+    RANSAC's confidence draws on up to :data:`CONFIRM_DRAWS` and keeps the larger consensus: a weak link of a ring
+    (20-30 inliers of 50-70 matches) needs ~10^4 draws of the 8-point sample, while a pair without overlap gives up
+    after the first 2000. ``backend``, ``device``: where RANSAC scores its hypotheses (the kernels score them 5-20x
+    faster than NumPy on the CPU)."""
     if len(matches) < max(min_inliers, 8):
         return None
     a, b = x1[matches[:, 0]], x2[matches[:, 1]]
-    try:
-        fit = ransac("fundamental", a, b, threshold=threshold, seed=seed, max_iterations=2000, backend="numpy")
-    except InputError:
+    fits = []
+    for draws, stream in ((SEARCH_DRAWS, seed), (CONFIRM_DRAWS - SEARCH_DRAWS, seed + 1)):
+        try:
+            fit = ransac(
+                "fundamental", a, b, threshold=threshold, seed=stream, max_iterations=draws, backend=backend,
+                device=device,
+            )  # fmt: skip
+        except InputError:
+            break
+        fits.append(fit)
+        if fit.inliers.sum() < min_inliers or fit.iterations < draws:  # no overlap, or RANSAC is confident
+            break
+    if not fits:
         return None
-    inliers = fit.inliers
-    if inliers.sum() < min_inliers:
+    best = max(fits, key=lambda fit: int(fit.inliers.sum()))
+    if best.inliers.sum() < min_inliers:
         return None
-    return VerifiedPair(i, j, matches[inliers], fit.model)
+    return VerifiedPair(i, j, matches[best.inliers], best.model)
 
 
 def homography_share(pair: VerifiedPair, x1: np.ndarray, x2: np.ndarray, *, threshold: float, seed=0) -> float:

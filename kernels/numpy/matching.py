@@ -12,7 +12,8 @@ differences keep the relative error of a distance at a few float32 ulps times D 
 descriptors' norms.
 
 This reference forms ``|q|^2 + |t|^2 - 2 q . t`` in float64 with one matrix product per tile of queries (BLAS:
-the only way a reference stays usable at 16k x 16k), clamped at 0. Each product of two float32 values is exact in
+the only way a reference stays usable at 16k x 16k), ranking by ``|t|^2 - 2 q . t`` and adding ``|q|^2`` to the
+two chosen, clamped at 0. Each product of two float32 values is exact in
 float64 (24 + 24 bits < 53), so the error of a distance is a few float64 roundings of the sums, about
 ``D * 1.1e-16 * (|q|^2 + |t|^2)``: 1e8 times below the float32 kernels' error on descriptors whose distances are
 not tiny against their norms (SIFT's are not), so a parity test compares float32 against the truth. Integer-valued
@@ -41,12 +42,16 @@ def match_descriptors(query, train, *, device="cpu"):
     tile = max(1, TILE_BYTES // (8 * m))
     for start in range(0, n, tile):
         block = query[start : start + tile]
-        squared = np.einsum("nd,nd->n", block, block)[:, None] + train_norms[None, :] - 2.0 * (block @ train.T)
-        np.maximum(squared, 0.0, out=squared)
+        # |t|^2 - 2 q . t ranks the train rows of a query as its squared distance does (|q|^2 is the row's constant,
+        # added to the two chosen only): two in-place passes over the block instead of four
+        partial = block @ train.T
+        partial *= -2.0
+        partial += train_norms[None, :]
+        query_norms = np.einsum("nd,nd->n", block, block)
         here = rows[: len(block)]
         for column in range(min(m, 2)):
-            nearest = np.argmin(squared, axis=1)  # the first of equal minima: ties to the lower index
+            nearest = np.argmin(partial, axis=1)  # the first of equal minima: ties to the lower index
             indices[start : start + len(block), column] = nearest
-            distances[start : start + len(block), column] = squared[here, nearest]
-            squared[here, nearest] = np.inf
+            distances[start : start + len(block), column] = np.maximum(partial[here, nearest] + query_norms, 0.0)
+            partial[here, nearest] = np.inf
     return indices, distances
