@@ -446,6 +446,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def cmd_sfm(args: argparse.Namespace) -> int:
     """A folder of photos -> structure from motion -> a scene folder that every verb reads (COLMAP model)."""
+    from .io.colmap import check_image_name
     from .io.images import folder_images
     from .outputs import check_output_folder
     from .structure_from_motion.incremental import IncrementalOptions
@@ -467,6 +468,8 @@ def cmd_sfm(args: argparse.Namespace) -> int:
         raise InputError(f"--masks {args.masks}: the folder does not exist")
     if args.focal is not None and not 1 <= args.focal <= 1e6:
         raise InputError(f"--focal must be a focal length in pixels in 1..1e6, got {args.focal:g}")
+    for path in paths:  # names the scene folder cannot hold: refused before the work, not after it
+        check_image_name(path.name, "sfm")
     options = IncrementalOptions(**options_from(args, IncrementalOptions))
     result = sfm(
         paths, focal=args.focal, masks=args.masks, order=args.order, options=options,

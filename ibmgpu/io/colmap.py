@@ -291,15 +291,21 @@ def _camera_params(camera: Camera, distortion: np.ndarray | None) -> tuple[str, 
     return "OPENCV", [fx, fy, cx, cy, k1, k2, 0.0, 0.0]
 
 
+def check_image_name(name: str, who: str) -> None:
+    """Refuse (InputError prefixed ``who``) an image name that cannot be one token at the end of an images.txt
+    line: empty, holding a line break, or with white space at either end."""
+    if name != name.strip() or "\n" in name or "\r" in name or not name:
+        raise InputError(
+            f"{who}: image name {name!r} cannot be written to images.txt (empty, a line break, or white space at "
+            "either end): rename the file"
+        )
+
+
 def _check_model(cameras, names, distortion, keypoints, keypoint_points, points, colors):
     """The model's arrays as float64 / int64 / uint8, checked against each other; InputError naming what is wrong."""
     views = len(cameras)
     for name in names:
-        if name != name.strip() or "\n" in name or "\r" in name or not name:
-            raise InputError(
-                f"write_colmap: image name {name!r} cannot be written to images.txt (empty, a line break, or "
-                "white space at either end)"
-            )
+        check_image_name(name, "write_colmap")
     if distortion is not None:
         distortion = np.asarray(distortion, dtype=np.float64)
         if distortion.shape != (views, 2) or not np.all(np.isfinite(distortion)):

@@ -558,10 +558,13 @@ class Incremental:
             self.grow(other, available, None)
             merged = self.merge(model, other)
             if merged is None:
+                ours, theirs = int(model.registered.sum()), int(other.registered.sum())
                 self.log(
-                    f"a second model of {int(other.registered.sum())} images shares too few points with the first "
-                    "to merge; it is dropped"
+                    f"a second model of {theirs} images shares too few points with the first ({ours} images) to "
+                    f"merge; the {'first' if theirs > ours else 'second'} is dropped"
                 )
+                if theirs > ours:
+                    model = other
                 break
             model = merged
             self.grow(model, available, progress)

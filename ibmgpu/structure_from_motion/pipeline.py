@@ -11,6 +11,7 @@ fixed), else from the EXIF of its photos (a prior, refined by bundle adjustment)
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from glob import escape as glob_escape
 from pathlib import Path
@@ -24,7 +25,7 @@ from ..io.images import folder_images, read_mask, read_rgb
 from ..pipelines import DEFAULT_EXECUTION, Execution, bar
 from ..views import check_number
 from .features import exif_focal_pixels, extract_features
-from .incremental import Incremental, IncrementalOptions, Model, project, rotation_matrix
+from .incremental import MIN_VIEWS_FOR_INTRINSICS, Incremental, IncrementalOptions, Model, project, rotation_matrix
 from .matching import match_pair, plan_pairs
 from .reconstruction import Observations, Reconstruction
 from .tracks import build_tracks, verify_pair
@@ -160,18 +161,35 @@ def _camera_prior(sizes, focal, exif_focals, log) -> tuple[np.ndarray, np.ndarra
         members = np.flatnonzero(group == index)
         exif = [exif_focals[m] for m in members if exif_focals[m]]
         if focal is not None:
-            f, source = float(focal), f"given ({focal:g} px, held fixed)"
+            f, source = float(focal), f"given ({focal:g} px"
         elif exif:
-            f, source = float(np.median(exif)), f"exif ({np.median(exif):.1f} px, refined by bundle adjustment)"
+            f, source = float(np.median(exif)), f"exif ({np.median(exif):.1f} px"
         else:
             f = FOCAL_PRIOR * max(width, height)
-            source = f"prior {FOCAL_PRIOR} x longer side ({f:.1f} px, refined by bundle adjustment)"
+            source = f"prior {FOCAL_PRIOR} x longer side ({f:.1f} px"
         intrinsics.append([f, (width - 1) / 2, (height - 1) / 2, 0.0, 0.0])
         sources.append(source)
-        log(f"camera {index} ({width}x{height}, {len(members)} images): focal {source}")
+        plan = "held fixed" if focal is not None else "to be refined by bundle adjustment"
+        log(f"camera {index} ({width}x{height}, {len(members)} images): focal {source}, {plan})")
     if len(distinct) > 1:
         log(f"images of {len(distinct)} sizes: one camera per size")
-    return np.array(intrinsics), group, "; ".join(sources), focal is not None
+    return np.array(intrinsics), group, sources, focal is not None
+
+
+def _focal_outcome(sources: list[str], fixed_focal: bool, model: Model) -> str:
+    """Each camera's focal source (from :func:`_camera_prior`) closed with what became of it: held fixed, refined
+    by bundle adjustment, or kept at the prior because too few of the camera's images were registered."""
+    described = []
+    for group, source in enumerate(sources):
+        registered = int(np.count_nonzero(model.registered & (model.group == group)))
+        if fixed_focal:
+            outcome = "held fixed"
+        elif int(model.registered.sum()) >= MIN_VIEWS_FOR_INTRINSICS and registered:
+            outcome = "refined by bundle adjustment"
+        else:
+            outcome = f"not refined: {int(model.registered.sum())} images registered, {MIN_VIEWS_FOR_INTRINSICS} needed"
+        described.append(f"{source}, {outcome})")
+    return "; ".join(described)
 
 
 def sfm(
@@ -209,6 +227,7 @@ def sfm(
     sizes = [(a.shape[1], a.shape[0]) for a in arrays]
     exif = [None if p is None else exif_focal_pixels(p, *size) for p, size in zip(paths, sizes, strict=True)]
 
+    started = time.perf_counter()
     progress = bar(execution.progress, "features", "image", len(arrays))
     features, contrast = extract_features(arrays, mask_arrays, progress=progress.update if progress else None)
     if progress:
@@ -216,13 +235,14 @@ def sfm(
     counts = [len(f) for f in features]
     log(
         f"features: SIFT contrast threshold {contrast} (chosen from the images), "
-        f"{int(np.median(counts))} per image (median)"
+        f"{int(np.median(counts))} per image (median); {time.perf_counter() - started:.1f} s"
     )
     plan = plan_pairs([f.descriptors for f in features], order=order)
     usable = np.array([c >= MIN_FEATURES for c in counts])
     pairs = [(i, j) for i, j in plan.pairs if usable[i] and usable[j]]
     log(f"pairs: {plan.scheme}; {len(pairs)} pairs to match")
     matches = {}
+    started = time.perf_counter()
     progress = bar(execution.progress, "matching", "pair", len(pairs))
     for i, j in pairs:
         matches[i, j] = match_pair(
@@ -232,6 +252,8 @@ def sfm(
             progress.update()
     if progress:
         progress.close()
+    putative = sum(len(found) for found in matches.values())
+    log(f"matching: {putative} putative matches over {len(pairs)} pairs; {time.perf_counter() - started:.1f} s")
     return reconstruct_from_matches(
         [f.pixels for f in features],
         matches,
@@ -282,7 +304,7 @@ def reconstruct_from_matches(
     if colors is None:
         colors = [np.full((len(k), 3), 128, np.uint8) for k in keypoints]
     sizes = [(int(w), int(h)) for w, h in image_sizes]
-    intrinsics, group, focal_source, fixed_focal = _camera_prior(
+    intrinsics, group, focal_sources, fixed_focal = _camera_prior(
         sizes, focal, exif_focals if exif_focals is not None else [None] * n_views, log
     )
     choices = dict(choices or {})
@@ -297,12 +319,21 @@ def reconstruct_from_matches(
     threshold = max(VERIFY_THRESHOLD, VERIFY_THRESHOLD * diagonal / 1000)
     choices["verification_threshold_px"] = round(threshold, 3)
     verified = []
+    started = time.perf_counter()
     progress = bar(execution.progress, "verification", "pair", len(matches))
     for (i, j), found in sorted(matches.items()):
         if usable[i] and usable[j]:
             found = np.asarray(found, np.int64).reshape(-1, 2)
             pair = verify_pair(
-                i, j, keypoints[i], keypoints[j], found, threshold=threshold, min_inliers=MIN_PAIR_INLIERS
+                i,
+                j,
+                keypoints[i],
+                keypoints[j],
+                found,
+                threshold=threshold,
+                min_inliers=MIN_PAIR_INLIERS,
+                backend=execution.backend,
+                device=execution.device,
             )
             if pair is not None:
                 verified.append(pair)
@@ -312,7 +343,7 @@ def reconstruct_from_matches(
         progress.close()
     log(
         f"verified pairs: {len(verified)} of {len(matches)} "
-        f"(F RANSAC at {threshold:.2f} px, >= {MIN_PAIR_INLIERS} inliers)"
+        f"(F RANSAC at {threshold:.2f} px, >= {MIN_PAIR_INLIERS} inliers); {time.perf_counter() - started:.1f} s"
     )
     if not verified:
         putative = max((len(found) for found in matches.values()), default=0)
@@ -347,12 +378,14 @@ def reconstruct_from_matches(
     available = usable & linked
     model = None
     for attempt in range(1, MAX_FOCAL_RESTARTS + 2):
+        started = time.perf_counter()
         progress = bar(execution.progress, f"registration (pass {attempt})", "image", int(available.sum()))
         found = mapper.run(available, progress.update if progress else None)
         if progress:
             progress.close()
         if found is None:
             break
+        log(f"pass {attempt}: {int(found.registered.sum())} images registered; {time.perf_counter() - started:.1f} s")
         if model is None or found.registered.sum() >= model.registered.sum():
             model = found
         prior, refined = mapper.initial_intrinsics[:, 0], found.intrinsics[:, 0]
@@ -375,6 +408,7 @@ def reconstruct_from_matches(
         log(f"warning: {names[v]} could not be registered")
     choices["focal_px"] = [round(float(f), 3) for f in model.intrinsics[:, 0]]
     choices["radial_distortion"] = "estimated (k1, k2)" if mapper.distortion_kept else "none (did not lower the error)"
+    focal_source = _focal_outcome(focal_sources, fixed_focal, model)
     return _result(names, sizes, keypoints, colors, tracks, mapper.pixels, model, unregistered, focal_source, choices)
 
 

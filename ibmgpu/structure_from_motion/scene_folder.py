@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import InputError, SceneFormatError
 from ..io._common import path_key
-from ..io.colmap import write_colmap
+from ..io.colmap import check_image_name, write_colmap
 from ..io.images import image_size, read_mask
 from ..mesh import save_points
 from ..outputs import atomic_folder, check_output_folder, write_bytes, write_text
@@ -73,6 +73,7 @@ def _check_names(reconstruction: Reconstruction, registered: list[int]) -> None:
     seen: dict[str, str] = {}
     for index in registered:
         name = reconstruction.names[index]
+        check_image_name(name, "write_scene")
         parts = Path(name).parts
         if Path(name).is_absolute() or ".." in parts or not parts:
             raise InputError(f"write_scene: image name {name!r} must be a relative path inside {IMAGE_FOLDER}/")
