@@ -17,8 +17,11 @@ Each iteration, in order (the loop is :func:`bundle_adjust`):
 3. the damped normal equations ``(H + mu D) delta = -g``, ``D = diag(H)`` (Marquardt's scaling, floored at
    ``MIN_DIAGONAL``), are reduced to the camera block (free pose and intrinsic parameters) by the Schur complement:
    the points' 3 x 3 blocks are inverted in a batch, ``S = U - W V^-1 W^T`` is accumulated from sparse blocks
-   (``np.bincount`` over a structure found once; W V^-1 W^T by chunked dense products when W is dense, as with
-   shared intrinsics and long tracks, else by a scipy.sparse product) and solved by dense Cholesky up to
+   over a structure found once (``_Layout``: U as one ``[J r]^T [J r]`` product per (pose, intrinsics row) group,
+   which gives the camera gradient too; W by one ``np.bincount`` onto precomputed targets; V and the point
+   gradient by ``np.add.reduceat`` over the points' observations; W V^-1 W^T by one dense product when W is dense,
+   as with shared intrinsics and long tracks, else by a scipy.sparse product; only V^-1 and S are redone when a
+   rejected step retries with more damping) and solved by dense Cholesky up to
    ``DENSE_CAMERA_LIMIT`` unknowns (a few hundred cameras: S is dense when intrinsics are shared), by sparse LU
    (``scipy.sparse.linalg.spsolve``) beyond; the points follow by back-substitution;
 4. the step is kept when the cost drops, with Nielsen's update of ``mu`` from the gain ratio (actual over
@@ -60,7 +63,6 @@ LOSSES = ("huber", "cauchy", "squared")
 DENSE_CAMERA_LIMIT = 3000  # reduced camera systems with up to this many unknowns are solved by dense Cholesky
 DENSE_FILL = 0.25  # W V^-1 W^T by dense products when W has at least this fill (and at most DENSE_W_ENTRIES)
 DENSE_W_ENTRIES = 1 << 24  # 128 MiB of float64
-CHUNK_ENTRIES = 1 << 20  # entries of W per dense product (8 MiB)
 MIN_DIAGONAL = 1.0e-6  # Marquardt's scaling D = max(diag(H), MIN_DIAGONAL): a parameter no residual sees stays put
 MAX_REJECTIONS = 12  # consecutive rejected steps (mu grows by 2, 4, 8, ... each) before giving up on a decrease
 # bytes of working memory per observation: the kernel's residuals and Jacobians, the weighted camera blocks
@@ -310,22 +312,58 @@ class _Layout:
             [self.pose_columns[problem.pose_index], self.intrinsic_columns[problem.intrinsic_index]], axis=1
         )
         self.point = self.point_columns[problem.point_index]
-        self.anchored = problem.pose_index == anchor if anchor is not None else np.zeros(len(self.point), bool)
+        anchored = problem.pose_index == anchor if anchor is not None else np.zeros(len(self.point), bool)
+        self.point_observed = self.point >= 0
         n_c, n_p = self.n_camera, max(self.n_points, 1)
         camera_valid = self.columns >= 0
-        # U: every pair of an observation's free camera columns; keys sorted row-major = CSR order
-        self.u_pairs = camera_valid[:, :, None] & camera_valid[:, None, :]
-        keys = (self.columns[:, :, None] * n_c + self.columns[:, None, :])[self.u_pairs]
+        # camera groups: the observations of one (pose, intrinsics row) share their 11 camera columns, so U is the
+        # sum over groups of one 11 x 11 product each; group_order lists the observations group by group
+        group_keys, group = np.unique(
+            problem.pose_index.astype(np.int64) * n_intrinsics + problem.intrinsic_index, return_inverse=True
+        )
+        self.group_order = np.argsort(group, kind="stable")
+        self.group_bounds = np.searchsorted(group[self.group_order], np.arange(len(group_keys) + 1))
+        self.anchored = np.flatnonzero(anchored[self.group_order])  # in group order
+        group_columns = np.concatenate(
+            [self.pose_columns[group_keys // n_intrinsics], self.intrinsic_columns[group_keys % n_intrinsics]], axis=1
+        )
+        group_valid = group_columns >= 0
+        self.group_valid, self.group_columns_valid = group_valid, group_columns[group_valid]
+        # U: every pair of a group's free camera columns; keys sorted row-major = CSR order
+        self.u_pairs = group_valid[:, :, None] & group_valid[:, None, :]
+        keys = (group_columns[:, :, None] * n_c + group_columns[:, None, :])[self.u_pairs]
         self.u_keys, self.u_slot = np.unique(keys, return_inverse=True)
+        self.u_diagonal = self.u_keys % (n_c + 1) == 0  # row == col: key = c (n_c + 1)
+        # the points' observations point by point (free points are observed: every point column has a segment)
+        observed = np.flatnonzero(self.point_observed)
+        self.point_order = observed[np.argsort(self.point[observed], kind="stable")]
+        self.point_starts = np.searchsorted(self.point[self.point_order], np.arange(self.n_points))
         # W: (camera column, point) pairs, each a 1 x 3 block
-        self.w_entries = camera_valid & (self.point >= 0)[:, None]
-        keys = (self.columns * n_p + self.point[:, None])[self.w_entries]
-        w_keys, self.w_slot = np.unique(keys, return_inverse=True)
+        w_entries = camera_valid & self.point_observed[:, None]
+        keys = (self.columns * n_p + self.point[:, None])[w_entries]
+        w_keys, w_slot = np.unique(keys, return_inverse=True)
         self.w_point = w_keys % n_p
         rows = w_keys // n_p
         self.w_indices = (3 * self.w_point[:, None] + np.arange(3)).ravel()
         self.w_indptr = np.concatenate([[0], np.cumsum(3 * np.bincount(rows, minlength=n_c))])
-        self.point_observed = self.point >= 0
+        # W V^-1 W^T: dense BLAS when W is dense enough (shared intrinsics, long tracks) and fits, else a sparse
+        # product; S is dense (and U with it) for the dense Cholesky of up to DENSE_CAMERA_LIMIT unknowns
+        self.dense = n_c <= DENSE_CAMERA_LIMIT
+        self.dense_w = (
+            self.dense
+            and len(w_keys) >= DENSE_FILL * n_c * self.n_points
+            and n_c * 3 * self.n_points <= DENSE_W_ENTRIES
+        )
+        # w_target: where each entry of the observations' (O, 11, 3) cross blocks (in group order) adds into W,
+        # the dense (P, 3, n_c) W^T or W's CSR data; entries of fixed columns or points add into one spare slot
+        if self.dense_w:
+            targets = (3 * self.point[:, None, None] + np.arange(3)) * n_c + self.columns[:, :, None]
+        else:
+            targets = np.zeros((len(self.point), w_entries.shape[1], 1), np.int64)
+            targets[w_entries] = 3 * w_slot[:, None]
+            targets = targets + np.arange(3)
+        self.w_size = 3 * n_c * self.n_points if self.dense_w else 3 * len(w_keys)
+        self.w_target = np.where(w_entries[:, :, None], targets, self.w_size)[self.group_order].ravel()
 
     def camera_vector(self, problem_poses, intrinsics) -> np.ndarray:
         """The free camera parameters as a vector (for the relative step size)."""
@@ -353,90 +391,106 @@ class _System:
     """The weighted normal equations at one estimate, ready to be solved for any damping."""
 
     def __init__(self, layout: _Layout, state: _State, weights: np.ndarray, tangent: np.ndarray | None):
-        root = np.sqrt(weights)[:, None, None]
-        J_pose = state.J_pose
-        if tangent is not None:  # the anchor's translation in its tangent plane: dt = T eta
-            J_pose = J_pose.copy()
-            J_pose[layout.anchored, :, 3:5] = J_pose[layout.anchored, :, 3:6] @ tangent
-            J_pose[layout.anchored, :, 5] = 0.0
-        J_camera = np.concatenate([J_pose, state.J_intrinsics], axis=2) * root  # (O, 2, 11)
-        J_point = state.J_point * root * layout.point_observed[:, None, None]
-        r = state.residuals * root[:, :, 0]
+        root = np.sqrt(weights)
         n_c, n_p = layout.n_camera, layout.n_points
-        valid = layout.columns >= 0
+        width = POSE_PARAMETERS + INTRINSIC_PARAMETERS
+        # the weighted camera Jacobian and residual of each observation in group order, (O, 2, 11 + 1)
+        order = layout.group_order
+        root_g = root[order, None, None]
+        J = np.empty((len(root), 2, width + 1))
+        np.multiply(state.J_pose[order], root_g, out=J[:, :, :POSE_PARAMETERS])
+        np.multiply(state.J_intrinsics[order], root_g, out=J[:, :, POSE_PARAMETERS:width])
+        np.multiply(state.residuals[order], root_g[:, :, 0], out=J[:, :, width])
+        if tangent is not None and len(layout.anchored):  # the anchor's translation in its tangent plane: dt = T eta
+            anchored = J[layout.anchored]
+            anchored[:, :, 3:5] = anchored[:, :, 3:6] @ tangent
+            anchored[:, :, 5] = 0.0
+            J[layout.anchored] = anchored
+        # U and the camera gradient: [J r]^T [J r] of each group, gathered onto the free columns' pairs
+        blocks = np.empty((len(layout.group_bounds) - 1, width + 1, width + 1))
+        for g, (first, last) in enumerate(zip(layout.group_bounds[:-1], layout.group_bounds[1:], strict=True)):
+            rows = J[first:last].reshape(-1, width + 1)
+            blocks[g] = rows.T @ rows
+        u_data = np.bincount(
+            layout.u_slot, weights=blocks[:, :width, :width][layout.u_pairs], minlength=len(layout.u_keys)
+        )
         self.g_camera = np.bincount(
-            layout.columns[valid], weights=np.einsum("oki,ok->oi", J_camera, r)[valid], minlength=n_c
+            layout.group_columns_valid, weights=blocks[:, :width, width][layout.group_valid], minlength=n_c
         )
-        observed = layout.point_observed
-        point = layout.point[observed]
-        self.g_point = np.bincount(
-            (3 * point[:, None] + np.arange(3)).ravel(),
-            weights=np.einsum("oki,ok->oi", J_point[observed], r[observed]).ravel(),
-            minlength=3 * n_p,
-        )
-        J_camera_t = J_camera.transpose(0, 2, 1)
-        blocks = (J_camera_t @ J_camera)[layout.u_pairs]
-        self.u_data = np.bincount(layout.u_slot, weights=blocks, minlength=len(layout.u_keys))
-        self.V = np.bincount(
-            (9 * point[:, None] + np.arange(9)).ravel(),
-            weights=(J_point[observed].transpose(0, 2, 1) @ J_point[observed]).reshape(-1),
-            minlength=9 * n_p,
-        ).reshape(n_p, 3, 3)
-        cross = (J_camera_t @ J_point)[layout.w_entries]  # (entries, 3)
-        self.w_blocks = np.stack(
-            [np.bincount(layout.w_slot, weights=cross[:, k], minlength=len(layout.w_point)) for k in range(3)], axis=1
-        )
-        self.layout = layout
-        diagonal_keys = layout.u_keys % (n_c + 1) == 0  # row == col: key = c (n_c + 1)
+        # W: the observations' 11 x 3 cross blocks added into W's entries
+        J_point = state.J_point[order] * root_g
+        cross = J[:, :, :width].transpose(0, 2, 1) @ J_point
+        w_data = np.bincount(layout.w_target, weights=cross.ravel(), minlength=layout.w_size + 1)[:-1]
+        # V and the point gradient: sums over each point's observations (the segments of point_order)
+        order = layout.point_order
+        J_point = state.J_point[order] * root[order, None, None]
+        if n_p:
+            self.g_point = np.add.reduceat(
+                (J_point.transpose(0, 2, 1) @ (state.residuals[order] * root[order, None])[:, :, None])[:, :, 0],
+                layout.point_starts,
+            ).ravel()
+            self.V = np.add.reduceat(
+                (J_point.transpose(0, 2, 1) @ J_point).reshape(-1, 9), layout.point_starts
+            ).reshape(n_p, 3, 3)
+        else:
+            self.g_point, self.V = np.zeros(0), np.zeros((0, 3, 3))
         self.D_camera = np.zeros(n_c)
-        self.D_camera[layout.u_keys[diagonal_keys] // (n_c + 1)] = self.u_data[diagonal_keys]
+        self.D_camera[layout.u_keys[layout.u_diagonal] // (n_c + 1)] = u_data[layout.u_diagonal]
         self.D_camera = np.maximum(self.D_camera, MIN_DIAGONAL)
         self.D_point = np.maximum(np.einsum("pii->pi", self.V), MIN_DIAGONAL)
-        self.W = scipy.sparse.csr_matrix(
-            (self.w_blocks.ravel(), layout.w_indices, layout.w_indptr), shape=(n_c, 3 * n_p)
-        )
-        rows, cols = layout.u_keys // max(n_c, 1), layout.u_keys % max(n_c, 1)
-        self.U = scipy.sparse.csr_matrix((self.u_data, (rows, cols)), shape=(n_c, n_c))
-        # W V^-1 W^T: dense BLAS over chunks of W when W is dense enough (shared intrinsics, long tracks) and fits,
-        # else a sparse product; S is dense (and U with it) for the dense Cholesky of up to DENSE_CAMERA_LIMIT
-        self.dense = n_c <= DENSE_CAMERA_LIMIT
-        self.dense_chunks = None
-        if self.dense:
-            self.U = self.U.toarray()
-            if self.W.nnz >= DENSE_FILL * n_c * 3 * n_p and n_c * 3 * n_p <= DENSE_W_ENTRIES:
-                W = self.W.toarray().reshape(n_c, n_p, 3).transpose(1, 0, 2)  # (n_p, n_c, 3)
-                step = max(1, CHUNK_ENTRIES // (3 * max(n_c, 1)))
-                self.dense_chunks = [(first, W[first : first + step].copy()) for first in range(0, n_p, step)]
-
-    @property
-    def gradient(self) -> np.ndarray:
-        return np.concatenate([self.g_camera, self.g_point])
+        self.layout = layout
+        if layout.dense:
+            self.U = np.zeros(n_c * n_c)
+            self.U[layout.u_keys] = u_data
+            self.U = self.U.reshape(n_c, n_c)
+        else:
+            rows, cols = layout.u_keys // max(n_c, 1), layout.u_keys % max(n_c, 1)
+            self.U = scipy.sparse.csr_matrix((u_data, (rows, cols)), shape=(n_c, n_c))
+        if layout.dense_w:  # W^T as a dense (P, 3, n_c) array
+            self.W_t = w_data.reshape(n_p, 3, n_c)
+            self.W = self.W_t.reshape(3 * n_p, n_c).T
+        else:
+            self.w_blocks = w_data.reshape(-1, 3)
+            self.W = scipy.sparse.csr_matrix((w_data, layout.w_indices, layout.w_indptr), shape=(n_c, 3 * n_p))
+            fits = layout.dense and n_c * 3 * n_p <= DENSE_W_ENTRIES
+            self.W_t_dense = self.W.T.toarray() if fits else None
+        self.gradient = np.concatenate([self.g_camera, self.g_point])
+        self.D = np.concatenate([self.D_camera, self.D_point.ravel()])
 
     def solve(self, mu: float) -> tuple[np.ndarray, np.ndarray] | None:
         """The step (camera (n_c,), points (n_p, 3)) of ``(H + mu D) delta = -g``, or None when a point block or
         the reduced system is not positive definite."""
         layout = self.layout
         n_c, n_p = layout.n_camera, layout.n_points
-        V = self.V + mu * np.einsum("pi,ij->pij", self.D_point, np.eye(3))
+        V = self.V.copy()
+        V.reshape(n_p, 9)[:, ::4] += mu * self.D_point
         try:
             V_inverse = np.linalg.inv(V) if n_p else V
         except np.linalg.LinAlgError:  # a point block singular at this damping (rays that barely meet): more damping
             return None
-        rhs = -self.g_camera + self.W @ np.einsum("pij,pj->pi", V_inverse, self.g_point.reshape(n_p, 3)).ravel()
-        S = self.U + np.diag(mu * self.D_camera) if self.dense else self.U + scipy.sparse.diags(mu * self.D_camera)
-        if self.dense_chunks is not None:  # W V^-1 W^T by BLAS over chunks of points (each (chunk, n_c, 3))
-            for first, chunk in self.dense_chunks:
-                reduced = chunk @ V_inverse[first : first + len(chunk)]
-                S -= np.tensordot(reduced, chunk, axes=([0, 2], [0, 2]))
+        g_point = self.g_point.reshape(n_p, 3)
+        if layout.dense_w:  # Z^T = V^-1 W^T point by point, then S = U - W Z^T by one BLAS product
+            W_t = self.W_t
+            Z_t = (
+                V_inverse[:, :, :1] * W_t[:, :1] + V_inverse[:, :, 1:2] * W_t[:, 1:2] + V_inverse[:, :, 2:] * W_t[:, 2:]
+            )
+            Z_t = Z_t.reshape(3 * n_p, n_c)
+            rhs = self.g_point @ Z_t - self.g_camera
+            S = self.U - self.W @ Z_t
+            S.flat[:: n_c + 1] += mu * self.D_camera
         else:  # sparse: Y = W V^-1 on W's structure, then Y W^T
+            rhs = -self.g_camera + self.W @ np.einsum("pij,pj->pi", V_inverse, g_point).ravel()
             reduced = np.einsum("nk,nkl->nl", self.w_blocks, V_inverse[layout.w_point]).ravel()
             Y = scipy.sparse.csr_matrix((reduced, self.W.indices, self.W.indptr), shape=self.W.shape)
-            S = S - Y @ self.W.T
+            if layout.dense:  # Y W^T by a sparse-dense product (no sparse fill-in to find) where W^T fits dense
+                S = self.U - (Y @ self.W_t_dense if self.W_t_dense is not None else (Y @ self.W.T).toarray())
+                S.flat[:: n_c + 1] += mu * self.D_camera
+            else:
+                S = self.U + scipy.sparse.diags(mu * self.D_camera) - Y @ self.W.T
         try:
             if n_c == 0:
                 step_camera = np.zeros(0)
-            elif n_c <= DENSE_CAMERA_LIMIT:
-                S = S if self.dense else S.toarray()
+            elif layout.dense:
                 step_camera = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, overwrite_a=True), rhs)
             else:
                 step_camera = scipy.sparse.linalg.spsolve(scipy.sparse.csc_matrix(S), rhs)
@@ -449,8 +503,7 @@ class _System:
 
     def predicted_decrease(self, mu: float, step: np.ndarray) -> float:
         """The decrease of the quadratic model, ``1/2 (mu delta^T D delta - g^T delta)``."""
-        D = np.concatenate([self.D_camera, self.D_point.ravel()])
-        return 0.5 * float(mu * step @ (D * step) - self.gradient @ step)
+        return 0.5 * float(mu * step @ (self.D * step) - self.gradient @ step)
 
 
 # ---- the solver -----------------------------------------------------------------------------------------------
