@@ -84,10 +84,9 @@ def matching(args) -> list[harness.Timing]:
     calls: dict[str, tuple[Callable, str]] = {}
     for name in names:
         calls[f"ibmgpu-{name}"] = (backends.resolve("match_descriptors", name, device), name)
-    if device == "cpu":
-        calls["opencv"] = (opencv_knn, "opencv")
-    else:
-        print("no OpenCV row on CUDA: cv2.cuda needs an OpenCV built with CUDA")
+    # OpenCV's BFMatcher on the CPU in every run, on CUDA too (the target is the GPU kernels against it,
+    # on the same host; cv2.cuda would need an OpenCV built with CUDA)
+    calls["opencv" if device == "cpu" else "opencv-host-cpu"] = (opencv_knn, "opencv")
     if harness.torch_peer_runs(device):
         calls["pytorch"] = (partial(torch_knn, device=device), "torch")
     timings = []

@@ -247,3 +247,21 @@ def test_batched_minimal_fits_equal_the_single_fits(rng):
             sign = np.sign(np.vdot(batched, single))
             np.testing.assert_allclose(sign * batched, single, atol=1e-10, rtol=0)
         assert not ok[3] and ok.sum() >= len(samples) - 2
+
+
+@pytest.mark.parametrize("n", [8, 20, 31, 32, 500])
+def test_ransac_samples_are_distinct_and_uniform(n):
+    """Minimal samples: ``size`` distinct indices in 0..n-1 per row, every index drawn equally often (a chi-square
+    test at the 1e-4 level on 40 000 samples), on both sides of the sampler's switch at n = 4 size."""
+    from scipy.stats import chisquare
+
+    from ibmgpu.geometry import _draw_samples
+
+    rng = np.random.default_rng(1)
+    samples = np.concatenate([_draw_samples(rng, n, 8, 256) for _ in range(157)])
+    assert samples.shape == (157 * 256, 8) and samples.min() >= 0 and samples.max() < n
+    ordered = np.sort(samples, axis=1)
+    assert np.all(ordered[:, 1:] != ordered[:, :-1])
+    counts = np.bincount(samples.ravel(), minlength=n)
+    if n > 8:  # n = 8: every sample is all the indices
+        assert chisquare(counts).pvalue > 1e-4
