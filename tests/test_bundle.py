@@ -231,13 +231,15 @@ def test_solver_on_each_backend_matches_numpy(backend_device):
 
 
 def test_dense_and_sparse_solves_agree(monkeypatch):
-    """The reduced camera system three ways: dense products + dense Cholesky (this problem's default), sparse
-    products + dense Cholesky, sparse products + sparse LU: the same optimum."""
+    """The reduced camera system four ways: dense products + dense Cholesky (this problem's default), sparse-dense
+    products + dense Cholesky, sparse products + dense Cholesky, sparse products + sparse LU: the same optimum."""
     from ibmgpu.structure_from_motion import bundle
 
     ring = ring_problem(np.random.default_rng(8), n_cameras=6, n_points=80)
     results = [bundle_adjust(ring.start, backend="numpy", **TIGHT)]
     monkeypatch.setattr(bundle, "DENSE_FILL", 2.0)  # never dense
+    results.append(bundle_adjust(ring.start, backend="numpy", **TIGHT))
+    monkeypatch.setattr(bundle, "DENSE_W_ENTRIES", 0)  # no dense W^T either
     results.append(bundle_adjust(ring.start, backend="numpy", **TIGHT))
     monkeypatch.setattr(bundle, "DENSE_CAMERA_LIMIT", 0)  # spsolve
     results.append(bundle_adjust(ring.start, backend="numpy", **TIGHT))
