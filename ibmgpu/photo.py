@@ -11,7 +11,7 @@ passes until one round carves nothing: the photo hull. Kernel contract: :mod:`ib
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -50,29 +50,33 @@ class ConsistencyOptions:
             normalised cross-correlation of the 3 x 3 RGB patches around the voxel's projected centre, over the
             views that see that pixel, is at least ``min_ncc`` (insensitive to gain and offset between views; flat
             patches carry no evidence).
-        threshold: levels (0..255). Default 18: on the synthetic textured scenes (noise 0-4 levels, shading on)
-            true-surface voxels spread 5-15 levels and voxels off the surface 30-60 (tests/test_photo.py).
+        threshold: levels (0..255). Default None: chosen from the images by :func:`choose_threshold` (a fixed
+            default cannot serve: the spread of true-surface voxels depends on texture contrast, voxel footprint
+            and noise; 18 levels carved nearly everything on 64^3 textured scenes that needed 24-36).
         noise: per-pixel image noise, levels (test "noise").
-        min_ncc: the correlation a voxel needs under the "ncc" test (-1..1). Default 0.4, from the synthetic dented
-            box (16 views, 128 x 96, 32^3): it carves 41 % of the dent and loses 4.5 % of the true voxels (0.2:
-            29 % / 3.3 %; 0.6: 59 % / 8 %). The spread test does better on that scene (97 % / 2 %), so it is the
-            default; NCC is for views whose gain or exposure differ.
+        min_ncc: the correlation a voxel needs under the "ncc" test (-1..1). Default None: chosen from the images by
+            :func:`choose_threshold` (the same rule, mirrored: low correlation is the inconsistent class). On the
+            synthetic dented box (16 views, 128 x 96, 32^3) 0.4 carves 41 % of the dent and loses 4.5 % of the true
+            voxels (0.2: 29 % / 3.3 %; 0.6: 59 % / 8 %). The spread test does better on that scene (97 % / 2 %), so
+            it is the default; NCC is for views whose gain or exposure differ.
         min_views: a voxel is judged only when at least this many views see part of it; fewer keep it (one view
             cannot contradict itself).
     """
 
     test: ConsistencyTest = "spread"
-    threshold: float = 18.0
+    threshold: float | None = None
     noise: float = 3.0
-    min_ncc: float = 0.4
+    min_ncc: float | None = None
     min_views: int = 2
 
     def validate(self, n_views: int | None = None) -> None:
         """Raise InputError for a bad field; with ``n_views``, also for fewer than 2 views or ``min_views`` above
         ``n_views`` (no voxel could be judged: the start volume would come back as the photo hull)."""
         check_choice(self.test, "test", ("spread", "noise", "ncc"))
-        check_number(self.min_ncc, "min_ncc", at_least=-1, at_most=1)
-        check_number(self.threshold, "threshold", above=0, at_most=255, unit="levels")
+        if self.min_ncc is not None:
+            check_number(self.min_ncc, "min_ncc", at_least=-1, at_most=1)
+        if self.threshold is not None:
+            check_number(self.threshold, "threshold", above=0, at_most=255, unit="levels")
         check_number(self.noise, "noise", at_least=0, at_most=255, unit="levels")
         check_number(self.min_views, "min_views", at_least=1, whole=True)
         if n_views is not None and n_views < 2:
@@ -83,26 +87,57 @@ class ConsistencyOptions:
                 f"start volume would come back unchanged; use min_views at most {n_views}"
             )
 
-    def consistent(self, spread: np.ndarray, n_views: np.ndarray, ncc=None, ncc_views=None) -> np.ndarray:
-        """(N,) bool: voxels that pass (those seen by fewer than ``min_views`` views always pass)."""
+    def statistic(self, spread: np.ndarray, n_views: np.ndarray, ncc=None) -> np.ndarray:
+        """(N,) the value the test compares with its bound: the NCC ("ncc"), the spread ("spread"), or the spread
+        less the noise allowance, ``sqrt(max(spread**2 - noise**2 * (1 + 1 / n_views), 0))`` ("noise"), so that
+        ``statistic <= threshold`` is the test's decision."""
         if self.test == "ncc":
-            return (ncc >= self.min_ncc) | (ncc_views < self.min_views)
+            return np.asarray(ncc, np.float64)
         if self.test == "spread":
-            limit = np.full(spread.shape, self.threshold)
-        else:
-            limit = np.sqrt(self.threshold**2 + self.noise**2 * (1 + 1 / np.maximum(n_views, 1)))
-        return (spread <= limit) | (n_views < self.min_views)
+            return np.asarray(spread, np.float64)
+        allowance = self.noise**2 * (1 + 1 / np.maximum(n_views, 1))
+        return np.sqrt(np.maximum(np.asarray(spread, np.float64) ** 2 - allowance, 0.0))
+
+    def consistent(self, spread: np.ndarray, n_views: np.ndarray, ncc=None, ncc_views=None) -> np.ndarray:
+        """(N,) bool: voxels that pass (those seen by fewer than ``min_views`` views always pass); needs the bound
+        (``threshold`` or ``min_ncc``) set."""
+        value = self.statistic(spread, n_views, ncc)
+        if self.test == "ncc":
+            return (value >= self.min_ncc) | (ncc_views < self.min_views)
+        return (value <= self.threshold) | (n_views < self.min_views)
+
+    @property
+    def bound(self) -> float | None:
+        """The test's bound: ``min_ncc`` for "ncc", else ``threshold`` (None: to be chosen from the data)."""
+        return self.min_ncc if self.test == "ncc" else self.threshold
+
+    def with_bound(self, value: float) -> ConsistencyOptions:
+        return replace(self, **{"min_ncc" if self.test == "ncc" else "threshold": float(value)})
 
 
 @dataclass
 class CarvingReport:
-    """What a sweep did: one entry per pass, in order.
+    """What a run did: one entry per pass, in order, and the consistency bound it used.
 
     Attributes:
-        passes: (round, direction such as "+x", voxels tested, voxels carved) per pass.
+        passes: (round, direction such as "+x", voxels tested, voxels carved) per pass (space carving).
+        test: the consistency test. bound: its bound (``threshold`` in levels, or ``min_ncc``), the one the
+            returned result used. bound_source: "given", or the evidence of :func:`choose_threshold`.
+        notes: the log lines: the bound chosen and each back-off of the collapse guard.
     """
 
     passes: list[tuple[int, str, int, int]] = field(default_factory=list)
+    test: str = "spread"
+    bound: float | None = None
+    bound_source: str = ""
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def choices(self) -> dict:
+        """What a repeat of the run needs (the ``.npz`` metadata): the test, its bound (``threshold`` in levels, or
+        ``min_ncc``), where the bound came from ("given", or the rule's evidence) and the guard's notes."""
+        name = "min_ncc" if self.test == "ncc" else "threshold"
+        return {"test": self.test, name: self.bound, f"{name}_source": self.bound_source, "notes": list(self.notes)}
 
     @property
     def rounds(self) -> int:
@@ -150,8 +185,13 @@ class _Sweeper:
         ncc, ncc_views = self._ncc(self.views, voxels, active_views) if self.options.test == "ncc" else (None, None)
         mean, spread, _, n_views = self._consistency(self.views, voxels, active_views)  # clears the splat buffers
         # how many were judged at all (seen by min_views views); the rest pass unjudged
-        self.judged = int(np.count_nonzero((n_views if ncc_views is None else ncc_views) >= self.options.min_views))
+        judged_views = n_views if ncc_views is None else ncc_views
+        self.judged = int(np.count_nonzero(judged_views >= self.options.min_views))
+        # the test's statistic and the views behind it, for the threshold rule (choose_threshold)
+        self.statistic, self.statistic_views = self.options.statistic(spread, n_views, ncc), judged_views
         colours = np.clip(np.round(mean), 0, 255).astype(np.uint8)
+        if self.options.bound is None:  # judging only (the start volume's statistics): nothing fails
+            return np.ones(len(voxels), bool), colours, spread, n_views
         return self.options.consistent(spread, n_views, ncc, ncc_views), colours, spread, n_views
 
     def occlude(self, voxels: np.ndarray, active_views: np.ndarray) -> None:
@@ -212,7 +252,12 @@ def voxel_coloring(
         consistency: fields of :class:`ConsistencyOptions` (test, threshold, noise, min_views).
 
     Returns:
-        A :class:`Volume` of the coloured voxels (occupancy) and their colours.
+        A :class:`PhotoVolume` of the coloured voxels (occupancy) and their colours; its ``report`` holds the bound
+        used (given, or from :func:`choose_threshold`) and the collapse guard's notes (no passes).
+
+    Raises:
+        InputError: bad options; a collapse (:func:`space_carving`'s guard, silhouettes only: the result is a
+            shell) with a given bound, or with the automatic one after :data:`MAX_BACK_OFFS` back-offs.
     """
     cameras, grid = check_cameras(cameras, "voxel colouring"), require_grid(grid)
     options = make_options(ConsistencyOptions, consistency, "voxel_coloring")
@@ -221,19 +266,51 @@ def voxel_coloring(
     direction = separating_direction(cameras, grid)
     candidates = _initial_occupancy(cameras, masks, grid, backend, device)
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
-    sweeper.reset()
+    report, given = _bound_report(options, sweeper, candidates, grid)
+    options = options.with_bound(report.bound)
+    mask_stack = None if masks is None else stack_silhouettes(cameras, masks, what="voxel colouring") != 0
+    start_iou = None if masks is None else float(silhouette_iou(cameras, mask_stack, candidates, grid).mean())
     flat, layers = sweep_layers(candidates, direction)
+
+    def colour(options: ConsistencyOptions):
+        sweeper.options = options
+        volume = _colour_sweep(sweeper, flat, layers, grid, len(cameras), progress)
+        # the colouring is a shell: the share of the start it keeps says nothing, its silhouettes do
+        return volume, _collapse(volume.occupancy, candidates, start_iou, cameras, mask_stack, grid, False)
+
+    volume, _ = _guarded(colour, options, given, report, "voxel colouring", _advice(options))
+    return PhotoVolume(grid, volume.occupancy, volume.colors, volume.score, report=report)
+
+
+def _bound_report(options: ConsistencyOptions, sweeper: _Sweeper, start: np.ndarray, grid: VoxelGrid):
+    """(report with the bound and its source, whether the user gave it): the given bound, or
+    :func:`choose_threshold` on the start volume's surface."""
+    report = CarvingReport(test=options.test)
+    given = options.bound is not None
+    if given:
+        report.bound, report.bound_source = float(options.bound), "given"
+    else:
+        report.bound, report.bound_source = choose_threshold(_start_statistic(sweeper, start, grid), options.test)
+    unit = "" if options.test == "ncc" else " levels"
+    name = "min_ncc" if options.test == "ncc" else "threshold"
+    report.notes.append(f"{name} {report.bound:.3g}{unit}, from {report.bound_source}")
+    return report, given
+
+
+def _colour_sweep(sweeper: _Sweeper, flat, layers, grid: VoxelGrid, n_views: int, progress) -> Volume:
+    """Voxel colouring's one sweep over the candidates' layers (:func:`sweep_layers`) with ``sweeper.options``."""
+    sweeper.reset()
     occupancy = np.zeros(grid.shape, bool)
     colors = np.zeros((*grid.shape, 3), np.uint8)
     score = np.full(grid.shape, np.nan, np.float32)
-    all_views = np.ones(len(cameras), np.uint8)
+    all_views = np.ones(n_views, np.uint8)
     for index, members in enumerate(layers):
         if progress is not None:
             progress(index, len(layers))
         layer = flat[members]
         voxels = np.stack(np.unravel_index(layer, grid.shape), axis=1).astype(np.int32)
-        consistent, layer_colors, spread, n_views = sweeper.layer(voxels, all_views)
-        coloured = consistent & (n_views >= 1)  # a voxel no view sees stays empty (it is hidden, not coloured)
+        consistent, layer_colors, spread, n_views_seen = sweeper.layer(voxels, all_views)
+        coloured = consistent & (n_views_seen >= 1)  # a voxel no view sees stays empty (it is hidden, not coloured)
         kept = layer[coloured]
         occupancy.reshape(-1)[kept] = True
         colors.reshape(-1, 3)[kept] = layer_colors[coloured]
@@ -263,8 +340,215 @@ def sweep_layers(candidates: np.ndarray, direction: np.ndarray) -> tuple[np.ndar
 
 
 SWEEPS = ("+x", "-x", "+y", "-y", "+z", "-z")
-# space carving from a hull (masks or initial) that removes more than this share of it has collapsed: refused
+# space carving from a hull (masks or initial) that removes more than this share of it has collapsed (the guard)
 MAX_CARVED_SHARE = 0.95
+
+
+# the threshold rule needs this many judged start-surface voxels; with fewer the distribution says nothing
+MIN_SAMPLES = 50
+# the fallback bounds when too few voxels are judged (the old fixed defaults)
+FALLBACK_BOUND = {"spread": 18.0, "noise": 18.0, "ncc": 0.4}
+# a result whose projections cover the masks with a mean IoU below this share of the start volume's has collapsed
+# (a fair result, dinoSparseRing at 40^3 with threshold 45 among real shadows, keeps 0.82 of it; one voxel ~0)
+MIN_SILHOUETTE_IOU_SHARE = 0.7
+# an automatic bound that collapses is relaxed by this factor (NCC: 1 - min_ncc shrinks by it) at most this often
+BACK_OFF_FACTOR, MAX_BACK_OFFS = 1.25, 4
+
+
+def otsu_split(values: np.ndarray, bins: int = 256) -> float:
+    """Otsu's threshold (1979) of ``values`` (N,): the cut of a ``bins``-bin histogram that maximises the
+    between-class variance."""
+    counts, edges = np.histogram(values, bins=bins)
+    centres = (edges[:-1] + edges[1:]) / 2
+    weight = np.cumsum(counts)[:-1].astype(np.float64)
+    total = weight[-1] + counts[-1]
+    mass = np.cumsum(counts * centres)[:-1]
+    mean_low = mass / np.maximum(weight, 1)
+    mean_high = (mass[-1] + counts[-1] * centres[-1] - mass) / np.maximum(total - weight, 1)
+    between = weight * (total - weight) * (mean_low - mean_high) ** 2
+    return float(edges[1:-1][int(np.argmax(between))])
+
+
+def choose_threshold(statistic: np.ndarray, test: str) -> tuple[float, str]:
+    """The consistency bound from the start volume's surface, and the evidence as one line.
+
+    ``statistic`` (N,) holds, for every surface voxel of the start volume that ``min_views`` views judged (in the
+    six sweeps of carving, without carving), the test's statistic (:meth:`ConsistencyOptions.statistic`). That
+    surface is a mixture: where the hull touches the object (rims, convex parts: the majority) the voxels are
+    consistent; over concavities the silhouettes cannot show they are empty and inconsistent. Otsu's split
+    (Otsu 1979) separates the two classes; the bound is then placed at the *lower* edge of the inconsistent
+    class, its mean minus one standard deviation (never inside the consistent class: at least the split), because
+    the two errors cost differently: a true-surface voxel carved by mistake opens a hole that the next passes
+    widen into the solid (the collapse of issue 15), while an empty voxel kept by mistake costs one voxel. On
+    the textured test scenes (tests/test_photo_defaults.py) this lands where the hand-found optimum lay
+    (24-28 levels for a full-contrast scene with noise 3, 8-12 for 40 % contrast), where the old fixed 18
+    collapsed the first and kept the concavity of the second. For "ncc" the same rule is mirrored (low
+    correlation is the inconsistent class): the upper edge of the low class, its mean plus one deviation, at most
+    the split. With fewer than :data:`MIN_SAMPLES` judged voxels the fallback :data:`FALLBACK_BOUND` is used.
+
+    Returns:
+        (bound, evidence): levels for "spread" / "noise", a correlation for "ncc".
+    """
+    values = np.asarray(statistic, np.float64)
+    values = values[np.isfinite(values)]
+    if len(values) < MIN_SAMPLES or np.ptp(values) == 0:
+        bound = FALLBACK_BOUND[test]
+        return bound, f"the fallback: {len(values)} start-surface voxels judged (the rule needs {MIN_SAMPLES})"
+    split = otsu_split(values)
+    if test == "ncc":
+        low = values[values < split]
+        bound = float(np.clip(min(split, low.mean() + low.std()), -1.0, 1.0))
+        return bound, (
+            f"the NCC of {len(values)} start-surface voxels: Otsu split {split:.3f}, the low-correlation class "
+            f"({len(low)} voxels) mean {low.mean():.3f} + sd {low.std():.3f}"
+        )
+    high = values[values > split]
+    bound = float(np.clip(max(split, high.mean() - high.std()), 1e-3, 255.0))
+    name = "colour spreads" if test == "spread" else "colour spreads less the noise allowance"
+    return bound, (
+        f"the {name} of {len(values)} start-surface voxels: Otsu split {split:.1f}, the inconsistent class "
+        f"({len(high)} voxels, {len(high) / len(values):.0%}) mean {high.mean():.1f} - sd {high.std():.1f}"
+    )
+
+
+def _start_statistic(sweeper: _Sweeper, occupancy: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """(N,) the test's statistic of the start volume's surface voxels judged by ``min_views`` views (six sweeps
+    with carving's visibility, nothing carved; each voxel from the sweep that saw it from the most views)."""
+    record = _ColourRecord(grid)
+    options, sweeper.options = sweeper.options, replace(sweeper.options, threshold=None, min_ncc=None)
+    try:
+        for direction in SWEEPS:
+            _carving_pass(sweeper, occupancy, record, grid, direction, carve=False)
+    finally:
+        sweeper.options = options
+    judged = occupancy & (record.views >= options.min_views)
+    return record.score[judged]
+
+
+def silhouette_iou(cameras: Sequence[Camera], masks: np.ndarray, occupancy: np.ndarray, grid: VoxelGrid):
+    """(V,) IoU of each mask with the volume's projection (the union of its surface voxels' footprints, as the
+    kernels round them)."""
+    from .kernels.numpy.photo import footprints
+
+    surface = occupancy & ~_eroded(occupancy)
+    voxels = np.argwhere(surface).astype(np.int32)
+    Q = index_projections(cameras, grid)
+    result = np.zeros(len(cameras))
+    for view, mask in enumerate(masks):
+        height, width = mask.shape
+        r0, c0, r1, c1, valid = footprints(Q[view], voxels, height, width)
+        cover = np.zeros((height + 1, width + 1), np.int32)  # rectangles painted by a 2-D difference array
+        for rows, cols, sign in ((r0, c0, 1), (r0, c1 + 1, -1), (r1 + 1, c0, -1), (r1 + 1, c1 + 1, 1)):
+            np.add.at(cover, (rows[valid], cols[valid]), sign)
+        projected = np.cumsum(np.cumsum(cover, axis=0), axis=1)[:height, :width] > 0
+        union = np.count_nonzero(projected | mask)
+        result[view] = np.count_nonzero(projected & mask) / union if union else 1.0
+    return result
+
+
+def _eroded(occupancy: np.ndarray) -> np.ndarray:
+    from scipy.ndimage import binary_erosion
+
+    return binary_erosion(occupancy, border_value=0)
+
+
+def _collapse(occupancy, start, start_iou, cameras, masks, grid, share_guard: bool) -> str | None:
+    """Why ``occupancy`` (from ``start``) is a collapse, or None: it keeps fewer than 8 voxels; it removed more
+    than :data:`MAX_CARVED_SHARE` of a hull start (``share_guard``); its silhouettes' mean IoU with the masks fell
+    below :data:`MIN_SILHOUETTE_IOU_SHARE` of the start's (``start_iou``, with masks)."""
+    left, total = int(np.count_nonzero(occupancy)), int(np.count_nonzero(start))
+    if left < 8:
+        return f"{left} voxels left of the {total} starting voxels"
+    if share_guard and left < (1 - MAX_CARVED_SHARE) * total:
+        return (
+            f"removed {1 - left / total:.1%} of the {total} starting voxels ({left} left), more than "
+            f"{MAX_CARVED_SHARE:.0%}"
+        )
+    if masks is not None and start_iou is not None:
+        iou = float(silhouette_iou(cameras, masks, occupancy, grid).mean())
+        if iou < MIN_SILHOUETTE_IOU_SHARE * start_iou:
+            return (
+                f"its projections match the masks with mean IoU {iou:.3f}, below {MIN_SILHOUETTE_IOU_SHARE:.0%} of "
+                f"the start volume's {start_iou:.3f}"
+            )
+    return None
+
+
+def _relaxed(options: ConsistencyOptions) -> ConsistencyOptions:
+    """The bound one back-off step looser: threshold times :data:`BACK_OFF_FACTOR`, or 1 - min_ncc divided by it."""
+    if options.test == "ncc":
+        return options.with_bound(1 - (1 - options.min_ncc) * BACK_OFF_FACTOR)
+    return options.with_bound(min(options.threshold * BACK_OFF_FACTOR, 255.0))
+
+
+def _advice(options: ConsistencyOptions) -> str:
+    if options.test == "ncc":
+        return "lower --min-ncc (min_ncc), or leave it out to choose it from the images"
+    return "raise --threshold (threshold), or leave it out to choose it from the images"
+
+
+def _describe(options: ConsistencyOptions) -> str:
+    return f"min_ncc {options.min_ncc:.3f}" if options.test == "ncc" else f"threshold {options.threshold:.1f} levels"
+
+
+def _guarded(run, options: ConsistencyOptions, given: bool, report: CarvingReport, what: str, advice: str):
+    """``run(options)`` -> (result, reason or None), with the collapse guard: a collapsed result of an automatic
+    bound is redone with the bound relaxed (:func:`_relaxed`, at most :data:`MAX_BACK_OFFS` times, each noted in
+    ``report``); a collapse of a given bound, or of the last relaxed one, raises InputError with ``advice``."""
+    for attempt in range(MAX_BACK_OFFS + 1):
+        result, reason = run(options)
+        report.bound = options.bound
+        if reason is None:
+            return result, options
+        if given or attempt == MAX_BACK_OFFS:
+            source = "given" if given else f"chosen from the data and relaxed {attempt} times"
+            raise InputError(
+                f"{what} collapsed: {reason}, with {_describe(options)} ({source}); the images do not agree at this "
+                f"bound: {advice}"
+            )
+        looser = _relaxed(options)
+        report.notes.append(
+            f"{what} with {_describe(options)} collapsed ({reason}): backing off to {_describe(looser)}"
+        )
+        options = looser
+    raise AssertionError("unreachable")
+
+
+@dataclass
+class PhotoVolume(Volume):
+    """A :class:`Volume` from voxel colouring or space carving, with the run's :class:`CarvingReport` (the bound
+    used and where it came from). :meth:`save` writes the report's choices into the ``.npz`` too (key
+    ``photo_choices``: a JSON string; :meth:`Volume.load` ignores it)."""
+
+    report: CarvingReport | None = None
+
+    def save(self, path) -> None:
+        import json
+        from pathlib import Path
+
+        from .outputs import write_with
+
+        if self.report is None:
+            return super().save(path)
+        path = Path(path)
+        super().save(path)  # validates the name and writes the grid; the choices are added below
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {key: data[key] for key in data.files}
+        arrays["photo_choices"] = np.array(json.dumps(self.report.choices))
+
+        def write(temporary) -> None:
+            with open(temporary, "wb") as f:
+                np.savez_compressed(f, **arrays)
+
+        write_with(path, write)
+
+
+def load_choices(path) -> dict:
+    """The photo-consistency choices stored in a grid ``.npz`` by :meth:`PhotoVolume.save` ({} when none)."""
+    import json
+
+    with np.load(path, allow_pickle=False) as data:
+        return json.loads(str(data["photo_choices"])) if "photo_choices" in data.files else {}
 
 
 def _initial_occupancy(cameras, masks, grid, backend, device) -> np.ndarray:
@@ -320,10 +604,22 @@ def space_carving(
     Returns:
         (photo hull :class:`Volume` with colours, :class:`CarvingReport`).
 
+    The bound (``threshold``, or ``min_ncc`` for the "ncc" test) is the user's when given, else chosen from the
+    images by :func:`choose_threshold`; ``report.notes`` says which, with the evidence.
+
+    Collapse guard: a result that keeps fewer than 8 voxels, removes more than :data:`MAX_CARVED_SHARE` of a hull
+    start (``masks`` or ``initial``), or whose projections match the masks with a mean IoU below
+    :data:`MIN_SILHOUETTE_IOU_SHARE` of the start volume's (:func:`silhouette_iou`) is never returned: with the
+    automatic bound the carving is redone with the bound relaxed by :data:`BACK_OFF_FACTOR` (noted in the report,
+    at most :data:`MAX_BACK_OFFS` times); with a given bound it raises.
+
+    Returns:
+        (photo hull :class:`PhotoVolume` with colours, :class:`CarvingReport`: the passes of the run returned, the
+        bound used and where it came from).
+
     Raises:
-        InputError: bad options; carving that removed every voxel; a run that judged no voxel (no sweep saw one
-        from ``min_views`` views behind its plane); carving from a hull (``masks`` or ``initial``) that removed
-        more than :data:`MAX_CARVED_SHARE` of it (the threshold is too strict).
+        InputError: bad options; a run that judged no voxel (no sweep saw one from ``min_views`` views behind its
+        plane); a collapse (above) with a given bound, or with the automatic one after every back-off.
     """
     cameras, grid = check_cameras(cameras, "space carving"), require_grid(grid)
     options = make_options(ConsistencyOptions, consistency, "space_carving")
@@ -335,40 +631,39 @@ def space_carving(
     else:
         occupancy = _initial_volume(initial, grid)
     sweeper = _Sweeper(cameras, images, grid, options, backend, device, masks)
-    record = _ColourRecord(grid)
-    report = CarvingReport()
-    start = int(np.count_nonzero(occupancy))
-    judged_in_all = 0
-    for round_index in range(1, max_rounds + 1):
-        carved_this_round = 0
-        for direction in SWEEPS:
-            tested, carved, judged = _carving_pass(sweeper, occupancy, record, grid, direction)
-            judged_in_all += judged
-            report.passes.append((round_index, direction, tested, carved))
-            carved_this_round += carved
-            if progress is not None:
-                progress(round_index, direction, tested, carved)
-        if carved_this_round == 0:
-            break
-    if not occupancy.any():
-        raise InputError(
-            "space carving removed every voxel: the threshold is too strict for these images (raise "
-            "threshold) or the cameras do not agree with the images"
-        )
-    if report.tested and judged_in_all == 0:
-        raise InputError(
-            f"space carving judged none of the {report.tested} voxels it tested: no sweep saw one from "
-            f"min_views={options.min_views} views in its half-space (cameras behind the sweep plane), so the start "
-            "volume would come back unchanged; lower --min-views (min_views), or add views"
-        )
-    left = int(np.count_nonzero(occupancy))
-    if (masks is not None or initial is not None) and left < (1 - MAX_CARVED_SHARE) * start:
-        raise InputError(
-            f"space carving removed {1 - left / start:.1%} of the {start} starting voxels ({left} left), more than "
-            f"{MAX_CARVED_SHARE:.0%}: the threshold is too strict for these images: raise --threshold (threshold, "
-            f"now {options.threshold:g})"
-        )
-    return Volume(grid, occupancy, record.colors, record.score), report
+    report, given = _bound_report(options, sweeper, occupancy, grid)
+    options = options.with_bound(report.bound)
+    mask_stack = None if masks is None else stack_silhouettes(cameras, masks, what="space carving") != 0
+    start_iou = None if masks is None else float(silhouette_iou(cameras, mask_stack, occupancy, grid).mean())
+    hull_start = masks is not None or initial is not None
+
+    def carve(options: ConsistencyOptions):
+        sweeper.options = options
+        carved, record = occupancy.copy(), _ColourRecord(grid)
+        del report.passes[:]
+        judged_in_all = 0
+        for round_index in range(1, max_rounds + 1):
+            carved_this_round = 0
+            for direction in SWEEPS:
+                tested, removed, judged = _carving_pass(sweeper, carved, record, grid, direction)
+                judged_in_all += judged
+                report.passes.append((round_index, direction, tested, removed))
+                carved_this_round += removed
+                if progress is not None:
+                    progress(round_index, direction, tested, removed)
+            if carved_this_round == 0:
+                break
+        if report.tested and judged_in_all == 0:
+            raise InputError(
+                f"space carving judged none of the {report.tested} voxels it tested: no sweep saw one from "
+                f"min_views={options.min_views} views in its half-space (cameras behind the sweep plane), so the "
+                "start volume would come back unchanged; lower --min-views (min_views), or add views"
+            )
+        reason = _collapse(carved, occupancy, start_iou, cameras, mask_stack, grid, hull_start)
+        return (carved, record), reason
+
+    (carved, record), _ = _guarded(carve, options, given, report, "space carving", _advice(options))
+    return PhotoVolume(grid, carved, record.colors, record.score, report=report), report
 
 
 def _initial_volume(initial, grid: VoxelGrid) -> np.ndarray:
@@ -408,10 +703,16 @@ class _ColourRecord:
 
 
 def _carving_pass(
-    sweeper: _Sweeper, occupancy: np.ndarray, record: _ColourRecord, grid: VoxelGrid, direction: str
-) -> tuple[int, int]:
-    """One plane sweep; updates ``occupancy`` and ``record`` in place; returns (voxels tested, voxels carved, voxels
-    judged: seen by ``min_views`` active views)."""
+    sweeper: _Sweeper,
+    occupancy: np.ndarray,
+    record: _ColourRecord,
+    grid: VoxelGrid,
+    direction: str,
+    carve: bool = True,
+) -> tuple[int, int, int]:
+    """One plane sweep; updates ``occupancy`` (unless ``carve`` is False: then it only judges) and ``record`` in
+    place; returns (voxels tested, voxels carved or that would be, voxels judged: seen by ``min_views`` active
+    views)."""
     axis = "xyz".index(direction[1])
     forward = direction[0] == "+"
     n = grid.shape[axis]
@@ -430,8 +731,11 @@ def _carving_pass(
             judged += sweeper.judged
             bad = surface[~consistent]
             carved += len(bad)
-            occupancy[tuple(bad.T)] = False
-            record.update(surface[consistent], layer_colors[consistent], spread[consistent], n_views[consistent])
+            if carve:
+                occupancy[tuple(bad.T)] = False
+                record.update(surface[consistent], layer_colors[consistent], spread[consistent], n_views[consistent])
+            else:  # the record keeps the test's statistic of each voxel (from the sweep that saw it most)
+                record.update(surface, layer_colors, sweeper.statistic, sweeper.statistic_views)
         if active.any():
             remaining = np.argwhere(np.take(occupancy, index, axis=axis))
             if len(remaining):

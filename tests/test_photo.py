@@ -126,11 +126,18 @@ def test_pipelines_match_the_reference(backend_device, dented, algorithm):
     for name, dev in (("numpy", "cpu"), (backend, device)):
         if algorithm == "carving":
             volume, _ = ibmgpu.space_carving(
-                dented.cameras, dented.images, grid, masks=dented.masks, backend=name, device=dev, max_rounds=4
+                dented.cameras,
+                dented.images,
+                grid,
+                masks=dented.masks,
+                backend=name,
+                device=dev,
+                max_rounds=4,
+                threshold=18,  # one bound for both backends (the automatic one is tested in test_photo_defaults.py)
             )
         else:
             volume = ibmgpu.voxel_coloring(
-                dented.cameras, dented.images, grid, masks=dented.masks, backend=name, device=dev
+                dented.cameras, dented.images, grid, masks=dented.masks, backend=name, device=dev, threshold=18
             )
         results[name] = volume
     reference, result = results["numpy"].occupancy, results[backend].occupancy
@@ -156,7 +163,9 @@ def test_space_carving_recovers_the_concavity(dented):
     grid = dented.grid(32)
     truth, dent = dented.solid.occupancy(grid), dented.solid.dent_occupancy(grid)
     hull = ibmgpu.visual_hull(dented.cameras, dented.masks, grid)
-    carved, report = ibmgpu.space_carving(dented.cameras, dented.images, grid, masks=dented.masks)
+    # 18 levels, the former fixed default, tuned on this scene (the automatic bound keeps a quarter of the dent
+    # here, 24 % of it, and loses 0.5 % of the solid: tested on unseen scenes in test_photo_defaults.py)
+    carved, report = ibmgpu.space_carving(dented.cameras, dented.images, grid, masks=dented.masks, threshold=18)
     occupancy = carved.occupancy
     assert not np.any(occupancy & ~hull.occupancy)  # carving only removes
     dent_left = (occupancy & dent).sum() / (hull.occupancy & dent).sum()
@@ -185,7 +194,7 @@ def test_space_carving_recovers_the_concavity(dented):
 
 def test_voxel_coloring_colours_the_surface(dented):
     grid = dented.grid(32)
-    volume = ibmgpu.voxel_coloring(dented.cameras, dented.images, grid, masks=dented.masks)
+    volume = ibmgpu.voxel_coloring(dented.cameras, dented.images, grid, masks=dented.masks, threshold=18)
     centres = grid.origin + (np.argwhere(volume.occupancy) + 0.5) * grid.voxel_size
     distance = dented.solid.sdf(centres) / grid.voxel_size
     assert np.quantile(np.abs(distance), 0.9) < 1.0  # a shell on the true surface, the dent included
@@ -205,7 +214,7 @@ def test_carving_real_rings_stays_inside_the_hull(shared_data, name):
     grid = ibmgpu.VoxelGrid.from_bbox(*ibmgpu.silhouette_box(scene.cameras, masks, margin=0.02), 40)
     hull = ibmgpu.visual_hull(scene.cameras, masks, grid)
     # real photographs carry view-dependent shadows (the gantry's, README.txt) and exposure changes: a tolerance
-    # above the synthetic default (18) is needed; 45 is a user's choice here, not a tuned default
+    # above the synthetic scenes' 18 is needed; 45 is a user's choice here, not a tuned default
     carved, report = ibmgpu.space_carving(scene.cameras, scene.images, grid, masks=masks, max_rounds=3, threshold=45)
     print(f"{name}: hull {hull.n_occupied} voxels, carved to {carved.n_occupied} in {len(report.passes)} passes")
     assert not np.any(carved.occupancy & ~hull.occupancy)
@@ -265,6 +274,23 @@ class TestBadInput:
         with pytest.raises(ValueError, match="use space carving"):
             ibmgpu.voxel_coloring(cameras, dented.images[:4], dented.grid(8))
 
+    def test_min_views_no_sweep_reaches_is_refused(self):
+        """An 8-view ring: no sweep has 6 views behind its plane, so nothing is judged and the hull would come
+        back unchanged as a "photo hull"."""
+        scene = make_scene("dented_box", 8, width=48, height=36)
+        with pytest.raises(ibmgpu.errors.InputError, match=r"judged none of the \d+ voxels.*min_views=6"):
+            ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), masks=scene.masks, min_views=6)
+
+    def test_carving_that_collapses_the_hull_is_refused(self):
+        scene = make_scene("dented_box", 8, width=48, height=36)
+        options = dict(masks=scene.masks, backend="numpy")
+        with pytest.raises(
+            ibmgpu.errors.InputError, match=r"removed 9\d\.\d% of the \d+ starting.*\(given\).*raise --threshold"
+        ):
+            ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), threshold=18, **options)
+        carved, report = ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), threshold=40, **options)
+        assert report.carved > 0 and carved.n_occupied > 0.05 * (carved.n_occupied + report.carved)
+
 
 @pytest.mark.parametrize("direction", [(0.0, 0.0, 1.0), (0.0, -1.0, 0.0), (0.3, -0.2, 0.93)])
 def test_sweep_layers_are_one_voxel_thick_in_depth_order(rng, direction):
@@ -286,18 +312,3 @@ def test_sweep_layers_are_one_voxel_thick_in_depth_order(rng, direction):
         axis = int(np.flatnonzero(d)[0])
         for layer in layers:
             assert len(set(np.unravel_index(flat[layer], candidates.shape)[axis])) == 1
-
-    def test_min_views_no_sweep_reaches_is_refused(self):
-        """An 8-view ring: no sweep has 6 views behind its plane, so nothing is judged and the hull would come
-        back unchanged as a "photo hull"."""
-        scene = make_scene("dented_box", 8, width=48, height=36)
-        with pytest.raises(ibmgpu.errors.InputError, match=r"judged none of the \d+ voxels.*min_views=6"):
-            ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), masks=scene.masks, min_views=6)
-
-    def test_carving_that_collapses_the_hull_is_refused(self):
-        scene = make_scene("dented_box", 8, width=48, height=36)
-        options = dict(masks=scene.masks, backend="numpy")
-        with pytest.raises(ibmgpu.errors.InputError, match=r"removed 9\d\.\d% of the \d+ starting.*raise --threshold"):
-            ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), threshold=18, **options)
-        carved, report = ibmgpu.space_carving(scene.cameras, scene.images, scene.grid(16), threshold=40, **options)
-        assert report.carved > 0 and carved.n_occupied > 0.05 * (carved.n_occupied + report.carved)

@@ -1,0 +1,224 @@
+"""Voxel colouring and space carving with default options on textured scenes no test tuned for (issue 15).
+
+Two scenes built here, unlike the dented box of tests/test_photo.py: a sphere with a spherical pit in its top
+(full texture contrast, Lambertian shading, noise 3 levels) and a cylinder with a square pocket in its top
+(40 % texture contrast, a finer texture, no shading, noise 1 level). Neither concavity shows in any silhouette
+(the ring looks down on both from above their rims). Truth is the analytic surface: marching-cubes vertices of the
+SDF on a grid four times finer than the reconstruction's.
+
+Measures, in voxels of the 64^3 grid: accuracy = the 90th percentile of the distance from the result's surface
+voxel centres to the true surface (all of it); completeness = the share of the true surface that the cameras see
+(a sample point visible, by the rendered depth maps, in at least 2 views) within 2 voxels of a result surface
+voxel centre.
+
+Not met yet (xfail, measured): carving of the pocketed cylinder reaches 0.63x the hull's accuracy (bound 0.6x,
+completeness 0.947); colouring reaches 0.34x with completeness 0.889 on the pitted sphere and 1.00x on the
+cylinder (its shell stops short of the pocket's floor).
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_erosion
+from scipy.spatial import cKDTree
+
+import ibmgpu
+from ibmgpu.errors import InputError
+from ibmgpu.grid import VoxelGrid
+from ibmgpu.photo import PhotoVolume, load_choices
+from ibmgpu.synthetic import Box, Solid, Sphere, SyntheticScene, SyntheticViews, render, ring_cameras
+
+RESOLUTION = 64
+
+
+@dataclass(frozen=True)
+class PittedSphere(Solid):
+    """A sphere of ``radius`` at the origin less a sphere centred above its top: a round pit."""
+
+    radius: float = 0.45
+    pit_center: tuple[float, float, float] = (0.0, 0.0, 0.62)
+    pit_radius: float = 0.35
+
+    def sdf(self, X):
+        return np.maximum(Sphere((0.0, 0.0, 0.0), self.radius).sdf(X), -Sphere(self.pit_center, self.pit_radius).sdf(X))
+
+    def bbox(self):
+        return np.full(3, -self.radius), np.full(3, self.radius)
+
+
+@dataclass(frozen=True)
+class PocketedCylinder(Solid):
+    """A vertical cylinder less a square pocket (half sizes ``pocket[:2]``, depth ``pocket[2]``) in its top."""
+
+    radius: float = 0.42
+    half_height: float = 0.3
+    pocket: tuple[float, float, float] = (0.22, 0.22, 0.09)
+
+    def sdf(self, X):
+        radial, axial = np.hypot(X[..., 0], X[..., 1]) - self.radius, np.abs(X[..., 2]) - self.half_height
+        cylinder = np.minimum(np.maximum(radial, axial), 0) + np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
+        half_x, half_y, depth = self.pocket
+        return np.maximum(cylinder, -Box((0.0, 0.0, self.half_height), (half_x, half_y, depth)).sdf(X))
+
+    def bbox(self):
+        extent = np.array([self.radius, self.radius, self.half_height])
+        return -extent, extent
+
+
+def textured_scene(solid, *, elevation, contrast, noise, shading, frequency, seed) -> SyntheticScene:
+    """24 views of 128 x 96 on a ring; the albedo's contrast about mid-grey scaled by ``contrast`` (1: the
+    renderer's 0.1-0.9), then seeded Gaussian noise of ``noise`` levels."""
+    lo, hi = solid.bbox()
+    cameras = ring_cameras(24, elevation_deg=elevation, target=(lo + hi) / 2, width=128, height=96)
+    views = render(solid, cameras, shading=shading, texture_frequency=frequency)
+    images = views.images.astype(np.float64)
+    images[views.masks] = 127.5 + contrast * (images[views.masks] - 127.5)
+    images += np.random.default_rng(seed).normal(0.0, noise, images.shape)
+    images = np.clip(np.round(images), 0, 255).astype(np.uint8)
+    return SyntheticScene(solid, cameras, SyntheticViews(images, views.masks, views.depths))
+
+
+SCENES = {
+    "pitted_sphere": dict(
+        solid=PittedSphere(), elevation=40, contrast=1.0, noise=3.0, shading=True, frequency=9.0, seed=1
+    ),
+    "pocketed_cylinder": dict(
+        solid=PocketedCylinder(), elevation=45, contrast=0.4, noise=1.0, shading=False, frequency=12.0, seed=2
+    ),
+}
+
+
+@dataclass
+class Case:
+    scene: SyntheticScene
+    grid: VoxelGrid
+    surface: np.ndarray  # (N, 3) true surface points
+    seen: np.ndarray  # (N,) bool: seen by >= 2 views
+    hull: ibmgpu.Volume
+
+
+def true_surface(scene: SyntheticScene, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points on the analytic surface (SDF zero level on a 4x finer grid), and (N,) which of them >= 2
+    views see."""
+    from skimage.measure import marching_cubes
+
+    fine = VoxelGrid(grid.origin, grid.voxel_size / 4, tuple(4 * n for n in grid.shape))
+    vertices = marching_cubes(scene.solid.sdf(fine.centers()), 0.0)[0]
+    points = fine.origin + (vertices + 0.5) * fine.voxel_size
+    seen = np.zeros(len(points), int)
+    for camera, depth in zip(scene.cameras, scene.views.depths, strict=True):
+        pixels, z = camera.project(points)
+        u, v = np.round(pixels[:, 0]).astype(int), np.round(pixels[:, 1]).astype(int)
+        inside = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+        rendered = np.full(len(points), np.nan)
+        rendered[inside] = depth[v[inside], u[inside]]
+        seen += np.abs(rendered - z) < grid.voxel_size  # NaN (background) compares False
+    return points, seen >= 2
+
+
+def measure(occupancy: np.ndarray, case: Case) -> tuple[float, float]:
+    """(accuracy, completeness) in voxels, as the module docstring defines them."""
+    surface = occupancy & ~binary_erosion(occupancy, border_value=0)
+    centres = case.grid.origin + (np.argwhere(surface) + 0.5) * case.grid.voxel_size
+    to_truth = cKDTree(case.surface).query(centres)[0] / case.grid.voxel_size
+    to_result = cKDTree(centres).query(case.surface[case.seen])[0] / case.grid.voxel_size
+    return float(np.quantile(to_truth, 0.9)), float(np.mean(to_result <= 2.0))
+
+
+def floor_grid(scene: SyntheticScene, resolution: int) -> VoxelGrid:
+    """The solid's box grown by 8 % of its size, but on the floor below: a ring above never sees the bottom, so
+    silhouettes leave the hull open downwards to the grid's floor, and no photo method can correct what no view
+    sees (a user's --bbox bounds it the same way)."""
+    lo, hi = scene.solid.bbox()
+    pad = 0.08 * (hi - lo)
+    floor = np.array([0.0, 0.0, 0.01]) * (hi - lo)
+    return VoxelGrid.from_bbox(lo - np.where([1, 1, 0], pad, floor), hi + pad, resolution)
+
+
+@pytest.fixture(scope="module", params=list(SCENES))
+def case(request) -> Case:
+    scene = textured_scene(**SCENES[request.param])
+    grid = floor_grid(scene, RESOLUTION) if request.param == "pocketed_cylinder" else scene.grid(RESOLUTION, 0.08)
+    hull = ibmgpu.visual_hull(scene.cameras, scene.masks, grid)
+    return Case(scene, grid, *true_surface(scene, grid), hull)
+
+
+def test_carving_with_defaults_beats_the_hull(case, request):
+    scene = case.scene
+    if isinstance(scene.solid, PocketedCylinder):
+        request.applymarker(pytest.mark.xfail(reason="measured 0.63x the hull's accuracy (bound 0.6x)"))
+    carved, report = ibmgpu.space_carving(scene.cameras, scene.images, case.grid, masks=scene.masks)
+    hull_accuracy, hull_completeness = measure(case.hull.occupancy, case)
+    accuracy, completeness = measure(carved.occupancy, case)
+    print(
+        f"{type(scene.solid).__name__}: {'; '.join(report.notes)}\n  hull accuracy {hull_accuracy:.2f} "
+        f"completeness {hull_completeness:.3f}; carving accuracy {accuracy:.2f} ({accuracy / hull_accuracy:.2f}x) "
+        f"completeness {completeness:.3f}, {carved.n_occupied} of {case.hull.n_occupied} voxels"
+    )
+    assert report.bound_source != "given" and report.choices["threshold"] == report.bound
+    assert accuracy <= 0.6 * hull_accuracy and completeness >= 0.9
+
+
+@pytest.mark.xfail(reason="measured: pitted sphere 0.34x / completeness 0.889; cylinder 1.00x")
+def test_coloring_with_defaults_beats_the_hull(case):
+    scene = case.scene  # both rings look down on their solids: a plane separates them (the layer order exists)
+    coloured = ibmgpu.voxel_coloring(scene.cameras, scene.images, case.grid, masks=scene.masks)
+    hull_accuracy, _ = measure(case.hull.occupancy, case)
+    accuracy, completeness = measure(coloured.occupancy, case)
+    print(
+        f"{type(scene.solid).__name__}: {'; '.join(coloured.report.notes)}\n  colouring accuracy {accuracy:.2f} "
+        f"({accuracy / hull_accuracy:.2f}x the hull's {hull_accuracy:.2f}) completeness {completeness:.3f}"
+    )
+    assert isinstance(coloured, PhotoVolume) and coloured.report.bound_source != "given"
+    assert accuracy <= 0.6 * hull_accuracy and completeness >= 0.9
+
+
+@pytest.fixture(scope="module")
+def small():
+    """The pitted sphere at 24^3 for the guard and metadata tests (seconds, not tens)."""
+    scene = textured_scene(**SCENES["pitted_sphere"])
+    return scene, floor_grid(scene, 24)
+
+
+class TestCollapseGuard:
+    def test_an_absurd_given_threshold_is_an_error_not_a_one_voxel_hull(self, small):
+        scene, grid = small
+        with pytest.raises(InputError, match=r"space carving collapsed: .*threshold 0\.5 levels \(given\).*raise "):
+            ibmgpu.space_carving(scene.cameras, scene.images, grid, masks=scene.masks, threshold=0.5)
+        with pytest.raises(InputError, match=r"voxel colouring collapsed: .*\(given\)"):
+            ibmgpu.voxel_coloring(scene.cameras, scene.images, grid, masks=scene.masks, threshold=0.5)
+
+    def test_an_automatic_bound_that_collapses_backs_off_and_says_so(self, small, monkeypatch):
+        import ibmgpu.photo as photo
+
+        scene, grid = small
+        monkeypatch.setattr(photo, "choose_threshold", lambda statistic, test: (0.5, "a test's absurd bound"))
+        with pytest.raises(InputError, match=r"threshold 1\.2 levels \(chosen from the data and relaxed 4 times\)"):
+            ibmgpu.space_carving(scene.cameras, scene.images, grid, masks=scene.masks)
+        # a bound that collapses once and then holds: the result comes back, the back-offs in its notes
+        monkeypatch.setattr(photo, "MAX_BACK_OFFS", 30)
+        carved, report = ibmgpu.space_carving(scene.cameras, scene.images, grid, masks=scene.masks)
+        backed_off = [note for note in report.notes if "backing off" in note]
+        print("\n".join(report.notes))
+        assert (
+            backed_off
+            and report.bound > 0.5
+            and carved.n_occupied > 0.05 * int(ibmgpu.visual_hull(scene.cameras, scene.masks, grid).n_occupied)
+        )
+
+
+def test_the_bound_is_stored_with_the_result(small, tmp_path):
+    scene, grid = small
+    carved, report = ibmgpu.space_carving(scene.cameras, scene.images, grid, masks=scene.masks)
+    carved.save(tmp_path / "carved.npz")
+    choices = load_choices(tmp_path / "carved.npz")
+    assert choices["threshold"] == pytest.approx(report.bound) and choices["threshold_source"].startswith("the ")
+    assert ibmgpu.Volume.load(tmp_path / "carved.npz").n_occupied == carved.n_occupied
+    # the stored bound repeats the run exactly, and is then reported as given
+    again, again_report = ibmgpu.space_carving(
+        scene.cameras, scene.images, grid, masks=scene.masks, threshold=choices["threshold"]
+    )
+    assert np.array_equal(again.occupancy, carved.occupancy) and again_report.bound_source == "given"
+    coloured = ibmgpu.voxel_coloring(scene.cameras, scene.images, grid, masks=scene.masks, test="ncc")
+    assert coloured.report.choices["test"] == "ncc" and -1 <= coloured.report.choices["min_ncc"] <= 1
