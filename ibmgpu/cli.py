@@ -265,6 +265,8 @@ def cmd_photo(args: argparse.Namespace) -> int:
         scene, verb=args.verb, max_rounds=args.max_rounds, **options_from(args, ConsistencyOptions),
         **hull_arguments(args, scene),
     )  # fmt: skip
+    for note in getattr(run.volume, "report", None).notes if getattr(run.volume, "report", None) else []:
+        print(note)  # the consistency bound and where it came from, and any back-off of the collapse guard
     if run.report is not None:
         for round_index, direction, tested, carved in run.report.passes:
             print(f"  round {round_index} sweep {direction}: tested {tested}, carved {carved}")
@@ -646,9 +648,11 @@ def build_parser() -> argparse.ArgumentParser:
         add_options(
             sub,
             ("--test", ("spread", "noise", "ncc"), photo["test"], "consistency test"),
-            ("--threshold", _finite, photo["threshold"], "colour spread allowed, levels 0..255"),
+            ("--threshold", _finite, photo["threshold"], "colour spread allowed, levels 0..255 (default: chosen "
+             "from the images, printed and stored in an .npz)"),
             ("--noise", _finite, photo["noise"], "image noise, levels (--test noise)"),
-            ("--min-ncc", _finite, photo["min_ncc"], "correlation needed by --test ncc (-1..1)"),
+            ("--min-ncc", _finite, photo["min_ncc"], "correlation needed by --test ncc (-1..1; default: chosen "
+             "from the images)"),
             ("--min-views", positive, photo["min_views"], "judge a voxel only when this many views see it"),
             ("--max-rounds", positive, max_rounds, "carving: rounds of six sweeps at most"),
             ("--points", bool, False, "write the coloured voxels as PLY points"),
