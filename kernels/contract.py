@@ -80,6 +80,10 @@ OPERATIONS: dict[str, Operation] = {
     "reprojection_jacobians": Operation(
         "bundle", ("poses", "intrinsics", "points", "pose_index", "intrinsic_index", "point_index", "pixels")
     ),
+    "levelset_step": Operation(
+        "levelset", ("phi", "rho", "lower", "upper", "area_weight", "carve_weight", "band", "dt")
+    ),
+    "redistance_step": Operation("levelset", ("phi", "phi0", "dt")),
 }
 
 # ---- visual_hull ----------------------------------------------------------------------------------------------
@@ -196,3 +200,7 @@ NO_MATCH = -1  # match_descriptors' index where a query has no (second) nearest 
 POSE_PARAMETERS = 6  # reprojection_jacobians' pose row: axis-angle rotation (3), translation (3)
 INTRINSIC_PARAMETERS = 5  # an intrinsics row: f, cx, cy, k1, k2 (COLMAP RADIAL in ibmgpu's pixel convention)
 POINT_PARAMETERS = 3
+
+# ---- levelset -------------------------------------------------------------------------------------------------
+
+LEVELSET_FLAT = 1.0e-6  # a squared gradient (voxel units) at or below this has no normal: no curvature term there

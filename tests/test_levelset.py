@@ -1,0 +1,93 @@
+"""Level-set surface evolution (Faugeras & Keriven): kernel parity, redistancing and curvature flow against
+analytic truth, energy descent, the concave scene against the hull, the CLI."""
+
+import numpy as np
+import pytest
+from skimage.measure import marching_cubes
+
+from ibmgpu import backends
+
+# float32 kernels against the float64 reference after 10 flow steps and 8 redistancing iterations on a 24^3 grid
+# (voxel units, |phi| up to ~20): seen 5.0e-7 and 2.3e-6 (Warp and Taichi on the CPU)
+PHI_ATOL = 1e-4
+CENTRE = 15.7  # the analytic spheres' centre (index units), off the voxel lattice
+
+
+def index_points(n: int) -> np.ndarray:
+    """(n, n, n, 3) voxel indices as float64."""
+    return np.stack(np.meshgrid(*[np.arange(n, dtype=np.float64)] * 3, indexing="ij"), axis=-1)
+
+
+def sphere_radius(phi: np.ndarray) -> float:
+    """Mean distance of phi's zero level (marching cubes, sub-voxel) from CENTRE."""
+    vertices = marching_cubes(np.asarray(phi, np.float64), 0.0)[0]
+    return float(np.linalg.norm(vertices - CENTRE, axis=1).mean())
+
+
+def test_kernels_match_the_reference(backend_device):
+    backend, device = backend_device
+    x = index_points(24) + 0.5
+    phi = np.linalg.norm(x - 12.3, axis=-1) - 7.0
+    rho = 0.5 + 0.4 * np.sin(x[..., 0] / 3) * np.cos(x[..., 1] / 4)
+    results = {}
+    for name, dev in ((backend, device), ("numpy", "cpu")):
+        step = backends.resolve("levelset_step", name, dev)
+        redistance = backends.resolve("redistance_step", name, dev)
+        evolved = phi
+        for _ in range(10):  # curvature, advection and carving, with the clamp to phi -+ 3 reached
+            evolved = step(evolved, rho, phi - 3, phi + 3, 1.5, 0.8, 4.0, 0.1)
+        start = 1.7 * np.asarray(evolved, np.float64) + 0.1 * np.sin(x[..., 2])
+        distance = start
+        for _ in range(8):
+            distance = redistance(distance, start, 0.3)
+        results[name] = np.asarray(evolved, np.float64), np.asarray(distance, np.float64)
+    for index, what in enumerate(("levelset_step", "redistance_step")):
+        error = np.abs(results[backend][index] - results["numpy"][index]).max()
+        print(f"{backend} on {device}, {what}: worst |phi - reference| {error:.2e} voxels")
+        assert error <= PHI_ATOL
+    assert np.abs(results["numpy"][0] - phi).max() > 0.5  # the steps did move phi
+
+
+@pytest.mark.parametrize("backend", ["numpy", "taichi"])
+def test_redistancing_keeps_the_zero_set_and_makes_a_distance(backend):
+    """(r^2 - R^2) / 4 has the sphere r = R as its zero set and gradient r / 2: 30 iterations turn it into r - R
+    near the sphere. The subcell fix puts each voxel next to the zero set at phi0 / |grad phi0|, which is r - R to
+    second order ((r - R)^2 / 2r: 0.125 voxels at 1.5 voxels off a radius-9 sphere; seen 0.099); |grad phi| is 1
+    within 0.1 on 95 % of the voxels within 4 of the sphere (seen 0.075, mean 1.006)."""
+    redistance = backends.resolve("redistance_step", backend, "cpu")
+    r = np.linalg.norm(index_points(32) - CENTRE, axis=-1)
+    start = (r**2 - 9.0**2) / 4
+    phi = start
+    for _ in range(30):
+        phi = redistance(phi, start, 0.3)
+    phi = np.asarray(phi, np.float64)
+    near = np.abs(r - 9.0) < 1.5
+    assert np.abs(phi - (r - 9.0))[near].max() < 0.15
+    assert np.array_equal(phi[near] < 0, r[near] < 9.0)
+    gradient = np.linalg.norm(np.stack(np.gradient(phi), axis=-1), axis=-1)
+    shell = np.abs(r - 9.0) < 4
+    assert np.quantile(np.abs(gradient[shell] - 1), 0.95) < 0.1
+    assert abs(gradient[shell].mean() - 1) < 0.02
+
+
+@pytest.mark.parametrize("backend", ["numpy", "taichi"])
+def test_curvature_flow_shrinks_a_sphere_at_the_analytic_rate(backend):
+    """phi_t = kappa |grad phi| (rho = 1, no carving) moves a sphere by dr/dt = -2 / r: r^2 = R0^2 - 4 t. From
+    R0 = 10 voxels to t = 15 (r = 6.32) the radius stays within 3 % of the analytic one (seen 0.1 % at r = 9.2,
+    1.4 % at r = 6.3: the grid's curvature error grows as 1 / r^2), with reinitialisation every 5 steps."""
+    step = backends.resolve("levelset_step", backend, "cpu")
+    redistance = backends.resolve("redistance_step", backend, "cpu")
+    phi = np.linalg.norm(index_points(32) - CENTRE, axis=-1) - 10.0
+    free, dt = np.full(phi.shape, 1e6), 0.15  # no clamp; dt under the parabolic bound 1/6
+    for index in range(100):
+        phi = step(phi, np.ones_like(phi), -free, free, 1.0, 0.0, 5.0, dt)
+        if index % 5 == 4:
+            start = np.array(phi)
+            for _ in range(6):
+                phi = redistance(phi, start, 0.3)
+        if index % 25 == 24:
+            t = (index + 1) * dt
+            expected = np.sqrt(10.0**2 - 4 * t)
+            found = sphere_radius(phi)
+            print(f"t {t:.2f}: r {found:.3f}, analytic {expected:.3f}")
+            assert found == pytest.approx(expected, rel=0.03)
