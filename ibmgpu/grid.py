@@ -234,6 +234,10 @@ class Volume:
             first[axis], last[axis] = slices[0], slices[-1]
         return self.grid.from_index_space(first), self.grid.from_index_space(last + 1)
 
+    def _extra_arrays(self) -> dict[str, np.ndarray]:
+        """Further named arrays a subclass stores in its ``.npz`` (beside DESIGN.md's; :meth:`load` ignores them)."""
+        return {}
+
     def save(self, path: str | Path) -> None:
         """Write the ``.npz`` of DESIGN.md (``occupancy``, ``origin``, ``voxel_size``, optional ``colors``,
         ``score``), via a temporary file and a rename.
@@ -260,6 +264,7 @@ class Volume:
             arrays["colors"] = self.colors
         if self.score is not None:
             arrays["score"] = self.score.astype(np.float32)
+        arrays.update(self._extra_arrays())
 
         def write(temporary: Path) -> None:
             with open(temporary, "wb") as f:

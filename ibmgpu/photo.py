@@ -517,30 +517,15 @@ def _guarded(run, options: ConsistencyOptions, given: bool, report: CarvingRepor
 @dataclass
 class PhotoVolume(Volume):
     """A :class:`Volume` from voxel colouring or space carving, with the run's :class:`CarvingReport` (the bound
-    used and where it came from). :meth:`save` writes the report's choices into the ``.npz`` too (key
-    ``photo_choices``: a JSON string; :meth:`Volume.load` ignores it)."""
+    used and where it came from). :meth:`save` writes the report's choices into the same ``.npz`` (key
+    ``photo_choices``: a JSON string; :meth:`Volume.load` ignores it), in its one atomic write."""
 
     report: CarvingReport | None = None
 
-    def save(self, path) -> None:
+    def _extra_arrays(self) -> dict[str, np.ndarray]:
         import json
-        from pathlib import Path
 
-        from .outputs import write_with
-
-        if self.report is None:
-            return super().save(path)
-        path = Path(path)
-        super().save(path)  # validates the name and writes the grid; the choices are added below
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in data.files}
-        arrays["photo_choices"] = np.array(json.dumps(self.report.choices))
-
-        def write(temporary) -> None:
-            with open(temporary, "wb") as f:
-                np.savez_compressed(f, **arrays)
-
-        write_with(path, write)
+        return {} if self.report is None else {"photo_choices": np.array(json.dumps(self.report.choices))}
 
 
 def load_choices(path) -> dict:
