@@ -11,6 +11,7 @@ from .errors import BackendUnavailableError, InputError, MemoryBudgetError, Scen
 from .geometry import ransac, recover_pose, rectify_pair, triangulate_points
 from .graphcut import GraphCutOptions, GraphCutResult, volumetric_graph_cut
 from .grid import Volume, VoxelGrid, common_view_box, silhouette_box
+from .levelset import LevelSetOptions, LevelSetResult, volumetric_level_set
 from .memory import memory_budget, set_memory_budget
 from .mesh import occupancy_to_mesh, save_mesh, save_points, scalar_to_mesh
 from .photo import CarvingReport, ConsistencyOptions, space_carving, voxel_coloring
@@ -59,6 +60,9 @@ __all__ = [
     "GraphCutOptions",
     "GraphCutResult",
     "volumetric_graph_cut",
+    "LevelSetOptions",
+    "LevelSetResult",
+    "volumetric_level_set",
     "calibrate_from_points",
     "calibrate_planar",
     "calibrate_stereo",

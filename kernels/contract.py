@@ -81,7 +81,7 @@ OPERATIONS: dict[str, Operation] = {
         "bundle", ("poses", "intrinsics", "points", "pose_index", "intrinsic_index", "point_index", "pixels")
     ),
     "levelset_step": Operation(
-        "levelset", ("phi", "rho", "lower", "upper", "area_weight", "carve_weight", "band", "dt")
+        "levelset", ("phi", "rho", "density", "lower", "upper", "area_weight", "band", "dt")
     ),
     "redistance_step": Operation("levelset", ("phi", "phi0", "dt")),
 }

@@ -6,20 +6,20 @@ A neighbour off the grid is the border voxel itself (indices clamped per axis), 
 ``D+ = phi[p + e] - phi[p]``, ``D- = phi[p] - phi[p - e]`` and ``D0 = (D+ + D-) / 2`` along each axis, all three
 backends share this contract (module ``levelset``, same names and arguments):
 
-- ``levelset_step(phi, rho, lower, upper, area_weight, carve_weight, band, dt)``: one forward-Euler step of
-  Faugeras & Keriven's flow of ``E = area_weight * integral of rho dA + carve_weight * integral of rho dV``
-  (the solid's volume weighted by the photo-consistency cost ``rho`` (nx, ny, nz), 0 where the views agree):
-  ``phi_t = area_weight * (rho * kappa |grad phi| + grad rho . grad phi) + carve_weight * rho |grad phi|``, i.e.
-  the surface moves along its normal with speed ``-(area_weight * (rho * kappa + grad rho . n) + carve_weight *
-  rho)`` (outward positive). ``kappa |grad phi|`` (kappa = div(grad phi / |grad phi|), twice the mean curvature) is
-  ``[sum over axes a of phi_a^2 (sum of the other two second differences) - 2 sum over pairs phi_a phi_b
-  phi_ab] / |grad phi|^2`` from central differences (0 where ``|grad phi|^2 <= LEVELSET_FLAT``); ``grad rho``
-  is central; ``grad rho . grad phi`` is upwind (the advection velocity is ``-area_weight grad rho``: ``D-`` along
-  an axis where ``rho_a < 0``, else ``D+``); ``rho |grad phi|`` is Osher & Sethian's Godunov gradient for the
-  outward speed ``F = -carve_weight * rho``: ``sqrt(sum max(D-, 0)^2 + min(D+, 0)^2)`` where F > 0,
-  ``sqrt(sum min(D-, 0)^2 + max(D+, 0)^2)`` where F < 0. Only voxels with ``|phi| < band`` change; every voxel
-  is then clamped to ``[lower, upper]`` (nx, ny, nz): the surface stays between two bounding surfaces. Returns
-  the new phi.
+- ``levelset_step(phi, rho, density, lower, upper, area_weight, band, dt)``: one forward-Euler step of
+  Faugeras & Keriven's flow of ``E = area_weight * integral of rho dA + integral of density dV`` (the surface
+  weighted by the photo-consistency cost ``rho`` (nx, ny, nz), 0 where the views agree; the solid's volume by the
+  signed ``density`` (nx, ny, nz): positive where matter costs, negative where it pays):
+  ``phi_t = area_weight * (rho * kappa |grad phi| + grad rho . grad phi) + density |grad phi|``, i.e. the surface
+  moves along its normal with speed ``-(area_weight * (rho * kappa + grad rho . n) + density)`` (outward
+  positive). ``kappa |grad phi|`` (kappa = div(grad phi / |grad phi|), twice the mean curvature) is ``[sum over
+  axes a of phi_a^2 (sum of the other two second differences) - 2 sum over pairs phi_a phi_b phi_ab] /
+  |grad phi|^2`` from central differences (0 where ``|grad phi|^2 <= LEVELSET_FLAT``); ``grad rho`` is central;
+  ``grad rho . grad phi`` is upwind (the advection velocity is ``-area_weight grad rho``: ``D-`` along an axis
+  where ``rho_a < 0``, else ``D+``); ``density |grad phi|`` is Osher & Sethian's Godunov gradient for the outward
+  speed ``F = -density``: ``sqrt(sum max(D-, 0)^2 + min(D+, 0)^2)`` where F > 0, ``sqrt(sum min(D-, 0)^2 +
+  max(D+, 0)^2)`` where F < 0. Only voxels with ``|phi| < band`` change; every voxel is then clamped to
+  ``[lower, upper]`` (nx, ny, nz): the surface stays between two bounding surfaces. Returns the new phi.
 - ``redistance_step(phi, phi0, dt)``: one iteration of Sussman, Smereka & Osher's ``phi_t = S(phi0) (1 -
   |grad phi|)`` with ``S = phi0 / sqrt(phi0^2 + 1)`` and the Godunov gradient (``max(max(D-, 0)^2, min(D+, 0)^2)``
   per axis where phi0 > 0, ``max(min(D-, 0)^2, max(D+, 0)^2)`` where phi0 < 0), and Russo & Smereka's subcell fix
@@ -79,7 +79,7 @@ def curvature_term(phi):
     return np.where(squared > LEVELSET_FLAT, numerator / np.where(squared > LEVELSET_FLAT, squared, 1.0), 0.0)
 
 
-def levelset_step(phi, rho, lower, upper, area_weight, carve_weight, band, dt, *, device="cpu"):
+def levelset_step(phi, rho, density, lower, upper, area_weight, band, dt, *, device="cpu"):
     """One explicit step of the photo-consistency flow: the new (nx, ny, nz) float64 phi."""
     phi, rho = np.asarray(phi, np.float64), np.asarray(rho, np.float64)
     ahead, behind = _one_sided(phi)
@@ -88,7 +88,7 @@ def levelset_step(phi, rho, lower, upper, area_weight, carve_weight, band, dt, *
     for a in AXES:
         rho_a = (_neighbour(padded_rho, _unit(a)) - _neighbour(padded_rho, _unit(a, -1))) / 2
         advection += rho_a * np.where(rho_a < 0, behind[a], ahead[a])
-    outward = -carve_weight * rho  # the carving term's outward speed F
+    outward = -np.asarray(density, np.float64)  # the volume term's outward speed F
     grow = np.sqrt(sum(np.maximum(behind[a], 0) ** 2 + np.minimum(ahead[a], 0) ** 2 for a in AXES))
     shrink = np.sqrt(sum(np.minimum(behind[a], 0) ** 2 + np.maximum(ahead[a], 0) ** 2 for a in AXES))
     carving = -(np.maximum(outward, 0) * grow + np.minimum(outward, 0) * shrink)

@@ -50,10 +50,10 @@ def curvature_term(phi: ti.template(), p: ti.math.ivec3) -> ti.f32:
 def levelset_step_kernel(
     phi: ti.types.ndarray(dtype=ti.f32, ndim=3),
     rho: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    density: ti.types.ndarray(dtype=ti.f32, ndim=3),
     lower: ti.types.ndarray(dtype=ti.f32, ndim=3),
     upper: ti.types.ndarray(dtype=ti.f32, ndim=3),
     area_weight: ti.f32,
-    carve_weight: ti.f32,
     band: ti.f32,
     dt: ti.f32,
     out: ti.types.ndarray(dtype=ti.f32, ndim=3),
@@ -70,7 +70,7 @@ def levelset_step_kernel(
                 advection += rho_axis * (behind if rho_axis < 0.0 else ahead)
                 grow += ti.max(behind, 0.0) ** 2 + ti.min(ahead, 0.0) ** 2
                 shrink += ti.min(behind, 0.0) ** 2 + ti.max(ahead, 0.0) ** 2
-            outward = -carve_weight * rho[p]
+            outward = -density[p]
             carving = -(ti.max(outward, 0.0) * ti.sqrt(grow) + ti.min(outward, 0.0) * ti.sqrt(shrink))
             rate = area_weight * (rho[p] * curvature_term(phi, p) + advection) + carving
             value = value + dt * rate
@@ -116,10 +116,10 @@ def _field(array):
     return np.ascontiguousarray(array, np.float32)
 
 
-def levelset_step(phi, rho, lower, upper, area_weight, carve_weight, band, dt, *, device="cpu"):
+def levelset_step(phi, rho, density, lower, upper, area_weight, band, dt, *, device="cpu"):
     out = np.empty(phi.shape, np.float32)
     levelset_step_kernel(
-        _field(phi), _field(rho), _field(lower), _field(upper), area_weight, carve_weight, band, dt, out
+        _field(phi), _field(rho), _field(density), _field(lower), _field(upper), area_weight, band, dt, out
     )
     return out
 

@@ -74,10 +74,10 @@ def curvature_term(phi: wp.array3d(dtype=wp.float32), p: wp.vec3i) -> float:
 def levelset_step_kernel(
     phi: wp.array3d(dtype=wp.float32),
     rho: wp.array3d(dtype=wp.float32),
+    density: wp.array3d(dtype=wp.float32),
     lower: wp.array3d(dtype=wp.float32),
     upper: wp.array3d(dtype=wp.float32),
     area_weight: float,
-    carve_weight: float,
     band: float,
     dt: float,
     out: wp.array3d(dtype=wp.float32),
@@ -101,7 +101,7 @@ def levelset_step_kernel(
                 advection += rho_axis * ahead
             grow += wp.max(behind, 0.0) * wp.max(behind, 0.0) + wp.min(ahead, 0.0) * wp.min(ahead, 0.0)
             shrink += wp.min(behind, 0.0) * wp.min(behind, 0.0) + wp.max(ahead, 0.0) * wp.max(ahead, 0.0)
-        outward = -carve_weight * rho[i, j, k]
+        outward = -density[i, j, k]
         carving = -(wp.max(outward, 0.0) * wp.sqrt(grow) + wp.min(outward, 0.0) * wp.sqrt(shrink))
         rate = area_weight * (rho[i, j, k] * curvature_term(phi, p) + advection) + carving
         value = value + dt * rate
@@ -146,10 +146,10 @@ def redistance_step_kernel(
         out[i, j, k] = value - dt * sign0 / wp.sqrt(sign0 * sign0 + 1.0) * (gradient - 1.0)
 
 
-def levelset_step(phi, rho, lower, upper, area_weight, carve_weight, band, dt, *, device="cpu"):
+def levelset_step(phi, rho, density, lower, upper, area_weight, band, dt, *, device="cpu"):
     out = wp.empty(phi.shape, dtype=wp.float32, device=device)
-    inputs = [to_device(a, wp.float32, device) for a in (phi, rho, lower, upper)]
-    inputs += [float(area_weight), float(carve_weight), float(band), float(dt)]
+    inputs = [to_device(a, wp.float32, device) for a in (phi, rho, density, lower, upper)]
+    inputs += [float(area_weight), float(band), float(dt)]
     wp.launch(levelset_step_kernel, dim=phi.shape, inputs=inputs, outputs=[out], device=device)
     return out.numpy()
 
