@@ -1,8 +1,9 @@
 """Command line: ``ibmgpu VERB SCENE [options] --out FILE`` (DESIGN.md).
 
-Verbs: ``hull``, ``color``, ``carve``, ``stereo``, ``graphcut`` (reconstructions of a scene folder), ``calibrate``
-(Zhang, from chessboards), ``demo`` (the bundled scene), ``info`` (versions, backends, devices), ``bench`` (the perf
-runner). Each verb parses, checks its outputs, calls one library function (:mod:`ibmgpu.pipelines`) and prints.
+Verbs: ``hull``, ``color``, ``carve``, ``stereo``, ``graphcut``, ``levelset`` (reconstructions of a scene folder),
+``calibrate`` (Zhang, from chessboards), ``demo`` (the bundled scene), ``info`` (versions, backends, devices),
+``bench`` (the perf runner). Each verb parses, checks its outputs, calls one library function
+(:mod:`ibmgpu.pipelines`) and prints.
 The output's extension picks the format. Bad input prints one line and exits 2, before any work where it can be
 known then; an output is never half-written, never one of the run's inputs; Ctrl-C exits 130 with one line.
 """
@@ -369,6 +370,45 @@ def cmd_graphcut(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_levelset(args: argparse.Namespace) -> int:
+    """Silhouettes -> visual hull (-> graph cut) -> level-set evolution (Faugeras & Keriven) -> mesh of phi's zero."""
+    from .graphcut import GraphCutOptions
+    from .levelset import LevelSetOptions, volumetric_level_set
+    from .mesh import save_mesh
+    from .pipelines import scene_graphcut, scene_hull
+
+    out = check_output(args.out, VOLUME_SUFFIXES)
+    scene = load(args)
+    check_outputs({"--out": out}, run_inputs(args, scene))
+    options = LevelSetOptions(
+        smoothness=args.smoothness, threshold=args.threshold, band=args.band, depth=args.depth, steps=args.steps,
+        graphcut=GraphCutOptions(sigma=args.sigma),
+    )  # fmt: skip
+    options.validate()  # before the hull: a bad option is known now
+    hull_run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
+    print_hull(hull_run)
+    run = execution(args)
+    initial = None
+    if args.start == "graphcut":
+        initial = scene_graphcut(hull_run, GraphCutOptions(), execution=run).volume
+        print(f"start: the graph cut ({initial.n_occupied} voxels)")
+    images = [hull_run.scene.images[v] for v in range(len(hull_run.scene))]
+    result = volumetric_level_set(
+        hull_run.scene.cameras, images, hull_run.volume, options, initial=initial, backend=run.backend,
+        device=run.device, log=None if args.quiet else print,
+    )  # fmt: skip
+    stages = ", ".join(f"{name} {seconds:.2f} s" for name, seconds in result.timings.items())
+    print(f"level set: {result.steps} steps of dt {result.dt:.3g}, energy {result.energies[-1][1]:.6g}; {stages}")
+    if out.suffix.lower() == ".npz":
+        result.volume.save(out)
+        print(f"wrote {out} ({result.volume.n_occupied} voxels)")
+        return 0
+    mesh = result.to_mesh()
+    save_mesh(mesh, out)
+    print(f"wrote {out} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight})")
+    return 0
+
+
 def _board_size(text: str) -> tuple[int, int]:
     try:
         columns, rows = (int(v) for v in text.lower().split("x"))
@@ -563,6 +603,7 @@ def add_options(parser, *rows: tuple) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     from .graphcut import GraphCutOptions
+    from .levelset import LEVEL_SET_SIGMA, LevelSetOptions
     from .photo import ConsistencyOptions, space_carving
     from .silhouettes import SilhouetteOptions
     from .stereo import FusionOptions, PlaneSweepOptions
@@ -576,6 +617,7 @@ def build_parser() -> argparse.ArgumentParser:
     hull, photo = _defaults(HullOptions), _defaults(ConsistencyOptions)
     sweep, fusion = _defaults(PlaneSweepOptions), _defaults(FusionOptions)
     cut, silhouette = _defaults(GraphCutOptions), _defaults(SilhouetteOptions)
+    level = _defaults(LevelSetOptions)
     positive, whole = _int_in(1), _int_in(0)
     max_rounds = inspect.signature(space_carving).parameters["max_rounds"].default
     methods = ("auto", "masks", "threshold", "chroma", "background")
@@ -702,6 +744,22 @@ def build_parser() -> argparse.ArgumentParser:
         ("--out", str, None, volume_out),
     )  # fmt: skip
 
+    sub = verb("levelset", "level-set surface evolution (Faugeras & Keriven) from the hull", cmd_levelset)
+    scene_options(sub)
+    hull_options(sub)
+    add_options(
+        sub,
+        ("--start", ("hull", "graphcut"), "hull", "the starting surface"),
+        ("--smoothness", _finite, level["smoothness"], "area (curvature) weight, a share of the hull's size"),
+        ("--threshold", _finite, None, "cost below which matter is kept (default: Otsu split of the band's costs)"),
+        ("--band", _finite, level["band"], "narrow band half-width, voxels"),
+        ("--depth", _finite, None, "how far below the hull the surface may go (world units; default: the graph "
+         "cut's inner surface)"),
+        ("--steps", positive, None, "explicit steps (default: enough to cross the depth twice)"),
+        ("--sigma", _finite, LEVEL_SET_SIGMA, "NCC -> cost sharpness"),
+        ("--out", str, None, "output: .npz grid, or .ply / .obj / .glb mesh of phi's zero level"),
+    )  # fmt: skip
+
     sub = verb("calibrate", "Zhang calibration from chessboard images (or --stereo pair)", cmd_calibrate)
     sub.add_argument("images", nargs="*", help="chessboard images (files, glob patterns or a folder)")
     add_options(
@@ -745,7 +803,7 @@ def build_parser() -> argparse.ArgumentParser:
     verb("info", "versions, backends and devices found", cmd_info)
     sub = verb("bench", "run the perf/ benchmarks; every argument goes to perf/run.py (see its --help)", None)
     sub.add_argument("bench_args", nargs=argparse.REMAINDER, help="arguments of perf/run.py")
-    for name in ("hull", "color", "carve", "stereo", "graphcut", "calibrate", "sfm"):
+    for name in ("hull", "color", "carve", "stereo", "graphcut", "levelset", "calibrate", "sfm"):
         _require_out(verbs.choices[name])
     return parser
 

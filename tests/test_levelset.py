@@ -152,3 +152,20 @@ def test_level_set_improves_on_the_hull(concave):
             f"issue 15's bar (accuracy <= 0.5x the hull's, completeness >= 0.95) not reached: {ours[0]:.2f} voxels "
             f"({ours[0] / theirs[0]:.2f}x the hull's {theirs[0]:.2f}), completeness {ours[1]:.3f}"
         )
+
+
+def test_cli_writes_the_mesh(tmp_path, capsys):
+    from ibmgpu.cli import main
+    from ibmgpu.synthetic import make_scene
+
+    folder = make_scene("dented_box", 12, width=120, height=90, texture_frequency=30.0).write(tmp_path / "scene")
+    out = tmp_path / "surface.ply"
+    assert (
+        main(["levelset", str(folder), "--resolution", "24", "--backend", "numpy", "--quiet", "--out", str(out)]) == 0
+    )
+    printed = capsys.readouterr().out
+    assert "level set:" in printed and f"wrote {out}" in printed
+    import trimesh
+
+    mesh = trimesh.load(out)
+    assert len(mesh.faces) > 0 and mesh.is_watertight
