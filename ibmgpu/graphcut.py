@@ -9,6 +9,9 @@ inside from outside, and each band voxel left outside costs ``lambda h^3``. ``rh
 / sigma^2)`` maps the mean pairwise NCC ``C`` of a voxel's tangent patch in the views that see it (visibility from
 the hull: views within ``max_angle`` of the hull normal) to [0, 1]: 0 where the views agree. The minimum cut is
 PyMaxflow's Boykov-Kolmogorov max-flow on the band's graph. Kernel contract: :mod:`ibmgpu.kernels.numpy.graphcut`.
+An offset or balloon left None is chosen from the photo-consistency profile along the hull's inward normals
+(:func:`choose_band`, the rule in its docstring); the choices and their evidence are logged and saved with the result
+(:class:`GraphCutVolume`, ``.npz`` key ``graphcut_choices``).
 """
 
 from __future__ import annotations
@@ -46,7 +49,15 @@ MIN_SIGMA = 1e-3
 MAX_SIGMA = 100.0
 # below this share of band voxels with a photo-consistency score the cut is balloon against area alone: refused
 MIN_SCORED_SHARE = 0.05
-DEFAULT_OFFSET_SHARE = 0.25  # of the hull's deepest voxel depth, when no offset is given
+# the rule for an offset / balloon left to the data (see :func:`choose_band`)
+SEARCH_SHARE = 0.9  # the photo-consistency profile is read down to this share of the hull's deepest voxel depth
+PEAK_QUANTILE = 0.99  # of the confident columns' peak depths: the deepest true surface the band must hold
+BAND_MARGIN = 2.0  # voxels below that depth (the peak's voxel rounding and the patch's blur), plus:
+BAND_MARGIN_SHARE = 0.25  # of that depth (a concavity's deepest point is a small share of its columns)
+CONFIDENT_RHO = 0.5  # a column's peak counts when its cost is below this (the views agree more than not)
+BALLOON_SHARE = 0.2  # of the largest balloon that still lets a concave column give up its hull cap (median)
+THIN_RADIUS = 2.0  # voxels: the thinnest part (radius) the balloon keeps against its surface's cost
+PEAK_TOLERANCE = 0.05  # a column's peak: its shallowest step within this cost of its best
 GRAPH_CUT_STAGES = ("distance", "photo-consistency", "n-links", "max-flow")  # what ``progress`` reports
 
 
@@ -55,13 +66,15 @@ class GraphCutOptions:
     """Energy parameters.
 
     Attributes:
-        offset: depth of the inner surface below the hull surface (world units; at least one voxel); None: a
-            quarter of the hull's deepest voxel depth (at least one voxel), so that every part thick enough to have
-            an inside keeps one and thin parts (columns, legs) are not cut away wholesale.
+        offset: depth of the inner surface below the hull surface (world units; at least one voxel); None: from
+            the data, deep enough to hold the deepest true surface the photo-consistency profile along the hull's
+            inward normals shows (:func:`choose_band`; the old fixed rule was a quarter of the deepest voxel).
         balloon: lambda >= 0, the reward per unit volume, with lengths measured in units of the hull's size (the
             longest side of its occupied box), so it does not depend on the scene's scale or the resolution:
             against the area term a blob of radius r (same unit) with rho ~ 1 survives when r > 2 / lambda;
-            0 gives the minimal surface. Default 50: keeps the thin parts of the Middlebury rings.
+            0 gives the minimal surface. None: from the data (:func:`choose_band`): a share of the largest
+            lambda that still lets the concave columns be carved, at least what keeps a part two voxels thin.
+            (The old fixed default, 50, keeps the thin parts of the Middlebury rings.)
         sigma: sharpness of the NCC -> rho map (smaller: only near-perfect agreement is cheap); in
             [``MIN_SIGMA``, ``MAX_SIGMA``].
         max_angle_deg: a view sees a voxel when the direction to it is within this angle of the hull normal.
@@ -73,7 +86,7 @@ class GraphCutOptions:
     """
 
     offset: float | None = None
-    balloon: float = 50.0
+    balloon: float | None = None
     sigma: float = 0.5
     max_angle_deg: float = 60.0
     max_pair_angle_deg: float = 40.0
@@ -86,7 +99,8 @@ class GraphCutOptions:
             check_number(self.offset, "offset (a depth, world units, or None)", above=0)
             if grid is not None and self.offset < grid.voxel_size:
                 raise InputError(f"offset must be at least one voxel ({grid.voxel_size:.4g}), got {self.offset}")
-        check_number(self.balloon, "the ballooning term lambda", at_least=0)
+        if self.balloon is not None:
+            check_number(self.balloon, "the ballooning term lambda", at_least=0)
         check_number(self.sigma, "sigma", at_least=MIN_SIGMA, at_most=MAX_SIGMA)
         check_number(self.max_angle_deg, "max_angle_deg", above=0, below=90, unit="degrees")
         check_number(self.max_pair_angle_deg, "max_pair_angle_deg", above=0, below=180, unit="degrees")
@@ -125,6 +139,8 @@ class GraphCutResult:
         volume: the solid (sink side of the cut), on the hull's grid. flow: the max-flow value; cut_value: the
         energy of the returned solid recomputed from the weights (equal to the flow up to rounding).
         energy: the :class:`GraphCutEnergy` (on the padded grid). timings: seconds per stage, setup and solve.
+        notes: the log lines: the band depth and balloon with their sources, and the warning when the cut is the
+        hull unchanged.
     """
 
     volume: Volume
@@ -132,6 +148,7 @@ class GraphCutResult:
     cut_value: float
     energy_terms: GraphCutEnergy
     timings: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
 
     @property
     def band(self) -> np.ndarray:
@@ -147,6 +164,12 @@ class GraphCutResult:
     def offset(self) -> float:
         """The inner surface's depth used (world units)."""
         return self.energy_terms.offset
+
+    @property
+    def choices(self) -> dict:
+        """What a repeat of the run needs (the ``.npz`` metadata): ``offset`` (world units), ``offset_voxels``,
+        ``balloon`` and each one's source ("given", or the rule's evidence), and the notes."""
+        return self.volume.choices
 
     def energy(self, occupancy: np.ndarray) -> float:
         """The energy of any solid (nx, ny, nz) bool whose band-free part matches the cut's (outside the hull
@@ -262,7 +285,8 @@ class GraphCutEnergy:
         the inside). rho: float32 photo-consistency cost (1 off the band's neighbourhood). weights: (K, ...)
         float32 n-link weights, the edge from each voxel to its neighbour at ``offsets[k]`` ((K, 3), see
         :func:`neighbourhood`). balloon_per_voxel: lambda h^3 / size.
-        offset: the inner surface's depth used (world units). timings: seconds per setup stage.
+        offset: the inner surface's depth used (world units). timings: seconds per setup stage. choices: the
+        offset and balloon used and where each came from ("given" or the rule's evidence, :func:`choose_band`).
     """
 
     band: np.ndarray
@@ -273,6 +297,7 @@ class GraphCutEnergy:
     balloon_per_voxel: float
     offset: float
     timings: dict[str, float] = field(default_factory=dict)
+    choices: dict = field(default_factory=dict)
 
 
 class _Stages:
@@ -291,7 +316,127 @@ class _Stages:
         return self
 
     def __exit__(self, *exc):
-        self.timings[self.label] = time.perf_counter() - self.started
+        # a stage entered twice (the profile's scores, then the band's rest) counts its time once, summed
+        self.timings[self.label] = self.timings.get(self.label, 0.0) + time.perf_counter() - self.started
+
+
+@dataclass(frozen=True)
+class BandChoice:
+    """The band depth and balloon :func:`choose_band` read from the data.
+
+    Attributes:
+        offset_voxels: the inner surface's depth (voxels). balloon: lambda (scale-free, as
+        :attr:`GraphCutOptions.balloon`). offset_source, balloon_source: the evidence, in words.
+        peak_depths: (C,) float32 depth (voxels) of the best photo-consistency along each confident column.
+    """
+
+    offset_voxels: float
+    balloon: float
+    offset_source: str
+    balloon_source: str
+    peak_depths: np.ndarray
+
+
+def inward_columns(occupancy: np.ndarray, distance: np.ndarray, depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """The hull's inward-normal columns: (C, T) int64 flat voxel indices of the steps ``t = 0, 1, .. T - 1`` voxels
+    from each surface voxel (distance < 1.5) along minus the distance gradient, and (C, T) bool, the steps still
+    in the hull and no deeper than ``depth`` (voxels; a column ends at its first step that is not)."""
+    surface = np.argwhere(occupancy & (distance < 1.5))
+    gradient = np.stack([g[tuple(surface.T)] for g in np.gradient(distance.astype(np.float64))], axis=1)
+    length = np.linalg.norm(gradient, axis=1)
+    keep = length > 1e-6
+    surface, inward = surface[keep], gradient[keep] / length[keep, None]
+    steps = np.arange(int(np.ceil(depth)) + 1, dtype=np.float64)
+    points = surface[:, None, :] + 0.5 + inward[:, None, :] * steps[None, :, None]
+    voxels = np.clip(np.floor(points).astype(np.int64), 0, np.array(occupancy.shape) - 1)
+    flat = np.ravel_multi_index(tuple(np.moveaxis(voxels, -1, 0)), occupancy.shape)
+    inside = occupancy.ravel()[flat] & (distance.ravel()[flat] <= depth)
+    return flat, np.logical_and.accumulate(inside, axis=1)
+
+
+def choose_band(
+    scores: np.ndarray,
+    occupancy: np.ndarray,
+    distance: np.ndarray,
+    options: GraphCutOptions,
+    *,
+    deepest: float,
+    size_voxels: float,
+) -> BandChoice:
+    """The band depth and balloon from the photo-consistency profile along the hull's inward normals.
+
+    The rule. Every surface voxel of the hull starts a column along its inward normal (:func:`inward_columns`),
+    read down to ``SEARCH_SHARE`` of the hull's deepest voxel; along a column the true surface is where the views
+    agree best, so a column's *peak* is its shallowest step within ``PEAK_TOLERANCE`` of its least cost rho (the
+    shallowest, since rho stays low a few voxels off a surface), and the column is *confident* when that least
+    cost is below ``CONFIDENT_RHO``. Band depth: the ``PEAK_QUANTILE`` quantile D of the confident peaks'
+    depths (distance-transform depth, voxels) plus ``BAND_MARGIN + BAND_MARGIN_SHARE * D`` voxels, at most the
+    deepest voxel less one. A quantile, not a share of the hull, because a concavity is a small share of the
+    hull's columns (2-9 % in the tests' scenes) and no fixed share of the depth fits every scene.
+    Balloon: a column of cross-section h^2 whose peak lies d voxels deep gives up the hull's cap (cost ~2 pi
+    rho_cap h^2: the Crofton measure of a unit area, averaged over directions) for its floor (2 pi rho_peak h^2)
+    at the price of d voxels of balloon, lambda h^3 / size each: it is carved only while ``lambda < 2 pi
+    (rho_cap - rho_peak) size / (d h)``. The balloon is ``BALLOON_SHARE`` of the median of that bound over the
+    confident columns that peak deeper than ``1 + BAND_MARGIN`` voxels with a costlier cap (when none does: the
+    bound at depth D with contrast 1 - the peaks' median cost). The share is small because the column model
+    ignores the concavity's walls and rim and the hull's own overshoot of flat faces, which a smaller balloon also
+    lets the cut shave (measured: lambda 3-6 carves the tests' dimples, 12 keeps most of them). It is at least
+    ``4 pi rho_s size / THIN_RADIUS`` (rho_s the peaks' median cost): a cylinder of that radius (voxels) whose
+    surface costs rho_s pays more balloon than area when cut away, so thin parts survive.
+
+    Args:
+        scores: (nx, ny, nz) float32 NCC scores (NaN where not computed), on the padded grid. occupancy: the
+            hull, bool, same shape. distance: its inside distance (voxels). options: sigma maps scores to rho.
+        deepest: the hull's deepest voxel (voxels). size_voxels: the hull's size (longest side) in voxels.
+    """
+    search = max(SEARCH_SHARE * deepest, 1.0)
+    flat, inside = inward_columns(occupancy, distance, search)
+    column_rho = consistency_cost(np.nan_to_num(scores.ravel()[flat], nan=-1.0), options.sigma)
+    column_rho = np.where(inside, column_rho, np.inf)
+    least = column_rho.min(axis=1)
+    peak = np.argmax(column_rho <= least[:, None] + PEAK_TOLERANCE, axis=1)  # the shallowest near-best step
+    rows = np.arange(len(flat))
+    peak_rho, cap_rho = column_rho[rows, peak], column_rho[:, 0]
+    peak_depth = distance.ravel()[flat[rows, peak]]
+    confident = least < CONFIDENT_RHO
+    n_columns, n_confident = len(flat), int(np.count_nonzero(confident))
+    ceiling = max(deepest - 1.0, 1.0)
+    if n_confident == 0:
+        depth = 1.0
+        offset = min(max(0.25 * deepest, 1.0), ceiling)
+        offset_source = (
+            f"no column of the hull's {n_columns} has a photo-consistent step (rho < {CONFIDENT_RHO:g}): a quarter "
+            "of the hull's deepest voxel"
+        )
+    else:
+        depth = max(float(np.quantile(peak_depth[confident], PEAK_QUANTILE)), 1.0)
+        margin = BAND_MARGIN + BAND_MARGIN_SHARE * depth
+        offset = min(depth + margin, ceiling)
+        offset_source = (
+            f"the {PEAK_QUANTILE:.0%} quantile ({depth:.1f} voxels) of the depths of best photo-consistency along "
+            f"{n_confident} of the hull's {n_columns} inward normals, plus {margin:.1f} ({BAND_MARGIN:g} + "
+            f"{BAND_MARGIN_SHARE:g} of it)"
+            + (f", capped at the deepest voxel less one ({ceiling:.1f})" if offset < depth + margin else "")
+        )
+    deep = confident & (peak_depth > 1.0 + BAND_MARGIN) & (cap_rho > peak_rho)
+    if np.count_nonzero(deep) > 0:
+        bounds = 2 * np.pi * (cap_rho[deep] - peak_rho[deep]) * size_voxels / peak_depth[deep]
+        bound = float(np.median(bounds))
+        bound_source = (
+            f"the median bound over the {int(deep.sum())} columns whose best step lies deeper than the margin"
+        )
+    else:
+        contrast = max(1.0 - (float(np.median(peak_rho[confident])) if n_confident else 0.0), 0.05)
+        bound = 2 * np.pi * contrast * size_voxels / depth
+        bound_source = f"no column peaks deeper than the margin: the bound at the band's depth, contrast {contrast:.2f}"
+    surface_rho = float(np.median(peak_rho[confident])) if n_confident else 1.0
+    thin = 4 * np.pi * surface_rho * size_voxels / THIN_RADIUS
+    balloon = max(BALLOON_SHARE * bound, thin)
+    balloon_source = (
+        f"{BALLOON_SHARE:g} x {bound:.3g} ({bound_source}), at least {thin:.3g} (a part {THIN_RADIUS:g} voxels thin "
+        f"with the surface's median cost {surface_rho:.3f} survives)"
+    )
+    return BandChoice(float(offset), float(balloon), offset_source, balloon_source, peak_depth[confident])
 
 
 def graph_cut_energy(
@@ -331,7 +476,28 @@ def graph_cut_energy(
     with stage("distance"):
         distance = inside_distance(occupancy, backend=name, device=device)
     deepest = float(distance.max())
-    offset = max(DEFAULT_OFFSET_SHARE * deepest, 1.0) if options.offset is None else options.offset / h
+    lo, hi = hull.occupied_bbox()
+    size = float(np.max(np.subtract(hi, lo)))  # lengths in units of the hull's size: lambda is scale-free
+    kernel = backends.resolve("photo_consistency", name, device)
+    views = view_arguments(cameras, stack, grid)
+    scores = np.full(grid.shape, np.nan, np.float32)  # the NCC score where computed
+    used_views = np.zeros(grid.shape, np.int32)
+
+    def score_voxels(mask: np.ndarray) -> None:
+        todo = mask & np.isnan(scores)
+        if todo.any():
+            check_allocation(int(np.count_nonzero(todo)) * 16, f"photo-consistency of {int(todo.sum())} voxels")
+            score, used = kernel(*views, distance, _voxel_list(todo), *options.kernel_arguments())
+            scores[todo], used_views[todo] = score, used
+
+    choice = None
+    if options.offset is None or options.balloon is None:
+        with stage("photo-consistency"):
+            search = max(SEARCH_SHARE * deepest, 1.0)
+            score_voxels(_dilate(occupancy & (distance <= search)))
+            choice = choose_band(scores, occupancy, distance, options, deepest=deepest, size_voxels=size / h)
+    offset = choice.offset_voxels if options.offset is None else options.offset / h
+    balloon = choice.balloon if options.balloon is None else float(options.balloon)
     if deepest <= offset:
         raise InputError(
             f"the offset ({offset * h:.4g}, {offset:.1f} voxels) is as thick as the hull "
@@ -343,32 +509,85 @@ def graph_cut_energy(
 
     with stage("photo-consistency"):
         near_band = _dilate(band)
-        score, used = backends.resolve("photo_consistency", name, device)(
-            *view_arguments(cameras, stack, grid), distance, _voxel_list(near_band), *options.kernel_arguments()
-        )
-        _check_evidence(np.asarray(used)[band[near_band]], cameras, hull, options)
+        score_voxels(near_band)
+        _check_evidence(used_views[band], cameras, hull, options)
         rho = np.ones(grid.shape, np.float32)
-        rho[near_band] = consistency_cost(score, options.sigma)
+        rho[near_band] = consistency_cost(scores[near_band], options.sigma)
 
     with stage("n-links"):
         offsets, factors = neighbourhood(options.connectivity)
         weights = backends.resolve("edge_weights", name, device)(rho, offsets, factors * h**2)
-    lo, hi = hull.occupied_bbox()
-    # E = sum rho dA - (lambda / size) dV: lengths in units of the hull's size, so lambda is scale-free
-    balloon_per_voxel = options.balloon / float(np.max(np.subtract(hi, lo))) * h**3
-    return GraphCutEnergy(band, occupancy & ~band, rho, weights, offsets, balloon_per_voxel, offset * h, timings)
+    # E = sum rho dA - (lambda / size) dV
+    balloon_per_voxel = balloon / size * h**3
+    choices = {
+        "offset": offset * h,
+        "offset_voxels": offset,
+        "offset_source": "given" if options.offset is not None else choice.offset_source,
+        "balloon": balloon,
+        "balloon_source": "given" if options.balloon is not None else choice.balloon_source,
+    }
+    return GraphCutEnergy(
+        band, occupancy & ~band, rho, weights, offsets, balloon_per_voxel, offset * h, timings, choices
+    )
+
+
+@dataclass
+class GraphCutVolume(Volume):
+    """A :class:`Volume` from the graph cut with the run's choices (offset and balloon, each with its source):
+    :meth:`save` writes them into the ``.npz`` too (key ``graphcut_choices``, a JSON string; :meth:`Volume.load`
+    ignores it, :func:`load_choices` reads it)."""
+
+    choices: dict = field(default_factory=dict)
+
+    def save(self, path) -> None:
+        import json
+        from pathlib import Path
+
+        from .outputs import write_with
+
+        path = Path(path)
+        super().save(path)  # validates the name and writes the grid; the choices are added below
+        if not self.choices:
+            return
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {key: data[key] for key in data.files}
+        arrays["graphcut_choices"] = np.array(json.dumps(self.choices))
+
+        def write(temporary) -> None:
+            with open(temporary, "wb") as f:
+                np.savez_compressed(f, **arrays)
+
+        write_with(path, write)
+
+
+def load_choices(path) -> dict:
+    """The graph cut's choices stored in a grid ``.npz`` by :meth:`GraphCutVolume.save` ({} when none)."""
+    import json
+
+    with np.load(path, allow_pickle=False) as data:
+        return json.loads(str(data["graphcut_choices"])) if "graphcut_choices" in data.files else {}
 
 
 def volumetric_graph_cut(
-    cameras: Sequence[Camera], images, hull: Volume, options: GraphCutOptions, **setup
+    cameras: Sequence[Camera],
+    images,
+    hull: Volume,
+    options: GraphCutOptions,
+    *,
+    log: Callable[[str], None] | None = None,
+    **setup,
 ) -> GraphCutResult:
     """The minimum-energy solid between the hull and its inner offset surface: :func:`graph_cut_energy`, then
     :func:`minimum_cut`.
 
     Args:
         cameras, images: V calibrated RGB views (one size). hull: the visual hull (e.g. :func:`visual_hull`).
-        options: see :class:`GraphCutOptions`. setup: ``backend``, ``device`` and ``progress`` (called with each
-            stage's name, :data:`GRAPH_CUT_STAGES`, as it starts), as for :func:`graph_cut_energy`.
+        options: see :class:`GraphCutOptions`; an offset or balloon left None is chosen from the data
+            (:func:`choose_band`). log: receives the choices (``band depth 7.5 voxels, from ...``) and a warning
+            (starting "warning:") when the cut returns the hull unchanged; the same lines are in ``result.notes``
+            and the choices in ``result.volume.choices`` (saved with the ``.npz``).
+        setup: ``backend``, ``device`` and ``progress`` (called with each stage's name,
+            :data:`GRAPH_CUT_STAGES`, as it starts), as for :func:`graph_cut_energy`.
 
     Raises:
         ValueError: bad options, an empty hull, an offset as thick as the hull; MemoryBudgetError.
@@ -379,7 +598,24 @@ def volumetric_graph_cut(
         inside, flow = minimum_cut(energy)
     cut_value = cut_energy(inside, energy.weights, energy.offsets, energy.band, energy.balloon_per_voxel)
     crop = (slice(1, -1),) * 3
-    return GraphCutResult(Volume(hull.grid, inside[crop], score=energy.rho[crop]), flow, cut_value, energy, timings)
+    choices, h = dict(energy.choices), hull.grid.voxel_size
+    notes = [
+        f"band depth {choices['offset_voxels']:.1f} voxels ({choices['offset']:.4g}), from {choices['offset_source']}",
+        f"balloon {choices['balloon']:.3g}, from {choices['balloon_source']}",
+    ]
+    occupancy = inside[crop]
+    if np.array_equal(occupancy, hull.occupancy):
+        notes.append(
+            f"warning: the graph cut returned the visual hull unchanged (band {choices['offset'] / h:.1f} voxels, "
+            f"balloon {choices['balloon']:.3g}): no concavity was found; a smaller --lambda or a deeper --offset "
+            "lets the photo-consistency carve"
+        )
+    choices["notes"] = notes
+    if log is not None:
+        for note in notes:
+            log(note)
+    volume = GraphCutVolume(hull.grid, occupancy, score=energy.rho[crop], choices=choices)
+    return GraphCutResult(volume, flow, cut_value, energy, timings, notes)
 
 
 def neighbour_angles(cameras: Sequence[Camera], target: np.ndarray) -> np.ndarray:

@@ -157,7 +157,10 @@ def test_real_rings_give_closed_surfaces_inside_the_hull(shared_data, name):
     masks = [threshold_silhouette(image) for image in images]
     lo, hi = ibmgpu.silhouette_box(scene.cameras, masks, margin=0.05)
     hull = visual_hull(scene.cameras, masks, ibmgpu.VoxelGrid.from_bbox(lo, hi, 64))
-    result = volumetric_graph_cut(scene.cameras, images, hull, GraphCutOptions(balloon=50))  # the default offset
+    # the old fixed defaults, given: a quarter of the hull's deepest voxel, lambda 50 (tests/test_graphcut_defaults.py
+    # has the data-driven ones)
+    offset = max(0.25 * float(inside_distance(hull.occupancy).max()), 1.0) * hull.grid.voxel_size
+    result = volumetric_graph_cut(scene.cameras, images, hull, GraphCutOptions(offset=offset, balloon=50))
     mesh = result.volume.to_mesh()
     share = result.volume.n_occupied / hull.n_occupied
     print(
