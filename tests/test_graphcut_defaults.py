@@ -1,0 +1,187 @@
+"""The volumetric graph cut with default options on textured scenes no test tuned for (issue 15, point 3): the band
+depth and the balloon come from the photo-consistency profile along the hull's inward normals
+(:func:`ibmgpu.graphcut.choose_band`).
+
+Two scenes built here, unlike the dented box of tests/test_graphcut.py and the solids of tests/test_photo_defaults.py:
+a thick disc with a spherical dimple in its top and its bottom, and a block with rounded edges and a conical crater
+in its top. Both concavities are deeper than a quarter of the hull's depth (the old fixed band: dimples 0.59 of the
+deepest voxel's depth, the crater 0.77), and none shows in a silhouette (each lies inside its face's rim). Two rings
+of 16 views (128 x 96, above at 50 degrees and below at -40), texture frequency 30, shading, noise 2 levels; masks
+given; 64^3 grids.
+
+Measures against the analytic truth (marching-cubes vertices of the SDF on a grid four times finer), in voxels:
+accuracy = the 90th percentile of the distance from the result's surface voxel centres to the true surface;
+completeness = the share of the true surface within 2 voxels of a result surface voxel centre (the rings see all
+of it). The truth's own voxelisation scores accuracy 0.8-1.0 by this measure.
+
+Not met yet (xfail, measured): the cratered block reaches 0.56x the hull's accuracy (cut 1.72, hull 3.05 voxels;
+bound 0.5x) with completeness 0.944 (bound 0.95): its flat faces settle one voxel layer outside the truth's and
+the crater's apex is a small target.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+from scipy.ndimage import binary_erosion
+from scipy.spatial import cKDTree
+
+import ibmgpu
+from ibmgpu.graphcut import GraphCutOptions, inside_distance, load_choices, volumetric_graph_cut
+from ibmgpu.grid import VoxelGrid
+from ibmgpu.synthetic import Box, Solid, Sphere, SyntheticScene, render, ring_cameras
+
+RESOLUTION = 64
+
+
+def cylinder_sdf(X: np.ndarray, radius: float, half_height: float) -> np.ndarray:
+    """Exact SDF of the vertical cylinder about the origin."""
+    radial, axial = np.hypot(X[..., 0], X[..., 1]) - radius, np.abs(X[..., 2]) - half_height
+    return np.minimum(np.maximum(radial, axial), 0) + np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
+
+
+@dataclass(frozen=True)
+class DimpledDisc(Solid):
+    """A thick vertical disc with a spherical dimple ``dimple_depth`` deep in its top and in its bottom."""
+
+    radius: float = 0.45
+    half_height: float = 0.22
+    dimple_radius: float = 0.3
+    dimple_depth: float = 0.13
+
+    def sdf(self, X):
+        distance = cylinder_sdf(X, self.radius, self.half_height)
+        for side in (1, -1):
+            centre = (0.0, 0.0, side * (self.half_height + self.dimple_radius - self.dimple_depth))
+            distance = np.maximum(distance, -Sphere(centre, self.dimple_radius).sdf(X))
+        return distance
+
+    def bbox(self):
+        extent = np.array([self.radius, self.radius, self.half_height])
+        return -extent, extent
+
+
+@dataclass(frozen=True)
+class CrateredBlock(Solid):
+    """A block with edges rounded by ``rounding`` and an off-centre conical crater (``crater_radius`` at the top
+    face, apex ``crater_depth`` below it) in its top."""
+
+    half: tuple[float, float, float] = (0.42, 0.36, 0.26)
+    rounding: float = 0.08
+    crater_radius: float = 0.3
+    crater_depth: float = 0.2
+
+    def sdf(self, X):
+        block = Box((0.0, 0.0, 0.0), tuple(np.asarray(self.half) - self.rounding)).sdf(X) - self.rounding
+        half_angle = np.arctan2(self.crater_radius, self.crater_depth)
+        apex = self.half[2] - self.crater_depth
+        radial = np.hypot(X[..., 0] + 0.04, X[..., 1] - 0.03)
+        cone = np.cos(half_angle) * radial - np.sin(half_angle) * (X[..., 2] - apex)  # < 0 inside the cone
+        return np.maximum(block, -cone)
+
+    def bbox(self):
+        extent = np.asarray(self.half)
+        return -extent, extent
+
+
+SOLIDS = {"dimpled_disc": DimpledDisc(), "cratered_block": CrateredBlock()}
+
+
+def two_ring_scene(solid: Solid, *, seed: int) -> SyntheticScene:
+    lo, hi = solid.bbox()
+    target = (lo + hi) / 2
+    cameras = ring_cameras(16, elevation_deg=50, target=target, width=128, height=96) + ring_cameras(
+        16, elevation_deg=-40, target=target, width=128, height=96, start_deg=180 / 16
+    )
+    return SyntheticScene(solid, cameras, render(solid, cameras, texture_frequency=30.0, noise=2.0, seed=seed))
+
+
+def true_surface(solid: Solid, grid: VoxelGrid) -> np.ndarray:
+    """(N, 3) points on the analytic surface: the SDF's zero level on a 4x finer grid."""
+    from skimage.measure import marching_cubes
+
+    fine = VoxelGrid(grid.origin, grid.voxel_size / 4, tuple(4 * n for n in grid.shape))
+    vertices = marching_cubes(solid.sdf(fine.centers()), 0.0)[0]
+    return fine.origin + (vertices + 0.5) * fine.voxel_size
+
+
+def measure(occupancy: np.ndarray, grid: VoxelGrid, truth: np.ndarray) -> tuple[float, float]:
+    """(accuracy, completeness) in voxels, as the module docstring defines them."""
+    surface = occupancy & ~binary_erosion(occupancy, border_value=0)
+    centres = grid.origin + (np.argwhere(surface) + 0.5) * grid.voxel_size
+    to_truth = cKDTree(truth).query(centres)[0] / grid.voxel_size
+    to_result = cKDTree(centres).query(truth)[0] / grid.voxel_size
+    return float(np.quantile(to_truth, 0.9)), float(np.mean(to_result <= 2.0))
+
+
+@pytest.fixture(scope="module", params=list(SOLIDS))
+def case(request):
+    solid = SOLIDS[request.param]
+    scene = two_ring_scene(solid, seed=len(request.param))
+    grid = scene.grid(RESOLUTION, 0.08)
+    hull = ibmgpu.visual_hull(scene.cameras, scene.masks, grid)
+    return request.param, scene, hull, true_surface(solid, grid)
+
+
+def test_the_concavity_is_deeper_than_the_old_band_and_no_silhouette_shows_it(case):
+    name, scene, hull, truth = case
+    grid = hull.grid
+    concavity = hull.occupancy & ~scene.solid.occupancy(grid)  # hull voxels outside the solid
+    deepest = float(inside_distance(hull.occupancy).max())
+    depth = float(inside_distance(hull.occupancy)[concavity].max())
+    print(f"{name}: concavity {depth:.1f} voxels below the hull, deepest voxel {deepest:.1f}")
+    assert depth > 0.25 * deepest + 2
+
+
+def test_graph_cut_with_defaults_beats_the_hull(case, request):
+    name, scene, hull, truth = case
+    if name == "cratered_block":
+        request.applymarker(
+            pytest.mark.xfail(reason="measured 0.56x the hull's accuracy (1.72 vs 3.05 voxels), completeness 0.944")
+        )
+    lines: list[str] = []
+    result = volumetric_graph_cut(scene.cameras, list(scene.images), hull, GraphCutOptions(), log=lines.append)
+    hull_accuracy, hull_completeness = measure(hull.occupancy, hull.grid, truth)
+    accuracy, completeness = measure(result.volume.occupancy, hull.grid, truth)
+    print(
+        f"{name}: " + "\n  ".join(lines) + f"\n  hull accuracy {hull_accuracy:.2f} completeness "
+        f"{hull_completeness:.3f}; cut accuracy {accuracy:.2f} ({accuracy / hull_accuracy:.2f}x) completeness "
+        f"{completeness:.3f}, {result.volume.n_occupied} of {hull.n_occupied} voxels"
+    )
+    assert lines[0].startswith("band depth ") and "from the 99% quantile" in lines[0]
+    assert result.choices["offset_source"] != "given" and result.choices["balloon_source"] != "given"
+    assert not any(line.startswith("warning:") for line in lines)
+    assert accuracy <= 0.5 * hull_accuracy and completeness >= 0.95
+
+
+def test_the_choices_are_stored_and_repeat_the_run(tmp_path):
+    """On a 32^3 grid of the dimpled disc (seconds): the chosen offset and balloon go into the .npz, a run with
+    them given repeats the cut exactly and says they were given; a given offset or balloon wins."""
+    scene = two_ring_scene(DimpledDisc(), seed=3)
+    hull = ibmgpu.visual_hull(scene.cameras, scene.masks, scene.grid(32, 0.08))
+    images = list(scene.images)
+    result = volumetric_graph_cut(scene.cameras, images, hull, GraphCutOptions())
+    result.volume.save(tmp_path / "cut.npz")
+    choices = load_choices(tmp_path / "cut.npz")
+    assert choices["offset"] == pytest.approx(result.offset) and choices["offset_source"].startswith("the 99%")
+    assert choices["notes"] == result.notes and choices["notes"][0].startswith("band depth ")
+    assert ibmgpu.Volume.load(tmp_path / "cut.npz").n_occupied == result.volume.n_occupied
+    again = volumetric_graph_cut(
+        scene.cameras, images, hull, GraphCutOptions(offset=choices["offset"], balloon=choices["balloon"])
+    )
+    assert np.array_equal(again.volume.occupancy, result.volume.occupancy)
+    assert again.choices["offset_source"] == "given" and again.choices["balloon_source"] == "given"
+    mixed = volumetric_graph_cut(scene.cameras, images, hull, GraphCutOptions(balloon=7.0))
+    assert mixed.choices["balloon"] == 7.0 and mixed.choices["offset"] == pytest.approx(result.offset)
+
+
+def test_a_cut_that_returns_the_hull_says_so(case):
+    name, scene, hull, _ = case
+    if name != "dimpled_disc":
+        pytest.skip("one scene is enough")
+    lines: list[str] = []
+    result = volumetric_graph_cut(
+        scene.cameras, list(scene.images), hull, GraphCutOptions(balloon=1e5), log=lines.append
+    )
+    assert np.array_equal(result.volume.occupancy, hull.occupancy)
+    assert lines[-1].startswith("warning: the graph cut returned the visual hull unchanged")
