@@ -57,6 +57,7 @@ BAND_MARGIN_SHARE = 0.25  # of that depth (a concavity's deepest point is a smal
 CONFIDENT_RHO = 0.5  # a column's peak counts when its cost is below this (the views agree more than not)
 BALLOON_SHARE = 0.2  # of the largest balloon that still lets a concave column give up its hull cap (median)
 THIN_RADIUS = 2.0  # voxels: the thinnest part (radius) the balloon keeps against its surface's cost
+CAPPED_BALLOON = 50.0  # the balloon's floor when the band reaches the core (the old default)
 PEAK_TOLERANCE = 0.05  # a column's peak: its shallowest step within this cost of its best
 GRAPH_CUT_STAGES = ("distance", "photo-consistency", "n-links", "max-flow")  # what ``progress`` reports
 
@@ -432,9 +433,17 @@ def choose_band(
     surface_rho = float(np.median(peak_rho[confident])) if n_confident else 1.0
     thin = 4 * np.pi * surface_rho * size_voxels / THIN_RADIUS
     balloon = max(BALLOON_SHARE * bound, thin)
+    capped = n_confident > 0 and offset < depth + margin
+    if capped and balloon < CAPPED_BALLOON:
+        # the band reaches the hull's core: no inner surface anchors the cut and the balloon alone holds its parts
+        # (measured on the Middlebury rings: 13 keeps 2-17 % of the hull, 50 their thin parts)
+        balloon = CAPPED_BALLOON
+        thin_note = f"; the band is capped, so at least {CAPPED_BALLOON:g}"
+    else:
+        thin_note = ""
     balloon_source = (
         f"{BALLOON_SHARE:g} x {bound:.3g} ({bound_source}), at least {thin:.3g} (a part {THIN_RADIUS:g} voxels thin "
-        f"with the surface's median cost {surface_rho:.3f} survives)"
+        f"with the surface's median cost {surface_rho:.3f} survives){thin_note}"
     )
     return BandChoice(float(offset), float(balloon), offset_source, balloon_source, peak_depth[confident])
 
