@@ -690,11 +690,19 @@ def build_parser() -> argparse.ArgumentParser:
         add_options(
             sub,
             ("--test", ("spread", "noise", "ncc"), photo["test"], "consistency test"),
-            ("--threshold", _finite, photo["threshold"], "colour spread allowed, levels 0..255 (default: chosen "
-             "from the images, printed and stored in an .npz)"),
+            (
+                "--threshold",
+                _finite,
+                photo["threshold"],
+                "colour spread allowed, levels 0..255 (default: chosen from the images, printed and stored in an .npz)",
+            ),
             ("--noise", _finite, photo["noise"], "image noise, levels (--test noise)"),
-            ("--min-ncc", _finite, photo["min_ncc"], "correlation needed by --test ncc (-1..1; default: chosen "
-             "from the images)"),
+            (
+                "--min-ncc",
+                _finite,
+                photo["min_ncc"],
+                "correlation needed by --test ncc (-1..1; default: chosen from the images)",
+            ),
             ("--min-views", positive, photo["min_views"], "judge a voxel only when this many views see it"),
             ("--max-rounds", positive, max_rounds, "carving: rounds of six sweeps at most"),
             ("--points", bool, False, "write the coloured voxels as PLY points"),
@@ -733,9 +741,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_options(
         sub,
         ("--lambda=balloon", _finite, cut["balloon"], "ballooning per unit volume, lengths in units of the hull's "
-         "size: blobs of radius > 2/lambda of it survive; 0: the minimal surface"),
-        ("--offset", _finite, None, "depth of the inner surface below the hull (world units; default: a quarter of "
-         "the hull's deepest voxel)"),
+         "size: blobs of radius > 2/lambda of it survive; 0: the minimal surface; default: from the data (printed)"),
+        ("--offset", _finite, None, "depth of the inner surface below the hull (world units; default: from the "
+         "photo-consistency along the hull's inward normals, printed)"),
         ("--sigma", _finite, cut["sigma"], "NCC -> cost sharpness"),
         ("--max-angle=max_angle_deg", _finite, cut["max_angle_deg"], "views within this angle of the hull normal, °"),
         ("--pair-angle=max_pair_angle_deg", _finite, cut["max_pair_angle_deg"], "correlate views within this angle, °"),

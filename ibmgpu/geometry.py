@@ -177,7 +177,8 @@ def ransac(
             candidate, inliers = _refit_while_growing(model, models[i], x1, x2, threshold)
             errors = model_errors(candidate[None], x1, x2, MODEL_KINDS[model])[0]
             key = (int(inliers.sum()), -float(np.minimum(errors, threshold**2).sum()))
-            candidate, key = (candidate, key) if key > (counts[i], -costs[i]) else (models[i], (int(counts[i]), -float(costs[i])))
+            sample_key = (int(counts[i]), -float(costs[i]))
+            candidate, key = (candidate, key) if key > sample_key else (models[i], sample_key)
             if key > best_key:
                 best, best_key = candidate, key
                 needed = _iterations_needed(best_key[0] / n, size, confidence)

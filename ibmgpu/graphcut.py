@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -29,6 +29,7 @@ from .errors import InputError
 from .grid import Volume, VoxelGrid, require_volume
 from .kernels.contract import GRAPHCUT_PATCH_RADIUS, neighbour_slices
 from .memory import check_allocation
+from .photo import projected_masks
 from .views import (
     check_box_is_seen,
     check_callback,
@@ -60,6 +61,11 @@ THIN_RADIUS = 2.0  # voxels: the thinnest part (radius) the balloon keeps agains
 CAPPED_BALLOON = 50.0  # the balloon's floor when the band reaches the core (the old default)
 PEAK_TOLERANCE = 0.05  # a column's peak: its shallowest step within this cost of its best
 GRAPH_CUT_STAGES = ("distance", "photo-consistency", "n-links", "max-flow")  # what ``progress`` reports
+# the collapse guard: a cut's projections must match the hull's (median IoU over the views; the temple's old
+# defaults 0.90, a band to its core 0.67), else an automatic balloon is raised by this factor, at most so often
+MIN_PROJECTION_IOU = 0.85
+BALLOON_RAISE = 2.0
+MAX_BALLOON_RAISES = 4
 
 
 @dataclass(frozen=True)
@@ -548,25 +554,10 @@ class GraphCutVolume(Volume):
 
     choices: dict = field(default_factory=dict)
 
-    def save(self, path) -> None:
+    def _extra_arrays(self) -> dict[str, np.ndarray]:
         import json
-        from pathlib import Path
 
-        from .outputs import write_with
-
-        path = Path(path)
-        super().save(path)  # validates the name and writes the grid; the choices are added below
-        if not self.choices:
-            return
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {key: data[key] for key in data.files}
-        arrays["graphcut_choices"] = np.array(json.dumps(self.choices))
-
-        def write(temporary) -> None:
-            with open(temporary, "wb") as f:
-                np.savez_compressed(f, **arrays)
-
-        write_with(path, write)
+        return {"graphcut_choices": np.array(json.dumps(self.choices))} if self.choices else {}
 
 
 def load_choices(path) -> dict:
@@ -605,13 +596,36 @@ def volumetric_graph_cut(
     timings = dict(energy.timings)
     with _Stages(setup.get("progress"), timings)("max-flow"):
         inside, flow = minimum_cut(energy)
-    cut_value = cut_energy(inside, energy.weights, energy.offsets, energy.band, energy.balloon_per_voxel)
     crop = (slice(1, -1),) * 3
     choices, h = dict(energy.choices), hull.grid.voxel_size
     notes = [
         f"band depth {choices['offset_voxels']:.1f} voxels ({choices['offset']:.4g}), from {choices['offset_source']}",
         f"balloon {choices['balloon']:.3g}, from {choices['balloon_source']}",
     ]
+    # the collapse guard: the object projects onto its silhouettes, and so does the hull; a cut whose projections
+    # lost part of the hull's has cut away what the silhouettes show is there (a band that reaches the core with
+    # nothing inside to anchor it: Middlebury's temple, 0.67). An automatic balloon is raised until it holds.
+    sizes = [np.shape(image)[:2] for image in images]
+    hull_projections = projected_masks(cameras, hull.occupancy, hull.grid, sizes)
+    for attempt in range(MAX_BALLOON_RAISES + 1):
+        agreement = _projection_agreement(cameras, hull_projections, inside[crop], hull.grid)
+        if agreement >= MIN_PROJECTION_IOU:
+            break
+        lost = (
+            f"the cut's projections match the hull's with median IoU {agreement:.3f}, below {MIN_PROJECTION_IOU}: "
+            "it removed parts the silhouettes show"
+        )
+        if options.balloon is not None or attempt == MAX_BALLOON_RAISES:
+            notes.append(f"warning: {lost}; a larger --lambda keeps them")
+            break
+        energy = replace(energy, balloon_per_voxel=energy.balloon_per_voxel * BALLOON_RAISE)
+        choices["balloon"] *= BALLOON_RAISE
+        choices["balloon_source"] += f", raised x{BALLOON_RAISE:g} by the collapse guard"
+        notes.append(f"{lost}; balloon raised to {choices['balloon']:.3g}")
+        with _Stages(setup.get("progress"), timings)("max-flow"):
+            inside, flow = minimum_cut(energy)
+    choices["projection_iou"] = round(float(agreement), 4)
+    cut_value = cut_energy(inside, energy.weights, energy.offsets, energy.band, energy.balloon_per_voxel)
     occupancy = inside[crop]
     if np.array_equal(occupancy, hull.occupancy):
         notes.append(
@@ -625,6 +639,16 @@ def volumetric_graph_cut(
             log(note)
     volume = GraphCutVolume(hull.grid, occupancy, score=energy.rho[crop], choices=choices)
     return GraphCutResult(volume, flow, cut_value, energy, timings, notes)
+
+
+def _projection_agreement(cameras, hull_projections, occupancy: np.ndarray, grid: VoxelGrid) -> float:
+    """Median over the views of the IoU of the solid's projection with the hull's (1 for an empty pair)."""
+    projections = projected_masks(cameras, occupancy, grid, [p.shape for p in hull_projections])
+    ious = []
+    for ours, hull in zip(projections, hull_projections, strict=True):
+        union = np.count_nonzero(ours | hull)
+        ious.append(np.count_nonzero(ours & hull) / union if union else 1.0)
+    return float(np.median(ious))
 
 
 def neighbour_angles(cameras: Sequence[Camera], target: np.ndarray) -> np.ndarray:

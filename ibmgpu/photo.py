@@ -425,22 +425,31 @@ def _start_statistic(sweeper: _Sweeper, occupancy: np.ndarray, grid: VoxelGrid) 
     return record.score[judged]
 
 
-def silhouette_iou(cameras: Sequence[Camera], masks: np.ndarray, occupancy: np.ndarray, grid: VoxelGrid):
-    """(V,) IoU of each mask with the volume's projection (the union of its surface voxels' footprints, as the
-    kernels round them)."""
+def projected_masks(
+    cameras: Sequence[Camera], occupancy: np.ndarray, grid: VoxelGrid, sizes: Sequence[tuple[int, int]]
+) -> list[np.ndarray]:
+    """Each view's (H, W) bool projection of the volume (the union of its surface voxels' footprints, as the
+    kernels round them); ``sizes``: (height, width) per view."""
     from .kernels.numpy.photo import footprints
 
     surface = occupancy & ~_eroded(occupancy)
     voxels = np.argwhere(surface).astype(np.int32)
     Q = index_projections(cameras, grid)
-    result = np.zeros(len(cameras))
-    for view, mask in enumerate(masks):
-        height, width = mask.shape
+    projections = []
+    for view, (height, width) in enumerate(sizes):
         r0, c0, r1, c1, valid = footprints(Q[view], voxels, height, width)
         cover = np.zeros((height + 1, width + 1), np.int32)  # rectangles painted by a 2-D difference array
         for rows, cols, sign in ((r0, c0, 1), (r0, c1 + 1, -1), (r1 + 1, c0, -1), (r1 + 1, c1 + 1, 1)):
             np.add.at(cover, (rows[valid], cols[valid]), sign)
-        projected = np.cumsum(np.cumsum(cover, axis=0), axis=1)[:height, :width] > 0
+        projections.append(np.cumsum(np.cumsum(cover, axis=0), axis=1)[:height, :width] > 0)
+    return projections
+
+
+def silhouette_iou(cameras: Sequence[Camera], masks: np.ndarray, occupancy: np.ndarray, grid: VoxelGrid):
+    """(V,) IoU of each mask (H, W) with the volume's projection (:func:`projected_masks`)."""
+    result = np.zeros(len(cameras))
+    projections = projected_masks(cameras, occupancy, grid, [mask.shape for mask in masks])
+    for view, (mask, projected) in enumerate(zip(masks, projections, strict=True)):
         union = np.count_nonzero(projected | mask)
         result[view] = np.count_nonzero(projected & mask) / union if union else 1.0
     return result

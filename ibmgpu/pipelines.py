@@ -448,7 +448,7 @@ def scene_graphcut(hull_run: HullRun, options, *, execution: Execution = DEFAULT
     images = [scene.images[v] for v in range(len(scene))]
     result = volumetric_graph_cut(
         scene.cameras, images, hull_run.volume, options, backend=execution.backend, device=execution.device,
-        progress=on_stage,
+        progress=on_stage, log=execution.log,
     )  # fmt: skip
     if stages is not None:
         stages.close()

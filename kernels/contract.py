@@ -80,9 +80,7 @@ OPERATIONS: dict[str, Operation] = {
     "reprojection_jacobians": Operation(
         "bundle", ("poses", "intrinsics", "points", "pose_index", "intrinsic_index", "point_index", "pixels")
     ),
-    "levelset_step": Operation(
-        "levelset", ("phi", "rho", "density", "lower", "upper", "area_weight", "band", "dt")
-    ),
+    "levelset_step": Operation("levelset", ("phi", "rho", "density", "lower", "upper", "area_weight", "band", "dt")),
     "redistance_step": Operation("levelset", ("phi", "phi0", "dt")),
 }
 

@@ -309,7 +309,6 @@ class TestPhotoAndGraphCut:
         ("options", "message"),
         [
             ({"threshold": "5"}, r"threshold must be a number in \(0, 255\] levels, got '5'"),
-            ({"threshold": None}, r"threshold must be a number in \(0, 255\] levels, got None"),
             ({"threshold": np.nan}, r"threshold must be a finite number"),
             ({"noise": True}, r"noise must be a number in \[0, 255\] levels"),
             ({"min_ncc": "high"}, r"min_ncc must be a number in \[-1, 1\]"),

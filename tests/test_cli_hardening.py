@@ -273,8 +273,8 @@ def test_help_shows_the_defaults(capsys):
     for verb, shown in (
         ("hull", "default: 128"),
         ("stereo", "default: 128"),
-        ("graphcut", "default: 50.0"),
-        ("carve", "default: 18.0"),
+        ("graphcut", "default: from the data (printed)"),
+        ("carve", "default: chosen from the images, printed and stored"),
     ):
         with pytest.raises(SystemExit):
             main([verb, "--help"])

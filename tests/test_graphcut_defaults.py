@@ -185,3 +185,30 @@ def test_a_cut_that_returns_the_hull_says_so(case):
     )
     assert np.array_equal(result.volume.occupancy, hull.occupancy)
     assert lines[-1].startswith("warning: the graph cut returned the visual hull unchanged")
+
+
+@pytest.mark.parametrize("name", ["templeSparseRing", "dinoSparseRing"])
+def test_default_cut_keeps_what_the_silhouettes_show_on_the_rings(shared_data, name):
+    """The Middlebury rings at 48^3 with default options: the cut's projections match the hull's (median IoU over
+    the views at least the collapse guard's bound). Without the guard the temple's band reaches its core and the
+    cut keeps 0.67 of the hull's projections; its old fixed defaults (a quarter of the depth, lambda 50) 0.90."""
+    from ibmgpu.graphcut import MIN_PROJECTION_IOU
+    from ibmgpu.photo import projected_masks
+    from ibmgpu.pipelines import scene_graphcut, scene_hull
+    from ibmgpu.silhouettes import SilhouetteOptions
+
+    run = scene_hull(ibmgpu.load_scene(shared_data / name), resolution=48, silhouettes=SilhouetteOptions())
+    result = scene_graphcut(run, GraphCutOptions())
+    hull, cut = run.volume, result.volume
+    sizes = [run.scene.images[v].shape[:2] for v in range(len(run.scene))]
+    ious = []
+    for ours, theirs in zip(
+        projected_masks(run.scene.cameras, cut.occupancy, hull.grid, sizes),
+        projected_masks(run.scene.cameras, hull.occupancy, hull.grid, sizes),
+        strict=True,
+    ):
+        ious.append(np.count_nonzero(ours & theirs) / np.count_nonzero(ours | theirs))
+    print(name, f"median IoU {np.median(ious):.3f}", result.notes)
+    assert np.median(ious) >= MIN_PROJECTION_IOU
+    assert cut.n_occupied < hull.n_occupied  # it carved something: not the hull unchanged
+    assert result.choices["projection_iou"] == pytest.approx(np.median(ious), abs=1e-4)
