@@ -368,3 +368,224 @@ def chamfer_distance(volume: Volume, solid: Solid, *, spacing: float | None = No
     to_truth = float(np.abs(solid.sdf(vertices)).mean())
     to_reconstruction = float(cKDTree(vertices).query(truth)[0].mean())
     return {"chamfer": (to_truth + to_reconstruction) / 2, "to_truth": to_truth, "to_reconstruction": to_reconstruction}
+
+
+# --- Scenes no default was tuned on (issue 15), and the accuracy / completeness measures against their truth ---
+#
+# Shared by tests/test_photo_defaults.py, tests/test_graphcut_defaults.py and perf/bench_accuracy.py. Each solid
+# below has a concavity that lies inside its face's rim, so no silhouette shows it: the visual hull covers it and
+# only photo-consistency can recover it.
+
+
+def cylinder_sdf(X: np.ndarray, radius: float, half_height: float) -> np.ndarray:
+    """(...,) exact signed distance at world points X (..., 3) to the vertical cylinder about the origin."""
+    radial, axial = np.hypot(X[..., 0], X[..., 1]) - radius, np.abs(X[..., 2]) - half_height
+    return np.minimum(np.maximum(radial, axial), 0) + np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
+
+
+@dataclass(frozen=True)
+class PittedSphere(Solid):
+    """A sphere of ``radius`` at the origin less a sphere centred above its top: a round pit."""
+
+    radius: float = 0.45
+    pit_center: tuple[float, float, float] = (0.0, 0.0, 0.62)
+    pit_radius: float = 0.35
+
+    def sdf(self, X):
+        return np.maximum(Sphere((0.0, 0.0, 0.0), self.radius).sdf(X), -Sphere(self.pit_center, self.pit_radius).sdf(X))
+
+    def bbox(self):
+        return np.full(3, -self.radius), np.full(3, self.radius)
+
+
+@dataclass(frozen=True)
+class PocketedCylinder(Solid):
+    """A vertical cylinder less a square pocket (half sizes ``pocket[:2]``, depth ``pocket[2]``) in its top."""
+
+    radius: float = 0.42
+    half_height: float = 0.3
+    pocket: tuple[float, float, float] = (0.22, 0.22, 0.09)
+
+    def sdf(self, X):
+        half_x, half_y, depth = self.pocket
+        pocket = Box((0.0, 0.0, self.half_height), (half_x, half_y, depth))
+        return np.maximum(cylinder_sdf(X, self.radius, self.half_height), -pocket.sdf(X))
+
+    def bbox(self):
+        extent = np.array([self.radius, self.radius, self.half_height])
+        return -extent, extent
+
+
+@dataclass(frozen=True)
+class DimpledDisc(Solid):
+    """A thick vertical disc with a spherical dimple ``dimple_depth`` deep in its top and in its bottom."""
+
+    radius: float = 0.45
+    half_height: float = 0.22
+    dimple_radius: float = 0.3
+    dimple_depth: float = 0.13
+
+    def sdf(self, X):
+        distance = cylinder_sdf(X, self.radius, self.half_height)
+        for side in (1, -1):
+            centre = (0.0, 0.0, side * (self.half_height + self.dimple_radius - self.dimple_depth))
+            distance = np.maximum(distance, -Sphere(centre, self.dimple_radius).sdf(X))
+        return distance
+
+    def bbox(self):
+        extent = np.array([self.radius, self.radius, self.half_height])
+        return -extent, extent
+
+
+@dataclass(frozen=True)
+class CrateredBlock(Solid):
+    """A block with edges rounded by ``rounding`` and an off-centre conical crater (``crater_radius`` at the top
+    face, apex ``crater_depth`` below it) in its top."""
+
+    half: tuple[float, float, float] = (0.42, 0.36, 0.26)
+    rounding: float = 0.08
+    crater_radius: float = 0.3
+    crater_depth: float = 0.2
+
+    def sdf(self, X):
+        block = Box((0.0, 0.0, 0.0), tuple(np.asarray(self.half) - self.rounding)).sdf(X) - self.rounding
+        half_angle = np.arctan2(self.crater_radius, self.crater_depth)
+        apex = self.half[2] - self.crater_depth
+        radial = np.hypot(X[..., 0] + 0.04, X[..., 1] - 0.03)
+        cone = np.cos(half_angle) * radial - np.sin(half_angle) * (X[..., 2] - apex)  # < 0 inside the cone
+        return np.maximum(block, -cone)
+
+    def bbox(self):
+        extent = np.asarray(self.half)
+        return -extent, extent
+
+
+def textured_scene(
+    solid: Solid,
+    *,
+    elevation: float,
+    contrast: float,
+    noise: float,
+    shading: bool,
+    frequency: float,
+    seed: int,
+    n_views: int = 24,
+    width: int = 128,
+    height: int = 96,
+) -> SyntheticScene:
+    """``n_views`` views of ``width`` x ``height`` on one ring ``elevation`` degrees above the solid's centre; the
+    albedo's contrast about mid-grey scaled by ``contrast`` (1: the renderer's 0.1-0.9), then seeded Gaussian noise
+    of ``noise`` levels (0..255). A ring above its solid satisfies voxel colouring's ordering constraint."""
+    lo, hi = solid.bbox()
+    cameras = ring_cameras(n_views, elevation_deg=elevation, target=(lo + hi) / 2, width=width, height=height)
+    views = render(solid, cameras, shading=shading, texture_frequency=frequency)
+    images = views.images.astype(np.float64)
+    images[views.masks] = 127.5 + contrast * (images[views.masks] - 127.5)
+    images += np.random.default_rng(seed).normal(0.0, noise, images.shape)
+    images = np.clip(np.round(images), 0, 255).astype(np.uint8)
+    return SyntheticScene(solid, cameras, SyntheticViews(images, views.masks, views.depths))
+
+
+def two_ring_scene(solid: Solid, *, seed: int, noise: float = 2.0, texture_frequency: float = 30.0) -> SyntheticScene:
+    """Two rings of 16 views of 128 x 96 around the solid's centre, one 50 degrees above and one 40 below (offset
+    by half a step), rendered with shading and seeded noise of ``noise`` levels: every side of the solid is seen,
+    and no plane separates the cameras from it (no layer order for voxel colouring)."""
+    lo, hi = solid.bbox()
+    target = (lo + hi) / 2
+    cameras = ring_cameras(16, elevation_deg=50, target=target, width=128, height=96) + ring_cameras(
+        16, elevation_deg=-40, target=target, width=128, height=96, start_deg=180 / 16
+    )
+    views = render(solid, cameras, texture_frequency=texture_frequency, noise=noise, seed=seed)
+    return SyntheticScene(solid, cameras, views)
+
+
+def floor_grid(scene: SyntheticScene, resolution: int) -> VoxelGrid:
+    """The solid's box grown by 8 % of its size, but on the floor below: a ring above never sees the bottom, so
+    silhouettes leave the hull open downwards to the grid's floor, and no photo method can correct what no view
+    sees (a user's --bbox bounds it the same way)."""
+    lo, hi = scene.solid.bbox()
+    pad = 0.08 * (hi - lo)
+    floor = np.array([0.0, 0.0, 0.01]) * (hi - lo)
+    return VoxelGrid.from_bbox(lo - np.where([1, 1, 0], pad, floor), hi + pad, resolution)
+
+
+def analytic_surface(solid: Solid, grid: VoxelGrid, refine: int = 4) -> np.ndarray:
+    """(N, 3) float64 world points on the analytic surface: marching-cubes vertices of the SDF's zero level on a
+    grid ``refine`` times finer than ``grid`` (the truth the measures below compare with)."""
+    from skimage.measure import marching_cubes
+
+    fine = VoxelGrid(grid.origin, grid.voxel_size / refine, tuple(refine * n for n in grid.shape))
+    vertices = marching_cubes(solid.sdf(fine.centers()), 0.0)[0]
+    return fine.origin + (vertices + 0.5) * fine.voxel_size
+
+
+def seen_points(
+    points: np.ndarray, cameras: Sequence[Camera], depths: np.ndarray, tolerance: float, min_views: int = 2
+) -> np.ndarray:
+    """(N,) bool: which world points (N, 3) at least ``min_views`` views see, by the rendered depth maps (V, H, W)
+    (the point's depth in a view within ``tolerance`` world units of the rendered depth at its nearest pixel)."""
+    seen = np.zeros(len(points), int)
+    for camera, depth in zip(cameras, depths, strict=True):
+        pixels, z = camera.project(points)
+        u, v = np.round(pixels[:, 0]).astype(int), np.round(pixels[:, 1]).astype(int)
+        inside = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+        rendered = np.full(len(points), np.nan)
+        rendered[inside] = depth[v[inside], u[inside]]
+        seen += np.abs(rendered - z) < tolerance  # NaN (background) compares False
+    return seen >= min_views
+
+
+def scene_truth(scene: SyntheticScene, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) points on the scene's analytic surface (:func:`analytic_surface`), and (N,) bool which of them at
+    least 2 views see within a voxel of the rendered depth (:func:`seen_points`)."""
+    points = analytic_surface(scene.solid, grid)
+    return points, seen_points(points, scene.cameras, scene.views.depths, grid.voxel_size)
+
+
+def surface_voxel_centres(occupancy: np.ndarray, grid: VoxelGrid) -> np.ndarray:
+    """(M, 3) world centres of the occupied voxels with an empty 6-neighbour (outside the grid counts empty)."""
+    from scipy.ndimage import binary_erosion
+
+    surface = occupancy & ~binary_erosion(occupancy, border_value=0)
+    return grid.origin + (np.argwhere(surface) + 0.5) * grid.voxel_size
+
+
+def point_accuracy_completeness(
+    points: np.ndarray,
+    grid: VoxelGrid,
+    truth: np.ndarray,
+    *,
+    seen: np.ndarray | None = None,
+    fraction: float = 0.9,
+    within: float = 2.0,
+) -> tuple[float, float]:
+    """Accuracy and completeness of reconstructed points against the truth, in voxels of ``grid``.
+
+    Args:
+        points: (M, 3) reconstructed world points (surface voxel centres, fused stereo points, ...).
+        truth: (N, 3) points on the true surface (:func:`analytic_surface`). seen: (N,) bool, the truth points
+            completeness counts (default: all; :func:`scene_truth` gives those the views see).
+        fraction, within: the accuracy's quantile and the completeness distance (voxels).
+
+    Returns:
+        accuracy: the ``fraction`` quantile of the distance from each point to the nearest truth point (all of
+        the truth); completeness: the share of the (seen) truth within ``within`` voxels of a point. An empty
+        ``points`` gives (inf, 0).
+    """
+    from scipy.spatial import cKDTree
+
+    if len(points) == 0:
+        return float("inf"), 0.0
+    counted = truth if seen is None else truth[seen]
+    to_truth = cKDTree(truth).query(points)[0] / grid.voxel_size
+    to_result = cKDTree(points).query(counted)[0] / grid.voxel_size
+    return float(np.quantile(to_truth, fraction)), float(np.mean(to_result <= within))
+
+
+def accuracy_completeness(
+    occupancy: np.ndarray, grid: VoxelGrid, truth: np.ndarray, *, seen: np.ndarray | None = None
+) -> tuple[float, float]:
+    """(accuracy, completeness) in voxels of a voxel solid (nx, ny, nz) bool on ``grid``: those of its surface
+    voxel centres (:func:`surface_voxel_centres`) by :func:`point_accuracy_completeness` (90th percentile; share
+    of the truth within 2 voxels). The truth's own voxelisation scores accuracy 0.8-1.0 by this measure."""
+    return point_accuracy_completeness(surface_voxel_centres(occupancy, grid), grid, truth, seen=seen)

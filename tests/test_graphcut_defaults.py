@@ -19,99 +19,22 @@ bound 0.5x) with completeness 0.944 (bound 0.95): its flat faces settle one voxe
 the crater's apex is a small target.
 """
 
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
-from scipy.ndimage import binary_erosion
-from scipy.spatial import cKDTree
 
 import ibmgpu
 from ibmgpu.graphcut import GraphCutOptions, inside_distance, load_choices, volumetric_graph_cut
 from ibmgpu.grid import VoxelGrid
-from ibmgpu.synthetic import Box, Solid, Sphere, SyntheticScene, render, ring_cameras
+from ibmgpu.synthetic import CrateredBlock, DimpledDisc, accuracy_completeness, analytic_surface, two_ring_scene
 
 RESOLUTION = 64
-
-
-def cylinder_sdf(X: np.ndarray, radius: float, half_height: float) -> np.ndarray:
-    """Exact SDF of the vertical cylinder about the origin."""
-    radial, axial = np.hypot(X[..., 0], X[..., 1]) - radius, np.abs(X[..., 2]) - half_height
-    return np.minimum(np.maximum(radial, axial), 0) + np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
-
-
-@dataclass(frozen=True)
-class DimpledDisc(Solid):
-    """A thick vertical disc with a spherical dimple ``dimple_depth`` deep in its top and in its bottom."""
-
-    radius: float = 0.45
-    half_height: float = 0.22
-    dimple_radius: float = 0.3
-    dimple_depth: float = 0.13
-
-    def sdf(self, X):
-        distance = cylinder_sdf(X, self.radius, self.half_height)
-        for side in (1, -1):
-            centre = (0.0, 0.0, side * (self.half_height + self.dimple_radius - self.dimple_depth))
-            distance = np.maximum(distance, -Sphere(centre, self.dimple_radius).sdf(X))
-        return distance
-
-    def bbox(self):
-        extent = np.array([self.radius, self.radius, self.half_height])
-        return -extent, extent
-
-
-@dataclass(frozen=True)
-class CrateredBlock(Solid):
-    """A block with edges rounded by ``rounding`` and an off-centre conical crater (``crater_radius`` at the top
-    face, apex ``crater_depth`` below it) in its top."""
-
-    half: tuple[float, float, float] = (0.42, 0.36, 0.26)
-    rounding: float = 0.08
-    crater_radius: float = 0.3
-    crater_depth: float = 0.2
-
-    def sdf(self, X):
-        block = Box((0.0, 0.0, 0.0), tuple(np.asarray(self.half) - self.rounding)).sdf(X) - self.rounding
-        half_angle = np.arctan2(self.crater_radius, self.crater_depth)
-        apex = self.half[2] - self.crater_depth
-        radial = np.hypot(X[..., 0] + 0.04, X[..., 1] - 0.03)
-        cone = np.cos(half_angle) * radial - np.sin(half_angle) * (X[..., 2] - apex)  # < 0 inside the cone
-        return np.maximum(block, -cone)
-
-    def bbox(self):
-        extent = np.asarray(self.half)
-        return -extent, extent
-
 
 SOLIDS = {"dimpled_disc": DimpledDisc(), "cratered_block": CrateredBlock()}
 
 
-def two_ring_scene(solid: Solid, *, seed: int) -> SyntheticScene:
-    lo, hi = solid.bbox()
-    target = (lo + hi) / 2
-    cameras = ring_cameras(16, elevation_deg=50, target=target, width=128, height=96) + ring_cameras(
-        16, elevation_deg=-40, target=target, width=128, height=96, start_deg=180 / 16
-    )
-    return SyntheticScene(solid, cameras, render(solid, cameras, texture_frequency=30.0, noise=2.0, seed=seed))
-
-
-def true_surface(solid: Solid, grid: VoxelGrid) -> np.ndarray:
-    """(N, 3) points on the analytic surface: the SDF's zero level on a 4x finer grid."""
-    from skimage.measure import marching_cubes
-
-    fine = VoxelGrid(grid.origin, grid.voxel_size / 4, tuple(4 * n for n in grid.shape))
-    vertices = marching_cubes(solid.sdf(fine.centers()), 0.0)[0]
-    return fine.origin + (vertices + 0.5) * fine.voxel_size
-
-
 def measure(occupancy: np.ndarray, grid: VoxelGrid, truth: np.ndarray) -> tuple[float, float]:
     """(accuracy, completeness) in voxels, as the module docstring defines them."""
-    surface = occupancy & ~binary_erosion(occupancy, border_value=0)
-    centres = grid.origin + (np.argwhere(surface) + 0.5) * grid.voxel_size
-    to_truth = cKDTree(truth).query(centres)[0] / grid.voxel_size
-    to_result = cKDTree(centres).query(truth)[0] / grid.voxel_size
-    return float(np.quantile(to_truth, 0.9)), float(np.mean(to_result <= 2.0))
+    return accuracy_completeness(occupancy, grid, truth)
 
 
 @pytest.fixture(scope="module", params=list(SOLIDS))
@@ -120,7 +43,7 @@ def case(request):
     scene = two_ring_scene(solid, seed=len(request.param))
     grid = scene.grid(RESOLUTION, 0.08)
     hull = ibmgpu.visual_hull(scene.cameras, scene.masks, grid)
-    return request.param, scene, hull, true_surface(solid, grid)
+    return request.param, scene, hull, analytic_surface(solid, grid)
 
 
 def test_the_concavity_is_deeper_than_the_old_band_and_no_silhouette_shows_it(case):

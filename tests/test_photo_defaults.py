@@ -20,63 +20,22 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from scipy.ndimage import binary_erosion
-from scipy.spatial import cKDTree
 
 import ibmgpu
 from ibmgpu.errors import InputError
 from ibmgpu.grid import VoxelGrid
 from ibmgpu.photo import PhotoVolume, load_choices
-from ibmgpu.synthetic import Box, Solid, Sphere, SyntheticScene, SyntheticViews, render, ring_cameras
+from ibmgpu.synthetic import (
+    PittedSphere,
+    PocketedCylinder,
+    SyntheticScene,
+    accuracy_completeness,
+    floor_grid,
+    scene_truth,
+    textured_scene,
+)
 
 RESOLUTION = 64
-
-
-@dataclass(frozen=True)
-class PittedSphere(Solid):
-    """A sphere of ``radius`` at the origin less a sphere centred above its top: a round pit."""
-
-    radius: float = 0.45
-    pit_center: tuple[float, float, float] = (0.0, 0.0, 0.62)
-    pit_radius: float = 0.35
-
-    def sdf(self, X):
-        return np.maximum(Sphere((0.0, 0.0, 0.0), self.radius).sdf(X), -Sphere(self.pit_center, self.pit_radius).sdf(X))
-
-    def bbox(self):
-        return np.full(3, -self.radius), np.full(3, self.radius)
-
-
-@dataclass(frozen=True)
-class PocketedCylinder(Solid):
-    """A vertical cylinder less a square pocket (half sizes ``pocket[:2]``, depth ``pocket[2]``) in its top."""
-
-    radius: float = 0.42
-    half_height: float = 0.3
-    pocket: tuple[float, float, float] = (0.22, 0.22, 0.09)
-
-    def sdf(self, X):
-        radial, axial = np.hypot(X[..., 0], X[..., 1]) - self.radius, np.abs(X[..., 2]) - self.half_height
-        cylinder = np.minimum(np.maximum(radial, axial), 0) + np.hypot(np.maximum(radial, 0), np.maximum(axial, 0))
-        half_x, half_y, depth = self.pocket
-        return np.maximum(cylinder, -Box((0.0, 0.0, self.half_height), (half_x, half_y, depth)).sdf(X))
-
-    def bbox(self):
-        extent = np.array([self.radius, self.radius, self.half_height])
-        return -extent, extent
-
-
-def textured_scene(solid, *, elevation, contrast, noise, shading, frequency, seed) -> SyntheticScene:
-    """24 views of 128 x 96 on a ring; the albedo's contrast about mid-grey scaled by ``contrast`` (1: the
-    renderer's 0.1-0.9), then seeded Gaussian noise of ``noise`` levels."""
-    lo, hi = solid.bbox()
-    cameras = ring_cameras(24, elevation_deg=elevation, target=(lo + hi) / 2, width=128, height=96)
-    views = render(solid, cameras, shading=shading, texture_frequency=frequency)
-    images = views.images.astype(np.float64)
-    images[views.masks] = 127.5 + contrast * (images[views.masks] - 127.5)
-    images += np.random.default_rng(seed).normal(0.0, noise, images.shape)
-    images = np.clip(np.round(images), 0, 255).astype(np.uint8)
-    return SyntheticScene(solid, cameras, SyntheticViews(images, views.masks, views.depths))
 
 
 SCENES = {
@@ -98,42 +57,9 @@ class Case:
     hull: ibmgpu.Volume
 
 
-def true_surface(scene: SyntheticScene, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) points on the analytic surface (SDF zero level on a 4x finer grid), and (N,) which of them >= 2
-    views see."""
-    from skimage.measure import marching_cubes
-
-    fine = VoxelGrid(grid.origin, grid.voxel_size / 4, tuple(4 * n for n in grid.shape))
-    vertices = marching_cubes(scene.solid.sdf(fine.centers()), 0.0)[0]
-    points = fine.origin + (vertices + 0.5) * fine.voxel_size
-    seen = np.zeros(len(points), int)
-    for camera, depth in zip(scene.cameras, scene.views.depths, strict=True):
-        pixels, z = camera.project(points)
-        u, v = np.round(pixels[:, 0]).astype(int), np.round(pixels[:, 1]).astype(int)
-        inside = (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
-        rendered = np.full(len(points), np.nan)
-        rendered[inside] = depth[v[inside], u[inside]]
-        seen += np.abs(rendered - z) < grid.voxel_size  # NaN (background) compares False
-    return points, seen >= 2
-
-
 def measure(occupancy: np.ndarray, case: Case) -> tuple[float, float]:
     """(accuracy, completeness) in voxels, as the module docstring defines them."""
-    surface = occupancy & ~binary_erosion(occupancy, border_value=0)
-    centres = case.grid.origin + (np.argwhere(surface) + 0.5) * case.grid.voxel_size
-    to_truth = cKDTree(case.surface).query(centres)[0] / case.grid.voxel_size
-    to_result = cKDTree(centres).query(case.surface[case.seen])[0] / case.grid.voxel_size
-    return float(np.quantile(to_truth, 0.9)), float(np.mean(to_result <= 2.0))
-
-
-def floor_grid(scene: SyntheticScene, resolution: int) -> VoxelGrid:
-    """The solid's box grown by 8 % of its size, but on the floor below: a ring above never sees the bottom, so
-    silhouettes leave the hull open downwards to the grid's floor, and no photo method can correct what no view
-    sees (a user's --bbox bounds it the same way)."""
-    lo, hi = scene.solid.bbox()
-    pad = 0.08 * (hi - lo)
-    floor = np.array([0.0, 0.0, 0.01]) * (hi - lo)
-    return VoxelGrid.from_bbox(lo - np.where([1, 1, 0], pad, floor), hi + pad, resolution)
+    return accuracy_completeness(occupancy, case.grid, case.surface, seen=case.seen)
 
 
 @pytest.fixture(scope="module", params=list(SCENES))
@@ -141,7 +67,7 @@ def case(request) -> Case:
     scene = textured_scene(**SCENES[request.param])
     grid = floor_grid(scene, RESOLUTION) if request.param == "pocketed_cylinder" else scene.grid(RESOLUTION, 0.08)
     hull = ibmgpu.visual_hull(scene.cameras, scene.masks, grid)
-    return Case(scene, grid, *true_surface(scene, grid), hull)
+    return Case(scene, grid, *scene_truth(scene, grid), hull)
 
 
 def test_carving_with_defaults_beats_the_hull(case, request):
