@@ -608,7 +608,7 @@ def volumetric_graph_cut(
     sizes = [np.shape(image)[:2] for image in images]
     hull_projections = projected_masks(cameras, hull.occupancy, hull.grid, sizes)
     for attempt in range(MAX_BALLOON_RAISES + 1):
-        agreement = _projection_agreement(cameras, hull_projections, inside[crop], hull.grid)
+        agreement = projection_agreement(cameras, hull_projections, inside[crop], hull.grid)
         if agreement >= MIN_PROJECTION_IOU:
             break
         lost = (
@@ -641,7 +641,7 @@ def volumetric_graph_cut(
     return GraphCutResult(volume, flow, cut_value, energy, timings, notes)
 
 
-def _projection_agreement(cameras, hull_projections, occupancy: np.ndarray, grid: VoxelGrid) -> float:
+def projection_agreement(cameras, hull_projections, occupancy: np.ndarray, grid: VoxelGrid) -> float:
     """Median over the views of the IoU of the solid's projection with the hull's (1 for an empty pair)."""
     projections = projected_masks(cameras, occupancy, grid, [p.shape for p in hull_projections])
     ious = []

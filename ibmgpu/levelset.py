@@ -27,9 +27,17 @@ import numpy as np
 from . import backends
 from .camera import Camera
 from .errors import InputError
-from .graphcut import GraphCutOptions, consistency_cost, graph_cut_energy, inside_distance
+from .graphcut import (
+    MIN_PROJECTION_IOU,
+    GraphCutOptions,
+    consistency_cost,
+    graph_cut_energy,
+    inside_distance,
+    projection_agreement,
+)
 from .grid import Volume, VoxelGrid, require_volume
 from .memory import check_allocation
+from .photo import projected_masks
 from .views import check_callback, check_number
 
 # the explicit step's stability: the hyperbolic terms (carving at speed rho, advection at alpha |grad rho|) move
@@ -289,11 +297,28 @@ def volumetric_level_set(
     iterations = min(iterations, math.ceil(2 * options.cfl * options.reinitialise_every / REDISTANCE_DT) + 1)
     energies = [(0, sum(level_set_energy(phi, rho, density, alpha)))]
     say(f"  step 0: energy {energies[0][1]:.6g}")
+    # the silhouette guard (the graph cut's): the object projects onto the hull's projections, so a surface whose
+    # projections stop matching them has flowed away from what the silhouettes show (a convex sphere's true surface
+    # scoring above the Otsu split: 6x the hull's error unguarded); the evolution stops at the last state that held
+    sizes = [np.shape(image)[:2] for image in images]
+    hull_projections = projected_masks(cameras, hull.occupancy, hull.grid, sizes)
+    held, agreement, stopped = phi, 1.0, None
     for index in range(1, steps + 1):
         phi = step(phi, rho, density, lower, upper, alpha, options.band, dt)
         if index % options.reinitialise_every == 0 or index == steps:
             phi = np.clip(redistance(phi, iterations, redistance_step), -limit, limit)
         if index % options.log_every == 0 or index == steps:
+            agreement = projection_agreement(cameras, hull_projections, np.asarray(phi) < 0, hull.grid)
+            if agreement < MIN_PROJECTION_IOU:
+                stopped = (
+                    f"stopped at step {index} of {steps}: the surface's projections match the hull's with median IoU "
+                    f"{agreement:.3f}, below {MIN_PROJECTION_IOU} (it left what the silhouettes show); the result is "
+                    f"step {energies[-1][0]}'s"
+                )
+                phi = held
+                say(stopped)
+                break
+            held = phi
             area, volume = level_set_energy(phi, rho, density, alpha)
             energies.append((index, area + volume))
             say(f"  step {index}: energy {area + volume:.6g} (area {area:.6g}, volume {volume:.6g})")
@@ -313,5 +338,7 @@ def volumetric_level_set(
         "depth_source": depth_source,
         "band": options.band,
         "graphcut": {k: v for k, v in asdict(options.graphcut).items()},
+        "steps_run": energies[-1][0],
+        "stopped": stopped,
     }
     return LevelSetResult(np.asarray(phi, np.float32), hull.grid, rho, energies, dt, steps, choices, timings, notes)

@@ -169,3 +169,33 @@ def test_cli_writes_the_mesh(tmp_path, capsys):
 
     mesh = trimesh.load(out)
     assert len(mesh.faces) > 0 and mesh.is_watertight
+
+
+def test_the_silhouette_guard_on_a_convex_sphere():
+    """A textured convex sphere (one ring above, noise 2; no concavity to find): the result still projects onto
+    the hull's projections (the guard's bound), and it should be no worse than the hull by the analytic truth --
+    not met yet: the Otsu split of a convex scene's costs calls half of its true surface inconsistent, and the flow
+    digs pits there that the projections do not show (xfail with the measured figures)."""
+    from ibmgpu.graphcut import MIN_PROJECTION_IOU, projection_agreement
+    from ibmgpu.levelset import volumetric_level_set
+    from ibmgpu.photo import projected_masks
+    from ibmgpu.synthetic import Sphere, accuracy_completeness, scene_truth, textured_scene
+    from ibmgpu.visual_hull import visual_hull
+
+    scene = textured_scene(
+        Sphere(radius=0.45), elevation=30, contrast=1.0, noise=2.0, shading=True, frequency=9.0, seed=5
+    )
+    grid = scene.grid(40, 0.08)
+    hull = visual_hull(scene.cameras, scene.masks, grid)
+    result = volumetric_level_set(scene.cameras, list(scene.images), hull)
+    sizes = [image.shape[:2] for image in scene.images]
+    hull_projections = projected_masks(scene.cameras, hull.occupancy, grid, sizes)
+    assert projection_agreement(scene.cameras, hull_projections, result.volume.occupancy, grid) >= MIN_PROJECTION_IOU
+    truth, seen = scene_truth(scene, grid)
+    ours = accuracy_completeness(result.volume.occupancy, grid, truth, seen=seen)
+    theirs = accuracy_completeness(hull.occupancy, grid, truth, seen=seen)
+    if not (ours[0] <= 1.25 * theirs[0] and ours[1] >= 0.9 * theirs[1]):
+        pytest.xfail(
+            f"worse than the hull on a convex sphere: accuracy {ours[0]:.2f} voxels (hull {theirs[0]:.2f}), "
+            f"completeness {ours[1]:.3f} (hull {theirs[1]:.3f})"
+        )
