@@ -759,7 +759,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub,
         ("--start", ("hull", "graphcut"), "hull", "the starting surface"),
         ("--smoothness", _finite, level["smoothness"], "area (curvature) weight, a share of the hull's size"),
-        ("--threshold", _finite, None, "cost below which matter is kept (default: Otsu split of the band's costs)"),
+        ("--threshold", _finite, None, "cost below which matter is kept (default: from the band's costs, printed)"),
         ("--band", _finite, level["band"], "narrow band half-width, voxels"),
         ("--depth", _finite, None, "how far below the hull the surface may go (world units; default: the graph "
          "cut's inner surface)"),

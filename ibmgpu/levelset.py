@@ -37,7 +37,7 @@ from .graphcut import (
 )
 from .grid import Volume, VoxelGrid, require_volume
 from .memory import check_allocation
-from .photo import projected_masks
+from .photo import otsu_split, projected_masks
 from .views import check_callback, check_number
 
 # the explicit step's stability: the hyperbolic terms (carving at speed rho, advection at alpha |grad rho|) move
@@ -62,7 +62,7 @@ class LevelSetOptions:
             radius r (same unit) with uniform cost is rounded off while r < 2 * smoothness. Default 0.005 (measured
             on the dented box at 48^3: 0.03 keeps the hull over its dent).
         threshold: the cost rho below which matter is kept (the volume density is ``rho - threshold``; a voxel
-            without a score has density 0); None: Otsu's split of the scored costs on the band (printed).
+            without a score has density 0); None: from the band's scored costs (:func:`cost_threshold`, printed).
         band: half-width of the narrow band (voxels, >= 2: the curvature needs two neighbours each way): phi is
             updated where |phi| < band and kept a distance within band + 1.
         depth: how far below the hull the surface may go (world units); None: the graph cut's inner surface (its
@@ -166,18 +166,22 @@ def level_set_energy(phi: np.ndarray, rho: np.ndarray, density: np.ndarray, alph
     return alpha * float(np.sum(rho * delta * gradient)), float(np.sum(np.asarray(density, np.float64) * inside))
 
 
-def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
-    """Otsu's split of costs in [0, 1] into a consistent and an inconsistent class (the between-class variance's
-    maximum over ``bins`` levels); 0.5 when there are no values."""
-    if values.size == 0:
-        return 0.5
-    counts, edges = np.histogram(np.asarray(values, np.float64), bins=bins, range=(0.0, 1.0))
-    centres = (edges[:-1] + edges[1:]) / 2
-    weight = np.cumsum(counts) / counts.sum()
-    moment = np.cumsum(counts * centres) / counts.sum()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        between = (moment[-1] * weight - moment) ** 2 / (weight * (1 - weight))
-    return float(edges[1:][int(np.nanargmax(np.where(np.isfinite(between), between, np.nan)))])
+def cost_threshold(values: np.ndarray) -> tuple[float, str]:
+    """The cost above which matter is removed, from the band's scored costs (N,) in [0, 1], and the evidence: the
+    costs are a mixture of the true surface's (consistent) and the air's (inconsistent) near it; Otsu's split
+    (:func:`ibmgpu.photo.otsu_split`) separates them, and the threshold is the inconsistent class's near edge (its
+    mean less one deviation, at least the split), the rule carving uses (:func:`ibmgpu.photo.choose_threshold`):
+    removing true surface opens pits the flow deepens, keeping a voxel of air costs one voxel. 0.5 without costs."""
+    values = np.asarray(values, np.float64)
+    if values.size == 0 or np.ptp(values) == 0:
+        return 0.5, "no scored costs on the band: 0.5"
+    split = otsu_split(values)
+    high = values[values > split]
+    threshold = float(min(max(split, high.mean() - high.std()), 1.0)) if high.size else split
+    return threshold, (
+        f"the band's {values.size} scored costs: Otsu split {split:.3g}, the inconsistent class ({high.size}) "
+        f"mean {high.mean() if high.size else float('nan'):.3g} - sd {high.std() if high.size else float('nan'):.3g}"
+    )
 
 
 def dtype_of(backend: str):
@@ -272,7 +276,7 @@ def volumetric_level_set(
     # (rho 1) is no evidence either way: its matter neither costs nor pays
     unscored = (rho >= 1) | (rho == consistency_cost(np.zeros(1, np.float32), options.graphcut.sigma)[0])
     if options.threshold is None:
-        threshold, threshold_source = otsu_threshold(rho[~unscored]), "Otsu split of the band's scored costs"
+        threshold, threshold_source = cost_threshold(rho[~unscored])
     else:
         threshold, threshold_source = options.threshold, "given"
     density = np.where(unscored, 0.0, rho - threshold).astype(dtype_of(name))
@@ -299,7 +303,7 @@ def volumetric_level_set(
     say(f"  step 0: energy {energies[0][1]:.6g}")
     # the silhouette guard (the graph cut's): the object projects onto the hull's projections, so a surface whose
     # projections stop matching them has flowed away from what the silhouettes show (a convex sphere's true surface
-    # scoring above the Otsu split: 6x the hull's error unguarded); the evolution stops at the last state that held
+    # scoring above the threshold digs pits); the evolution stops at the last state that held
     sizes = [np.shape(image)[:2] for image in images]
     hull_projections = projected_masks(cameras, hull.occupancy, hull.grid, sizes)
     held, agreement, stopped = phi, 1.0, None

@@ -174,8 +174,9 @@ def test_cli_writes_the_mesh(tmp_path, capsys):
 def test_the_silhouette_guard_on_a_convex_sphere():
     """A textured convex sphere (one ring above, noise 2; no concavity to find): the result still projects onto
     the hull's projections (the guard's bound), and it should be no worse than the hull by the analytic truth --
-    not met yet: the Otsu split of a convex scene's costs calls half of its true surface inconsistent, and the flow
-    digs pits there that the projections do not show (xfail with the measured figures)."""
+    not met yet: part of a convex scene's true surface scores above the threshold (and curvature rounds it off),
+    and the flow digs pits there that the projections do not show (xfail with the measured figures: 1.92 voxels
+    against the hull's 0.97 at 40^3)."""
     from ibmgpu.graphcut import MIN_PROJECTION_IOU, projection_agreement
     from ibmgpu.levelset import volumetric_level_set
     from ibmgpu.photo import projected_masks
