@@ -486,6 +486,19 @@ def textured_scene(
     return SyntheticScene(solid, cameras, SyntheticViews(images, views.masks, views.depths))
 
 
+def dented_box_scene(width: int = 160, height: int = 120) -> SyntheticScene:
+    """The dented box (a concavity no silhouette shows) from two rings of 12 views, 40 degrees above and 30 below
+    (offset by 15 degrees), textured finely enough (frequency 30) that a 5 x 5 patch is not a linear ramp: the
+    graph cut's and the level set's concave scene."""
+    solid = solid_by_name("dented_box")
+    lo, hi = solid.bbox()
+    target = (np.asarray(lo) + hi) / 2
+    cameras = ring_cameras(12, elevation_deg=40, target=target, width=width, height=height) + ring_cameras(
+        12, elevation_deg=-30, target=target, width=width, height=height, start_deg=15
+    )
+    return SyntheticScene(solid, cameras, render(solid, cameras, texture_frequency=30.0))
+
+
 def two_ring_scene(solid: Solid, *, seed: int, noise: float = 2.0, texture_frequency: float = 30.0) -> SyntheticScene:
     """Two rings of 16 views of 128 x 96 around the solid's centre, one 50 degrees above and one 40 below (offset
     by half a step), rendered with shading and seeded noise of ``noise`` levels: every side of the solid is seen,

@@ -17,20 +17,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import harness  # noqa: E402
 
 from ibmgpu.graphcut import GraphCutOptions, graph_cut_energy, minimum_cut  # noqa: E402
-from ibmgpu.synthetic import SyntheticScene, render, ring_cameras, solid_by_name  # noqa: E402
+from ibmgpu.synthetic import dented_box_scene  # noqa: E402
 from ibmgpu.visual_hull import visual_hull  # noqa: E402
 
 OPTIONS = GraphCutOptions(offset=0.3, balloon=4.5)
-
-
-def concave_scene(width: int, height: int) -> SyntheticScene:
-    solid = solid_by_name("dented_box")
-    lo, hi = solid.bbox()
-    target = (np.asarray(lo) + hi) / 2
-    cameras = ring_cameras(12, elevation_deg=40, target=target, width=width, height=height) + ring_cameras(
-        12, elevation_deg=-30, target=target, width=width, height=height, start_deg=15
-    )
-    return SyntheticScene(solid, cameras, render(solid, cameras, texture_frequency=30.0))
 
 
 def setup_work(scene, hull, options: GraphCutOptions, energy, sample: int = 2000) -> tuple[float, float]:
@@ -123,7 +113,7 @@ def warp_kernel_only(scene, hull, options: GraphCutOptions, energy, device: str)
 
 
 def run(device: str, sizes, reference_size: int, repeats: int) -> list[harness.Timing]:
-    scene = concave_scene(320, 240)
+    scene = dented_box_scene(320, 240)
     images = list(scene.images)
     implementations = (["numpy"] if device == "cpu" else []) + harness.runnable_backends(device)
     timings = []

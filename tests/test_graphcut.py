@@ -8,7 +8,7 @@ from scipy.ndimage import binary_dilation, binary_erosion
 import ibmgpu
 from ibmgpu import backends
 from ibmgpu.graphcut import GraphCutOptions, inside_distance, neighbourhood, view_arguments, volumetric_graph_cut
-from ibmgpu.synthetic import SyntheticScene, chamfer_distance, render, ring_cameras, solid_by_name
+from ibmgpu.synthetic import chamfer_distance, dented_box_scene
 from ibmgpu.visual_hull import visual_hull
 
 from .test_real_data import BOXES
@@ -19,13 +19,7 @@ from .tolerances import tolerance
 def concave():
     """The dented box (a concavity no silhouette shows) from two rings, above and below, textured finely enough
     that a 5 x 5 patch is not a linear ramp; its hull on a 48^3 grid."""
-    solid = solid_by_name("dented_box")
-    lo, hi = solid.bbox()
-    target = (np.asarray(lo) + hi) / 2
-    cameras = ring_cameras(12, elevation_deg=40, target=target, width=160, height=120) + ring_cameras(
-        12, elevation_deg=-30, target=target, width=160, height=120, start_deg=15
-    )
-    scene = SyntheticScene(solid, cameras, render(solid, cameras, texture_frequency=30.0))
+    scene = dented_box_scene()
     grid = scene.grid(48)
     return scene, visual_hull(scene.cameras, scene.masks, grid)
 

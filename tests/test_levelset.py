@@ -98,16 +98,10 @@ def concave():
     """The dented box (a concavity no silhouette shows) from two rings, above and below, finely textured (as in
     test_graphcut), its hull on a 48^3 grid, and the level set from the hull with default options."""
     from ibmgpu.levelset import LevelSetOptions, volumetric_level_set
-    from ibmgpu.synthetic import SyntheticScene, render, ring_cameras, solid_by_name
+    from ibmgpu.synthetic import dented_box_scene
     from ibmgpu.visual_hull import visual_hull
 
-    solid = solid_by_name("dented_box")
-    lo, hi = solid.bbox()
-    target = (np.asarray(lo) + hi) / 2
-    cameras = ring_cameras(12, elevation_deg=40, target=target, width=160, height=120) + ring_cameras(
-        12, elevation_deg=-30, target=target, width=160, height=120, start_deg=15
-    )
-    scene = SyntheticScene(solid, cameras, render(solid, cameras, texture_frequency=30.0))
+    scene = dented_box_scene()
     hull = visual_hull(scene.cameras, scene.masks, scene.grid(48))
     result = volumetric_level_set(scene.cameras, list(scene.images), hull, LevelSetOptions(log_every=1), log=print)
     return scene, hull, result
