@@ -198,3 +198,17 @@ def test_masks_with_an_alpha_channel(tmp_path):
             expected = np.zeros((4, 5), bool)
             expected[0, 0] = True
         np.testing.assert_array_equal(mask, expected)
+
+
+def test_a_broken_link_among_the_photos_is_refused_by_name(tmp_path):
+    """A folder of photos holding a symbolic link whose target is gone: refused, naming the link and its target
+    (it used to be left out unsaid, so ``ibmgpu sfm`` reported "3 of 3 registered" for four photos)."""
+    from ibmgpu.io.images import folder_images
+
+    cv2.imwrite(str(tmp_path / "a.png"), np.zeros((4, 4, 3), np.uint8))
+    (tmp_path / "b.png").symlink_to(tmp_path / "gone.png")
+    (tmp_path / "notes.txt").symlink_to(tmp_path / "gone.txt")  # not an image: not its business
+    with pytest.raises(SceneFormatError, match=r"b\.png: a symbolic link to .*gone\.png, which does not exist"):
+        folder_images(tmp_path)
+    (tmp_path / "b.png").unlink()
+    assert folder_images(tmp_path) == [tmp_path / "a.png"]

@@ -183,11 +183,23 @@ def to_grey(image: np.ndarray) -> np.ndarray:
 
 
 def folder_images(folder: str | Path) -> list[Path]:
-    """Image files directly in ``folder``, sorted by name (empty when there are none)."""
+    """Image files directly in ``folder``, sorted by name (empty when there are none).
+
+    Raises:
+        SceneFormatError: the folder is missing, or holds a symbolic link named as an image whose target is gone
+            (a photo that is not there: refused rather than left out unsaid).
+    """
     folder = Path(folder)
     if not folder.is_dir():
         raise SceneFormatError("folder not found", folder)
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    named = [p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES]
+    for path in sorted(named):
+        if path.is_symlink() and not path.exists():
+            raise SceneFormatError(
+                f"a symbolic link to {path.readlink()}, which does not exist: restore the file or remove the link",
+                path,
+            )
+    return sorted(p for p in named if p.is_file())
 
 
 def image_size(path: str | Path) -> tuple[int, int]:
