@@ -26,7 +26,7 @@ import numpy as np
 from . import backends
 from .camera import Camera
 from .errors import InputError
-from .grid import Volume, VoxelGrid, require_volume
+from .grid import Volume, VoxelGrid, choices_entry, require_volume, stored_choices
 from .kernels.contract import GRAPHCUT_PATCH_RADIUS, neighbour_slices
 from .memory import check_allocation
 from .photo import projected_masks
@@ -555,17 +555,12 @@ class GraphCutVolume(Volume):
     choices: dict = field(default_factory=dict)
 
     def _extra_arrays(self) -> dict[str, np.ndarray]:
-        import json
-
-        return {"graphcut_choices": np.array(json.dumps(self.choices))} if self.choices else {}
+        return {"graphcut_choices": choices_entry(self.choices)} if self.choices else {}
 
 
 def load_choices(path) -> dict:
     """The graph cut's choices stored in a grid ``.npz`` by :meth:`GraphCutVolume.save` ({} when none)."""
-    import json
-
-    with np.load(path, allow_pickle=False) as data:
-        return json.loads(str(data["graphcut_choices"])) if "graphcut_choices" in data.files else {}
+    return stored_choices(path, "graphcut_choices")
 
 
 def volumetric_graph_cut(

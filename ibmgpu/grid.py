@@ -467,3 +467,18 @@ def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> 
         )
     lo, hi = _box_of_halfspaces(np.array(planes), "the intersection of the silhouette cones", hint)
     return grown_box(lo, hi, margin)
+
+
+def choices_entry(choices: dict) -> np.ndarray:
+    """A run's automatic choices as an ``.npz`` entry: a JSON string (NumPy scalars written as numbers)."""
+    import json
+
+    return np.array(json.dumps(choices, default=lambda value: value.item() if hasattr(value, "item") else str(value)))
+
+
+def stored_choices(path: str | Path, key: str) -> dict:
+    """The choices a grid ``.npz`` holds under ``key`` (:func:`choices_entry`; {} when it holds none)."""
+    import json
+
+    with np.load(path, allow_pickle=False) as data:
+        return json.loads(str(data[key])) if key in data.files else {}

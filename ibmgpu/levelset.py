@@ -35,7 +35,7 @@ from .graphcut import (
     inside_distance,
     projection_agreement,
 )
-from .grid import Volume, VoxelGrid, require_volume
+from .grid import Volume, VoxelGrid, choices_entry, require_volume, stored_choices
 from .memory import check_allocation
 from .photo import otsu_split, projected_masks
 from .views import check_callback, check_number
@@ -135,15 +135,31 @@ class LevelSetResult:
     notes: list[str] = field(default_factory=list)
 
     @property
-    def volume(self) -> Volume:
-        """The solid phi < 0 as voxels (with the cost as the score)."""
-        return Volume(self.grid, self.phi < 0, score=self.rho)
+    def volume(self) -> LevelSetVolume:
+        """The solid phi < 0 as voxels (with the cost as the score and the run's choices)."""
+        return LevelSetVolume(self.grid, self.phi < 0, score=self.rho, choices=self.choices)
 
     def to_mesh(self):
         """Marching cubes of phi's zero level: a sub-voxel ``trimesh.Trimesh`` in world units."""
         from .mesh import scalar_to_mesh
 
         return scalar_to_mesh(self.phi, self.grid, 0.0, inside="below")
+
+
+@dataclass
+class LevelSetVolume(Volume):
+    """A :class:`Volume` from the level set with the run's choices (:attr:`LevelSetResult.choices`): :meth:`save`
+    writes them into the ``.npz`` too (key ``levelset_choices``, a JSON string; :func:`load_choices` reads it)."""
+
+    choices: dict = field(default_factory=dict)
+
+    def _extra_arrays(self) -> dict[str, np.ndarray]:
+        return {"levelset_choices": choices_entry(self.choices)} if self.choices else {}
+
+
+def load_choices(path) -> dict:
+    """The level set's choices stored in a grid ``.npz`` by :meth:`LevelSetVolume.save` ({} when none)."""
+    return stored_choices(path, "levelset_choices")
 
 
 def signed_distance(occupancy: np.ndarray, *, backend: str = "auto", device: str = "cpu") -> np.ndarray:

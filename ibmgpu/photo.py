@@ -19,7 +19,7 @@ import numpy as np
 from . import backends
 from .camera import Camera
 from .errors import InputError
-from .grid import Volume, VoxelGrid, require_grid
+from .grid import Volume, VoxelGrid, choices_entry, require_grid, stored_choices
 from .memory import check_allocation
 from .views import (
     as_array,
@@ -532,17 +532,12 @@ class PhotoVolume(Volume):
     report: CarvingReport | None = None
 
     def _extra_arrays(self) -> dict[str, np.ndarray]:
-        import json
-
-        return {} if self.report is None else {"photo_choices": np.array(json.dumps(self.report.choices))}
+        return {} if self.report is None else {"photo_choices": choices_entry(self.report.choices)}
 
 
 def load_choices(path) -> dict:
     """The photo-consistency choices stored in a grid ``.npz`` by :meth:`PhotoVolume.save` ({} when none)."""
-    import json
-
-    with np.load(path, allow_pickle=False) as data:
-        return json.loads(str(data["photo_choices"])) if "photo_choices" in data.files else {}
+    return stored_choices(path, "photo_choices")
 
 
 def _initial_occupancy(cameras, masks, grid, backend, device) -> np.ndarray:

@@ -163,6 +163,20 @@ def test_cli_writes_the_mesh(tmp_path, capsys):
 
     mesh = trimesh.load(out)
     assert len(mesh.faces) > 0 and mesh.is_watertight
+    # an .npz keeps the run's choices; the given threshold and step count repeat it exactly
+    from ibmgpu.grid import Volume
+    from ibmgpu.levelset import load_choices
+
+    grid_file = tmp_path / "surface.npz"
+    arguments = ["levelset", str(folder), "--resolution", "24", "--backend", "numpy", "--quiet"]
+    assert main([*arguments, "--out", str(grid_file)]) == 0
+    choices = load_choices(grid_file)
+    assert {"threshold", "threshold_source", "dt", "steps", "depth", "stopped"} <= set(choices)
+    again = tmp_path / "again.npz"
+    given = ["--threshold", repr(choices["threshold"]), "--steps", str(choices["steps"]), "--out", str(again)]
+    assert main([*arguments, *given]) == 0
+    assert load_choices(again)["threshold_source"] == "given"
+    assert np.array_equal(Volume.load(again).occupancy, Volume.load(grid_file).occupancy)
 
 
 def test_the_silhouette_guard_on_a_convex_sphere():
