@@ -19,6 +19,8 @@ bound 0.5x) with completeness 0.944 (bound 0.95): its flat faces settle one voxe
 the crater's apex is a small target.
 """
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -37,13 +39,19 @@ def measure(occupancy: np.ndarray, grid: VoxelGrid, truth: np.ndarray) -> tuple[
     return accuracy_completeness(occupancy, grid, truth)
 
 
-@pytest.fixture(scope="module", params=list(SOLIDS))
-def case(request):
-    solid = SOLIDS[request.param]
-    scene = two_ring_scene(solid, seed=len(request.param))
+@functools.cache
+def build_case(name: str):
+    """(name, scene, hull, true surface points) of one of :data:`SOLIDS`, built once per session."""
+    solid = SOLIDS[name]
+    scene = two_ring_scene(solid, seed=len(name))
     grid = scene.grid(RESOLUTION, 0.08)
     hull = ibmgpu.visual_hull(scene.cameras, scene.masks, grid)
-    return request.param, scene, hull, analytic_surface(solid, grid)
+    return name, scene, hull, analytic_surface(solid, grid)
+
+
+@pytest.fixture(scope="module", params=list(SOLIDS))
+def case(request):
+    return build_case(request.param)
 
 
 def test_the_concavity_is_deeper_than_the_old_band_and_no_silhouette_shows_it(case):
@@ -98,10 +106,8 @@ def test_the_choices_are_stored_and_repeat_the_run(tmp_path):
     assert mixed.choices["balloon"] == 7.0 and mixed.choices["offset"] == pytest.approx(result.offset)
 
 
-def test_a_cut_that_returns_the_hull_says_so(case):
-    name, scene, hull, _ = case
-    if name != "dimpled_disc":
-        pytest.skip("one scene is enough")
+def test_a_cut_that_returns_the_hull_says_so():
+    _, scene, hull, _ = build_case("dimpled_disc")
     lines: list[str] = []
     result = volumetric_graph_cut(
         scene.cameras, list(scene.images), hull, GraphCutOptions(balloon=1e5), log=lines.append
