@@ -21,6 +21,7 @@ from .stereo import DepthMap, fuse_depth_maps, plane_sweep
 from .structure_from_motion.factorization import Factorization, factorization
 from .structure_from_motion.pipeline import sfm
 from .structure_from_motion.reconstruction import Reconstruction
+from .tsdf import TSDFOptions, TSDFResult, fuse_tsdf
 from .visual_hull import HullOptions, OctreeHull, visual_hull, visual_hull_octree
 
 __version__ = "0.1.0"
@@ -63,6 +64,9 @@ __all__ = [
     "LevelSetOptions",
     "LevelSetResult",
     "volumetric_level_set",
+    "TSDFOptions",
+    "TSDFResult",
+    "fuse_tsdf",
     "calibrate_from_points",
     "calibrate_planar",
     "calibrate_stereo",

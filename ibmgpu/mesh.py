@@ -85,6 +85,29 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
     return _surface(field, grid, level)
 
 
+def signed_distance_mesh(values: np.ndarray, grid: VoxelGrid, known: np.ndarray):
+    """Marching cubes of a signed distance's zero level (negative inside), kept only where it crosses between two
+    ``known`` (nx, ny, nz) bool voxels: an open mesh where the field is known in part (e.g. a TSDF where no view
+    looked; unknown voxels count as outside and their faces are dropped), world units, sub-voxel."""
+    grid = require_grid(grid)
+    values, known = np.asarray(values, np.float32), np.asarray(known, bool)
+    if values.shape != grid.shape or known.shape != grid.shape:
+        raise InputError(f"values and known must have the grid's shape {grid.shape}")
+    field = np.where(known, values, np.float32(max(float(values.max()), 0.0) + 1.0))
+    mesh = scalar_to_mesh(field, grid, 0.0, inside="below")
+    if len(mesh.faces) == 0:
+        return mesh
+    # a vertex lies on the edge between the voxels floor(x) and ceil(x) (index space): both must be known
+    index = grid.to_index_space(np.asarray(mesh.vertices)) - 0.5  # voxel indices: centres at integers
+    shape = np.array(grid.shape) - 1
+    low = np.clip(np.floor(index + 1e-6).astype(np.int64), 0, shape)
+    high = np.clip(np.ceil(index - 1e-6).astype(np.int64), 0, shape)
+    kept_vertices = known[tuple(low.T)] & known[tuple(high.T)]
+    mesh.update_faces(np.all(kept_vertices[mesh.faces], axis=1))
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
 def _surface(field: np.ndarray, grid: VoxelGrid, level: float):
     """:func:`scalar_to_mesh` of a checked float32 field whose solid is ``field > level``."""
     import trimesh

@@ -82,6 +82,7 @@ OPERATIONS: dict[str, Operation] = {
     ),
     "levelset_step": Operation("levelset", ("phi", "rho", "density", "lower", "upper", "area_weight", "band", "dt")),
     "redistance_step": Operation("levelset", ("phi", "phi0", "dt")),
+    "tsdf_integrate": Operation("tsdf", ("tsdf", "weight", "Q", "depth", "pixel_weight", "truncation", "max_weight")),
 }
 
 # ---- visual_hull ----------------------------------------------------------------------------------------------
@@ -202,3 +203,7 @@ POINT_PARAMETERS = 3
 # ---- levelset -------------------------------------------------------------------------------------------------
 
 LEVELSET_FLAT = 1.0e-6  # a squared gradient (voxel units) at or below this has no normal: no curvature term there
+
+# ---- tsdf -----------------------------------------------------------------------------------------------------
+
+TSDF_FAR = 1.0  # tsdf_integrate's value in front of the surface beyond the truncation (free space), and its clamp

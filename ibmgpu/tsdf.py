@@ -1,0 +1,263 @@
+"""TSDF fusion (Curless & Levoy 1996): depth maps integrated into a truncated signed distance on a voxel grid, and
+the mesh of its zero level.
+
+Each depth map's pixels vote for the signed distance of the voxels along their rays, within a truncation band
+around the surface they saw; a voxel keeps the weighted running average over the views (kernel contract:
+:mod:`ibmgpu.kernels.numpy.tsdf`). A pixel's weight is its evidence: the plane sweep's confidence (1 - best /
+second best cost) times the cosine between its ray and the surface normal its depth map shows (grazing views and
+depth discontinuities count little), so no confidence threshold has to be tuned. The truncation comes from the
+data: the larger of ``TRUNCATION_VOXELS`` voxels and ``TRUNCATION_PLANES`` of the sweep's plane steps (the depth
+maps' own resolution). With a visual hull, the voxels no view measured take the hull's side and the mesh is
+closed; without one, the mesh covers the measured voxels only. Masks act through the depth maps (a sweep with
+masks has no depth off them).
+The mesh is marching cubes of the signed distance (sub-voxel), not of an occupancy.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import backends
+from .errors import InputError
+from .grid import Volume, VoxelGrid, choices_entry, require_grid, require_volume, stored_choices
+from .memory import check_allocation
+from .views import check_callback, check_number, index_projections
+
+TRUNCATION_VOXELS = 3.0  # the band spans at least this many voxels each side (the sub-voxel zero level needs two)
+TRUNCATION_PLANES = 3.0  # and at least this many plane steps of the sweep (a depth map is good to a step or two)
+MAX_WEIGHT = 64.0  # a voxel's weight stops growing here (Curless & Levoy's cap: later views still move it)
+MIN_WEIGHT_SHARE = 0.5  # a voxel with less weight than this share of the median pixel's is unmeasured
+# the host's arrays per voxel: the float32 distance and weight, the kernel's two outputs, a float64 meshing copy
+TSDF_BYTES_PER_VOXEL = 4 * 4 + 8
+VIEWS_PER_LAUNCH = 8  # views uploaded and integrated per kernel call (their depth and weight images)
+# (the pixel weights of every view, float32, are held at once besides)
+
+
+@dataclass(frozen=True)
+class TSDFOptions:
+    """Fusion parameters; None picks from the data.
+
+    Attributes:
+        truncation: half-width of the band around each measured surface (world units); None: the larger of
+            ``TRUNCATION_VOXELS`` voxels and ``TRUNCATION_PLANES`` plane steps of the depth maps (printed, stored).
+        max_weight: the cap of a voxel's accumulated weight.
+        min_weight: a voxel counts as measured (for the mesh and the occupancy) from this accumulated weight on;
+            None: ``MIN_WEIGHT_SHARE`` of the median weight of the maps' pixels with a depth (half of what one
+            typical pixel gives: a sweep's confidences are often ~0.05, rendered truth's 1).
+    """
+
+    truncation: float | None = None
+    max_weight: float = MAX_WEIGHT
+    min_weight: float | None = None
+
+    def validate(self) -> None:
+        if self.truncation is not None:
+            check_number(self.truncation, "truncation (world units, or None)", above=0)
+        check_number(self.max_weight, "max_weight", above=0)
+        if self.min_weight is None:
+            return
+        check_number(self.min_weight, "min_weight (or None)", above=0)
+        if self.min_weight > self.max_weight:
+            raise InputError(f"min_weight ({self.min_weight:g}) must not exceed max_weight ({self.max_weight:g})")
+
+
+@dataclass
+class TSDFResult:
+    """The fused distance.
+
+    Attributes:
+        tsdf: (nx, ny, nz) float32 signed distance in units of the truncation, in [-1, 1], negative inside; where
+            no view measured a voxel: the hull's side (-1 inside, +1 outside) when a hull was given, else +1.
+        weight: (nx, ny, nz) float32 accumulated weight (0: not measured). grid: the grid.
+        measured: (nx, ny, nz) bool, weight at least the run's min_weight. hull: the hull's occupancy or None.
+        choices: what a repeat of the run needs (truncation and where it came from, the weights' rule).
+        timings: seconds per stage. notes: the log lines.
+    """
+
+    tsdf: np.ndarray
+    weight: np.ndarray
+    grid: VoxelGrid
+    measured: np.ndarray
+    hull: np.ndarray | None
+    choices: dict = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def volume(self) -> TSDFVolume:
+        """The solid tsdf < 0 as voxels (the weight as the score, the run's choices kept)."""
+        return TSDFVolume(self.grid, self.tsdf < 0, score=self.weight, choices=self.choices)
+
+    def to_mesh(self):
+        """Marching cubes of the zero level (sub-voxel), world units: closed with a hull; else only the cells whose
+        eight corners were measured (no surface is invented where no view looked)."""
+        from .mesh import scalar_to_mesh, signed_distance_mesh
+
+        if self.hull is not None:
+            return scalar_to_mesh(self.tsdf, self.grid, 0.0, inside="below")
+        return signed_distance_mesh(self.tsdf, self.grid, self.measured)
+
+
+@dataclass
+class TSDFVolume(Volume):
+    """A :class:`Volume` from TSDF fusion with the run's choices; :meth:`save` writes them into the ``.npz`` (key
+    ``tsdf_choices``; :func:`load_choices` reads them)."""
+
+    choices: dict = field(default_factory=dict)
+
+    def _extra_arrays(self) -> dict[str, np.ndarray]:
+        return {"tsdf_choices": choices_entry(self.choices)} if self.choices else {}
+
+
+def load_choices(path) -> dict:
+    """The TSDF fusion's choices stored in a grid ``.npz`` by :meth:`TSDFVolume.save` ({} when none)."""
+    return stored_choices(path, "tsdf_choices")
+
+
+def pixel_weights(depth_map) -> np.ndarray:
+    """(H, W) float32 evidence of each pixel of a :class:`ibmgpu.stereo.DepthMap`: its confidence times
+    ``|cos|`` of the angle between its ray and the normal of the surface the map shows there (central differences
+    of the back-projected pixels); 0 where the depth or a neighbour's is missing."""
+    depth = np.asarray(depth_map.depth, np.float64)
+    height, width = depth.shape
+    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
+    rays = np.stack([u, v, np.ones_like(u)], axis=-1) @ np.linalg.inv(depth_map.camera.K).T  # (H, W, 3), z = 1
+    points = rays * depth[..., None]
+    along_u = np.full_like(points, np.nan)
+    along_v = np.full_like(points, np.nan)
+    along_u[:, 1:-1] = points[:, 2:] - points[:, :-2]
+    along_v[1:-1] = points[2:] - points[:-2]
+    normals = np.cross(along_u, along_v)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosine = np.abs(np.sum(normals * rays, axis=-1)) / (
+            np.linalg.norm(normals, axis=-1) * np.linalg.norm(rays, axis=-1)
+        )
+    confidence = np.nan_to_num(np.asarray(depth_map.confidence, np.float64), nan=0.0)
+    return np.where(np.isfinite(cosine), np.clip(confidence, 0, 1) * cosine, 0.0).astype(np.float32)
+
+
+def choose_truncation(depth_maps: Sequence, grid: VoxelGrid) -> tuple[float, str]:
+    """The band's half-width (world units) from the voxel size and the sweeps' plane steps, and the evidence."""
+    steps = [np.median(np.abs(np.diff(np.asarray(m.depths, np.float64)))) for m in depth_maps if len(m.depths) > 1]
+    plane_step = float(np.median(steps)) if steps else 0.0
+    by_voxels, by_planes = TRUNCATION_VOXELS * grid.voxel_size, TRUNCATION_PLANES * plane_step
+    truncation = max(by_voxels, by_planes)
+    return truncation, (
+        f"the larger of {TRUNCATION_VOXELS:g} voxels ({by_voxels:.4g}) and {TRUNCATION_PLANES:g} of the sweeps' median "
+        f"plane step {plane_step:.4g} ({by_planes:.4g})"
+    )
+
+
+def fuse_tsdf(
+    depth_maps: Sequence,
+    grid: VoxelGrid,
+    options: TSDFOptions | None = None,
+    *,
+    hull: Volume | None = None,
+    backend: str = "auto",
+    device: str = "cpu",
+    progress: Callable[[int, int], None] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> TSDFResult:
+    """Fuse depth maps into a truncated signed distance on ``grid``.
+
+    Args:
+        depth_maps: :class:`ibmgpu.stereo.DepthMap` of any views (e.g. :func:`ibmgpu.plane_sweep`'s, one per
+            reference), integrated in order. grid: the volume (e.g. the box of the silhouettes' hull).
+        options: :class:`TSDFOptions` (None: the defaults). hull: a visual hull on ``grid``: the voxels no view
+            measured are solid inside it and empty outside (the mesh closes); None: the mesh covers the measured
+            voxels only.
+        progress: called with (views integrated, views) after each launch. log: receives the choices.
+
+    Raises:
+        InputError: no depth maps, a bad map or option, a hull on another grid; MemoryBudgetError.
+    """
+    from .stereo import DepthMap
+
+    grid = require_grid(grid)
+    options = TSDFOptions() if options is None else options
+    if not isinstance(options, TSDFOptions):
+        raise InputError(f"options must be an ibmgpu.TSDFOptions, got {type(options).__name__}")
+    options.validate()
+    check_callback(progress, "progress")
+    check_callback(log, "log")
+    depth_maps = list(depth_maps)
+    if not depth_maps:
+        raise InputError("fuse_tsdf needs at least one depth map")
+    for index, depth_map in enumerate(depth_maps):
+        if not isinstance(depth_map, DepthMap):
+            raise InputError(f"depth_maps[{index}] must be an ibmgpu DepthMap, got {type(depth_map).__name__}")
+    sizes = {np.shape(m.depth) for m in depth_maps}
+    if len(sizes) != 1:
+        raise InputError(f"the depth maps must share one image size, got {sorted(sizes)}")
+    if hull is not None:
+        hull = require_volume(hull, "hull")
+        if hull.grid != grid:
+            raise InputError("the hull must be on the fusion's grid")
+    height, width = sizes.pop()
+    check_allocation(
+        grid.n_voxels * TSDF_BYTES_PER_VOXEL + 4 * (len(depth_maps) + 2 * VIEWS_PER_LAUNCH) * height * width,
+        f"TSDF fusion on a {'x'.join(map(str, grid.shape))} grid",
+    )
+    notes: list[str] = []
+    started = time.perf_counter()
+    if options.truncation is None:
+        truncation, truncation_source = choose_truncation(depth_maps, grid)
+    else:
+        truncation, truncation_source = float(options.truncation), "given"
+    weights = [pixel_weights(m) for m in depth_maps]
+    if options.min_weight is None:
+        evidence = np.concatenate([w[w > 0] for w in weights])  # 0 where a pixel has no depth
+        min_weight = MIN_WEIGHT_SHARE * float(np.median(evidence)) if evidence.size else 1.0
+        min_weight_source = f"{MIN_WEIGHT_SHARE:g} of the median pixel weight of {evidence.size} pixels"
+    else:
+        min_weight, min_weight_source = float(options.min_weight), "given"
+    line = (
+        f"tsdf: truncation {truncation:.4g} ({truncation / grid.voxel_size:.1f} voxels; {truncation_source}); "
+        f"weights: confidence x |cos| of the viewing angle, cap {options.max_weight:g}; measured from weight "
+        f"{min_weight:.3g} ({min_weight_source})"
+    )
+    notes.append(line)
+    if log is not None:
+        log(line)
+    integrate = backends.resolve("tsdf_integrate", backends.choose_backend(backend, device, "tsdf"), device)
+    tsdf = np.ones(grid.shape, np.float32)
+    weight = np.zeros(grid.shape, np.float32)
+    Q = index_projections([m.camera for m in depth_maps], grid)
+    for start in range(0, len(depth_maps), VIEWS_PER_LAUNCH):
+        chunk = slice(start, start + VIEWS_PER_LAUNCH)
+        depth = np.stack([np.asarray(m.depth, np.float32) for m in depth_maps[chunk]])
+        tsdf, weight = integrate(
+            tsdf, weight, Q[chunk], depth, np.stack(weights[chunk]), truncation, options.max_weight
+        )
+        if progress is not None:
+            progress(min(start + VIEWS_PER_LAUNCH, len(depth_maps)), len(depth_maps))
+    tsdf, weight = np.asarray(tsdf, np.float32), np.asarray(weight, np.float32)
+    measured = weight >= min_weight
+    inside = None if hull is None else hull.occupancy
+    if inside is not None:  # unmeasured voxels on the hull's side (its voxel-centre test can cut half a voxel into
+        # the object where a pixel spans more than a voxel, so measured voxels keep what the views measured)
+        tsdf = np.where(measured, tsdf, np.where(inside, -1.0, 1.0)).astype(np.float32)
+    else:
+        tsdf = np.where(measured, tsdf, 1.0).astype(np.float32)
+    seconds = time.perf_counter() - started
+    share = float(measured.mean())
+    line = f"tsdf: {len(depth_maps)} depth maps integrated in {seconds:.2f} s; {share:.1%} of the voxels measured"
+    notes.append(line)
+    if log is not None:
+        log(line)
+    choices = {
+        "truncation": truncation,
+        "truncation_voxels": truncation / grid.voxel_size,
+        "truncation_source": truncation_source,
+        "max_weight": options.max_weight,
+        "min_weight": min_weight,
+        "min_weight_source": min_weight_source,
+        "pixel_weight": "sweep confidence x |cos| of the angle between the ray and the depth map's normal",
+        "hull": hull is not None,
+    }
+    return TSDFResult(tsdf, weight, grid, measured, inside, choices, {"integration": seconds}, notes)

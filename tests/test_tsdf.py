@@ -1,0 +1,120 @@
+"""TSDF fusion (Curless & Levoy): kernel parity, the surface from exact depth maps against the analytic truth, the
+hull closing what no view measured, the choices, bad input."""
+
+import numpy as np
+import pytest
+
+from ibmgpu import backends
+from ibmgpu.errors import InputError
+
+# float32 kernels against the float64 reference (3 views on a 20^3 grid, running averages of up to 3 terms): seen
+# 1.7e-6 in the distance and 2.1e-7 in the weight (Warp and Taichi on the CPU)
+TSDF_ATOL = 1e-5
+
+
+def look_at_projections(n_views: int, size: float) -> np.ndarray:
+    """(V, 3, 4) projections of index space from cameras on a circle around the centre of a ``size``^3 grid."""
+    K = np.array([[40.0, 0, 16], [0, 40, 12], [0, 0, 1]])
+    Q = np.zeros((n_views, 3, 4))
+    centre = np.full(3, size / 2)
+    for view in range(n_views):
+        a = 0.5 * view
+        R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+        C = centre - 2 * size * R[2]
+        Q[view] = K @ np.hstack([R, -(R @ C)[:, None]])
+    return Q
+
+
+def test_kernel_matches_the_reference(backend_device):
+    backend, device = backend_device
+    rng = np.random.default_rng(3)
+    Q = look_at_projections(3, 20)
+    depth = 40.0 + rng.normal(0, 2, (3, 24, 32))  # the band crosses the grid: updates of both signs and clamps
+    depth[:, :3] = np.nan  # rows with no depth
+    weights = rng.uniform(0, 1, (3, 24, 32))
+    weights[:, :, :2] = 0  # columns with no evidence
+    start = (np.clip(rng.normal(0, 0.5, (20, 20, 20)), -1, 1), rng.uniform(0, 2, (20, 20, 20)))
+    results = {}
+    for name, dev in ((backend, device), ("numpy", "cpu")):
+        results[name] = backends.resolve("tsdf_integrate", name, dev)(*start, Q, depth, weights, 3.0, 2.5)
+    for index, what in enumerate(("tsdf", "weight")):
+        error = np.abs(np.asarray(results[backend][index], np.float64) - results["numpy"][index]).max()
+        print(f"{backend} on {device}, {what}: worst error {error:.2e}")
+        assert error <= TSDF_ATOL
+    tsdf, weight = results["numpy"]
+    assert np.any(weight >= 2.5) and np.any(weight == start[1])  # capped somewhere, untouched elsewhere
+    assert np.any((tsdf > 0) & (tsdf < 1)) and np.any(tsdf < 0) and np.any(tsdf == 1)
+
+
+@pytest.fixture(scope="module")
+def rendered():
+    """A torus (no other test fuses it) from one ring of 24 views, its rendered depth maps as exact stereo
+    (confidence 1, masked), and its visual hull on a 48^3 grid."""
+    from ibmgpu.stereo import DepthMap
+    from ibmgpu.synthetic import Torus, scene_truth, textured_scene
+    from ibmgpu.visual_hull import visual_hull
+
+    scene = textured_scene(
+        Torus(major_radius=0.34, minor_radius=0.13), elevation=35, contrast=1, noise=0, shading=True, frequency=9,
+        seed=2,
+    )  # fmt: skip
+    grid = scene.grid(48, 0.08)
+    maps = []
+    for view, camera in enumerate(scene.cameras):
+        depth = np.where(scene.masks[view], scene.views.depths[view], np.nan).astype(np.float32)
+        planes = np.linspace(np.nanmin(depth), np.nanmax(depth), 64)
+        maps.append(DepthMap(depth, np.zeros_like(depth), np.ones_like(depth), planes, view, camera))
+    hull = visual_hull(scene.cameras, scene.masks, grid)
+    return scene, grid, maps, hull, scene_truth(scene, grid)
+
+
+def test_exact_depth_maps_give_the_true_surface(rendered):
+    """Without a hull the mesh is the measured surface only: within a fraction of a voxel of the truth (seen 0.13
+    voxels at the 90th percentile; the hull's voxel measure is ~1), covering most of what the views see."""
+    from ibmgpu.synthetic import point_accuracy_completeness
+    from ibmgpu.tsdf import fuse_tsdf
+
+    scene, grid, maps, _, (truth, seen) = rendered
+    lines = []
+    result = fuse_tsdf(maps, grid, log=lines.append)
+    mesh = result.to_mesh()
+    error = np.abs(scene.solid.sdf(np.asarray(mesh.vertices))) / grid.voxel_size
+    accuracy, completeness = point_accuracy_completeness(np.asarray(mesh.vertices), grid, truth, seen=seen)
+    print(lines, f"p90 |sdf| {np.quantile(error, 0.9):.3f} voxels, completeness {completeness:.3f}")
+    assert np.quantile(error, 0.9) <= 0.3
+    assert completeness >= 0.85
+    assert lines[0].startswith("tsdf: truncation") and result.choices["truncation_voxels"] == pytest.approx(3.0)
+
+
+def test_the_hull_closes_what_no_view_measured(rendered, tmp_path):
+    from ibmgpu.grid import Volume
+    from ibmgpu.tsdf import fuse_tsdf, load_choices
+
+    scene, grid, maps, hull, _ = rendered
+    result = fuse_tsdf(maps, grid, hull=hull)
+    mesh = result.to_mesh()
+    assert mesh.is_watertight
+    # the measured voxels keep what the views measured; the rest take the hull's side
+    assert np.all(result.tsdf[~result.measured & hull.occupancy] == -1)
+    assert np.all(result.tsdf[~result.measured & ~hull.occupancy] == 1)
+    path = tmp_path / "tsdf.npz"
+    result.volume.save(path)
+    assert load_choices(path) == pytest.approx(result.choices)
+    assert np.array_equal(Volume.load(path).occupancy, result.tsdf < 0)
+
+
+def test_a_given_truncation_wins_and_bad_input_is_refused(rendered):
+    from ibmgpu.grid import Volume, VoxelGrid
+    from ibmgpu.tsdf import TSDFOptions, fuse_tsdf
+
+    _, grid, maps, hull, _ = rendered
+    result = fuse_tsdf(maps[:2], grid, TSDFOptions(truncation=5 * grid.voxel_size, min_weight=0.1))
+    assert result.choices["truncation_source"] == "given" and result.choices["min_weight"] == 0.1
+    with pytest.raises(InputError, match="at least one depth map"):
+        fuse_tsdf([], grid)
+    with pytest.raises(InputError, match="DepthMap"):
+        fuse_tsdf([np.zeros((4, 4))], grid)
+    with pytest.raises(InputError, match="truncation"):
+        fuse_tsdf(maps, grid, TSDFOptions(truncation=-1.0))
+    with pytest.raises(InputError, match="fusion's grid"):
+        fuse_tsdf(maps, grid, hull=Volume(VoxelGrid(grid.origin, 2 * grid.voxel_size, grid.shape), hull.occupancy))
