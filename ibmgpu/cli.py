@@ -318,6 +318,8 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     print(f"{len(run.maps)} depth map(s), {args.n_planes} planes, {args.cost} w{args.window}{sgm}, {run.seconds:.2f} s")
     if run.fused is not None:
         points, colours, reprojection = run.fused
+        for note in run.fused.notes:  # the tolerance and min_confidence chosen from the maps, and why
+            print(note)
         save_points(points, out, colours)
         print(f"wrote {out} ({len(points)} fused points, median reprojection {reprojection:.3f} px)")
         return 0
@@ -730,8 +732,10 @@ def build_parser() -> argparse.ArgumentParser:
          2, ("P1", "P2")),
         ("--fuse", bool, False, "every view as reference, fused into coloured points"),
         ("--min-agree", positive, fusion["min_agree"], "fusion: other depth maps that must agree"),
-        ("--tolerance", _finite, fusion["tolerance"], "fusion: relative depth agreement"),
-        ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths"),
+        ("--tolerance", _finite, fusion["tolerance"], "fusion: relative depth agreement (default: the maps' "
+         "depth resolution, printed)"),
+        ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths (default: "
+         "from the maps' confidences, printed)"),
         ("--out", str, None, "depth.pfm | depth.png (colour map) | points.ply"),
     )  # fmt: skip
 

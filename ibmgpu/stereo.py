@@ -288,13 +288,15 @@ class FusionOptions:
 
     Attributes:
         min_agree: other depth maps that must see the point at the depth they measured.
-        tolerance: relative depth agreement (0.002 = 0.2 % of the depth).
-        min_confidence: drop depths of lower confidence (0..1) before fusing.
+        tolerance: relative depth agreement (0.002 = 0.2 % of the depth). Default None: the depth maps' own depth
+            resolution (:func:`choose_tolerance`).
+        min_confidence: drop depths of lower confidence (0..1) before fusing. Default None: from the maps'
+            confidences (:func:`choose_min_confidence`).
     """
 
     min_agree: int = 2
-    tolerance: float = 0.002
-    min_confidence: float = 0.2
+    tolerance: float | None = None
+    min_confidence: float | None = None
 
     def validate(self, n_maps: int) -> None:
         """Raise InputError for a bad field, or for too few depth maps (``n_maps``) for ``min_agree``."""
@@ -308,8 +310,97 @@ class FusionOptions:
                 f"(each has {n_maps - 1} other{'s' if n_maps > 2 else ''}): pass min_agree at most {n_maps - 1} "
                 f"or fuse more views"
             )
-        check_number(self.tolerance, "tolerance (a relative depth)", above=0, below=1)
-        check_number(self.min_confidence, "min_confidence", at_least=0, at_most=1)
+        if self.tolerance is not None:
+            check_number(self.tolerance, "tolerance (a relative depth)", above=0, below=1)
+        if self.min_confidence is not None:
+            check_number(self.min_confidence, "min_confidence", at_least=0, at_most=1)
+
+
+MIN_CONFIDENCE_SAMPLES = 100  # confidences the min_confidence rule needs (fewer: no confidence filter)
+
+
+def choose_tolerance(depth_maps: Sequence[DepthMap]) -> tuple[float, str]:
+    """The relative depth agreement fusion asks for, from the depth maps' own depth resolution, and the evidence.
+
+    A map's depth at a pixel is known to about one plane spacing (the sweep's planes; the sub-plane parabola
+    refines it, but only as well as the costs allow), and the agreement test reads another map's depth at the
+    *nearest* pixel to where the point projects, which can be half a pixel off: on a surface slanted to that view
+    the depth there differs by half the map's depth change per pixel. The tolerance is the sum of the two, as
+    relative depths, each the median over every valid pixel of every map: the plane spacing at the pixel's depth
+    ``|d(1/z)| z`` and half the depth gradient ``|grad z| / 2z``. It needs no scene scale: on the Middlebury dino
+    ring (640x480, 128 planes over the silhouettes' box) it gives 0.0019, where the hand-tuned default was 0.002;
+    on 128x96 synthetic renders it gives 0.007-0.009, where 0.002 is finer than one plane step (0.003-0.006)
+    and kept almost no point (issue 15).
+    """
+    spacing, footprint = [], []
+    for depth_map in depth_maps:
+        depth = np.asarray(depth_map.depth, np.float64)
+        valid = np.isfinite(depth)
+        z = depth[valid]
+        inverse = 1.0 / np.sort(np.asarray(depth_map.depths, np.float64))[::-1]  # increasing
+        if len(z) == 0 or len(inverse) < 2:
+            continue
+        steps = np.diff(inverse)
+        middles = (inverse[:-1] + inverse[1:]) / 2
+        spacing.append(np.interp(1.0 / z, middles, steps) * z)
+        with np.errstate(invalid="ignore"):
+            rows, cols = (
+                np.gradient(depth, axis=axis) if depth.shape[axis] > 1 else np.zeros_like(depth) for axis in (0, 1)
+            )
+            slope = np.hypot(rows, cols)[valid] / (2 * z)
+        footprint.append(slope[np.isfinite(slope)])
+    plane = float(np.median(np.concatenate(spacing)))
+    pixel = float(np.median(np.concatenate(footprint))) if sum(map(len, footprint)) else 0.0
+    tolerance = float(np.clip(plane + pixel, 1e-6, 0.5))
+    return tolerance, (
+        f"the depth maps' resolution: median plane spacing {plane:.4f} + half a pixel's depth change {pixel:.4f} "
+        f"(relative depths over {sum(map(len, spacing))} pixels of {len(depth_maps)} maps)"
+    )
+
+
+def choose_min_confidence(depth_maps: Sequence[DepthMap]) -> tuple[float, str]:
+    """The confidence below which a depth is dropped before fusion, from the maps' confidences, and the evidence.
+
+    Confidence (``1 - best / second``) is a mixture: ambiguous matches (flat cost curves: untextured or repeated
+    texture, windows across an occluding contour) near 0, distinct ones higher. Otsu's split
+    (:func:`ibmgpu.photo.otsu_split`) separates the two classes of every valid pixel's confidence; the bound is
+    the *lower* edge of the ambiguous class, its mean less one standard deviation (at least 0), so only its
+    flattest matches go. The filter is lenient because fusion tests every depth again: a wrong depth rarely
+    agrees with two other maps, while a right depth dropped here is lost. On the synthetic scenes of issue 15
+    the confidence of a right depth (within 1 %) was no higher than that of a wrong one, and the old fixed 0.2
+    dropped 98-100 % of the depths. With fewer than :data:`MIN_CONFIDENCE_SAMPLES` valid pixels, or a single
+    confidence value, nothing is dropped (0).
+    """
+    values = np.concatenate([np.asarray(m.confidence)[np.isfinite(m.depth)] for m in depth_maps]).astype(np.float64)
+    values = values[np.isfinite(values)]
+    if len(values) < MIN_CONFIDENCE_SAMPLES or np.ptp(values) == 0:
+        return 0.0, f"none: {len(values)} confidences, the rule needs {MIN_CONFIDENCE_SAMPLES} that differ"
+    from .photo import otsu_split
+
+    split = otsu_split(values)
+    low = values[values < split]
+    if len(low) == 0:
+        return 0.0, f"none: no confidence below the Otsu split {split:.3f} of {len(values)} confidences"
+    bound = float(np.clip(low.mean() - low.std(), 0.0, split))
+    dropped = float(np.mean(values < bound))
+    return bound, (
+        f"the confidences of {len(values)} depths: Otsu split {split:.3f}, the ambiguous class ({len(low)} depths, "
+        f"{len(low) / len(values):.0%}) mean {low.mean():.3f} - sd {low.std():.3f}; drops {dropped:.0%}"
+    )
+
+
+class FusedPoints(tuple):
+    """What :func:`fuse_depth_maps` returns: the 3-tuple ``(points, colours, reprojection)``, plus ``choices``
+    (dict: ``tolerance``, ``min_confidence``, ``min_agree`` used, and ``chosen``: which came from the data) and
+    ``notes`` (one line per automatic choice with its evidence), so a run can be repeated with explicit options."""
+
+    choices: dict
+    notes: list[str]
+
+    def __new__(cls, points, colours, reprojection, choices: dict, notes: list[str]):
+        fused = super().__new__(cls, (points, colours, reprojection))
+        fused.choices, fused.notes = choices, notes
+        return fused
 
 
 PLANES_PER_PIXEL = 16  # planes 1/16 px apart along the epipolar lines: finer than any window match can resolve
@@ -550,25 +641,41 @@ def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.
     return (focal * baseline / result.depth).astype(np.float32)
 
 
-def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, **options):
+def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, **options) -> FusedPoints:
     """Fuse several reference views' depth maps into one coloured point cloud (geometric consistency).
 
     A point of one map (with confidence at least ``min_confidence``) is kept when at least ``min_agree`` other maps
-    see it at a depth within ``tolerance`` (relative) of their own depth at the pixel it projects to.
+    see it at a depth within ``tolerance`` (relative) of their own depth at the pixel it projects to. A
+    ``tolerance`` or ``min_confidence`` not given is chosen from the maps (:func:`choose_tolerance`,
+    :func:`choose_min_confidence`); an explicit value always wins.
 
     Args:
         depth_maps: maps of different reference views. images: all scene images (indexed by ``DepthMap.ref``).
+        log: called with one line per automatic choice (its value and evidence); None: silent.
         options: fields of :class:`FusionOptions` (``min_agree``, ``tolerance``, ``min_confidence``).
 
     Returns:
-        points (N, 3) float64, colours (N, 3) uint8, and the median reprojection distance (pixels): each kept point
-        is moved to the depth an agreeing map gives at its projection there and projected back into its own view.
+        :class:`FusedPoints`: points (N, 3) float64, colours (N, 3) uint8, and the median reprojection distance
+        (pixels): each kept point is moved to the depth an agreeing map gives at its projection there and
+        projected back into its own view; with ``.choices`` and ``.notes``.
     """
     depth_maps = _check_depth_maps(depth_maps)
     fusion = make_options(FusionOptions, options, "fuse_depth_maps")
     fusion.validate(len(depth_maps))
     _check_fusion_images(images, depth_maps)
     min_agree, tolerance, min_confidence = fusion.min_agree, fusion.tolerance, fusion.min_confidence
+    notes, chosen = [], []
+    if tolerance is None:
+        tolerance, evidence = choose_tolerance(depth_maps)
+        notes.append(f"fusion tolerance {tolerance:.4g} (relative depth; chosen from {evidence})")
+        chosen.append("tolerance")
+    if min_confidence is None:
+        min_confidence, evidence = choose_min_confidence(depth_maps)
+        notes.append(f"fusion min_confidence {min_confidence:.3g} (chosen from {evidence})")
+        chosen.append("min_confidence")
+    for note in notes:
+        if log is not None:
+            log(note)
     kept_points, kept_colours, reprojection = [], [], []
     if min_confidence > 0:
         depth_maps = [_confident(m, min_confidence) for m in depth_maps]
@@ -600,9 +707,14 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, **options):
         kept_colours.append(colours[keep])
         reprojection.append(np.nanmedian(distances[keep], axis=1) if keep.any() else np.zeros(0))
     if not kept_points or sum(len(p) for p in kept_points) == 0:
-        raise InputError("no point is consistent across the depth maps: check the depth range and the views")
+        raise InputError(
+            f"no point is consistent across the depth maps (tolerance {tolerance:.4g}, min_confidence "
+            f"{min_confidence:.3g}, min_agree {min_agree}): check the depth range and the views"
+        )
     distances = np.concatenate(reprojection)
-    return np.concatenate(kept_points), np.concatenate(kept_colours), float(np.median(distances))
+    choices = {"tolerance": tolerance, "min_confidence": min_confidence, "min_agree": int(min_agree), "chosen": chosen}
+    points, colours = np.concatenate(kept_points), np.concatenate(kept_colours)
+    return FusedPoints(points, colours, float(np.median(distances)), choices, notes)
 
 
 def _check_depth_maps(depth_maps) -> list[DepthMap]:
