@@ -10,7 +10,9 @@ its default options (the data-driven thresholds, band and balloon of issue 15); 
 so. Voxel colouring runs only where a plane separates the cameras from the volume (its layer order); stereo is a
 plane sweep of every view against its two nearest (the ``stereo --fuse`` defaults), depth range from the grid's
 box, fused by :func:`ibmgpu.fuse_depth_maps`. Each method is warmed up once on a small grid first (kernel compiles
-are not counted). Usage: ``python perf/bench_accuracy.py [--device cpu|cuda] [--quick]`` (``--quick``: 32^3).
+are not counted). Usage: ``python perf/bench_accuracy.py [--device cpu|cuda] [--quick] [--methods M,...]``
+(``--quick``: 32^3; ``--methods``: only these rows, e.g. ``"stereo fusion"``, printed, not written over the full
+table; the hull always runs, as the baseline).
 """
 
 from __future__ import annotations
@@ -164,19 +166,19 @@ def layer_order(scene: SyntheticScene, grid: VoxelGrid) -> str | None:
     return None
 
 
-def warm_up(backend: str, device: str) -> None:
+def warm_up(backend: str, device: str, methods: tuple[str, ...] = METHODS) -> None:
     """One call of every method on a 16^3 grid of the sphere: kernel compiles are not timed below."""
     scene = SCENES[0].build()
     grid = boxed(scene, 16)
     hull = ibmgpu.visual_hull(scene.cameras, scene.masks, grid, backend=backend, device=device)
-    for method in METHODS:
+    for method in methods:
         try:
             reconstruct(method, scene, grid, hull, backend, device)
         except InputError:
             pass
 
 
-def run(resolution: int, backend: str, device: str) -> list[harness.Timing]:
+def run(resolution: int, backend: str, device: str, methods: tuple[str, ...] = METHODS) -> list[harness.Timing]:
     timings = []
     for spec in SCENES:
         scene = spec.build()
@@ -188,7 +190,7 @@ def run(resolution: int, backend: str, device: str) -> list[harness.Timing]:
         hull_accuracy = None
         no_layers = layer_order(scene, grid)
         case = f"{spec.name} {resolution} ({'x'.join(map(str, grid.shape))})"
-        for method in METHODS:
+        for method in methods:
             extra = {"scene": spec.name, "kind": spec.kind, "method": method, "views": len(scene.cameras)}
             if method == "colouring" and no_layers:
                 extra["skipped"] = f"no layer order ({no_layers})"
@@ -268,10 +270,19 @@ def accuracy_table(timings: list[harness.Timing]) -> str:
 def main(argv=None) -> int:
     parser = harness.benchmark_arguments(__doc__)
     parser.add_argument("--backend", default="auto", help="auto, numpy, warp or taichi (every method)")
+    parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated rows to run (the hull always)")
     args = parser.parse_args(argv)
+    methods = tuple(name.strip() for name in args.methods.split(","))
+    unknown = [name for name in methods if name not in METHODS]
+    if unknown:
+        parser.error(f"unknown method {unknown[0]!r}; choose from {', '.join(METHODS)}")
+    methods = ("hull", *(name for name in methods if name != "hull"))
     resolution = harness.by_machine(args, quick=32, gpu=64, cpu=64)
-    warm_up(args.backend, args.device)
-    timings = run(resolution, args.backend, args.device)
+    warm_up(args.backend, args.device, methods)
+    timings = run(resolution, args.backend, args.device, methods)
+    if set(methods) != set(METHODS):  # a partial run prints its rows; it does not replace the full table
+        print(accuracy_table(timings))
+        return 0
     path = harness.write_results("accuracy", timings, args)
     scenes = "\n".join(f"- **{spec.name}**: {spec.kind}" for spec in SCENES)
     table = accuracy_table(timings)
