@@ -157,3 +157,22 @@ def test_min_confidence_rule_on_a_mixture():
     assert 0.05 - 0.02 - 0.01 <= bound <= 0.05 - 0.02 + 0.01
     same = _flat_map(np.full((50, 100), 2.5), np.full((50, 100), 0.3), plane_depths(2.0, 3.0, 33))
     assert choose_min_confidence([same])[0] == 0.0
+
+
+def test_the_verb_prints_its_choices_and_takes_explicit_ones(tmp_path, capsys):
+    """``ibmgpu stereo --fuse`` prints each chosen value with its evidence; a value given on the command line is
+    used as given and not printed as chosen."""
+    from ibmgpu.cli import main
+
+    scene = textured_scene(
+        CrateredBlock(), elevation=35, contrast=0.7, noise=2.0, shading=True, frequency=10.0, seed=8, n_views=6,
+        width=64, height=48,
+    )  # fmt: skip
+    folder = scene.write(tmp_path / "block")
+    common = ["stereo", str(folder), "--fuse", "--planes", "16", "--window", "5", "--min-agree", "1", "--quiet"]
+    assert main([*common, "--out", str(tmp_path / "a.ply")]) == 0
+    out = capsys.readouterr().out
+    assert "fusion tolerance" in out and "fusion min_confidence" in out and "chosen from" in out
+    assert main([*common, "--tolerance", "0.01", "--out", str(tmp_path / "b.ply")]) == 0
+    out = capsys.readouterr().out
+    assert "fusion tolerance" not in out and "fusion min_confidence" in out and "fused points" in out
