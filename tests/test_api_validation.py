@@ -225,7 +225,7 @@ class TestFusion:
         [
             ({"min_agree": 1, "tolerance": "x"}, r"tolerance \(a relative depth\) must be a number in \(0, 1\)"),
             ({"min_agree": 1, "tolerance": np.nan}, r"tolerance .* must be a finite number in \(0, 1\)"),
-            ({"min_agree": 1, "min_confidence": None}, r"min_confidence must be a number in \[0, 1\]"),
+            ({"min_agree": 1, "min_confidence": -0.1}, r"min_confidence must be in \[0, 1\], got -0.1"),
             ({"min_agree": True}, r"min_agree must be a whole number >= 1, got True"),
             ({"min_agree": 1.0}, r"min_agree must be a whole number"),
             ({"min_agree": 1, "min_agreee": 1}, r"fuse_depth_maps has no option 'min_agreee'"),
