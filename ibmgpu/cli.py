@@ -284,12 +284,14 @@ def cmd_photo(args: argparse.Namespace) -> int:
 
 def cmd_stereo(args: argparse.Namespace) -> int:
     """Plane sweep for one reference view (depth map or its points), or fused points over all views."""
-    from .mesh import save_points
+    from .mesh import save_mesh, save_points
     from .pipelines import scene_stereo
     from .render import save_png
     from .stereo import FusionOptions, PlaneSweepOptions, colour_depth, write_pfm
+    from .tsdf import TSDFOptions
 
-    out = check_output(args.out, (".ply",) if args.fuse else (".pfm", ".png", ".ply"))
+    suffixes = {None: (".pfm", ".png", ".ply"), "points": (".ply",), "tsdf": VOLUME_SUFFIXES}[args.fuse]
+    out = check_output(args.out, suffixes)
     scene = load(args)
     check_outputs({"--out": out}, run_inputs(args, scene))
     views = parse_views(args.views, len(scene))
@@ -301,7 +303,8 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     ref = 0 if args.ref is None else args.ref
     if not 0 <= ref < n_used:
         raise InputError(f"--ref {ref} does not exist: {of} views 0..{n_used - 1} (indices into the views used)")
-    fuse = options_from(args, FusionOptions) if args.fuse else None
+    fuse = options_from(args, FusionOptions) if args.fuse == "points" else None
+    tsdf = TSDFOptions(truncation=args.truncation) if args.fuse == "tsdf" else None
     run = scene_stereo(
         scene,
         refs=None if args.fuse else [ref],
@@ -311,6 +314,8 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         bbox=args.bbox,
         depth_range=None if args.depth_range is None else tuple(args.depth_range),
         fuse=fuse,
+        tsdf=tsdf,
+        resolution=args.resolution,
         execution=execution(args),
         **options_from(args, PlaneSweepOptions),
     )
@@ -322,6 +327,17 @@ def cmd_stereo(args: argparse.Namespace) -> int:
             print(note)
         save_points(points, out, colours)
         print(f"wrote {out} ({len(points)} fused points, median reprojection {reprojection:.3f} px)")
+        return 0
+    if run.tsdf is not None:  # its choices were logged as they were made
+        if out.suffix.lower() == ".npz":
+            run.tsdf.volume.save(out)
+            print(f"wrote {out} ({run.tsdf.volume.n_occupied} voxels inside, the choices kept)")
+            return 0
+        mesh = run.tsdf.to_mesh()
+        if len(mesh.faces) == 0:
+            raise InputError("the TSDF has no surface: no depth map measured the box (check the views and --bbox)")
+        save_mesh(mesh, out)
+        print(f"wrote {out} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight})")
         return 0
     depth_map = run.maps[0]
     if out.suffix.lower() == ".pfm":
@@ -730,13 +746,21 @@ def build_parser() -> argparse.ArgumentParser:
         ("--sgm=smoothness", _finite, None, "semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 "
          "for sncc)",
          2, ("P1", "P2")),
-        ("--fuse", bool, False, "every view as reference, fused into coloured points"),
         ("--min-agree", positive, fusion["min_agree"], "fusion: other depth maps that must agree"),
         ("--tolerance", _finite, fusion["tolerance"], "fusion: relative depth agreement (default: the maps' "
          "depth resolution, printed)"),
         ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths (default: "
          "from the maps' confidences, printed)"),
-        ("--out", str, None, "depth.pfm | depth.png (colour map) | points.ply"),
+        ("--resolution", positive, 128, "--fuse tsdf: voxels along the longest side of the box"),
+        ("--truncation", _finite, None, "--fuse tsdf: the band's half-width, world units (default: the larger of 3 "
+         "voxels and 3 plane steps, printed)"),
+        ("--out", str, None, "depth.pfm | depth.png (colour map) | points.ply; with --fuse tsdf a mesh (.ply, .obj, "
+         ".glb) or the grid (.npz)"),
+    )  # fmt: skip
+    sub.add_argument(
+        "--fuse", nargs="?", const="points", choices=("points", "tsdf"), default=None,
+        help="every view as reference, fused into coloured points (--fuse, --fuse points) or a TSDF whose zero level "
+        "is the mesh (--fuse tsdf; closed by the silhouettes' hull when there are silhouettes)",
     )  # fmt: skip
 
     sub = verb("graphcut", "volumetric graph cut between the hull and an inner surface", cmd_graphcut)

@@ -321,6 +321,7 @@ class StereoRun:
         scene: the views used (indices below are into it). maps: :class:`ibmgpu.stereo.DepthMap` per reference.
         images: the views (decoded, or the lazy sequence for one reference). seconds: sweep time.
         fused: (points (N, 3), colours (N, 3) uint8, median reprojection px) or None.
+        tsdf: the maps fused into a truncated signed distance (:class:`ibmgpu.tsdf.TSDFResult`) or None.
     """
 
     scene: Scene
@@ -328,6 +329,7 @@ class StereoRun:
     images: list[np.ndarray]
     seconds: float
     fused: tuple | None = None
+    tsdf: object | None = None
 
 
 def scene_stereo(
@@ -340,10 +342,12 @@ def scene_stereo(
     bbox: Sequence[float] | None = None,
     depth_range: tuple[float, float] | None = None,
     fuse: dict | None = None,
+    tsdf=None,
+    resolution: int = 128,
     execution: Execution = DEFAULT_EXECUTION,
     **sweep_options,
 ) -> StereoRun:
-    """Views -> (silhouettes) -> depth range -> a plane sweep per reference -> (fusion).
+    """Views -> (silhouettes) -> depth range -> a plane sweep per reference -> (fusion into points or a TSDF).
 
     Args:
         refs: reference views (indices into the views kept by ``views``; default: every view when fusing, else 0).
@@ -351,7 +355,9 @@ def scene_stereo(
         silhouettes: mask the references and bound the depth range by the silhouettes' box (None: no masks unless
             the scene has them).
         depth_range: (near, far) for every reference; default: the box's depths in each reference.
-        fuse: fields of :class:`ibmgpu.stereo.FusionOptions` to fuse the maps (None: no fusion).
+        fuse: fields of :class:`ibmgpu.stereo.FusionOptions` to fuse the maps into points (None: no fusion).
+        tsdf: a :class:`ibmgpu.tsdf.TSDFOptions` to fuse the maps into a TSDF (None: none) on a grid of
+            ``resolution`` voxels along the box's longest side; with silhouettes, their visual hull closes it.
         sweep_options: fields of :class:`ibmgpu.stereo.PlaneSweepOptions`.
     """
     from .stereo import FusionOptions, PlaneSweepOptions, depth_range_of_box, fuse_depth_maps, plane_sweep
@@ -366,11 +372,12 @@ def scene_stereo(
     masks = None
     if silhouettes is not None or scene.masks is not None:
         masks = scene_silhouettes(scene, silhouettes or SilhouetteOptions(), progress=progress, log=log)[0]
-    refs = list(range(len(scene))) if refs is None and fuse is not None else [0] if refs is None else list(refs)
+    fusing = fuse is not None or tsdf is not None
+    refs = list(range(len(scene))) if refs is None and fusing else [0] if refs is None else list(refs)
     for index in [*refs, *(sources or [])]:
         if not 0 <= index < len(scene):
             raise InputError(f"view {index} does not exist: the views used are 0..{len(scene) - 1}")
-    if sources and fuse is None and refs[0] in sources:
+    if sources and not fusing and refs[0] in sources:
         raise InputError(
             f"the sources {list(sources)} include the reference view {refs[0]}: a view is not its own source"
         )
@@ -388,13 +395,19 @@ def scene_stereo(
         + (f" ({partners[refs[0]]})" if len(refs) == 1 else "")
     )
     box = None
-    if depth_range is None:
+    if depth_range is None or tsdf is not None:
         if masks is None and bbox is None:
-            raise InputError("give a depth range (near, far), a box, or silhouettes to bound the scene")
+            raise InputError(
+                "give a box or silhouettes to bound the TSDF's grid"
+                if tsdf is not None
+                else "give a depth range (near, far), a box, or silhouettes to bound the scene"
+            )
         box = reconstruction_box(scene.cameras, masks, bbox, log=log)
         log(
-            f"depth range: from the box {np.round(box[0], 5).tolist()} - {np.round(box[1], 5).tolist()} "
-            f"({'--bbox' if bbox is not None else 'around the silhouettes'}), per reference"
+            ("depth range: from the box " if depth_range is None else "box ")
+            + f"{np.round(box[0], 5).tolist()} - {np.round(box[1], 5).tolist()} "
+            f"({'--bbox' if bbox is not None else 'around the silhouettes'})"
+            + (", per reference" if depth_range is None else "")
         )
     # one reference decodes only its views (the lazy sequence); several decode every view once
     images = scene.images if len(refs) == 1 else [scene.images[v] for v in range(len(scene))]
@@ -402,7 +415,7 @@ def scene_stereo(
     started = time.perf_counter()
     sweeps = bar(progress and len(refs) > 1, "plane sweeps", "view", len(refs))
     for ref in refs:
-        near_far = depth_range if box is None else depth_range_of_box(scene.cameras[ref], *box)
+        near_far = depth_range if depth_range is not None else depth_range_of_box(scene.cameras[ref], *box)
         maps.append(
             plane_sweep(
                 scene.cameras,
@@ -423,6 +436,15 @@ def scene_stereo(
     run = StereoRun(scene, maps, images, time.perf_counter() - started)
     if fuse is not None:
         run.fused = fuse_depth_maps(maps, images, **fuse)
+    if tsdf is not None:
+        from .tsdf import fuse_tsdf
+        from .visual_hull import visual_hull
+
+        grid = VoxelGrid.from_bbox(*box, resolution)
+        hull = None if masks is None else visual_hull(scene.cameras, masks, grid, backend=backend, device=device)
+        closed = "the silhouettes' hull closes it" if hull is not None else "no silhouettes: an open surface"
+        log(f"tsdf: grid {grid.shape} on the box; {closed}")
+        run.tsdf = fuse_tsdf(maps, grid, tsdf, hull=hull, backend=backend, device=device, log=log)
     return run
 
 

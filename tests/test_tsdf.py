@@ -118,3 +118,33 @@ def test_a_given_truncation_wins_and_bad_input_is_refused(rendered):
         fuse_tsdf(maps, grid, TSDFOptions(truncation=-1.0))
     with pytest.raises(InputError, match="fusion's grid"):
         fuse_tsdf(maps, grid, hull=Volume(VoxelGrid(grid.origin, 2 * grid.voxel_size, grid.shape), hull.occupancy))
+
+
+def test_stereo_fuse_tsdf_writes_a_closed_mesh_nearer_the_truth_than_the_hull(tmp_path, capsys):
+    """``ibmgpu stereo --fuse tsdf`` on the dented box (finely textured, masks given): the mesh is closed by the
+    hull, and its median distance to the true surface is below the hull mesh's (seen at 32^3: 0.64 against 1.09
+    voxels; the 90th percentiles are the unseen bottom's, where both are the hull)."""
+    import trimesh
+
+    from ibmgpu.cli import main
+    from ibmgpu.synthetic import make_scene
+    from ibmgpu.tsdf import load_choices
+
+    scene = make_scene("dented_box", 12, width=120, height=90, texture_frequency=30.0)
+    folder = scene.write(tmp_path / "scene")
+    common = [str(folder), "--resolution", "32", "--quiet"]
+    assert main(["stereo", *common, "--fuse", "tsdf", "--planes", "64", "--out", str(tmp_path / "tsdf.ply")]) == 0
+    printed = capsys.readouterr().out
+    assert "tsdf: truncation" in printed and "the silhouettes' hull closes it" in printed
+    assert main(["hull", *common, "--out", str(tmp_path / "hull.ply")]) == 0
+    voxel = scene.grid(32).voxel_size
+    medians = {}
+    for name in ("tsdf", "hull"):
+        mesh = trimesh.load(tmp_path / f"{name}.ply")
+        assert mesh.is_watertight
+        medians[name] = float(np.median(np.abs(scene.solid.sdf(np.asarray(mesh.vertices))))) / voxel
+    print(f"median distance to the truth (voxels): {medians}")
+    assert medians["tsdf"] < medians["hull"]
+    grid_file = tmp_path / "tsdf.npz"
+    assert main(["stereo", *common, "--fuse", "tsdf", "--planes", "64", "--out", str(grid_file)]) == 0
+    assert load_choices(grid_file)["truncation_source"].startswith("the larger of")
