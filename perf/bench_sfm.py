@@ -8,8 +8,9 @@
 - ``sfm``: the whole pipeline, ``ibmgpu.sfm`` on the real datasets of ``../shared/data`` (templeSparseRing,
   dinoSparseRing, oxford_dinosaur; ``--quick``: the temple only) against pycolmap (COLMAP's SIFT extraction,
   exhaustive matching and incremental mapping, all defaults; the optional ``peers`` extra), each run once end to
-  end in a fresh process; registered images, points, mean reprojection error and the registered cameras' errors
-  against the given calibration (``align_cameras``).
+  end in a fresh process; wall and CPU seconds (``time.process_time`` of that process, all its threads: steadier
+  than wall time where other work shares the machine), registered images, points, mean reprojection error and the
+  registered cameras' errors against the given calibration (``align_cameras``).
 
 Usage: ``python perf/bench_sfm.py [--device cpu|cuda] [--quick] [--only matching,bundle,sfm]
 [--datasets templeSparseRing,...] [--sfm-timeout 900]``.
@@ -176,9 +177,9 @@ def _sfm_ours(paths: list[str], device: str) -> dict:
     from ibmgpu.pipelines import Execution
 
     lines: list[str] = []
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     result = ibmgpu.sfm(paths, execution=Execution(backend="auto", device=device, log=lines.append))
-    seconds = time.perf_counter() - start
+    seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
     per_image = np.bincount(result.observations.image, minlength=len(paths))
     seen = per_image > 0
     mean_error = float(np.sum(result.reprojection_error[seen] * per_image[seen]) / max(per_image.sum(), 1))
@@ -189,6 +190,7 @@ def _sfm_ours(paths: list[str], device: str) -> dict:
         "observations": len(result.observations),
         "reprojection_error_px": mean_error,
         "extra": {
+            "cpu_s": cpu,
             "focal_source": result.focal_source,
             "unregistered": dict(result.unregistered),
             "log": lines[:LOG_LINES],
@@ -211,13 +213,13 @@ def _sfm_pycolmap(paths: list[str]) -> dict:
         output.mkdir()
         for path in paths:
             os.symlink(Path(path).resolve(), images / Path(path).name)
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         pycolmap.extract_features(database, images)
         extracted = time.perf_counter()
         pycolmap.match_exhaustive(database)
         matched = time.perf_counter()
         models = pycolmap.incremental_mapping(database, images, output)
-        seconds = time.perf_counter() - start
+        seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
         stages = {"extract_s": extracted - start, "match_s": matched - extracted, "map_s": start + seconds - matched}
         if not models:
             raise RuntimeError("pycolmap.incremental_mapping made no model")
@@ -240,6 +242,7 @@ def _sfm_pycolmap(paths: list[str]) -> dict:
             "observations": int(model.compute_num_observations()),
             "reprojection_error_px": float(model.compute_mean_reprojection_error()),
             "extra": {
+                "cpu_s": cpu,
                 "pycolmap": pycolmap.__version__,
                 "models": len(models),
                 "model_sizes": sizes,
@@ -319,9 +322,9 @@ def _cell(figures: dict, key: str, form: str) -> str:
 def sfm_table(timings: list[harness.Timing]) -> str:
     """The accuracy table of the sfm rows (markdown)."""
     rows = [
-        "| dataset | implementation | registered | points | reproj. (px) | time (s) | rot. median / max (deg) | "
-        "centre median (% radius) | focal median (%) | note |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| dataset | implementation | registered | points | reproj. (px) | time (s) | CPU (s) | "
+        "rot. median / max (deg) | centre median (% radius) | focal median (%) | note |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for t in timings:
         e = t.extra
@@ -332,7 +335,8 @@ def sfm_table(timings: list[harness.Timing]) -> str:
             note = (note + "; " if note else "") + f"{e['models']} model(s) {e['model_sizes']}, the largest used"
         rows.append(
             f"| {e['dataset']} | {t.implementation} | {registered} | {_cell(e, 'points', 'd')} | "
-            f"{_cell(e, 'reprojection_error_px', '.3f')} | {t.median_s:.1f} | {rotation} | "
+            f"{_cell(e, 'reprojection_error_px', '.3f')} | {t.median_s:.1f} | {_cell(e, 'cpu_s', '.1f')} | "
+            f"{rotation} | "
             f"{_cell(e, 'median_center_error_pct', '.2f')} | {_cell(e, 'median_focal_error_pct', '.2f')} | "
             f"{note.replace('|', '/').splitlines()[0] if note else ''} |"
         )

@@ -8,6 +8,7 @@ import pytest
 
 import ibmgpu
 from ibmgpu.errors import InputError
+from ibmgpu.pipelines import Execution
 from ibmgpu.structure_from_motion.alignment import align_cameras
 from ibmgpu.structure_from_motion.pipeline import reconstruct_from_matches
 from ibmgpu.synthetic import ring_cameras
@@ -15,11 +16,11 @@ from ibmgpu.synthetic import ring_cameras
 WIDTH, HEIGHT, FOCAL = 640, 480, 800.0
 
 
-def synthetic_matches(rng, *, n_views=12, n_points=800, noise=0.0, outliers=0.0, distractors=200, reach=3):
-    """Ring cameras around random points in the unit ball; each image's keypoints are the projections of the points
-    it sees (+ Gaussian ``noise`` px) and ``distractors`` random ones, shuffled; pairs up to ``reach`` apart on the
-    ring get the true correspondences plus ``outliers`` (share of the result) random ones."""
-    cameras = ring_cameras(n_views, radius=4.0, width=WIDTH, height=HEIGHT, focal=FOCAL, elevation_deg=20.0)
+def synthetic_matches(rng, *, n_views=12, n_points=800, noise=0.0, outliers=0.0, distractors=200, reach=3, focal=FOCAL):
+    """Ring cameras (``focal`` px) around random points in the unit ball; each image's keypoints are the projections
+    of the points it sees (+ Gaussian ``noise`` px) and ``distractors`` random ones, shuffled; pairs up to ``reach``
+    apart on the ring get the true correspondences plus ``outliers`` (share of the result) random ones."""
+    cameras = ring_cameras(n_views, radius=4.0, width=WIDTH, height=HEIGHT, focal=focal, elevation_deg=20.0)
     points = rng.normal(size=(n_points, 3))
     points *= (rng.uniform(size=(n_points, 1)) ** (1 / 3)) / np.linalg.norm(points, axis=1, keepdims=True)
     keypoints, index = [], []
@@ -66,6 +67,22 @@ def test_the_focal_length_is_found_from_the_prior(rng):
     alignment = align_cameras(result.cameras, cameras)
     assert alignment.median_focal_error < 1e-4
     assert alignment.max_center_error < 1e-4
+
+
+def test_a_pass_from_a_focal_prior_far_off_stops_once_its_focal_settles(rng):
+    """A 1600 px lens against the 768 px prior: the first pass stops part way (its focal refined and settled), the
+    next, from that focal, is the one complete pass, and it finds the cameras up to the 0.5 px noise."""
+    cameras, _, keypoints, matches = synthetic_matches(rng, n_views=16, noise=0.5, focal=1600.0)
+    lines: list[str] = []
+    result = reconstruct_from_matches(
+        keypoints, matches, [(WIDTH, HEIGHT)] * len(cameras), execution=Execution(log=lines.append)
+    )
+    passes = [line for line in lines if line.startswith("pass ")]
+    assert len(passes) == 2 and "stopped at" in passes[0] and "16 images registered" in passes[1], passes
+    alignment = align_cameras(result.cameras, cameras)
+    assert alignment.median_focal_error < 0.005
+    assert alignment.max_center_error < 0.005
+    assert alignment.max_rotation_error_deg < 0.1
 
 
 def test_noise_and_thirty_percent_outlier_matches_degrade_gracefully(rng):

@@ -157,6 +157,7 @@ class Model:
         points: (T, 3) per track (meaningful where ``triangulated``); triangulated: (T,) bool.
         inlier: (O,) bool per track observation (``tracks``' order): used by the model.
         order: images in the order they registered.
+        stopped: the pass ended early at :attr:`Incremental.stop_pass` (grown part way, not finished).
     """
 
     poses: np.ndarray
@@ -167,10 +168,19 @@ class Model:
     triangulated: np.ndarray
     inlier: np.ndarray
     order: list[int] = field(default_factory=list)
+    stopped: bool = False
 
     def observation_mask(self, tracks: Tracks) -> np.ndarray:
         """(O,) observations that enter the model: inlier, of a registered image and a triangulated track."""
         return self.inlier & self.registered[tracks.image] & self.triangulated[tracks.track]
+
+
+class _PassStopped(Exception):
+    """Raised by :meth:`Incremental.grow` when :attr:`Incremental.stop_pass` ends the pass; carries the model."""
+
+    def __init__(self, model: Model):
+        super().__init__("pass stopped")
+        self.model = model
 
 
 class Incremental:
@@ -212,6 +222,9 @@ class Incremental:
             self.connections[pair.i, pair.j] = self.connections[pair.j, pair.i] = len(pair.matches)
         self.failed_seeds: set[tuple[int, int, int]] = set()
         self.distortion_kept = False
+        # called with the model after each global adjustment that refines the focal length while it grows; True
+        # ends the pass there (the model comes back ``stopped``): the caller restarts from the refined focal
+        self.stop_pass: Callable[[Model], bool] | None = None
 
     # -- the model's state --
 
@@ -541,7 +554,14 @@ class Incremental:
     def run(self, available: np.ndarray, progress: Callable[[int], None] | None = None) -> Model | None:
         """Grow a model over the ``available`` images; where it stops short, grow further models from the images
         left and merge each into it by the similarity of their shared points (then grow on). None when no initial
-        pair qualifies."""
+        pair qualifies; a model ``stopped`` (not finished) when :attr:`stop_pass` ended the pass."""
+        try:
+            return self._run(available, progress)
+        except _PassStopped as stop:
+            stop.model.stopped = True
+            return stop.model
+
+    def _run(self, available: np.ndarray, progress: Callable[[int], None] | None) -> Model | None:
         model = self.new_model()
         if not self.seed(model, available):
             return None
@@ -587,10 +607,13 @@ class Incremental:
                 self.adjust(model, self.local_window(model, view), HELD)
                 self.filter(model)
                 if count >= (1 + self.options.global_growth) * last_global:
-                    self.adjust(model, None, FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD)
+                    lens = FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD
+                    self.adjust(model, None, lens)
                     self.filter(model)
                     self.triangulate(model, retry=True)
                     last_global = count
+                    if lens == FOCAL and self.stop_pass is not None and self.stop_pass(model):
+                        raise _PassStopped(model)
                 if progress:
                     progress(1)
                 break  # the ranking changes with every new image

@@ -37,6 +37,15 @@ MIN_FEATURES = 50  # an image with fewer keypoints cannot register (PnP needs 15
 VERIFY_THRESHOLD = 1.5  # pixels (Sampson distance) per 1000 pixels of image diagonal, at least 1.5 px
 MAX_FOCAL_RESTARTS = 3  # new passes of the incremental reconstruction from a refined focal length
 FOCAL_RESTART_CHANGE = 0.02  # relative change of the focal length during a pass that calls for another
+# a pass that will restart stops early once the focal estimates of two successive global adjustments agree within
+# this share (a third of FOCAL_RESTART_CHANGE), so that the next pass, from that estimate, need not restart again:
+# templeSparseRing's first pass (768 px prior) estimates 1205, 1467, 1481, 1524, 1531 px at 4, 5, 7, 9, 12 of its 16
+# images and ends at 1529 px, dinoSparseRing's 2085, 3384, 3281, 3299 px at 4, 5, 7, 9 images and its next pass
+# ends at 3282 px; a test of 1 % would stop the temple at 7 images, 3.4 % short, and its next pass would restart
+FOCAL_SETTLED = FOCAL_RESTART_CHANGE / 3
+# ... and only with this many images registered: a few views along a ring's arc settle on a focal they do not keep
+# (dinoSparseRing's second pass: 3244 and 3228 px at 4 and 5 images of a partial model, 3282 px at the end)
+SETTLED_MIN_VIEWS = 8
 MIN_PAIR_INLIERS = 15  # verified matches a pair needs to enter the view graph (COLMAP: 15)
 
 
@@ -376,22 +385,22 @@ def reconstruct_from_matches(
     )
     mapper.adjust = _bundle_adjuster(tracks, mapper.pixels, options, fixed_focal, execution)
     available = usable & linked
-    model = None
+    model, stopped = None, None  # the best complete pass; (start intrinsics, images) of the largest stopped one
     for attempt in range(1, MAX_FOCAL_RESTARTS + 2):
-        started = time.perf_counter()
-        progress = bar(execution.progress, f"registration (pass {attempt})", "image", int(available.sum()))
-        found = mapper.run(available, progress.update if progress else None)
-        if progress:
-            progress.close()
+        may_restart = not fixed_focal and attempt <= MAX_FOCAL_RESTARTS
+        found = _registration_pass(mapper, available, attempt, may_restart, execution)
         if found is None:
             break
-        log(f"pass {attempt}: {int(found.registered.sum())} images registered; {time.perf_counter() - started:.1f} s")
-        if model is None or found.registered.sum() >= model.registered.sum():
-            model = found
         prior, refined = mapper.initial_intrinsics[:, 0], found.intrinsics[:, 0]
-        change = np.max(np.abs(refined / prior - 1))
-        if fixed_focal or change <= FOCAL_RESTART_CHANGE or attempt > MAX_FOCAL_RESTARTS:
-            break
+        if found.stopped:
+            if stopped is None or found.registered.sum() > stopped[1]:
+                stopped = (mapper.initial_intrinsics.copy(), int(found.registered.sum()))
+        else:
+            if model is None or found.registered.sum() >= model.registered.sum():
+                model = found
+            change = np.max(np.abs(refined / prior - 1))
+            if not may_restart or change <= FOCAL_RESTART_CHANGE:
+                break
         # a focal prior far off (a narrow lens: 3300 px for 640 px images) bends the first views' geometry; the
         # model refines it, and a new pass from the refined focal registers what the first could not
         log(
@@ -401,6 +410,15 @@ def reconstruct_from_matches(
         mapper.initial_intrinsics = mapper.initial_intrinsics.copy()
         mapper.initial_intrinsics[:, 0] = refined  # the focal length only: the rest is refined again at the end
         mapper.failed_seeds.clear()
+    if stopped is not None and (model is None or model.registered.sum() < stopped[1]):
+        # rare: the passes from the refined focal registered fewer images than a stopped one had; that one again,
+        # to its end
+        log(f"the passes after the one stopped at {stopped[1]} images registered fewer: that pass again, complete")
+        mapper.initial_intrinsics = stopped[0]
+        mapper.failed_seeds.clear()
+        found = _registration_pass(mapper, available, attempt + 1, False, execution)
+        if found is not None and (model is None or found.registered.sum() >= model.registered.sum()):
+            model = found
     if model is None:
         raise InputError("no pair of images qualifies as the initial pair (too few matches or too little parallax)")
     for v in np.flatnonzero(available & ~model.registered):
@@ -410,6 +428,41 @@ def reconstruct_from_matches(
     choices["radial_distortion"] = "estimated (k1, k2)" if mapper.distortion_kept else "none (did not lower the error)"
     focal_source = _focal_outcome(focal_sources, fixed_focal, model)
     return _result(names, sizes, keypoints, colors, tracks, mapper.pixels, model, unregistered, focal_source, choices)
+
+
+def _registration_pass(
+    mapper: Incremental, available: np.ndarray, attempt: int, may_restart: bool, execution: Execution
+) -> Model | None:
+    """One pass of the incremental reconstruction from ``mapper.initial_intrinsics``. With ``may_restart`` the pass
+    stops early (the model comes back ``stopped``, not finished) once its focal length has moved by more than
+    :data:`FOCAL_RESTART_CHANGE` from the pass's start and two successive global adjustments agree on it within
+    :data:`FOCAL_SETTLED`, with :data:`SETTLED_MIN_VIEWS` images registered: the rest of the pass would only be
+    redone from that focal."""
+    start = mapper.initial_intrinsics[:, 0].copy()
+    previous: list[np.ndarray] = []
+
+    def settled(model: Model) -> bool:
+        focal = model.intrinsics[:, 0].copy()
+        steady = bool(previous) and np.max(np.abs(focal / previous[-1] - 1)) <= FOCAL_SETTLED
+        previous.append(focal)
+        moved = np.max(np.abs(focal / start - 1)) > FOCAL_RESTART_CHANGE
+        return steady and moved and int(model.registered.sum()) >= SETTLED_MIN_VIEWS
+
+    mapper.stop_pass = settled if may_restart else None
+    started = time.perf_counter()
+    progress = bar(execution.progress, f"registration (pass {attempt})", "image", int(available.sum()))
+    found = mapper.run(available, progress.update if progress else None)
+    if progress:
+        progress.close()
+    mapper.stop_pass = None
+    if found is not None:
+        how = (
+            f"stopped at {int(found.registered.sum())} images registered, its focal settled"
+            if found.stopped
+            else f"{int(found.registered.sum())} images registered"
+        )
+        execution.log(f"pass {attempt}: {how}; {time.perf_counter() - started:.1f} s")
+    return found
 
 
 def _result(
