@@ -83,6 +83,7 @@ OPERATIONS: dict[str, Operation] = {
     "levelset_step": Operation("levelset", ("phi", "rho", "density", "lower", "upper", "area_weight", "band", "dt")),
     "redistance_step": Operation("levelset", ("phi", "phi0", "dt")),
     "tsdf_integrate": Operation("tsdf", ("tsdf", "weight", "Q", "depth", "pixel_weight", "truncation", "max_weight")),
+    "rasterize": Operation("raster", ("P", "vertices", "faces", "height", "width")),
 }
 
 # ---- visual_hull ----------------------------------------------------------------------------------------------
@@ -207,3 +208,11 @@ LEVELSET_FLAT = 1.0e-6  # a squared gradient (voxel units) at or below this has 
 # ---- tsdf -----------------------------------------------------------------------------------------------------
 
 TSDF_FAR = 1.0  # tsdf_integrate's value in front of the surface beyond the truncation (free space), and its clamp
+
+# ---- raster ---------------------------------------------------------------------------------------------------
+
+RASTER_SUBPIXEL = 256  # rasterize snaps projected vertices to 1/256 pixel (fixed point) before its exact edge tests
+RASTER_GUARD = 2**20  # a triangle with a vertex projected beyond this many pixels from (0, 0) in u or v is skipped
+# (the snapped coordinates stay within 2^28, so an edge function, a difference of two products, fits in int64)
+RASTER_NEAR = 1.0e-6  # a triangle with a vertex at this depth (world units along the camera's axis) or less is skipped
+NO_FACE = -1  # rasterize's face index where no triangle covers the pixel (its depth there is +inf)
