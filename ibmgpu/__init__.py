@@ -15,6 +15,7 @@ from .levelset import LevelSetOptions, LevelSetResult, volumetric_level_set
 from .memory import memory_budget, set_memory_budget
 from .mesh import occupancy_to_mesh, save_mesh, save_points, scalar_to_mesh
 from .photo import CarvingReport, ConsistencyOptions, space_carving, voxel_coloring
+from .poisson import OrientedPoints, oriented_points, poisson_mesh
 from .projection import project_points
 from .scene import Scene, load_scene
 from .stereo import DepthMap, fuse_depth_maps, plane_sweep
@@ -67,6 +68,9 @@ __all__ = [
     "TSDFOptions",
     "TSDFResult",
     "fuse_tsdf",
+    "OrientedPoints",
+    "oriented_points",
+    "poisson_mesh",
     "calibrate_from_points",
     "calibrate_planar",
     "calibrate_stereo",
