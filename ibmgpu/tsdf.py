@@ -33,8 +33,9 @@ MAX_WEIGHT = 64.0  # a voxel's weight stops growing here (Curless & Levoy's cap:
 MIN_WEIGHT_SHARE = 0.5  # a voxel with less weight than this share of the median pixel's is unmeasured
 # the host's arrays per voxel: the float32 distance and weight, the kernel's two outputs, a float64 meshing copy
 TSDF_BYTES_PER_VOXEL = 4 * 4 + 8
-VIEWS_PER_LAUNCH = 8  # views uploaded and integrated per kernel call (their depth and weight images)
-# (the pixel weights of every view, float32, are held at once besides)
+# the depth and weight images one kernel call takes: every view at once when they fit (the volume then stays in the
+# kernel, on the GPU on the device, across all views), else this many bytes' worth per call
+LAUNCH_BYTES = 512 * 2**20
 
 
 @dataclass(frozen=True)
@@ -199,8 +200,9 @@ def fuse_tsdf(
         if hull.grid != grid:
             raise InputError("the hull must be on the fusion's grid")
     height, width = sizes.pop()
-    check_allocation(
-        grid.n_voxels * TSDF_BYTES_PER_VOXEL + 4 * (len(depth_maps) + 2 * VIEWS_PER_LAUNCH) * height * width,
+    per_launch = max(1, min(len(depth_maps), LAUNCH_BYTES // (8 * height * width)))
+    check_allocation(  # the grids, every view's pixel weights, and one launch's depth and weight images
+        grid.n_voxels * TSDF_BYTES_PER_VOXEL + 4 * (len(depth_maps) + 2 * per_launch) * height * width,
         f"TSDF fusion on a {'x'.join(map(str, grid.shape))} grid",
     )
     notes: list[str] = []
@@ -228,14 +230,14 @@ def fuse_tsdf(
     tsdf = np.ones(grid.shape, np.float32)
     weight = np.zeros(grid.shape, np.float32)
     Q = index_projections([m.camera for m in depth_maps], grid)
-    for start in range(0, len(depth_maps), VIEWS_PER_LAUNCH):
-        chunk = slice(start, start + VIEWS_PER_LAUNCH)
+    for start in range(0, len(depth_maps), per_launch):
+        chunk = slice(start, start + per_launch)
         depth = np.stack([np.asarray(m.depth, np.float32) for m in depth_maps[chunk]])
         tsdf, weight = integrate(
             tsdf, weight, Q[chunk], depth, np.stack(weights[chunk]), truncation, options.max_weight
         )
         if progress is not None:
-            progress(min(start + VIEWS_PER_LAUNCH, len(depth_maps)), len(depth_maps))
+            progress(min(start + per_launch, len(depth_maps)), len(depth_maps))
     tsdf, weight = np.asarray(tsdf, np.float32), np.asarray(weight, np.float32)
     measured = weight >= min_weight
     inside = None if hull is None else hull.occupancy

@@ -148,3 +148,26 @@ def test_stereo_fuse_tsdf_writes_a_closed_mesh_nearer_the_truth_than_the_hull(tm
     grid_file = tmp_path / "tsdf.npz"
     assert main(["stereo", *common, "--fuse", "tsdf", "--planes", "64", "--out", str(grid_file)]) == 0
     assert load_choices(grid_file)["truncation_source"].startswith("the larger of")
+
+
+def test_views_integrated_in_several_launches_give_the_same_field(rendered, monkeypatch):
+    import ibmgpu.tsdf as tsdf_module
+
+    _, grid, maps, _, _ = rendered
+    at_once = tsdf_module.fuse_tsdf(maps[:6], grid, backend="numpy")
+    height, width = maps[0].depth.shape
+    monkeypatch.setattr(tsdf_module, "LAUNCH_BYTES", 8 * height * width)  # one view per launch
+    one_by_one = tsdf_module.fuse_tsdf(maps[:6], grid, backend="numpy")
+    assert np.allclose(one_by_one.tsdf, at_once.tsdf, atol=1e-6)
+    assert np.allclose(one_by_one.weight, at_once.weight, atol=1e-6)
+
+
+def test_the_memory_is_checked_before_the_work(rendered, monkeypatch):
+    from ibmgpu.errors import MemoryBudgetError
+    from ibmgpu.grid import VoxelGrid
+    from ibmgpu.tsdf import fuse_tsdf
+
+    _, grid, maps, _, _ = rendered
+    monkeypatch.setenv("IBMGPU_MEMORY_BUDGET", str(10 * 2**20))
+    with pytest.raises(MemoryBudgetError, match="TSDF fusion on a 512x512x512 grid"):
+        fuse_tsdf(maps, VoxelGrid(grid.origin, grid.voxel_size / 10, (512, 512, 512)))
