@@ -84,20 +84,29 @@ def rasterize_kernel(
                 bias_b = owns_bias(cx, cy, ax, ay)
                 bias_c = owns_bias(ax, ay, bx, by)
                 scale = ti.f32(1.0) / ti.f32(area)
+                px = ti.i64(col0) * step
+                # each edge function falls by these per column (exact: integers)
+                step_a, step_b, step_c = (cy - by) * step, (ay - cy) * step, (by - ay) * step
                 for row in range(row0, row1 + 1):
                     py = ti.i64(row) * step
+                    ea = (cx - bx) * (py - by) - (cy - by) * (px - bx)
+                    eb = (ax - cx) * (py - cy) - (ay - cy) * (px - cx)
+                    ec = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+                    entered = False
                     for col in range(col0, col1 + 1):
-                        px = ti.i64(col) * step
-                        ea = (cx - bx) * (py - by) - (cy - by) * (px - bx)
-                        eb = (ax - cx) * (py - cy) - (ay - cy) * (px - cx)
-                        ec = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
                         if ea + bias_a > 0 and eb + bias_b > 0 and ec + bias_c > 0:
+                            entered = True
                             inverse = (ti.f32(ea) * inv_a + ti.f32(eb) * inv_b + ti.f32(ec) * inv_c) * scale
                             d = ti.f32(1.0) / inverse
                             if resolve_faces == 0:
                                 ti.atomic_min(depth[view, row, col], d)
                             elif d == depth[view, row, col]:
                                 ti.atomic_min(face[view, row, col], f)
+                        elif entered:
+                            break  # a row crosses a convex triangle once
+                        ea -= step_a
+                        eb -= step_b
+                        ec -= step_c
 
 
 def rasterize(P, vertices, faces, height, width, *, device="cpu"):

@@ -106,20 +106,30 @@ def rasterize_kernel(
     bias_b = owns_bias(cx, cy, ax, ay)
     bias_c = owns_bias(ax, ay, bx, by)
     scale = wp.float32(1.0) / wp.float32(area)
+    px = wp.int64(col0) * step
+    step_a = (cy - by) * step  # each edge function falls by this per column (exact: integers)
+    step_b = (ay - cy) * step
+    step_c = (by - ay) * step
     for row in range(row0, row1 + 1):
         py = wp.int64(row) * step
+        ea = (cx - bx) * (py - by) - (cy - by) * (px - bx)
+        eb = (ax - cx) * (py - cy) - (ay - cy) * (px - cx)
+        ec = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+        entered = int(0)
         for col in range(col0, col1 + 1):
-            px = wp.int64(col) * step
-            ea = (cx - bx) * (py - by) - (cy - by) * (px - bx)
-            eb = (ax - cx) * (py - cy) - (ay - cy) * (px - cx)
-            ec = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
             if ea + bias_a > wp.int64(0) and eb + bias_b > wp.int64(0) and ec + bias_c > wp.int64(0):
+                entered = 1
                 inverse = (wp.float32(ea) * inv_a + wp.float32(eb) * inv_b + wp.float32(ec) * inv_c) * scale
                 d = wp.float32(1.0) / inverse
                 if resolve_faces == 0:
                     wp.atomic_min(depth, view, row, col, d)
                 elif d == depth[view, row, col]:
                     wp.atomic_min(face, view, row, col, f)
+            elif entered == 1:
+                break  # a row crosses a convex triangle once
+            ea -= step_a
+            eb -= step_b
+            ec -= step_c
 
 
 def rasterize(P, vertices, faces, height, width, *, device="cpu"):
