@@ -505,7 +505,8 @@ def write_volume(volume: Volume, path, *, cameras=None, images=None, smooth: int
     Returns:
         a one-line summary of what was written.
     """
-    from .mesh import save_mesh, save_points, vertex_colors_from_views
+    from .mesh import save_mesh, save_points
+    from .raster import visible_vertex_colours
 
     path = Path(path)
     if path.suffix.lower() == ".npz":
@@ -520,8 +521,8 @@ def write_volume(volume: Volume, path, *, cameras=None, images=None, smooth: int
     colours = None
     if volume.colors is not None:
         colours = volume_colors_at(volume, np.asarray(mesh.vertices))
-    elif images is not None:
-        colours = vertex_colors_from_views(mesh, volume, cameras, images)
+    elif images is not None and len(mesh.faces):  # z-buffer visibility, the seeing views weighted by their angle
+        colours = visible_vertex_colours(mesh, cameras, images)
     if colours is not None and len(colours):
         mesh.visual.vertex_colors = np.hstack([colours, np.full((len(colours), 1), 255, np.uint8)])
     save_mesh(mesh, path)

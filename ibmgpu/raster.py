@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -20,7 +21,15 @@ from .camera import Camera, stack_projections
 from .errors import InputError
 from .kernels.contract import NO_FACE
 from .memory import check_allocation
-from .views import as_array, check_cameras, check_number, check_per_view, common_image_size, stack_silhouettes
+from .views import (
+    as_array,
+    check_cameras,
+    check_flag,
+    check_number,
+    check_per_view,
+    common_image_size,
+    stack_silhouettes,
+)
 
 # the z-buffer's outputs per pixel and view (float32 depth, int32 face), and what a backend holds besides: the
 # NumPy reference's float64 / int64 buffers and the device copies of the compiled backends
@@ -125,40 +134,66 @@ def _normals(mesh, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def vertex_visibility(
-    cameras: Sequence[Camera], mesh, raster: Raster | None = None, *, tolerance: float | None = None, **execution
+    cameras: Sequence[Camera],
+    mesh,
+    raster: Raster | None = None,
+    *,
+    tolerance: float | None = None,
+    footprint: Literal["pixel", "bilinear"] = "pixel",
+    **execution,
 ) -> np.ndarray:
     """(V, N) bool: whether each view sees each vertex of ``mesh``.
 
     A vertex is seen when it is in front of the camera, projects into the image, and its depth is at most the
     z-buffer's at its pixel (``(floor(v + 0.5), floor(u + 0.5))``) plus a tolerance: the larger of ``tolerance``
-    and ``VISIBILITY_PIXELS`` pixels' footprint at its depth. A pixel the mesh does not cover (the vertex on the
-    silhouette) hides nothing.
+    and ``VISIBILITY_PIXELS`` pixels' footprint at its depth. A vertex whose pixel the mesh does not cover is on the
+    silhouette and not seen: its pixel shows what lies behind the mesh. With ``footprint="bilinear"`` the test holds
+    at each of the four pixel centres around its projection, the pixels a bilinear sample reads (so a colour taken
+    there is the surface's, not a mix with an occluder or the background across a silhouette).
 
     Args:
-        raster: the mesh's :class:`Raster` in these cameras (rendered here when None, with ``execution``:
-            ``backend=``, ``device=``). tolerance: world units; None: ``VISIBILITY_EDGE_SHARE`` of the mesh's median
-            edge length (an occluder closer than that to the surface is not told apart from it).
+        raster: the mesh's :class:`Raster` in these cameras (of one image size); None: rendered here with
+            ``execution`` (``backend=``, ``device=``), one raster per image size when the cameras' sizes differ.
+        tolerance: world units; None: ``VISIBILITY_EDGE_SHARE`` of the mesh's median edge length (an occluder closer
+            than that to the surface is not told apart from it).
     """
     cameras = check_cameras(cameras, "vertex visibility")
     vertices, faces = mesh_arrays(mesh)
-    if raster is None:
-        raster = render_depth_and_faces(cameras, (vertices, faces), **execution)
-    if raster.depth.shape[0] != len(cameras):
-        raise InputError(f"the raster has {raster.depth.shape[0]} views but {len(cameras)} cameras were given")
     if tolerance is None:
         edges = vertices[faces[:, [1, 2, 0]]] - vertices[faces]
         tolerance = VISIBILITY_EDGE_SHARE * float(np.median(np.linalg.norm(edges, axis=2)))
     else:
         tolerance = check_number(tolerance, "tolerance (world units, or None)", at_least=0)
-    _, height, width = raster.depth.shape
+    if footprint not in ("pixel", "bilinear"):
+        raise InputError(f"footprint must be 'pixel' or 'bilinear', got {footprint!r}")
+    if raster is not None and raster.depth.shape[0] != len(cameras):
+        raise InputError(f"the raster has {raster.depth.shape[0]} views but {len(cameras)} cameras were given")
+    groups = {None: list(range(len(cameras)))}
+    if raster is None:
+        groups = {}
+        for view, camera in enumerate(cameras):
+            groups.setdefault(camera.image_size, []).append(view)
     seen = np.zeros((len(cameras), len(vertices)), bool)
-    for view, camera in enumerate(cameras):
-        pixels, depth = camera.project(vertices)
-        col, row = np.floor(pixels[:, 0] + 0.5), np.floor(pixels[:, 1] + 0.5)
-        inside = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-        col, row = np.where(inside, col, 0).astype(np.int64), np.where(inside, row, 0).astype(np.int64)
-        slack = np.maximum(tolerance, VISIBILITY_PIXELS * depth / camera.K[0, 0])
-        seen[view] = inside & (depth <= raster.depth[view, row, col] + slack)
+    for views in groups.values():
+        depths = raster.depth if raster is not None else None
+        if depths is None:
+            depths = render_depth_and_faces([cameras[v] for v in views], (vertices, faces), **execution).depth
+        _, height, width = depths.shape
+        for index, view in enumerate(views):
+            pixels, depth = cameras[view].project(vertices)
+            slack = np.maximum(tolerance, VISIBILITY_PIXELS * depth / cameras[view].K[0, 0])
+            if footprint == "pixel":
+                corners = [np.floor(pixels + 0.5)]
+            else:
+                low = np.floor(pixels)
+                corners = [low + offset for offset in ((0, 0), (1, 0), (0, 1), (1, 1))]
+            seen[view] = depth > 0
+            for corner in corners:
+                col, row = corner[:, 0], corner[:, 1]
+                inside = (col >= 0) & (col < width) & (row >= 0) & (row < height)
+                col, row = np.where(inside, col, 0).astype(np.int64), np.where(inside, row, 0).astype(np.int64)
+                surface = depths[index, row, col]  # +inf where the mesh does not cover the pixel
+                seen[view] &= inside & np.isfinite(surface) & (depth <= surface + slack)
     return seen
 
 
@@ -168,30 +203,35 @@ def visible_vertex_colours(
     images,
     *,
     tolerance: float | None = None,
+    fill_unseen: bool = True,
     raster: Raster | None = None,
     **execution,
 ) -> np.ndarray:
-    """(N, 3) uint8 colour of each vertex: the mean of its bilinear samples in the views that see it
-    (:func:`vertex_visibility`), each weighted by the cosine between the vertex normal and the direction to the
-    camera (views behind the surface or grazing it count nothing); ``UNSEEN_COLOUR`` grey where no view counts.
+    """(N, 3) uint8 colour of each vertex: the mean of its bilinear samples in the views that see all four pixels
+    of the sample (:func:`vertex_visibility` with ``footprint="bilinear"``), each weighted by the cosine between
+    the vertex normal and the direction to the camera (views behind the surface or grazing it count nothing);
+    a vertex no view counts for takes the colour of the nearest vertex that has one (``fill_unseen``; the parts no
+    camera saw, such as an object's underside seen from a ring above it), else ``UNSEEN_COLOUR`` grey.
 
     Args:
         mesh: a ``trimesh.Trimesh`` (its vertex normals) or (vertices, faces) with outward (counter-clockwise seen
-            from outside) faces. cameras, images: V views of one size, images (H, W, 3) uint8 RGB.
+            from outside) faces. cameras, images: V views, images (H, W, 3) uint8 RGB of their cameras' sizes.
         tolerance, raster, execution: as :func:`vertex_visibility`.
     """
     import cv2
 
+    check_flag(fill_unseen, "fill_unseen")
+
     cameras = check_cameras(cameras, "vertex colours")
     check_per_view(images, "images", len(cameras))
-    width, height = common_image_size(cameras, "vertex colours")
     vertices, faces = mesh_arrays(mesh)
-    seen = vertex_visibility(cameras, (vertices, faces), raster, tolerance=tolerance, **execution)
+    seen = vertex_visibility(cameras, (vertices, faces), raster, tolerance=tolerance, footprint="bilinear", **execution)
     normals = _normals(mesh, vertices, faces)
     total = np.zeros((len(vertices), 3))
     weight_sum = np.zeros(len(vertices))
     for view, camera in enumerate(cameras):
         image = as_array(images[view], f"image {view}")
+        width, height = camera.image_size
         if image.dtype != np.uint8 or image.shape != (height, width, 3):
             raise InputError(
                 f"image {view} is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) uint8"
@@ -204,13 +244,22 @@ def visible_vertex_colours(
             continue
         pixels = camera.project(vertices[members])[0].astype(np.float32)
         sampled = cv2.remap(
-            image, pixels[:, 0:1], pixels[:, 1:2], interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+            image.astype(np.float32),
+            pixels[:, 0:1],
+            pixels[:, 1:2],
+            interpolation=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
         ).reshape(-1, 3)
         total[members] += weight[members, None] * sampled
         weight_sum[members] += weight[members]
     colours = np.full((len(vertices), 3), UNSEEN_COLOUR, np.uint8)
     counted = weight_sum > 0
     colours[counted] = np.clip(np.round(total[counted] / weight_sum[counted, None]), 0, 255).astype(np.uint8)
+    if fill_unseen and counted.any() and not counted.all():
+        from scipy.spatial import cKDTree
+
+        _, nearest = cKDTree(vertices[counted]).query(vertices[~counted])
+        colours[~counted] = colours[counted][nearest]
     return colours
 
 

@@ -2,6 +2,8 @@
 closed icosphere covering every centre of its silhouette exactly once), occlusion, bad input, and the users
 (visibility, vertex colours, silhouette IoU)."""
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 import trimesh
@@ -11,6 +13,7 @@ from scipy.spatial import ConvexHull
 from ibmgpu import Camera, backends
 from ibmgpu.camera import look_at
 from ibmgpu.errors import InputError
+from ibmgpu.synthetic import Solid, Sphere, make_scene, texture
 
 from .tolerances import tolerance
 
@@ -286,10 +289,41 @@ def test_visibility_is_true_occlusion():
     cosine = np.sum(to_camera * big.vertex_normals, axis=1) / np.linalg.norm(to_camera, axis=1)
     blocked_wide = ray_hits_sphere(points, np.repeat(camera.center[None], len(points), 0), small.center_mass, 0.37)
     blocked_narrow = ray_hits_sphere(points, np.repeat(camera.center[None], len(points), 0), small.center_mass, 0.31)
-    clear = (cosine > 0.15) & ~blocked_wide
+    clear = (cosine > 0.3) & ~blocked_wide  # (outline vertices of the polyhedron, cos up to ~0.2, may be off it)
     hidden = (cosine < -0.15) | blocked_narrow
     assert blocked_narrow.sum() > 20 and clear.sum() > 100
     assert np.all(seen[clear]) and not np.any(seen[hidden])
+
+
+def test_visibility_agrees_with_ray_casting():
+    """Against Embree (Open3D's RaycastingScene, the mesh's own triangles): a facing vertex is visible when the ray
+    from the camera reaches it before anything else. Seen: 99.6-100 % agree on the facing vertices of each of
+    three views; 0-2 vertices per view we call seen where the ray grazes the occluder first, the rest of the
+    disagreements vertices we call hidden (their pixel centre falls on the occluder's outline)."""
+    o3d = pytest.importorskip("open3d")
+    from ibmgpu.raster import vertex_visibility
+
+    big = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    small = trimesh.creation.icosphere(subdivisions=3, radius=0.35)
+    small.vertices += [0.2, 0.0, 1.5]
+    mesh = trimesh.util.concatenate([big, small])
+    k = np.array([[240.0, 0, 159.5], [0, 240, 119.5], [0, 0, 1]])
+    cameras = [camera_at(c, size=(320, 240), k=k) for c in ([0.3, 0.1, 4.0], [2.5, 0.5, 3.0], [-1.0, 3.0, 2.5])]
+    seen = vertex_visibility(cameras, mesh, backend="numpy")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
+    )
+    for view, camera in enumerate(cameras):
+        to_vertex = mesh.vertices - camera.center
+        distance = np.linalg.norm(to_vertex, axis=1)
+        rays = np.hstack([np.repeat(camera.center[None], len(distance), 0), to_vertex / distance[:, None]])
+        reached = scene.cast_rays(o3d.core.Tensor(rays.astype(np.float32)))["t_hit"].numpy() >= distance - 1e-3
+        cosine = -np.sum(to_vertex * mesh.vertex_normals, axis=1) / distance
+        facing = cosine > 0.3
+        agree = np.mean(seen[view][facing] == reached[facing])
+        print(f"view {view}: {agree:.4f} agree, {np.sum(seen[view] & ~reached & facing)} seen but not reached")
+        assert agree >= 0.98 and np.sum(seen[view] & ~reached & facing) <= 0.005 * facing.sum()
 
 
 def test_vertex_colours_come_from_the_views_that_see_them():
@@ -301,7 +335,7 @@ def test_vertex_colours_come_from_the_views_that_see_them():
     cameras = [camera_at([4.0, 0.0, 0.0], up=(0.0, 0.0, 1.0)), camera_at([0.0, 4.0, 0.0], up=(0.0, 0.0, 1.0))]
     paints = np.array([[250, 0, 0], [0, 0, 250]], np.uint8)
     images = [np.broadcast_to(p, (HEIGHT, WIDTH, 3)).copy() for p in paints]
-    colours = visible_vertex_colours(sphere, cameras, images, backend="numpy").astype(np.float64)
+    colours = visible_vertex_colours(sphere, cameras, images, fill_unseen=False, backend="numpy").astype(np.float64)
     cosines = []
     for camera in cameras:
         to_camera = camera.center - sphere.vertices
@@ -317,6 +351,67 @@ def test_vertex_colours_come_from_the_views_that_see_them():
     )[:, None]
     assert np.abs(colours[both] - expected).max() <= 1.0
     assert np.all(colours[neither] == UNSEEN_COLOUR)
+    # filled: an unseen vertex takes the colour of the nearest coloured one
+    filled = visible_vertex_colours(sphere, cameras, images, backend="numpy")
+    coloured = ~np.all(colours == UNSEEN_COLOUR, axis=1)
+    assert np.array_equal(filled[coloured], colours[coloured])
+    distances = np.linalg.norm(sphere.vertices[neither, None] - sphere.vertices[None, coloured], axis=2)
+    nearest = colours[coloured][np.argmin(distances, axis=1)]
+    assert np.array_equal(filled[neither], nearest)
+
+
+@dataclass(frozen=True)
+class TwoSpheres(Solid):
+    """The union of two spheres (the synthetic renderer takes any signed distance)."""
+
+    first: Sphere
+    second: Sphere
+
+    def sdf(self, X):
+        return np.minimum(self.first.sdf(X), self.second.sdf(X))
+
+    def bbox(self):
+        (lo1, hi1), (lo2, hi2) = self.first.bbox(), self.second.bbox()
+        return np.minimum(lo1, lo2), np.maximum(hi1, hi2)
+
+
+def test_vertex_colours_match_the_true_albedo_despite_occlusion():
+    """A small sphere hides part of a big one from some of 12 ring views (rendered by sphere tracing, unshaded: each
+    image shows the albedo). The icospheres' vertices lie on the true spheres, so each coloured vertex must take its
+    own albedo: seen p99 2.5 and max 15.6 levels. Ignoring occlusion (a tolerance no occluder exceeds) mixes in the
+    occluder's colour: seen p90 22, max 154."""
+    from ibmgpu.raster import UNSEEN_COLOUR, visible_vertex_colours
+
+    solid = TwoSpheres(Sphere((0.0, 0.0, 0.0), 0.5), Sphere((0.75, 0.0, 0.0), 0.18))
+    scene = make_scene(solid, 12, width=128, height=96, elevation_deg=10, shading=False, texture_frequency=3.0)
+    big, small = trimesh.creation.icosphere(3, 0.5), trimesh.creation.icosphere(2, 0.18)
+    small.vertices += [0.75, 0, 0]
+    mesh = trimesh.util.concatenate([big, small])
+    truth = texture(np.asarray(mesh.vertices), 3.0) * 255
+    errors = {}
+    for name, slack in (("visibility", None), ("no occlusion", 1e6)):
+        colours = visible_vertex_colours(
+            mesh, scene.cameras, scene.images, tolerance=slack, fill_unseen=False, backend="numpy"
+        )
+        coloured = ~np.all(colours == UNSEEN_COLOUR, axis=1)
+        errors[name] = np.abs(colours - truth).max(axis=1)[coloured]
+        print(name, coloured.sum(), "coloured, error p90 / p99 / max", np.quantile(errors[name], [0.9, 0.99]),
+              errors[name].max())  # fmt: skip
+    assert len(errors["visibility"]) > 0.8 * len(mesh.vertices)
+    assert np.quantile(errors["visibility"], 0.99) <= 4 and errors["visibility"].max() <= 25
+    assert np.quantile(errors["no occlusion"], 0.9) > 10  # the test tells visibility from its absence
+
+
+def test_visibility_renders_each_image_size_apart():
+    from ibmgpu.raster import vertex_visibility
+
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.8)
+    wide = camera_at([0.0, 0.0, 3.0])
+    narrow = camera_at([2.5, 0.0, 1.0], k=np.array([[40.0, 0, 15.5], [0, 40, 11.5], [0, 0, 1]]), size=(32, 24))
+    together = vertex_visibility([wide, narrow, wide], sphere, backend="numpy")
+    apart = [vertex_visibility([camera], sphere, backend="numpy")[0] for camera in (wide, narrow)]
+    assert np.array_equal(together, np.stack([apart[0], apart[1], apart[0]]))
+    assert 0 < together[1].sum() < len(sphere.vertices)
 
 
 def sphere_outline(camera: Camera, centre, radius: float) -> np.ndarray:
