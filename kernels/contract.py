@@ -216,3 +216,4 @@ RASTER_GUARD = 2**20  # a triangle with a vertex projected beyond this many pixe
 # (the snapped coordinates stay within 2^28, so an edge function, a difference of two products, fits in int64)
 RASTER_NEAR = 1.0e-6  # a triangle with a vertex at this depth (world units along the camera's axis) or less is skipped
 NO_FACE = -1  # rasterize's face index where no triangle covers the pixel (its depth there is +inf)
+RASTER_UNSET = 2**31 - 1  # the compiled backends' face buffer before the atomic minimum (then set to NO_FACE)

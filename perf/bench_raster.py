@@ -118,6 +118,7 @@ def main(argv=None) -> int:
             stats = harness.time_call(call, repeats=repeats, sync=sync)
             depth, face = call()
             face = face.numpy() if hasattr(face, "numpy") else np.asarray(face)
+            face = np.where(face == np.iinfo(np.int32).max, -1, face)  # the kernel-only row's raw buffer: unset
             covered = face >= 0
             first_face = face if first_face is None else first_face
             agree = float(np.mean(face[covered] == first_face[covered])) if covered.any() else 1.0

@@ -2,7 +2,9 @@
 vertices projected and snapped in float64, coverage by exact int64 edge functions, depth interpolated in float32.
 
 The z-buffer is made deterministic as in the Warp kernel: one kernel run twice, first the atomic minimum of the
-depth, then the atomic minimum of the face index among the triangles whose depth equals it.
+depth, then the atomic minimum of the face index among the triangles whose depth equals it. On CUDA the buffers are
+Taichi ndarrays, on the GPU from the first launch to the one copy back (NumPy arguments would be copied in and out
+at each launch); on the CPU they are NumPy arrays, used in place.
 
 Contract: ``ibmgpu.kernels.numpy.raster``.
 """
@@ -10,9 +12,8 @@ Contract: ``ibmgpu.kernels.numpy.raster``.
 import numpy as np
 import taichi as ti
 
-from ..contract import NO_FACE, RASTER_GUARD, RASTER_NEAR, RASTER_SUBPIXEL
-
-UNSET = np.iinfo(np.int32).max  # the face buffer's start: larger than any face index, for the atomic minimum
+from ..contract import NO_FACE, RASTER_GUARD, RASTER_NEAR, RASTER_SUBPIXEL, RASTER_UNSET
+from ._common import to_device
 
 
 @ti.func
@@ -109,13 +110,31 @@ def rasterize_kernel(
                         ec -= step_c
 
 
+@ti.kernel
+def unset_faces_kernel(face: ti.types.ndarray(dtype=ti.i32, ndim=3)):
+    """Pixels no triangle reached get ``NO_FACE`` (on the device: no host pass over the buffer)."""
+    for view, row, col in face:
+        if face[view, row, col] == RASTER_UNSET:
+            face[view, row, col] = NO_FACE
+
+
 def rasterize(P, vertices, faces, height, width, *, device="cpu"):
     shape = (len(P), int(height), int(width))
-    depth, face = np.full(shape, np.inf, np.float32), np.full(shape, UNSET, np.int32)
     P, vertices = np.ascontiguousarray(P, np.float64), np.ascontiguousarray(vertices, np.float64)
     faces = np.ascontiguousarray(np.reshape(faces, (-1, 3)), np.int32)
-    if len(P) and len(faces):
+    on_cpu = str(device) == "cpu"
+    if on_cpu:  # NumPy arrays are used in place (KERNELS.md); Taichi's ndarray copies back are slow here
+        depth, face = np.full(shape, np.inf, np.float32), np.full(shape, RASTER_UNSET, np.int32)
+    else:  # on the device from the first launch to the one copy back
+        depth, face = ti.ndarray(ti.f32, shape), ti.ndarray(ti.i32, shape)
+        depth.fill(np.inf)
+        face.fill(RASTER_UNSET)
+        P, vertices, faces = to_device(P, ti.f64), to_device(vertices, ti.f64), to_device(faces, ti.i32)
+    if shape[0] and faces.shape[0]:
         for resolve_faces in (0, 1):
             rasterize_kernel(P, vertices, faces, resolve_faces, depth, face)
-    face[face == UNSET] = NO_FACE
-    return depth, face
+    if on_cpu:
+        face[face == RASTER_UNSET] = NO_FACE
+        return depth, face
+    unset_faces_kernel(face)
+    return depth.to_numpy(), face.to_numpy()

@@ -12,7 +12,7 @@ Contract: ``ibmgpu.kernels.numpy.raster``.
 import numpy as np
 import warp as wp
 
-from ..contract import NO_FACE, RASTER_GUARD, RASTER_NEAR, RASTER_SUBPIXEL
+from ..contract import NO_FACE, RASTER_GUARD, RASTER_NEAR, RASTER_SUBPIXEL, RASTER_UNSET
 from ._common import to_device
 
 SUBPIXEL = wp.constant(wp.float64(RASTER_SUBPIXEL))
@@ -132,16 +132,23 @@ def rasterize_kernel(
             ec -= step_c
 
 
+@wp.kernel
+def unset_faces_kernel(face: wp.array3d(dtype=wp.int32)):
+    """Pixels no triangle reached get ``NO_FACE`` (on the device: no host pass over the buffer)."""
+    view, row, col = wp.tid()
+    if face[view, row, col] == RASTER_UNSET:
+        face[view, row, col] = NO_FACE
+
+
 def rasterize(P, vertices, faces, height, width, *, device="cpu"):
     shape = (len(P), int(height), int(width))
     depth = wp.full(shape, value=np.inf, dtype=wp.float32, device=device)
-    face = wp.full(shape, value=np.iinfo(np.int32).max, dtype=wp.int32, device=device)
+    face = wp.full(shape, value=RASTER_UNSET, dtype=wp.int32, device=device)
     inputs = [to_device(P, wp.float64, device), to_device(vertices, wp.float64, device)]
     inputs.append(to_device(np.reshape(faces, (-1, 3)), wp.int32, device))
     dim = (len(P), len(inputs[2]))
     if dim[0] and dim[1]:
         for resolve_faces in (0, 1):
             wp.launch(rasterize_kernel, dim=dim, inputs=[*inputs, resolve_faces], outputs=[depth, face], device=device)
-    face_host = face.numpy()
-    face_host[face_host == np.iinfo(np.int32).max] = NO_FACE
-    return depth.numpy(), face_host
+    wp.launch(unset_faces_kernel, dim=shape, inputs=[face], device=device)
+    return depth.numpy(), face.numpy()
