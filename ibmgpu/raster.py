@@ -35,7 +35,7 @@ from .views import (
 # NumPy reference's float64 / int64 buffers and the device copies of the compiled backends
 OUTPUT_BYTES_PER_PIXEL = 8
 WORKING_BYTES_PER_PIXEL = {"numpy": 16, "warp": 8, "taichi": 0}
-REFERENCE_CHUNK_BYTES = 160 << 20  # the NumPy reference's (triangle, pixel) temporaries (2^20 pairs at once)
+REFERENCE_CHUNK_BYTES = 256 << 20  # the NumPy reference's temporaries: 2^20 (triangle, pixel) pairs of ~200 bytes
 VISIBILITY_EDGE_SHARE = 0.5  # default depth tolerance of visibility: this share of the mesh's median edge length
 VISIBILITY_PIXELS = 2.0  # and at least this many pixels' footprint at the vertex (the z-buffer is read at a centre
 # up to 0.71 px away from the vertex's projection: a surface sloping up to 70 degrees moves that much in depth)

@@ -113,6 +113,17 @@ def test_kernel_matches_the_reference(backend_device):
     assert np.count_nonzero(face_ref == background) > 0.2 * face_ref.size
 
 
+def test_the_reference_gives_the_same_buffers_in_small_chunks(monkeypatch):
+    """The reference's chunking (triangles' boxes cut into bands of rows, chunks of pairs) changes nothing."""
+    from ibmgpu.kernels.numpy import raster
+
+    cameras, vertices, faces = parity_scene()
+    whole = rasterize("numpy", "cpu", cameras, vertices, faces)
+    monkeypatch.setattr(raster, "CANDIDATES_PER_CHUNK", 50)  # the background triangle: ~60 bands per view
+    banded = rasterize("numpy", "cpu", cameras, vertices, faces)
+    assert np.array_equal(whole[0], banded[0]) and np.array_equal(whole[1], banded[1])
+
+
 def test_one_triangle_covers_its_projection_at_the_plane_depth():
     """Coverage: the pixel centres inside the exact projected triangle, except centres within the snap distance
     of an edge; the count within the boundary pixels of the analytic area; depth: the ray-plane intersection."""

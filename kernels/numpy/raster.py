@@ -35,7 +35,7 @@ import numpy as np
 
 from ..contract import NO_FACE, RASTER_GUARD, RASTER_NEAR, RASTER_SUBPIXEL
 
-CANDIDATES_PER_CHUNK = 1 << 22  # (triangle, pixel) pairs tested at once: ~200 MB of int64 temporaries
+CANDIDATES_PER_CHUNK = 1 << 20  # (triangle, pixel) pairs tested at once: ~200 bytes of temporaries each
 
 
 def snapped_triangles(P, vertices, faces) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -82,6 +82,14 @@ def covered_pixels(P, vertices, faces, height: int, width: int) -> Iterator[tupl
     first = np.maximum(-(-low // step), 0)  # the first pixel centre at or after the low corner, clipped
     last = np.minimum(high // step, [width - 1, height - 1])
     spans = np.maximum(last - first + 1, 0)
+    # a box of more than CANDIDATES_PER_CHUNK pixels is cut into bands of rows (each band then one entry)
+    band_rows = np.maximum(CANDIDATES_PER_CHUNK // np.maximum(spans[:, 0], 1), 1)
+    bands = np.maximum(-(-spans[:, 1] // band_rows), 1)
+    entry = np.repeat(np.arange(len(ids)), bands)
+    band = np.arange(len(entry)) - np.repeat(np.cumsum(bands) - bands, bands)
+    first = first[entry] + np.stack([np.zeros_like(band), band * band_rows[entry]], axis=-1)
+    spans = np.stack([spans[entry, 0], np.minimum(band_rows[entry], spans[entry, 1] - band * band_rows[entry])], -1)
+    ids, corners, depths, area = ids[entry], corners[entry], depths[entry], area[entry]
     counts = spans[:, 0] * spans[:, 1]
     hit = np.flatnonzero(counts > 0)
     ends = np.cumsum(counts[hit])
