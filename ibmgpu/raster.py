@@ -1,6 +1,7 @@
 """Visibility by rasterization: a mesh rendered into each camera with a z-buffer (the nearest triangle and its depth
 at every pixel centre), and what needs true visibility built on it: vertex colours from the views that see each
-vertex, and the mesh's silhouettes against the views' masks (an accuracy measure by reprojection).
+vertex, the mesh's silhouettes against the views' masks (an accuracy measure by reprojection), and the mesh drawn
+over an input view.
 
 The kernel (contract: :mod:`ibmgpu.kernels.numpy.raster`) snaps the projected vertices to 1/256 pixel and tests
 pixel centres with exact integer edge functions and the top-left rule, so the faces of a closed mesh leave no crack
@@ -281,3 +282,57 @@ def silhouette_iou_of_mesh(
         raise InputError(f"the raster is {covered.shape} but the masks are {silhouettes.shape}")
     union = np.count_nonzero(covered | silhouettes, axis=(1, 2))
     return np.count_nonzero(covered & silhouettes, axis=(1, 2)) / union
+
+
+SHADE_DARK, SHADE_RANGE = 40.0, 200.0  # render_over_view's grey: 40 (surface edge-on) to 240 (facing the camera)
+
+
+def render_over_view(
+    mesh,
+    camera: Camera,
+    image,
+    *,
+    colours=None,
+    opacity: float = 0.7,
+    raster: Raster | None = None,
+    **execution,
+) -> np.ndarray:
+    """(H, W, 3) uint8: the mesh drawn over an input view, to judge a result against the photograph.
+
+    Each pixel the mesh covers blends ``opacity`` of the surface's colour over the image: the nearest face's mean
+    vertex colour when ``colours`` (N, 3) uint8 are given, else flat grey shading under a headlight,
+    ``SHADE_DARK + SHADE_RANGE * |n . axis|`` with n the face's unit normal and axis the camera's viewing direction.
+    Pixels the mesh does not cover keep the image.
+
+    Args:
+        mesh: a ``trimesh.Trimesh`` or (vertices, faces). camera: a sized camera; image: its (H, W, 3) uint8 RGB.
+        raster: the mesh's :class:`Raster` in ``[camera]`` (rendered here when None, with ``execution``).
+    """
+    check_cameras([camera], "render_over_view")
+    width, height = camera.image_size
+    image = as_array(image, "image")
+    if image.dtype != np.uint8 or image.shape != (height, width, 3):
+        raise InputError(f"image is {image.dtype} {image.shape}; its camera needs ({height}, {width}, 3) uint8 RGB")
+    opacity = check_number(opacity, "opacity", at_least=0, at_most=1)
+    vertices, faces = mesh_arrays(mesh)
+    if raster is None:
+        raster = render_depth_and_faces([camera], (vertices, faces), **execution)
+    if raster.face.shape != (1, height, width):
+        raise InputError(f"the raster is {raster.face.shape}; render_over_view needs one view of {height}x{width}")
+    if colours is None:
+        corners = vertices[faces]
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        length = np.linalg.norm(normals, axis=1)
+        cosine = np.abs(normals @ camera.R[2]) / np.where(length > 0, length, 1.0)
+        face_colours = np.repeat((SHADE_DARK + SHADE_RANGE * cosine)[:, None], 3, axis=1)
+    else:
+        colours = as_array(colours, "colours")
+        if colours.dtype != np.uint8 or colours.shape != (len(vertices), 3):
+            raise InputError(f"colours must be ({len(vertices)}, 3) uint8 (one per vertex), got {colours.dtype} "
+                             f"{colours.shape}")  # fmt: skip
+        face_colours = colours[faces].astype(np.float64).mean(axis=1)
+    face = raster.face[0]
+    covered = face != NO_FACE
+    out = image.astype(np.float64)
+    out[covered] = (1 - opacity) * out[covered] + opacity * face_colours[face[covered]]
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)

@@ -181,6 +181,41 @@ def test_a_cube_covers_its_outline_at_the_true_depths():
     np.testing.assert_allclose(depth[0][both], truth[both], rtol=1e-4)
 
 
+def test_a_cube_over_a_view_shows_its_faces_headlit():
+    """Opaque: each covered pixel's grey is that of the cube face its ray hits (slab method), 40 + 200 |n . axis|;
+    half opaque: the mean of that and the image; uncovered pixels keep the image."""
+    from ibmgpu.raster import render_over_view
+
+    camera = camera_at([2.2, 1.7, 2.9], up=(0.0, 0.0, 1.0))
+    cube = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    image = np.random.default_rng(5).integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8)
+    opaque = render_over_view(cube, camera, image, opacity=1.0, backend="numpy")
+    half = render_over_view(cube, camera, image, opacity=0.5, backend="numpy")
+    truth = box_depths(camera, 0.5)
+    centres = pixel_centres()
+    rays = np.concatenate([centres, np.ones(centres.shape[:-1] + (1,))], axis=-1) @ np.linalg.inv(camera.K).T
+    points = camera.center + truth[..., None] * (rays @ camera.R)  # the ray's hit on the cube
+    normal_axis = np.argmax(np.abs(points), axis=-1)  # the face it lies on: the coordinate at +-0.5
+    grey = 40 + 200 * np.abs(camera.R[2][normal_axis])
+    outline = camera.project(cube.vertices)[0][ConvexHull(camera.project(cube.vertices)[0]).vertices]
+    inner = np.isfinite(truth) & (distance_to_segments(centres, outline) > 2 * SNAP)
+    # away from the cube's outline and from its edges between faces (where the nearest face is a tie)
+    second = np.sort(np.abs(points), axis=-1)[..., -2]
+    away = inner & (second < 0.5 - 0.01)
+    assert away.sum() > 200
+    assert np.all(np.abs(opaque[away].astype(float) - grey[away, None]) <= 0.5)
+    expected_half = 0.5 * image[away].astype(float) + 0.5 * grey[away, None]
+    assert np.all(np.abs(half[away] - expected_half) <= 0.5)
+    outside = ~np.isfinite(truth) & (distance_to_segments(centres, outline) > 2 * SNAP)
+    assert np.array_equal(opaque[outside], image[outside])
+    painted = np.tile(np.array([200, 30, 0], np.uint8), (len(cube.vertices), 1))
+    assert np.all(render_over_view(cube, camera, image, colours=painted, opacity=1.0)[away] == [200, 30, 0])
+    with pytest.raises(InputError, match="opacity"):
+        render_over_view(cube, camera, image, opacity=1.5)
+    with pytest.raises(InputError, match="colours must be"):
+        render_over_view(cube, camera, image, colours=np.zeros((3, 3), np.uint8))
+
+
 def front_facing(mesh, camera: Camera) -> np.ndarray:
     """(F,) bool: the outward face normal points toward the camera."""
     to_camera = camera.center - mesh.triangles_center
