@@ -216,7 +216,7 @@ def truth_models(rng):
     intrinsics = np.array([[FOCAL, (WIDTH - 1) / 2, (HEIGHT - 1) / 2, 0.0, 0.0]])
     mapper = Incremental(
         list(keypoints), tracks, pairs, intrinsics, np.zeros(len(cameras), np.int64), IncrementalOptions(),
-        adjust=lambda *_: None, log=lambda _: None,
+        adjust=lambda *_, **__: None, log=lambda _: None,
     )  # fmt: skip
     truth = np.zeros((tracks.count, 3))  # each track's true point: the one its keypoints are projections of
     for view, camera in enumerate(cameras):

@@ -204,7 +204,9 @@ class Incremental:
         self.tracks = tracks
         self.pairs = sorted(pairs, key=lambda p: -len(p.matches))
         self.options = options
-        self.adjust = adjust  # bundle adjustment: (model, free images or None for all, free intrinsics) -> None
+        # bundle adjustment: (model, free images or None for all, free intrinsics, final=False) -> None; ``final``:
+        # to full convergence (the last adjustments and their comparisons), else to the growth's looser tolerance
+        self.adjust = adjust
         self.log = log
         self.verify_threshold = verify_threshold  # pixels, the verification's: for the homography of a seed
         # (width, height) per image, for the lens test of the distortion; default: the keypoints' extent
@@ -705,7 +707,7 @@ class Incremental:
         """The final global adjustments (module docstring, step 5)."""
         count = int(model.registered.sum())
         lens = FOCAL if count >= MIN_VIEWS_FOR_INTRINSICS else HELD
-        self.adjust(model, None, lens)
+        self.adjust(model, None, lens, final=True)
         self.filter(model)
         self.triangulate(model, retry=True)
         # the principal point and the radial distortion last, each kept only where it explains the residuals: free,
@@ -731,7 +733,7 @@ class Incremental:
         per parameter added (n residuals, the variance from the held model's) plus :data:`STRONG_EVIDENCE`; else the
         model as it is. The choice is logged."""
         trial = copy.deepcopy(model)
-        self.adjust(trial, None, lens + extra)
+        self.adjust(trial, None, lens + extra, final=True)
         held, refined = self.squared_errors(model), self.squared_errors(trial)
         n = len(held)
         variance = held.sum() / max(2 * n - 6 * int(model.registered.sum()) - 3 * int(model.triangulated.sum()), 1)

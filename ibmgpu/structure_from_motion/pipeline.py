@@ -47,6 +47,12 @@ FOCAL_SETTLED = FOCAL_RESTART_CHANGE / 3
 # (dinoSparseRing's second pass: 3244 and 3228 px at 4 and 5 images of a partial model, 3282 px at the end)
 SETTLED_MIN_VIEWS = 8
 MIN_PAIR_INLIERS = 15  # verified matches a pair needs to enter the view graph (COLMAP: 15)
+# bundle adjustments while a model grows stop when an iteration lowers the cost by less than this share; the final
+# ones (``final``) at FINAL_COST_TOLERANCE. On templeSparseRing the growth's global adjustments fall by
+# 0.4-2 % in their first iterations, then creep at 1e-6 to 1e-5 of the cost per iteration for up to 40 more (the
+# focal length's valley): 0.005-0.03 % of the cost that the next adjustments would take anyway
+GROWTH_COST_TOLERANCE = 1e-5
+FINAL_COST_TOLERANCE = 1e-10  # bundle_adjust's default: convergence, for the model's last adjustments
 
 
 def mask_files(folder: str | Path, names: Sequence[str]) -> list[Path]:
@@ -114,13 +120,14 @@ def _load(
 
 
 def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: bool, execution: Execution):
-    """The ``adjust(model, window, free_intrinsics)`` callback of :class:`Incremental`: bundle adjustment of the
-    model. ``window`` None: global, every pose free but the first registered image's (the gauge; the scale is held
+    """The ``adjust(model, window, free_intrinsics, final)`` callback of :class:`Incremental`: bundle adjustment of
+    the model. ``window`` None: global, every pose free but the first registered image's (the gauge; the scale is held
     by the distance to the farthest camera, see :class:`~.bundle.Fixed`); else local: the poses of ``window`` and
-    the points they see are free, the other poses that see those points hold them in place."""
+    the points they see are free, the other poses that see those points hold them in place. ``final``: the cost
+    tolerance :data:`FINAL_COST_TOLERANCE`, else :data:`GROWTH_COST_TOLERANCE`."""
     from .bundle import INTRINSIC_NAMES, BundleProblem, Fixed, bundle_adjust
 
-    def adjust(model: Model, window, free_intrinsics: tuple[str, ...]) -> None:
+    def adjust(model: Model, window, free_intrinsics: tuple[str, ...], final: bool = False) -> None:
         rows = np.flatnonzero(model.observation_mask(tracks))
         if window is not None:
             seen = np.unique(tracks.track[rows[np.isin(tracks.image[rows], window)]])
@@ -150,6 +157,7 @@ def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: b
             loss_scale=options.loss_scale,
             fix=Fixed(poses=tuple(int(view_slot[v]) for v in fixed), intrinsics=held),
             max_iterations=50 if window is None else 20,
+            cost_tolerance=FINAL_COST_TOLERANCE if final else GROWTH_COST_TOLERANCE,
             backend=execution.backend,
             device=execution.device,
         )
