@@ -85,16 +85,16 @@ def scalar_to_mesh(values: np.ndarray, grid: VoxelGrid, level: float, *, inside:
     return _surface(field, grid, level)
 
 
-def signed_distance_mesh(values: np.ndarray, grid: VoxelGrid, known: np.ndarray):
-    """Marching cubes of a signed distance's zero level (negative inside), kept only where it crosses between two
+def signed_distance_mesh(values: np.ndarray, grid: VoxelGrid, known: np.ndarray, *, level: float = 0.0):
+    """Marching cubes of a signed distance's ``level`` (negative inside), kept only where it crosses between two
     ``known`` (nx, ny, nz) bool voxels: an open mesh where the field is known in part (e.g. a TSDF where no view
     looked; unknown voxels count as outside and their faces are dropped), world units, sub-voxel."""
     grid = require_grid(grid)
     values, known = np.asarray(values, np.float32), np.asarray(known, bool)
     if values.shape != grid.shape or known.shape != grid.shape:
         raise InputError(f"values and known must have the grid's shape {grid.shape}")
-    field = np.where(known, values, np.float32(max(float(values.max()), 0.0) + 1.0))
-    mesh = scalar_to_mesh(field, grid, 0.0, inside="below")
+    field = np.where(known, values, np.float32(max(float(values.max()), level) + 1.0))
+    mesh = scalar_to_mesh(field, grid, level, inside="below")
     if len(mesh.faces) == 0:
         return mesh
     # a vertex lies on the edge between the voxels floor(x) and ceil(x) (index space): both must be known

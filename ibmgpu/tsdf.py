@@ -36,6 +36,10 @@ TSDF_BYTES_PER_VOXEL = 4 * 4 + 8
 # the depth and weight images one kernel call takes: every view at once when they fit (the volume then stays in the
 # kernel, on the GPU on the device, across all views), else this many bytes' worth per call
 LAUNCH_BYTES = 512 * 2**20
+# the mesh's iso-level, in truncation units: just above 0, so saddles between voxels saturated at -1 and +1 (the
+# hull's fill, the clamp) resolve as connected rather than tying (exact ties left edges shared by four faces:
+# 117 of 534k on the dino at 128^3; a random +-1 field 198 at level 0, none at 1e-3)
+MESH_LEVEL = 1e-3
 
 
 @dataclass(frozen=True)
@@ -99,8 +103,8 @@ class TSDFResult:
         from .mesh import scalar_to_mesh, signed_distance_mesh
 
         if self.hull is not None:
-            return scalar_to_mesh(self.tsdf, self.grid, 0.0, inside="below")
-        return signed_distance_mesh(self.tsdf, self.grid, self.measured)
+            return scalar_to_mesh(self.tsdf, self.grid, MESH_LEVEL, inside="below")
+        return signed_distance_mesh(self.tsdf, self.grid, self.measured, level=MESH_LEVEL)
 
 
 @dataclass

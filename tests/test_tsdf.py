@@ -171,3 +171,17 @@ def test_the_memory_is_checked_before_the_work(rendered, monkeypatch):
     monkeypatch.setenv("IBMGPU_MEMORY_BUDGET", str(10 * 2**20))
     with pytest.raises(MemoryBudgetError, match="TSDF fusion on a 512x512x512 grid"):
         fuse_tsdf(maps, VoxelGrid(grid.origin, grid.voxel_size / 10, (512, 512, 512)))
+
+
+def test_a_saturated_field_still_meshes_watertight():
+    """Voxels at exactly -1 and +1 (the hull's fill, the clamp) make marching cubes' saddles tie; the mesh level
+    just above 0 resolves them as connected (at level 0 a random +-1 field left 198 edges shared by four faces)."""
+    from ibmgpu.grid import VoxelGrid
+    from ibmgpu.tsdf import TSDFResult
+
+    rng = np.random.default_rng(0)
+    inside = rng.random((24, 24, 24)) < 0.5
+    field = np.where(inside, -1.0, 1.0).astype(np.float32)
+    grid = VoxelGrid(np.zeros(3), 0.1, field.shape)
+    mesh = TSDFResult(field, np.ones_like(field), grid, np.ones(field.shape, bool), inside).to_mesh()
+    assert len(mesh.faces) > 0 and mesh.is_watertight
