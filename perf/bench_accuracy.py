@@ -9,7 +9,9 @@ tests/test_graphcut_defaults.py use; masks come from the renderer. Every method 
 its default options (the data-driven thresholds, band and balloon of issue 15); one that raises gets a row saying
 so. Voxel colouring runs only where a plane separates the cameras from the volume (its layer order); stereo is a
 plane sweep of every view against its two nearest (the ``stereo --fuse`` defaults), depth range from the grid's
-box, fused by :func:`ibmgpu.fuse_depth_maps`. Each method is warmed up once on a small grid first (kernel compiles
+box, fused by :func:`ibmgpu.fuse_depth_maps` into points or by :func:`ibmgpu.fuse_tsdf` into a TSDF closed by the
+hull (its solid voxels measured like the other volumes'; its time is the fusion's alone when the points row ran the
+sweeps). Each method is warmed up once on a small grid first (kernel compiles
 are not counted). Usage: ``python perf/bench_accuracy.py [--device cpu|cuda] [--quick] [--methods M,...]``
 (``--quick``: 32^3; ``--methods``: only these rows, e.g. ``"stereo fusion"``, printed, not written over the full
 table; the hull always runs, as the baseline).
@@ -50,7 +52,7 @@ from ibmgpu.synthetic import (  # noqa: E402
     two_ring_scene,
 )
 
-METHODS = ("hull", "colouring", "carving", "graph cut", "level set", "stereo fusion")
+METHODS = ("hull", "colouring", "carving", "graph cut", "level set", "stereo fusion", "stereo tsdf")
 
 
 @dataclass(frozen=True)
@@ -115,10 +117,17 @@ SCENES = (
 )
 
 
-def stereo_points(scene: SyntheticScene, grid: VoxelGrid, backend: str, device: str) -> np.ndarray:
-    """Plane sweep of every view against its two nearest, depth range from the grid's box, masks given; fused."""
+_SWEPT: dict[tuple, list] = {}  # a scene's depth maps, swept once for both stereo rows
+
+
+def depth_maps(scene: SyntheticScene, grid: VoxelGrid, backend: str, device: str) -> list:
+    """Plane sweep of every view against its two nearest, depth range from the grid's box, masks given."""
+    key = (id(scene), grid.shape, backend, device)
+    if key in _SWEPT:
+        return _SWEPT[key]
     images = list(scene.images)
-    maps = [
+    _SWEPT.clear()
+    _SWEPT[key] = maps = [
         ibmgpu.plane_sweep(
             scene.cameras,
             images,
@@ -131,7 +140,12 @@ def stereo_points(scene: SyntheticScene, grid: VoxelGrid, backend: str, device: 
         )
         for ref in range(len(scene.cameras))
     ]
-    return ibmgpu.fuse_depth_maps(maps, images)[0]
+    return maps
+
+
+def stereo_points(scene: SyntheticScene, grid: VoxelGrid, backend: str, device: str) -> np.ndarray:
+    """The depth maps (:func:`depth_maps`) fused into points."""
+    return ibmgpu.fuse_depth_maps(depth_maps(scene, grid, backend, device), list(scene.images))[0]
 
 
 def reconstruct(method: str, scene: SyntheticScene, grid: VoxelGrid, hull, backend: str, device: str):
@@ -154,6 +168,9 @@ def reconstruct(method: str, scene: SyntheticScene, grid: VoxelGrid, hull, backe
         return result.volume.occupancy, None, list(result.notes[:3])
     if method == "stereo fusion":
         return None, stereo_points(scene, grid, backend, device), []
+    if method == "stereo tsdf":
+        result = ibmgpu.fuse_tsdf(depth_maps(scene, grid, backend, device), grid, hull=hull, **execution)
+        return result.volume.occupancy, None, list(result.notes[:1])
     raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
 
 
