@@ -84,6 +84,7 @@ OPERATIONS: dict[str, Operation] = {
     "redistance_step": Operation("levelset", ("phi", "phi0", "dt")),
     "tsdf_integrate": Operation("tsdf", ("tsdf", "weight", "Q", "depth", "pixel_weight", "truncation", "max_weight")),
     "rasterize": Operation("raster", ("P", "vertices", "faces", "height", "width")),
+    "texel_colours": Operation("texture", ("P", "images", "points", "views", "gains")),
 }
 
 # ---- visual_hull ----------------------------------------------------------------------------------------------
@@ -217,3 +218,7 @@ RASTER_GUARD = 2**20  # a triangle with a vertex projected beyond this many pixe
 RASTER_NEAR = 1.0e-6  # a triangle with a vertex at this depth (world units along the camera's axis) or less is skipped
 NO_FACE = -1  # rasterize's face index where no triangle covers the pixel (its depth there is +inf)
 RASTER_UNSET = 2**31 - 1  # the compiled backends' face buffer before the atomic minimum (then set to NO_FACE)
+
+# ---- texture --------------------------------------------------------------------------------------------------
+
+TEXTURE_GAIN, TEXTURE_OFFSET = 0, 1  # texel_colours' gains (V, 3, 2): colour = gain * sample + offset per channel
