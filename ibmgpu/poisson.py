@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import BackendUnavailableError, InputError
+from .memory import check_allocation
 from .views import check_callback, check_number
 
 POISSON_EXTRA = 'pip install "ibmgpu[poisson]"'
@@ -35,6 +36,9 @@ SUPPORT_CELLS = 2.0  # a vertex farther than this many finest cells from every p
 REACH_NEIGHBOURS, REACH_QUANTILE = 8, 0.99  # or than the sampling's reach: p99 of the distance to the 8th neighbour
 SPACING_SAMPLE = 20000  # points whose nearest-neighbour distances estimate the spacing (seeded subsample)
 MIN_POINTS = 10
+# the solver's peak memory per input point: measured 2.4-3.4 KB (Open3D 0.20; spheres of 20k-300k points at the chosen
+# depth and up to 2 deeper: its octree adapts to the points, so the depth adds little)
+POISSON_BYTES_PER_POINT = 4096
 SMOOTH_JUMPS = 2.0  # a depth map's normal: central differences unless one neighbour's jump exceeds the other's x this
 
 
@@ -140,7 +144,8 @@ def poisson_mesh(
 
     Raises:
         InputError: no or too few points, NaN / inf, normals (or colours) not one per point, zero normals, a bad
-        option. BackendUnavailableError: Open3D is not installed or does not load.
+        option. MemoryBudgetError: the solver's estimate (``POISSON_BYTES_PER_POINT`` a point) is over the budget.
+        BackendUnavailableError: Open3D is not installed or does not load.
     """
     import trimesh
     from scipy.spatial import cKDTree
@@ -163,6 +168,10 @@ def poisson_mesh(
         check_number(density_quantile, "density_quantile (or None)", at_least=0, below=1)
     check_number(scale, "scale", at_least=1)
     check_callback(log, "log")
+    check_allocation(
+        POISSON_BYTES_PER_POINT * len(points), f"Poisson reconstruction of {len(points)} points",
+        advice="use fewer points (e.g. every k-th one, or fuse fewer depth maps)",
+    )  # fmt: skip
     o3d = load_open3d()
     notes: list[str] = []
 

@@ -221,6 +221,21 @@ def test_bad_input_is_refused_before_the_solver_starts(points, normals, options,
         poisson.poisson_mesh(points, normals, **options)
 
 
+def test_the_memory_estimate_is_checked_before_the_solver_starts(monkeypatch):
+    import ibmgpu
+    from ibmgpu import poisson
+    from ibmgpu.errors import MemoryBudgetError
+
+    monkeypatch.setattr(poisson, "load_open3d", lambda: pytest.fail("the solver was reached"))
+    points, normals = sphere_points(1000, 0.5, seed=7)
+    ibmgpu.set_memory_budget(1000 * poisson.POISSON_BYTES_PER_POINT - 1)
+    try:
+        with pytest.raises(MemoryBudgetError, match="Poisson reconstruction of 1000 points needs about .*fewer points"):
+            poisson.poisson_mesh(points, normals)
+    finally:
+        ibmgpu.set_memory_budget(None)
+
+
 def test_coincident_points_are_refused(open3d):
     from ibmgpu.poisson import poisson_mesh
 
