@@ -17,6 +17,7 @@ from .mesh import occupancy_to_mesh, save_mesh, save_points, scalar_to_mesh
 from .photo import CarvingReport, ConsistencyOptions, space_carving, voxel_coloring
 from .poisson import OrientedPoints, oriented_points, poisson_mesh
 from .projection import project_points
+from .raster import render_depth_and_faces, silhouette_iou_of_mesh, visible_vertex_colours
 from .scene import Scene, load_scene
 from .stereo import DepthMap, fuse_depth_maps, plane_sweep
 from .structure_from_motion.factorization import Factorization, factorization
@@ -65,6 +66,9 @@ __all__ = [
     "LevelSetOptions",
     "LevelSetResult",
     "volumetric_level_set",
+    "render_depth_and_faces",
+    "silhouette_iou_of_mesh",
+    "visible_vertex_colours",
     "TSDFOptions",
     "TSDFResult",
     "fuse_tsdf",
