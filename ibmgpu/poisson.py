@@ -98,21 +98,16 @@ def sampling_radii(points: np.ndarray) -> tuple[float, float]:
     return spacing, reach
 
 
-def choose_depth(points: np.ndarray, scale: float) -> tuple[int, float, str]:
-    """The octree depth whose finest cell is about ``CELL_SPACINGS`` point spacings, the spacing, and the
-    evidence."""
-    spacing, _ = sampling_radii(points)
+def choose_depth(points: np.ndarray, scale: float, spacing: float) -> tuple[int, str]:
+    """The octree depth whose finest cell is about ``CELL_SPACINGS`` times the point ``spacing`` across the solver's
+    box (the points' box times ``scale``), and the evidence."""
     extent = float(np.max(np.ptp(points, axis=0))) * scale
     wanted = math.ceil(math.log2(max(extent / (CELL_SPACINGS * spacing), 1.0)))
     depth = min(max(wanted, MIN_DEPTH), MAX_DEPTH)
     clipped = "" if depth == wanted else f", clipped from {wanted} to [{MIN_DEPTH}, {MAX_DEPTH}]"
-    return (
-        depth,
-        spacing,
-        (
-            f"finest cell {extent / 2**depth:.4g} ~ {CELL_SPACINGS:g} x the median point spacing {spacing:.4g} "
-            f"across the box {extent:.4g}{clipped}"
-        ),
+    return depth, (
+        f"finest cell {extent / 2**depth:.4g} ~ {CELL_SPACINGS:g} x the median point spacing {spacing:.4g} "
+        f"across the box {extent:.4g}{clipped}"
     )
 
 
@@ -180,12 +175,13 @@ def poisson_mesh(
         if log is not None:
             log(line)
 
+    spacing, reach = sampling_radii(points)
     if depth is None:
-        depth, spacing, depth_source = choose_depth(points, scale)
+        depth, depth_source = choose_depth(points, scale, spacing)
     else:
-        depth, spacing, depth_source = int(depth), sampling_radii(points)[0], "given"
+        depth, depth_source = int(depth), "given"
     cell = float(np.max(np.ptp(points, axis=0))) * scale / 2**depth
-    support = max(SUPPORT_CELLS * cell, sampling_radii(points)[1])
+    support = max(SUPPORT_CELLS * cell, reach)
     say(f"poisson: octree depth {depth} ({depth_source})")
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     cloud.normals = o3d.utility.Vector3dVector(normals)
@@ -214,6 +210,11 @@ def poisson_mesh(
     if colors is not None:
         mesh.visual.vertex_colors = np.round(np.asarray(solved.vertex_colors) * 255).astype(np.uint8)
     if not keep.all():
+        if not keep[faces].all(axis=1).any():
+            raise InputError(
+                f"the density trim at quantile {quantile:.3g} ({quantile_source}) leaves no face: the points do not "
+                "sample one surface; pass density_quantile=0 to keep the solver's whole surface"
+            )
         mesh.update_faces(keep[faces].all(axis=1))
         mesh.remove_unreferenced_vertices()
     say(

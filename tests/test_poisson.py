@@ -236,11 +236,14 @@ def test_the_memory_estimate_is_checked_before_the_solver_starts(monkeypatch):
         ibmgpu.set_memory_budget(None)
 
 
-def test_coincident_points_are_refused(open3d):
+def test_coincident_points_and_a_trim_of_everything_are_refused(open3d):
     from ibmgpu.poisson import poisson_mesh
 
     with pytest.raises(InputError, match="the points all coincide"):
         poisson_mesh(np.ones((20, 3)), np.ones((20, 3)))
+    points, normals = sphere_points(2000, 0.5, seed=8)
+    with pytest.raises(InputError, match="leaves no face.*density_quantile=0"):
+        poisson_mesh(points, normals, density_quantile=0.99999)
 
 
 def test_without_open3d_the_message_names_the_extra(monkeypatch):
