@@ -276,7 +276,7 @@ def voxel_coloring(
         sweeper.options = options
         volume = _colour_sweep(sweeper, flat, layers, grid, len(cameras), progress)
         # the colouring is a shell: the share of the start it keeps says nothing, its silhouettes do
-        return volume, _collapse(volume.occupancy, candidates, start_iou, cameras, mask_stack, grid, False)
+        return volume, _collapse(volume.occupancy, candidates, start_iou, cameras, mask_stack, grid, False, given)
 
     volume, _ = _guarded(colour, options, given, report, "voxel colouring", _advice(options))
     return PhotoVolume(grid, volume.occupancy, volume.colors, volume.score, report=report)
@@ -349,8 +349,14 @@ MIN_SAMPLES = 50
 # the fallback bounds when too few voxels are judged (the old fixed defaults)
 FALLBACK_BOUND = {"spread": 18.0, "noise": 18.0, "ncc": 0.4}
 # a result whose projections cover the masks with a mean IoU below this share of the start volume's has collapsed
-# (a fair result, dinoSparseRing at 40^3 with threshold 45 among real shadows, keeps 0.82 of it; one voxel ~0)
+# (a fair result, dinoSparseRing at 40^3 with threshold 45 among real shadows, keeps 0.82 of it; one voxel ~0): a
+# given bound then raises
 MIN_SILHOUETTE_IOU_SHARE = 0.7
+# an automatic bound must keep this share, else it is relaxed: the object projects onto its silhouettes, so a result
+# below it has carved matter they show. Measured at 64^3: the synthetic scenes' carving and colouring keep
+# 0.999-1.09 of the hull's; the Middlebury rings' hand-picked threshold 60 keeps 0.973 (temple) and 0.955 (dino),
+# while the automatic bounds stopped at 0.905 (47.2) and 0.913 (54.1) under the collapse bound alone
+AUTOMATIC_SILHOUETTE_IOU_SHARE = 0.95
 # an automatic bound that collapses is relaxed by this factor (NCC: 1 - min_ncc shrinks by it) at most this often
 BACK_OFF_FACTOR, MAX_BACK_OFFS = 1.25, 4
 
@@ -461,10 +467,11 @@ def _eroded(occupancy: np.ndarray) -> np.ndarray:
     return binary_erosion(occupancy, border_value=0)
 
 
-def _collapse(occupancy, start, start_iou, cameras, masks, grid, share_guard: bool) -> str | None:
+def _collapse(occupancy, start, start_iou, cameras, masks, grid, share_guard: bool, given: bool) -> str | None:
     """Why ``occupancy`` (from ``start``) is a collapse, or None: it keeps fewer than 8 voxels; it removed more
     than :data:`MAX_CARVED_SHARE` of a hull start (``share_guard``); its silhouettes' mean IoU with the masks fell
-    below :data:`MIN_SILHOUETTE_IOU_SHARE` of the start's (``start_iou``, with masks)."""
+    below :data:`MIN_SILHOUETTE_IOU_SHARE` (a ``given`` bound) or :data:`AUTOMATIC_SILHOUETTE_IOU_SHARE` (an
+    automatic one) of the start's (``start_iou``, with masks)."""
     left, total = int(np.count_nonzero(occupancy)), int(np.count_nonzero(start))
     if left < 8:
         return f"{left} voxels left of the {total} starting voxels"
@@ -475,10 +482,11 @@ def _collapse(occupancy, start, start_iou, cameras, masks, grid, share_guard: bo
         )
     if masks is not None and start_iou is not None:
         iou = float(silhouette_iou(cameras, masks, occupancy, grid).mean())
-        if iou < MIN_SILHOUETTE_IOU_SHARE * start_iou:
+        share = MIN_SILHOUETTE_IOU_SHARE if given else AUTOMATIC_SILHOUETTE_IOU_SHARE
+        if iou < share * start_iou:
             return (
-                f"its projections match the masks with mean IoU {iou:.3f}, below {MIN_SILHOUETTE_IOU_SHARE:.0%} of "
-                f"the start volume's {start_iou:.3f}"
+                f"its projections match the masks with mean IoU {iou:.3f}, below {share:.0%} of the start volume's "
+                f"{start_iou:.3f}"
             )
     return None
 
@@ -597,10 +605,11 @@ def space_carving(
     images by :func:`choose_threshold`; ``report.notes`` says which, with the evidence.
 
     Collapse guard: a result that keeps fewer than 8 voxels, removes more than :data:`MAX_CARVED_SHARE` of a hull
-    start (``masks`` or ``initial``), or whose projections match the masks with a mean IoU below
-    :data:`MIN_SILHOUETTE_IOU_SHARE` of the start volume's (:func:`silhouette_iou`) is never returned: with the
-    automatic bound the carving is redone with the bound relaxed by :data:`BACK_OFF_FACTOR` (noted in the report,
-    at most :data:`MAX_BACK_OFFS` times); with a given bound it raises.
+    start (``masks`` or ``initial``), or whose projections match the masks with a mean IoU below a share of the
+    start volume's (:func:`silhouette_iou`) is never returned: with the automatic bound (share
+    :data:`AUTOMATIC_SILHOUETTE_IOU_SHARE`) the carving is redone with the bound relaxed by :data:`BACK_OFF_FACTOR`
+    (noted in the report, at most :data:`MAX_BACK_OFFS` times); with a given bound (share
+    :data:`MIN_SILHOUETTE_IOU_SHARE`, a collapse) it raises.
 
     Returns:
         (photo hull :class:`PhotoVolume` with colours, :class:`CarvingReport`: the passes of the run returned, the
@@ -648,7 +657,7 @@ def space_carving(
                 f"min_views={options.min_views} views in its half-space (cameras behind the sweep plane), so the "
                 "start volume would come back unchanged; lower --min-views (min_views), or add views"
             )
-        reason = _collapse(carved, occupancy, start_iou, cameras, mask_stack, grid, hull_start)
+        reason = _collapse(carved, occupancy, start_iou, cameras, mask_stack, grid, hull_start, given)
         return (carved, record), reason
 
     (carved, record), _ = _guarded(carve, options, given, report, "space carving", _advice(options))

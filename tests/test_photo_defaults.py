@@ -148,3 +148,27 @@ def test_the_bound_is_stored_with_the_result(small, tmp_path):
     assert np.array_equal(again.occupancy, carved.occupancy) and again_report.bound_source == "given"
     coloured = ibmgpu.voxel_coloring(scene.cameras, scene.images, grid, masks=scene.masks, test="ncc")
     assert coloured.report.choices["test"] == "ncc" and -1 <= coloured.report.choices["min_ncc"] <= 1
+
+
+def test_default_carving_on_the_temple_keeps_what_the_hand_picked_threshold_keeps(shared_data):
+    """The Middlebury temple (real shadows and exposure changes) at 48^3 with default options, against the README's
+    hand-picked --threshold 60 computed here: the silhouette IoU of the result's reprojection is at least the
+    hand-picked one's less 0.01 (the measure issue 15 names). Under the collapse bound alone the automatic
+    threshold stopped at 47.2 levels, keeping 0.905 of the hull's IoU against the hand-picked 0.973 (64^3)."""
+    from ibmgpu.photo import AUTOMATIC_SILHOUETTE_IOU_SHARE, silhouette_iou
+    from ibmgpu.pipelines import reconstruction_box, scene_silhouettes
+    from ibmgpu.silhouettes import SilhouetteOptions
+
+    scene = ibmgpu.load_scene(shared_data / "templeSparseRing")
+    masks, _ = scene_silhouettes(scene, SilhouetteOptions())
+    grid = ibmgpu.VoxelGrid.from_bbox(*reconstruction_box(scene.cameras, masks, None), 48)
+    images = [scene.images[v] for v in range(len(scene))]
+    hull = ibmgpu.visual_hull(scene.cameras, masks, grid)
+    start = silhouette_iou(scene.cameras, masks, hull.occupancy, grid).mean()
+    shares = {}
+    for name, given in (("default", {}), ("hand-picked 60", {"threshold": 60.0})):
+        carved, report = ibmgpu.space_carving(scene.cameras, images, grid, masks=masks, **given)
+        shares[name] = silhouette_iou(scene.cameras, masks, carved.occupancy, grid).mean() / start
+        print(name, f"keeps {shares[name]:.3f} of the hull's IoU, {carved.n_occupied} voxels;", report.notes)
+    assert shares["default"] >= AUTOMATIC_SILHOUETTE_IOU_SHARE
+    assert shares["default"] >= shares["hand-picked 60"] - 0.01
