@@ -204,14 +204,36 @@ def write_hull(run, outputs: list[Path], args: argparse.Namespace) -> None:
         print(f"wrote {path} ({summary})")
 
 
+def texture_outputs(args: argparse.Namespace, out: Path) -> dict[str, Path]:
+    """With ``--texture``: the files besides ``out`` (an OBJ's .mtl and .png) for the output checks; the output must
+    be .glb or .obj (InputError otherwise). Without: none."""
+    from .texture import textured_outputs
+
+    return {f"--out ({p.suffix})": p for p in textured_outputs(out)[1:]} if getattr(args, "texture", False) else {}
+
+
+def write_textured(args: argparse.Namespace, mesh, path: Path, cameras, images) -> None:
+    """``--texture``: the mesh textured from the views (ibmgpu.texture; zero-area faces dropped), written to path."""
+    from .texture import TextureOptions, write_textured_mesh
+
+    options = TextureOptions(drop_degenerate=True)
+    summary = write_textured_mesh(mesh, path, cameras, images, options, backend=args.backend, device=args.device)
+    print(f"wrote {path} ({summary})")
+
+
 def cmd_hull(args: argparse.Namespace) -> int:
     from .pipelines import scene_hull
 
     out = check_output(args.out, VOLUME_SUFFIXES)
     scene = load(args)
-    check_outputs({"--out": out}, run_inputs(args, scene))
+    check_outputs({"--out": out, **texture_outputs(args, out)}, run_inputs(args, scene))
     run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
     print_hull(run)
+    if args.texture:
+        write_textured(
+            args, run.volume.to_mesh(smooth_iterations=args.smooth), out, run.scene.cameras, run.scene.images
+        )
+        return 0
     write_hull(run, [out], args)
     return 0
 
@@ -693,10 +715,12 @@ def build_parser() -> argparse.ArgumentParser:
         silhouette_options(sub)
 
     volume_out = "output: .npz grid, or .ply / .obj / .glb mesh"
+    texture_help = "a textured mesh (UV atlas baked from the views): --out .glb, or .obj (+ .mtl and .png beside it)"
     sub = verb("hull", "visual hull of a scene", cmd_hull)
     scene_options(sub)
     hull_options(sub)
     sub.add_argument("--out", required=True, help=volume_out)
+    sub.add_argument("--texture", action="store_true", help=texture_help)
 
     for name, description in (
         ("color", "voxel colouring (Seitz & Dyer; cameras on one side of the volume)"),

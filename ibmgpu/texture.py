@@ -14,10 +14,10 @@ The steps, each one call in :func:`texture_mesh`:
 2. **Atlas**: xatlas charts and packs the mesh; the atlas side comes from the data: as many texels as the faces own
    pixels in their chosen views (``texels_per_pixel``), over xatlas' packing efficiency, capped at
    ``max_atlas_size``; its memory (the texel buffers of the bake) is estimated first and refused over the budget.
-3. **Seam levelling**: a gain and an offset per view and colour channel, least squares on the colour differences,
-   at the vertices shared by faces of different views, between the two views' samples of that vertex (where both
-   see it); the view that textures the most faces is fixed (gain 1, offset 0), a weak prior pulls every other
-   view to (1, 0) (so views with no seam stay as they are).
+3. **Seam levelling**: a gain per view and colour channel, least squares on the log colour ratios at the vertices
+   shared by faces of different views, between the two views' samples of that vertex (where both see it); the view
+   that textures the most faces is fixed (gain 1), a weak prior pulls every other view's gain to 1 (so views with
+   no seam stay as they are). (The kernel takes an offset too; the fit leaves it 0: see :func:`level_seams`.)
 4. **Baking**: every atlas texel whose centre lies in a face's UV triangle takes the face's world point at the
    texel's barycentric position (rasterised on the host), coloured by the ``texel_colours`` kernel (bilinear sample
    in the face's view, levelled); the atlas is then dilated ``dilation`` texels beyond the charts so that bilinear
@@ -39,17 +39,20 @@ import numpy as np
 from . import backends
 from .camera import Camera, stack_projections
 from .errors import InputError
-from .kernels.contract import NO_FACE, TEXTURE_GAIN, TEXTURE_OFFSET
+from .kernels.contract import NO_FACE, TEXTURE_GAIN
 from .memory import check_allocation
 from .raster import Raster, mesh_arrays, render_depth_and_faces, vertex_visibility
 from .views import as_array, check_cameras, check_flag, check_number, check_per_view, common_image_size
 
 INFEASIBLE = 1.0e9  # data cost of a view that does not see the face (no labelling move takes it)
 EXPANSION_CYCLES = 5  # alpha-expansion stops after this many cycles over the views, or a cycle that gains nothing
-PACKING_EFFICIENCY = 0.6  # the share of an xatlas atlas its charts fill (0.65-0.75 measured on spheres and hulls)
+PACKING_EFFICIENCY = 0.4  # texels of the charts' surface (area x density^2) over the atlas' (xatlas, padding 2): 0.39
+# on the dino's 96^3 hull (60k faces), 0.55 on a 1280-face icosphere
 BYTES_PER_TEXEL = 96  # the bake's buffers per atlas texel: face, barycentrics, world point, view, colour, atlas
 CHUNK_CANDIDATES = 1 << 21  # (face, texel) pairs tested at once by the UV rasterisation (~100 bytes each)
-LEVELLING_PRIOR = 0.05  # weight of the prior gain 1, offset 0 against one seam sample (levels at mid-grey)
+LEVELLING_PRIOR = 0.05  # weight of the prior log gain 0 against one seam sample's squared log difference
+LEVELLING_DARKEST = 8.0  # seam samples darker than this (levels) in either view carry no gain evidence
+LEVELLING_OUTLIER = 0.5  # a seam sample whose log ratio the first fit misses by more than this is left out
 DEGENERATE_AREA = 1.0e-12  # a face of less area than this times the squared bounding-box diagonal is degenerate
 SEAM_EXTENSIONS = (".glb", ".obj")
 
@@ -298,35 +301,41 @@ def choose_atlas_size(owned_pixels: int, area: float, options: TextureOptions) -
     return side, density, why
 
 
-def parametrize(mesh, side: int, density: float, padding: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
+def parametrize(mesh, side: int, density: float, padding: int) -> tuple:
     """xatlas charts, packed at ``density`` texels per world unit into one atlas of at most ``side`` texels a side
-    (the density lowered by 10 % at a time until one atlas holds every chart).
+    (packed again at a density scaled by the side over the largest side found, until it fits).
 
     Returns:
         ``vmapping`` (N',) the input vertex of each atlas vertex, ``faces`` (F, 3) int64 the faces over the atlas
         vertices (the input's faces in order), ``uv`` (N', 2) float64 (module docstring's convention) and the
-        atlas' (height, width).
+        atlas' (height, width) and the density used (texels per world unit).
     """
     import xatlas
 
-    for _ in range(30):
+    for _ in range(8):
         atlas = xatlas.Atlas()
         atlas.add_mesh(np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.uint32))
         pack = xatlas.PackOptions()
-        pack.resolution = int(side)
+        pack.resolution = 0  # one atlas, as large as the density needs
         pack.texels_per_unit = float(density)
         pack.padding = int(padding)
         pack.bilinear = True
         atlas.generate(pack_options=pack)
         if atlas.atlas_count == 1 and max(atlas.width, atlas.height) <= side:
             break
-        density *= 0.9
+        density *= 0.98 * side / max(atlas.width, atlas.height, side + 1)
     else:
         raise InputError(f"xatlas could not pack the mesh's charts into one atlas of {side} texels a side")
     vmapping, faces, uv = atlas[0]
     uv = np.asarray(uv, np.float64)
     uv[:, 1] = 1.0 - uv[:, 1]  # xatlas' v runs down the image; OBJ / glTF (through trimesh) up
-    return np.asarray(vmapping, np.int64), np.asarray(faces, np.int64), uv, (int(atlas.height), int(atlas.width))
+    return (
+        np.asarray(vmapping, np.int64),
+        np.asarray(faces, np.int64),
+        uv,
+        (int(atlas.height), int(atlas.width)),
+        density,
+    )
 
 
 # ---- 3. seam levelling ------------------------------------------------------------------------------------------
@@ -351,39 +360,40 @@ def seam_samples(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
 
 
 def level_seams(colours_a: np.ndarray, colours_b: np.ndarray, views_a, views_b, n_views: int, anchor: int):
-    """(V, 3, 2) gain and offset per view and channel minimising, per channel, the squared differences
-    ``(g_a c_a + o_a) - (g_b c_b + o_b)`` over the seam samples plus ``LEVELLING_PRIOR`` times the squared
-    departures from gain 1 (at mid-grey, 128 levels) and offset 0; the ``anchor`` view fixed at (1, 0).
+    """(V, 3, 2) gain and offset per view and channel that make the views agree at the seams: per channel, the log
+    gains minimise ``sum (log g_a + log c_a - log g_b - log c_b)^2`` over the seam samples (both colours at least
+    ``LEVELLING_DARKEST`` levels) plus ``LEVELLING_PRIOR`` times ``sum (log g)^2``, the ``anchor`` view fixed at
+    gain 1; samples off by more than ``LEVELLING_OUTLIER`` (log units) after a first fit are left out of a second.
+    The offsets stay 0: a gain-only (exposure) model in the log domain cannot collapse to the trivial agreement of
+    gain 0 and a common offset, which a joint gain-and-offset fit reaches where few seams touch the anchor.
 
     Args:
         colours_a, colours_b: (S, 3) float64 the two views' samples of each seam vertex. views_a, views_b: (S,).
     """
     gains = np.zeros((n_views, 3, 2))
     gains[:, :, TEXTURE_GAIN] = 1.0
-    free = [view for view in range(n_views) if view != anchor]
-    column = {view: index for index, view in enumerate(free)}
-    n = len(free)
-    if n == 0 or len(colours_a) == 0:
+    free = np.array([view for view in range(n_views) if view != anchor], np.int64)
+    column = np.full(n_views, -1)
+    column[free] = np.arange(len(free))
+    if len(free) == 0 or len(colours_a) == 0:
         return gains
-    rows = len(colours_a)
-    prior = np.sqrt(LEVELLING_PRIOR)
+    views_a, views_b = np.asarray(views_a, np.int64), np.asarray(views_b, np.int64)
     for channel in range(3):
-        matrix = np.zeros((rows + 2 * n, 2 * n))
-        target = np.zeros(rows + 2 * n)
-        for sign, colours, views in ((1.0, colours_a, views_a), (-1.0, colours_b, views_b)):
-            value = colours[:, channel]
-            is_free = views != anchor
-            cols = np.array([column.get(int(v), 0) for v in views])
-            index = np.flatnonzero(is_free)
-            matrix[index, 2 * cols[index]] += sign * value[index]
-            matrix[index, 2 * cols[index] + 1] += sign
-            target[np.flatnonzero(~is_free)] -= sign * value[~is_free]  # the anchor's term (gain 1, offset 0) is known
-        matrix[rows + np.arange(n), 2 * np.arange(n)] = prior * 128.0
-        target[rows : rows + n] = prior * 128.0
-        matrix[rows + n + np.arange(n), 2 * np.arange(n) + 1] = prior
-        solution = np.linalg.lstsq(matrix, target, rcond=None)[0]
-        gains[free, channel, TEXTURE_GAIN] = solution[0::2]
-        gains[free, channel, TEXTURE_OFFSET] = solution[1::2]
+        a, b = colours_a[:, channel], colours_b[:, channel]
+        usable = (a >= LEVELLING_DARKEST) & (b >= LEVELLING_DARKEST)
+        for _ in range(2):
+            index = np.flatnonzero(usable)
+            matrix = np.zeros((len(index) + len(free), len(free)))
+            rows = np.arange(len(index))
+            for sign, views in ((1.0, views_a[index]), (-1.0, views_b[index])):
+                is_free = column[views] >= 0
+                matrix[rows[is_free], column[views[is_free]]] += sign
+            matrix[len(index) + np.arange(len(free)), np.arange(len(free))] = np.sqrt(LEVELLING_PRIOR)
+            target = np.concatenate([np.log(b[index]) - np.log(a[index]), np.zeros(len(free))])
+            solution = np.linalg.lstsq(matrix, target, rcond=None)[0]
+            residual = np.abs(matrix[: len(index)] @ solution - target[: len(index)])
+            usable[index[residual > LEVELLING_OUTLIER]] = False
+        gains[free, channel, TEXTURE_GAIN] = np.exp(solution)
     return gains
 
 
@@ -496,7 +506,7 @@ def texture_mesh(
         f"a texture atlas of up to {side}x{side} ({why})",
         advice="pass a smaller max_atlas_size (--atlas-size)",
     )
-    vmapping, atlas_faces, uv, (height, width) = parametrize(surface, side, density, options.padding)
+    vmapping, atlas_faces, uv, (height, width), density = parametrize(surface, side, density, options.padding)
     if not np.array_equal(vmapping[atlas_faces], np.asarray(surface.faces)):
         raise RuntimeError("xatlas changed the faces' order or corners (bug: the labels no longer match)")
     faces = np.asarray(surface.faces, np.int64)
@@ -674,3 +684,31 @@ def render_vertex_coloured(mesh, colours, camera: Camera, **execution) -> tuple[
     image = np.zeros((*covered.shape, 3))
     image[covered] = np.einsum("ck,ckd->cd", bary, colours[faces[face]])
     return np.clip(np.round(image), 0, 255).astype(np.uint8), covered
+
+
+def write_textured_mesh(
+    mesh,
+    path: str | Path,
+    cameras: Sequence[Camera],
+    images,
+    options: TextureOptions | None = None,
+    *,
+    backend: str = "auto",
+    device: str = "cpu",
+) -> str:
+    """:func:`texture_mesh` then :func:`save_textured_mesh` to ``path`` (.glb, or .obj with .mtl and .png).
+
+    Returns:
+        A one-line summary: the mesh, the atlas and the choices made.
+    """
+    textured_outputs(path)  # a wrong extension is known before the work
+    result = texture_mesh(mesh, cameras, images, options, backend=backend, device=device)
+    written = save_textured_mesh(result.mesh, result.uv, result.atlas, path)
+    report = result.report
+    used = sum(count > 0 for count in report["faces_per_view"])
+    return (
+        f"{len(result.labels)} faces textured from {used} of {len(report['faces_per_view'])} views, atlas "
+        f"{report['atlas_size'][1]}x{report['atlas_size'][0]} ({report['atlas_rule']}; {report['texels']} texels), "
+        f"{report['unseen_faces']} faces no view sees, {report['dropped_degenerate_faces']} degenerate faces dropped, "
+        f"seams levelled to view {report['anchor_view']}; files: {', '.join(p.name for p in written)}"
+    )

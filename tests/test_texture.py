@@ -153,6 +153,7 @@ def test_seam_levelling_undoes_a_darkened_view(sphere_scene):
     held-out view rendered from the levelled texture is closer to the photograph than without levelling."""
     scene, mesh = sphere_scene
     plain, views = texture_from_others(scene, mesh)
+    np.testing.assert_allclose(plain.gains[:, :, 0], 1.0, atol=0.05)  # one exposure in every view: nothing to level
     counts = np.bincount(plain.labels, minlength=len(views))
     darkened = int(np.argsort(counts)[-2])  # a view that textures many faces, not the anchor (the most)
     images = scene.images.copy()
@@ -245,3 +246,19 @@ def test_bad_input(sphere_scene, monkeypatch):
             texture_mesh(mesh, cameras, images, TextureOptions(texels_per_pixel=1e4), backend="numpy")
     finally:
         memory.set_memory_budget(None)
+
+
+def test_hull_verb_writes_a_textured_mesh(tmp_path, capsys):
+    from ibmgpu.cli import main
+
+    folder = make_scene("sphere", 8, width=64, height=48).write(tmp_path / "sphere")
+    out = tmp_path / "hull.obj"
+    assert main(["hull", str(folder), "--resolution", "32", "--texture", "--out", str(out), "--quiet"]) == 0
+    assert "faces textured from 8 of 8 views" in capsys.readouterr().out
+    loaded = trimesh.load(out, force="mesh", process=False)
+    atlas = np.asarray(loaded.visual.material.image.convert("RGB"))
+    assert atlas.shape[0] >= 64 and atlas.reshape(-1, 3).std(axis=0).min() > 5  # the photographs' texture
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hull.mtl", "hull.obj", "hull.png", "sphere"]
+    assert main(["hull", str(folder), "--resolution", "32", "--texture", "--out", str(tmp_path / "x.ply")]) == 2
+    assert ".glb or .obj" in capsys.readouterr().err
+    assert not (tmp_path / "x.ply").exists()
