@@ -283,7 +283,7 @@ def cmd_photo(args: argparse.Namespace) -> int:
         raise InputError("--points writes a .ply point cloud")
     render = check_output(args.render, (".png",), "--render") if args.render else None
     scene = load(args)
-    check_outputs({"--out": out, "--render": render}, run_inputs(args, scene))
+    check_outputs({"--out": out, "--render": render, **texture_outputs(args, out)}, run_inputs(args, scene))
     run = scene_photo(
         scene, verb=args.verb, max_rounds=args.max_rounds, **options_from(args, ConsistencyOptions),
         **hull_arguments(args, scene),
@@ -294,7 +294,12 @@ def cmd_photo(args: argparse.Namespace) -> int:
         for round_index, direction, tested, carved in run.report.passes:
             print(f"  round {round_index} sweep {direction}: tested {tested}, carved {carved}")
     print(run.summary)
-    print(f"wrote {out} ({write_volume(run.volume, out, smooth=args.smooth, points=args.points)})")
+    if args.texture:
+        write_textured(
+            args, run.volume.to_mesh(smooth_iterations=args.smooth), out, run.scene.cameras, run.scene.images
+        )
+    else:
+        print(f"wrote {out} ({write_volume(run.volume, out, smooth=args.smooth, points=args.points)})")
     if render is not None:
         from .render import render_voxels, save_png
 
@@ -314,8 +319,10 @@ def cmd_stereo(args: argparse.Namespace) -> int:
 
     suffixes = {None: (".pfm", ".png", ".ply"), "points": (".ply",), "tsdf": VOLUME_SUFFIXES}[args.fuse]
     out = check_output(args.out, suffixes)
+    if args.texture and args.fuse != "tsdf":
+        raise InputError("--texture needs --fuse tsdf (the verb's only mesh output)")
     scene = load(args)
-    check_outputs({"--out": out}, run_inputs(args, scene))
+    check_outputs({"--out": out, **texture_outputs(args, out)}, run_inputs(args, scene))
     views = parse_views(args.views, len(scene))
     n_used = len(scene) if views is None else len(views)
     of = "the scene has" if views is None else f"--views {args.views} gives"
@@ -358,6 +365,9 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         mesh = run.tsdf.to_mesh()
         if len(mesh.faces) == 0:
             raise InputError("the TSDF has no surface: no depth map measured the box (check the views and --bbox)")
+        if args.texture:
+            write_textured(args, mesh, out, run.scene.cameras, run.images)
+            return 0
         save_mesh(mesh, out)
         print(f"wrote {out} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight})")
         return 0
@@ -381,7 +391,7 @@ def cmd_graphcut(args: argparse.Namespace) -> int:
     out = check_output(args.out, VOLUME_SUFFIXES)
     render = check_output(args.render, (".png",), "--render") if args.render else None
     scene = load(args)
-    check_outputs({"--out": out, "--render": render}, run_inputs(args, scene))
+    check_outputs({"--out": out, "--render": render, **texture_outputs(args, out)}, run_inputs(args, scene))
     options = GraphCutOptions(**options_from(args, GraphCutOptions))
     options.validate()  # before the hull: a bad option is known now
     hull_run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
@@ -394,11 +404,16 @@ def cmd_graphcut(args: argparse.Namespace) -> int:
         f"flow {result.flow:.6g} = cut {result.cut_value:.6g}; {stages}"
     )
     colour = out.suffix.lower() in MESH_SUFFIXES and not args.no_color
-    images = [hull_run.scene.images[v] for v in range(len(hull_run.scene))] if colour or render else None
-    summary = write_volume(
-        result.volume, out, cameras=hull_run.scene.cameras, images=images if colour else None, smooth=args.smooth
+    images = (
+        [hull_run.scene.images[v] for v in range(len(hull_run.scene))] if colour or render or args.texture else None
     )
-    print(f"wrote {out} ({summary})")
+    if args.texture:
+        write_textured(args, result.volume.to_mesh(smooth_iterations=args.smooth), out, hull_run.scene.cameras, images)
+    else:
+        summary = write_volume(
+            result.volume, out, cameras=hull_run.scene.cameras, images=images if colour else None, smooth=args.smooth
+        )
+        print(f"wrote {out} ({summary})")
     if render is not None:
         from .render import render_shaded, save_png
 
@@ -419,7 +434,7 @@ def cmd_levelset(args: argparse.Namespace) -> int:
 
     out = check_output(args.out, VOLUME_SUFFIXES)
     scene = load(args)
-    check_outputs({"--out": out}, run_inputs(args, scene))
+    check_outputs({"--out": out, **texture_outputs(args, out)}, run_inputs(args, scene))
     options = LevelSetOptions(
         smoothness=args.smoothness, threshold=args.threshold, band=args.band, depth=args.depth, steps=args.steps,
         graphcut=GraphCutOptions(sigma=args.sigma),
@@ -444,6 +459,9 @@ def cmd_levelset(args: argparse.Namespace) -> int:
         print(f"wrote {out} ({result.volume.n_occupied} voxels)")
         return 0
     mesh = result.to_mesh()
+    if args.texture:
+        write_textured(args, mesh, out, hull_run.scene.cameras, images)
+        return 0
     save_mesh(mesh, out)
     print(f"wrote {out} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight})")
     return 0
@@ -752,6 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
             ("--render", str, None, "also write a PNG of the result seen from view 0"),
             ("--out", str, None, "output: .npz grid with colours, .ply / .obj / .glb mesh, or .ply points"),
         )
+        sub.add_argument("--texture", action="store_true", help=texture_help)
         sub.set_defaults(out=None)
 
     sub = verb("stereo", "plane-sweep multi-baseline stereo (depth map, or --fuse all views)", cmd_stereo)
@@ -786,6 +805,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="every view as reference, fused into coloured points (--fuse, --fuse points) or a TSDF whose zero level "
         "is the mesh (--fuse tsdf; closed by the silhouettes' hull when there are silhouettes)",
     )  # fmt: skip
+    sub.add_argument("--texture", action="store_true", help=f"with --fuse tsdf: {texture_help}")
 
     sub = verb("graphcut", "volumetric graph cut between the hull and an inner surface", cmd_graphcut)
     scene_options(sub)
@@ -803,6 +823,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("--render", str, None, "also write a PNG: the hull and the cut seen from view 0, and its image"),
         ("--out", str, None, volume_out),
     )  # fmt: skip
+    sub.add_argument("--texture", action="store_true", help=texture_help)
 
     sub = verb("levelset", "level-set surface evolution (Faugeras & Keriven) from the hull", cmd_levelset)
     scene_options(sub)
@@ -819,6 +840,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("--sigma", _finite, LEVEL_SET_SIGMA, "NCC -> cost sharpness"),
         ("--out", str, None, "output: .npz grid, or .ply / .obj / .glb mesh of phi's zero level"),
     )  # fmt: skip
+    sub.add_argument("--texture", action="store_true", help=texture_help)
 
     sub = verb("calibrate", "Zhang calibration from chessboard images (or --stereo pair)", cmd_calibrate)
     sub.add_argument("images", nargs="*", help="chessboard images (files, glob patterns or a folder)")

@@ -49,6 +49,7 @@ EXPANSION_CYCLES = 5  # alpha-expansion stops after this many cycles over the vi
 PACKING_EFFICIENCY = 0.4  # texels of the charts' surface (area x density^2) over the atlas' (xatlas, padding 2): 0.39
 # on the dino's 96^3 hull (60k faces), 0.55 on a 1280-face icosphere
 BYTES_PER_TEXEL = 96  # the bake's buffers per atlas texel: face, barycentrics, world point, view, colour, atlas
+TEXEL_REACH = 0.75  # texels: a texel centre this close to a UV triangle is baked from it (the texel's half-diagonal)
 CHUNK_CANDIDATES = 1 << 21  # (face, texel) pairs tested at once by the UV rasterisation (~100 bytes each)
 LEVELLING_PRIOR = 0.05  # weight of the prior log gain 0 against one seam sample's squared log difference
 LEVELLING_DARKEST = 8.0  # seam samples darker than this (levels) in either view carry no gain evidence
@@ -302,8 +303,9 @@ def choose_atlas_size(owned_pixels: int, area: float, options: TextureOptions) -
 
 
 def parametrize(mesh, side: int, density: float, padding: int) -> tuple:
-    """xatlas charts, packed at ``density`` texels per world unit into one atlas of at most ``side`` texels a side
-    (packed again at a density scaled by the side over the largest side found, until it fits).
+    """xatlas charts, packed at ``density`` texels per world unit into one atlas (as large as the charts and their
+    padding need), packed again at a density scaled by ``side`` over the largest side found while that is over
+    ``side`` (the cap).
 
     Returns:
         ``vmapping`` (N',) the input vertex of each atlas vertex, ``faces`` (F, 3) int64 the faces over the atlas
@@ -325,7 +327,10 @@ def parametrize(mesh, side: int, density: float, padding: int) -> tuple:
             break
         density *= 0.98 * side / max(atlas.width, atlas.height, side + 1)
     else:
-        raise InputError(f"xatlas could not pack the mesh's charts into one atlas of {side} texels a side")
+        raise InputError(
+            f"xatlas could not pack the mesh's charts into one atlas of {side} texels a side (the charts' padding "
+            f"alone needs more): raise max_atlas_size (--atlas-size) or simplify the mesh"
+        )
     vmapping, faces, uv = atlas[0]
     uv = np.asarray(uv, np.float64)
     uv[:, 1] = 1.0 - uv[:, 1]  # xatlas' v runs down the image; OBJ / glTF (through trimesh) up
@@ -403,22 +408,25 @@ def level_seams(colours_a: np.ndarray, colours_b: np.ndarray, views_a, views_b, 
 def texel_faces(
     uv: np.ndarray, faces: np.ndarray, height: int, width: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rasterise the UV triangles into a ``height`` x ``width`` atlas: every texel whose centre lies in (or on) a
-    face's UV triangle.
+    """Rasterise the UV triangles into a ``height`` x ``width`` atlas, conservatively: every texel whose centre lies
+    within ``TEXEL_REACH`` texels of a face's UV triangle takes the nearest such face (a centre inside one: that one)
+    and the barycentric position of the nearest point of the triangle (clamped), so that charts of faces smaller
+    than a texel still own their texels.
 
     Returns:
         ``texels`` (T,) int64 flat indices (row * width + col), ``face`` (T,) int64, ``bary`` (T, 3) float64.
     """
     corners = uv[faces] * [width, -height] + [-0.5, height - 0.5]  # (F, 3, 2) texel coordinates (col, row)
     top = np.array([width - 1, height - 1])
-    low = np.ceil(corners.min(axis=1) - 1e-9).astype(np.int64).clip(0, top)
-    high = np.floor(corners.max(axis=1) + 1e-9).astype(np.int64).clip(0, top)
+    low = np.ceil(corners.min(axis=1) - TEXEL_REACH).astype(np.int64).clip(0, top)
+    high = np.floor(corners.max(axis=1) + TEXEL_REACH).astype(np.int64).clip(0, top)
     extent = np.maximum(high - low + 1, 0)
     counts = extent[:, 0] * extent[:, 1]
     a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
     area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     counts[np.abs(area) < 1e-12] = 0  # degenerate in the atlas: covers nothing
-    texels, owner, barys = [], [], []
+    lengths = np.linalg.norm(corners[:, [2, 0, 1]] - corners[:, [1, 2, 0]], axis=2)  # edge opposite each vertex
+    texels, owner, barys, outside = [], [], [], []
     ends = np.cumsum(counts)
     start = 0
     while start < len(faces):
@@ -435,14 +443,19 @@ def texel_faces(
         l1 = (px * e2[:, 1] - py * e2[:, 0]) / area[face]
         l2 = (e1[:, 0] * py - e1[:, 1] * px) / area[face]
         bary = np.stack([1.0 - l1 - l2, l1, l2], axis=1)
-        inside = np.all(bary >= -1e-9, axis=1)
-        texels.append(row[inside] * width + col[inside])
-        owner.append(face[inside])
-        barys.append(bary[inside])
+        # distance (texels) outside each edge's line: -bary_i * 2 area / |edge_i|; the largest bounds the distance
+        beyond = np.max(-bary * np.abs(area[face, None]) / np.maximum(lengths[face], 1e-12), axis=1)
+        near = beyond <= TEXEL_REACH
+        clamped = np.clip(bary[near], 0.0, None)
+        texels.append(row[near] * width + col[near])
+        owner.append(face[near])
+        barys.append(clamped / clamped.sum(axis=1, keepdims=True))
+        outside.append(np.maximum(beyond[near], 0.0))
         start = stop
     texels, owner, bary = np.concatenate(texels), np.concatenate(owner), np.concatenate(barys)
-    texels, first = np.unique(texels, return_index=True)  # a texel on a shared edge: the first face that holds it
-    return texels, owner[first], bary[first]
+    order = np.lexsort((np.concatenate(outside), texels))  # per texel, the nearest face first (inside: 0)
+    texels, first = np.unique(texels[order], return_index=True)
+    return texels, owner[order][first], bary[order][first]
 
 
 def dilate(atlas: np.ndarray, filled: np.ndarray, steps: int) -> np.ndarray:
@@ -503,10 +516,17 @@ def texture_mesh(
     side, density, why = choose_atlas_size(owned, float(surface.area), options)
     check_allocation(
         side * side * BYTES_PER_TEXEL + CHUNK_CANDIDATES * 100,
-        f"a texture atlas of up to {side}x{side} ({why})",
+        f"a texture atlas of about {side}x{side} ({why})",
         advice="pass a smaller max_atlas_size (--atlas-size)",
     )
-    vmapping, atlas_faces, uv, (height, width), density = parametrize(surface, side, density, options.padding)
+    vmapping, atlas_faces, uv, (height, width), density = parametrize(
+        surface, options.max_atlas_size, density, options.padding
+    )
+    check_allocation(
+        height * width * BYTES_PER_TEXEL + CHUNK_CANDIDATES * 100,
+        f"the texture atlas of {width}x{height} xatlas packed ({why})",
+        advice="pass a smaller max_atlas_size (--atlas-size)",
+    )
     if not np.array_equal(vmapping[atlas_faces], np.asarray(surface.faces)):
         raise RuntimeError("xatlas changed the faces' order or corners (bug: the labels no longer match)")
     faces = np.asarray(surface.faces, np.int64)

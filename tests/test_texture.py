@@ -262,3 +262,23 @@ def test_hull_verb_writes_a_textured_mesh(tmp_path, capsys):
     assert main(["hull", str(folder), "--resolution", "32", "--texture", "--out", str(tmp_path / "x.ply")]) == 2
     assert ".glb or .obj" in capsys.readouterr().err
     assert not (tmp_path / "x.ply").exists()
+
+
+@pytest.mark.parametrize(
+    "verb",
+    [
+        ["carve", "--resolution", "24"],
+        ["graphcut", "--resolution", "24", "--pair-angle", "50"],
+        ["stereo", "--fuse", "tsdf", "--resolution", "24", "--planes", "24"],
+    ],
+    ids=lambda verb: verb[0],
+)
+def test_mesh_verbs_write_textured_glb(tmp_path, capsys, verb):
+    from ibmgpu.cli import main
+
+    folder = make_scene("sphere", 8, width=48, height=36).write(tmp_path / "sphere")
+    out = tmp_path / "model.glb"
+    assert main([verb[0], str(folder), *verb[1:], "--texture", "--out", str(out), "--quiet"]) == 0
+    assert "faces textured from" in capsys.readouterr().out
+    loaded = trimesh.load(out, force="mesh", process=False)
+    assert len(loaded.visual.uv) == len(loaded.vertices) and loaded.visual.material.baseColorTexture is not None
