@@ -35,6 +35,7 @@ DEMO_SCENE = "dinoSparseRing"
 # The published tight bounding box of the bundled dino (its README.txt).
 DEMO_BBOX = ((-0.061897, -0.018874, -0.057845), (0.010897, 0.068227, 0.015495))
 VOLUME_SUFFIXES = (".npz", *MESH_SUFFIXES)
+TSDF_RESOLUTION = 128  # stereo --fuse tsdf's grid unless --resolution says otherwise
 NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 MAX_BOARD = 100  # inner corners along one side of a chessboard
 
@@ -333,6 +334,9 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     if not 0 <= ref < n_used:
         raise InputError(f"--ref {ref} does not exist: {of} views 0..{n_used - 1} (indices into the views used)")
     fuse = options_from(args, FusionOptions) if args.fuse == "points" else None
+    for flag, value in (("--resolution", args.resolution), ("--truncation", args.truncation)):
+        if value is not None and args.fuse != "tsdf":
+            raise InputError(f"{flag} applies only with --fuse tsdf (the grid the depth maps are fused on)")
     tsdf = TSDFOptions(truncation=args.truncation) if args.fuse == "tsdf" else None
     run = scene_stereo(
         scene,
@@ -344,7 +348,7 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         depth_range=None if args.depth_range is None else tuple(args.depth_range),
         fuse=fuse,
         tsdf=tsdf,
-        resolution=args.resolution,
+        resolution=TSDF_RESOLUTION if args.resolution is None else args.resolution,
         execution=execution(args),
         **options_from(args, PlaneSweepOptions),
     )
@@ -794,7 +798,8 @@ def build_parser() -> argparse.ArgumentParser:
          "depth resolution, printed)"),
         ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths (default: "
          "from the maps' confidences, printed)"),
-        ("--resolution", positive, 128, "--fuse tsdf: voxels along the longest side of the box"),
+        ("--resolution", positive, None, f"--fuse tsdf: voxels along the longest side of the box (default "
+         f"{TSDF_RESOLUTION})"),
         ("--truncation", _finite, None, "--fuse tsdf: the band's half-width, world units (default: the larger of 3 "
          "voxels and 3 plane steps, printed)"),
         ("--out", str, None, "depth.pfm | depth.png (colour map) | points.ply; with --fuse tsdf a mesh (.ply, .obj, "

@@ -117,9 +117,10 @@ def test_stereo_views_select_the_views_used(sphere, tmp_path, capsys):
     arguments = ["stereo", sphere, "--views", "1-3", "--ref", "1", "--planes", "16", "--out", out, "--quiet"]
     assert main(list(map(str, arguments))) == 0
     assert out.is_file()
-    with pytest.raises(SystemExit):
-        main(["stereo", str(sphere), "--resolution", "64", "--out", str(out)])  # stereo has no grid
     capsys.readouterr()
+    # stereo has a grid only when it fuses into a TSDF
+    assert main(["stereo", str(sphere), "--resolution", "64", "--out", str(out)]) != 0
+    assert "--resolution applies only with --fuse tsdf" in capsys.readouterr().err
 
 
 def test_outputs_get_the_normal_file_mode(tmp_path):
