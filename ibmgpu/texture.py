@@ -329,7 +329,7 @@ def parametrize(mesh, side: int, density: float, padding: int) -> tuple:
     else:
         raise InputError(
             f"xatlas could not pack the mesh's charts into one atlas of {side} texels a side (the charts' padding "
-            f"alone needs more): raise max_atlas_size (--atlas-size) or simplify the mesh"
+            f"alone needs more): raise TextureOptions.max_atlas_size or simplify the mesh"
         )
     vmapping, faces, uv = atlas[0]
     uv = np.asarray(uv, np.float64)
@@ -517,7 +517,7 @@ def texture_mesh(
     check_allocation(
         side * side * BYTES_PER_TEXEL + CHUNK_CANDIDATES * 100,
         f"a texture atlas of about {side}x{side} ({why})",
-        advice="pass a smaller max_atlas_size (--atlas-size)",
+        advice="set a smaller TextureOptions.max_atlas_size (default 4096 texels)",
     )
     vmapping, atlas_faces, uv, (height, width), density = parametrize(
         surface, options.max_atlas_size, density, options.padding
@@ -525,7 +525,7 @@ def texture_mesh(
     check_allocation(
         height * width * BYTES_PER_TEXEL + CHUNK_CANDIDATES * 100,
         f"the texture atlas of {width}x{height} xatlas packed ({why})",
-        advice="pass a smaller max_atlas_size (--atlas-size)",
+        advice="set a smaller TextureOptions.max_atlas_size (default 4096 texels)",
     )
     if not np.array_equal(vmapping[atlas_faces], np.asarray(surface.faces)):
         raise RuntimeError("xatlas changed the faces' order or corners (bug: the labels no longer match)")
