@@ -5,12 +5,13 @@ The steps, each one call in :func:`texture_mesh`:
 1. **View selection** (after Lempitsky & Ivanov 2007, Waechter et al. 2014): the mesh is rendered into every view
    with the z-buffer (:func:`ibmgpu.raster.render_depth_and_faces`); a face is visible in a view when it owns
    pixels there (the unoccluded part of it, at the image's resolution). Its quality in the view is
-   ``pixels * |cos|`` (the pixels it owns times the cosine between its normal and the direction to the camera:
-   large, frontal, unoccluded), the data cost ``1 - quality / best quality of the face`` (0 in its best view),
-   infinite where it is not visible. Adjacent faces with different views pay ``smoothness`` times the shared edge's
-   length over the median edge length (Potts). The labelling is solved by alpha-expansion (Boykov, Veksler & Zabih
-   2001; every move one PyMaxflow max-flow), from the best view of every face. Faces no view sees take the view of
-   a neighbour (the smoothness term alone decides them).
+   ``pixels * |cos| * sharpness`` (the pixels it owns, the cosine between its normal and the direction to the
+   camera, and optionally the image gradient over those pixels against the views' typical one: large, frontal,
+   unoccluded, sharp; :func:`face_view_quality`), the data cost ``1 - quality / best quality of the face`` (0 in
+   its best view), infinite where it is not visible. Adjacent faces with different views pay ``smoothness`` times
+   the shared edge's length over the median edge length (Potts). The labelling is solved by alpha-expansion
+   (Boykov, Veksler & Zabih 2001; every move one PyMaxflow max-flow), from the best view of every face. Faces no
+   view sees take the view of a neighbour (the smoothness term alone decides them).
 2. **Atlas**: xatlas charts and packs the mesh; the atlas side comes from the data: as many texels as the faces own
    pixels in their chosen views (``texels_per_pixel``), over xatlas' packing efficiency, capped at
    ``max_atlas_size``; its memory (the texel buffers of the bake) is estimated first and refused over the budget.
@@ -18,10 +19,10 @@ The steps, each one call in :func:`texture_mesh`:
    shared by faces of different views, between the two views' samples of that vertex (where both see it); the view
    that textures the most faces is fixed (gain 1), a weak prior pulls every other view's gain to 1 (so views with
    no seam stay as they are). (The kernel takes an offset too; the fit leaves it 0: see :func:`level_seams`.)
-4. **Baking**: every atlas texel whose centre lies in a face's UV triangle takes the face's world point at the
-   texel's barycentric position (rasterised on the host), coloured by the ``texel_colours`` kernel (bilinear sample
-   in the face's view, levelled); the atlas is then dilated ``dilation`` texels beyond the charts so that bilinear
-   filtering and mip-mapping read no background at the seams.
+4. **Baking**: every atlas texel whose centre lies in (or within ``TEXEL_REACH`` of) a face's UV triangle takes the
+   face's world point at the texel's barycentric position (rasterised on the host, :func:`texel_faces`), coloured
+   by the ``texel_colours`` kernel (bilinear sample in the face's view, levelled); the atlas is then dilated
+   ``dilation`` texels beyond the charts so that bilinear filtering and mip-mapping read no background at the seams.
 
 UV convention (OBJ, glTF through trimesh): u to the right, v up; texel (row, col) of an (H, W) atlas has its centre
 at ``u = (col + 0.5) / W``, ``v = 1 - (row + 0.5) / H``.
@@ -65,6 +66,10 @@ class TextureOptions:
     Attributes:
         smoothness: Potts weight (unitless, data costs are in [0, 1]) of two adjacent faces textured from different
             views, per median edge length of their shared edge.
+        sharpness: weigh each view's quality by its image gradient over the face (:func:`face_view_quality`).
+            Off by default: on the synthetic sphere test it lowered the held-out view's PSNR from 43.2 to 41.8 dB,
+            since a gradient grows with foreshortening and so rewards oblique views; it does steer faces away from a
+            blurred view.
         level_seams: fit and apply the per-view gain and offset before baking.
         texels_per_pixel: texels per image pixel the faces own in their chosen views, when choosing the size.
         max_atlas_size: the chosen side's cap (texels).
@@ -74,6 +79,7 @@ class TextureOptions:
     """
 
     smoothness: float = 0.5
+    sharpness: bool = False
     level_seams: bool = True
     texels_per_pixel: float = 1.0
     max_atlas_size: int = 4096
@@ -84,6 +90,7 @@ class TextureOptions:
     def validate(self) -> TextureOptions:
         check_number(self.smoothness, "smoothness", at_least=0)
         check_flag(self.level_seams, "level_seams")
+        check_flag(self.sharpness, "sharpness")
         check_flag(self.drop_degenerate, "drop_degenerate")
         check_number(self.texels_per_pixel, "texels_per_pixel", above=0)
         for name in ("max_atlas_size", "padding", "dilation"):
@@ -159,21 +166,42 @@ def _stack_images(cameras: Sequence[Camera], images) -> np.ndarray:
 # ---- 1. view selection ------------------------------------------------------------------------------------------
 
 
-def face_view_quality(mesh, cameras: Sequence[Camera], raster: Raster) -> tuple[np.ndarray, np.ndarray]:
-    """(V, F) int64 pixels each face owns in each view's z-buffer, and (V, F) float64 quality ``pixels * |cos|``
-    (cosine between the face normal and the direction from its centroid to the camera)."""
+def face_view_quality(
+    mesh, cameras: Sequence[Camera], raster: Raster, images: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(V, F) int64 pixels each face owns in each view's z-buffer, and (V, F) float64 quality
+    ``pixels * |cos| * sharpness``: the cosine between the face normal and the direction from its centroid to the
+    camera, and (with ``images`` (V, H, W, 3) uint8) ``sharpness = (g + G) / (2 G)`` where g is the mean grey-level
+    gradient magnitude (Sobel) over the face's pixels in that view and G the median over every view's covered
+    pixels: a view that sees the face blurred (out of focus, moving) or in low contrast counts less, a flat face
+    (g ~ 0 everywhere) falls back to area and angle; without images sharpness is 1."""
+    import cv2
+
     faces = np.asarray(mesh.faces)
     pixels = np.zeros((len(cameras), len(faces)), np.int64)
+    gradient_sum = np.zeros((len(cameras), len(faces)))
+    medians = []
     for view in range(len(cameras)):
-        owned = raster.face[view][raster.face[view] != NO_FACE]
+        covered = raster.face[view] != NO_FACE
+        owned = raster.face[view][covered]
         pixels[view] = np.bincount(owned, minlength=len(faces))
+        if images is not None:
+            grey = cv2.cvtColor(images[view], cv2.COLOR_RGB2GRAY).astype(np.float32)
+            magnitude = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))[covered]
+            gradient_sum[view] = np.bincount(owned, weights=magnitude, minlength=len(faces))
+            medians.append(np.median(magnitude) if magnitude.size else 0.0)
+    sharpness = np.ones(pixels.shape)
+    typical = float(np.median(medians)) if medians else 0.0
+    if images is not None and typical > 0:
+        mean_gradient = gradient_sum / np.maximum(pixels, 1)
+        sharpness = (mean_gradient + typical) / (2 * typical)
     normals = np.asarray(mesh.face_normals, np.float64)
     centroids = np.asarray(mesh.triangles_center, np.float64)
     quality = np.zeros(pixels.shape)
     for view, camera in enumerate(cameras):
         to_camera = camera.center - centroids
         cosine = np.abs(np.sum(to_camera * normals, axis=1)) / np.linalg.norm(to_camera, axis=1)
-        quality[view] = pixels[view] * cosine
+        quality[view] = pixels[view] * cosine * sharpness[view]
     return pixels, quality
 
 
@@ -251,7 +279,9 @@ def _spread_to_unseen(labels: np.ndarray, seen: np.ndarray, pairs: np.ndarray) -
     return labels
 
 
-def select_views(mesh, cameras: Sequence[Camera], raster: Raster, *, smoothness: float = 0.5) -> dict:
+def select_views(
+    mesh, cameras: Sequence[Camera], raster: Raster, images: np.ndarray | None = None, *, smoothness: float = 0.5
+) -> dict:
     """Choose the view every face is textured from (module docstring, step 1).
 
     Returns:
@@ -261,7 +291,7 @@ def select_views(mesh, cameras: Sequence[Camera], raster: Raster, *, smoothness:
     Raises:
         InputError: a view that sees no face of the mesh.
     """
-    pixels, quality = face_view_quality(mesh, cameras, raster)
+    pixels, quality = face_view_quality(mesh, cameras, raster, images)
     blind = np.flatnonzero(pixels.sum(axis=1) == 0)
     if len(blind):
         raise InputError(
@@ -510,7 +540,8 @@ def texture_mesh(
     surface, dropped = _checked_mesh(mesh, options.drop_degenerate)
     stacked = _stack_images(cameras, images)
     raster = render_depth_and_faces(cameras, surface, backend=backend, device=device)
-    selection = select_views(surface, cameras, raster, smoothness=options.smoothness)
+    sharp = stacked if options.sharpness else None
+    selection = select_views(surface, cameras, raster, sharp, smoothness=options.smoothness)
     labels = selection["labels"]
     owned = int(selection["pixels"][labels, np.arange(len(labels))].sum())
     side, density, why = choose_atlas_size(owned, float(surface.area), options)

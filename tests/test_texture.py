@@ -282,3 +282,18 @@ def test_mesh_verbs_write_textured_glb(tmp_path, capsys, verb):
     assert "faces textured from" in capsys.readouterr().out
     loaded = trimesh.load(out, force="mesh", process=False)
     assert len(loaded.visual.uv) == len(loaded.vertices) and loaded.visual.material.baseColorTexture is not None
+
+
+def test_sharpness_steers_faces_away_from_a_blurred_view(sphere_scene):
+    import cv2
+
+    scene, mesh = sphere_scene
+    plain, views = texture_from_others(scene, mesh, sharpness=True)
+    counts = np.bincount(plain.labels, minlength=len(views))
+    blurred = int(np.argmax(counts))
+    images = scene.images.copy()
+    images[views[blurred]] = cv2.GaussianBlur(images[views[blurred]], (0, 0), 2.0)
+    textured, _ = texture_from_others(scene, mesh, images, sharpness=True)
+    after = np.bincount(textured.labels, minlength=len(views))[blurred]
+    print(f"faces from the view before and after blurring it: {counts[blurred]} -> {after}")
+    assert after < 0.5 * counts[blurred]
