@@ -47,6 +47,7 @@ def test_texel_colours_parity(backend_device, rng):
     reference = backends.resolve("texel_colours", "numpy", "cpu")(*inputs)
     found = backends.resolve("texel_colours", backend, device)(*inputs)
     worst = float(np.abs(found - reference).max())
+    print(f"texel_colours {backend} on {device}: worst error {worst:.3g} levels over {len(found)} texels")
     assert worst < 1e-3, f"{backend} on {device}: worst error {worst} levels"
     assert np.all(reference[:10] == 0) and np.all(found[:10] == 0)
 
