@@ -318,7 +318,8 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     from .stereo import FusionOptions, PlaneSweepOptions, colour_depth, write_pfm
     from .tsdf import TSDFOptions
 
-    suffixes = {None: (".pfm", ".png", ".ply"), "points": (".ply",), "tsdf": VOLUME_SUFFIXES}[args.fuse]
+    suffixes = {None: (".pfm", ".png", ".ply"), "points": (".ply",), "tsdf": VOLUME_SUFFIXES}
+    suffixes = {**suffixes, "poisson": MESH_SUFFIXES}[args.fuse]
     out = check_output(args.out, suffixes)
     if args.texture and args.fuse != "tsdf":
         raise InputError("--texture needs --fuse tsdf (the verb's only mesh output)")
@@ -333,7 +334,7 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     ref = 0 if args.ref is None else args.ref
     if not 0 <= ref < n_used:
         raise InputError(f"--ref {ref} does not exist: {of} views 0..{n_used - 1} (indices into the views used)")
-    fuse = options_from(args, FusionOptions) if args.fuse == "points" else None
+    fuse = options_from(args, FusionOptions) if args.fuse in ("points", "poisson") else None
     for flag, value in (("--resolution", args.resolution), ("--truncation", args.truncation)):
         if value is not None and args.fuse != "tsdf":
             raise InputError(f"{flag} applies only with --fuse tsdf (the grid the depth maps are fused on)")
@@ -358,6 +359,16 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         points, colours, reprojection = run.fused
         for note in run.fused.notes:  # the tolerance and min_confidence chosen from the maps, and why
             print(note)
+        if args.fuse == "poisson":
+            from .poisson import oriented_points, poisson_mesh
+
+            oriented = oriented_points(points, run.maps, colors=colours, log=print)
+            mesh = poisson_mesh(oriented.points, oriented.normals, colors=oriented.colors, log=print)
+            save_mesh(mesh, out)
+            print(
+                f"wrote {out} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight})"
+            )
+            return 0
         save_points(points, out, colours)
         print(f"wrote {out} ({len(points)} fused points, median reprojection {reprojection:.3f} px)")
         return 0
@@ -806,9 +817,10 @@ def build_parser() -> argparse.ArgumentParser:
          ".glb) or the grid (.npz)"),
     )  # fmt: skip
     sub.add_argument(
-        "--fuse", nargs="?", const="points", choices=("points", "tsdf"), default=None,
-        help="every view as reference, fused into coloured points (--fuse, --fuse points) or a TSDF whose zero level "
-        "is the mesh (--fuse tsdf; closed by the silhouettes' hull when there are silhouettes)",
+        "--fuse", nargs="?", const="points", choices=("points", "tsdf", "poisson"), default=None,
+        help="every view as reference, fused into coloured points (--fuse, --fuse points), a TSDF whose zero level "
+        "is the mesh (--fuse tsdf; closed by the silhouettes' hull when there are silhouettes), or the points' "
+        "screened Poisson mesh (--fuse poisson; normals from the depth maps; Open3D, the extra ibmgpu[poisson])",
     )  # fmt: skip
     sub.add_argument("--texture", action="store_true", help=f"with --fuse tsdf: {texture_help}")
 

@@ -1,8 +1,8 @@
 """Screened Poisson reconstruction (ibmgpu.poisson): meshes of analytic point clouds against their analytic surfaces,
 the data-chosen density trim, the depth maps' oriented normals, input errors and the missing-extra message.
 
-The solver is Open3D, the optional extra ``ibmgpu[poisson]`` that .ci/run installs: a test that needs it fails under
-CI when it does not load, and skips elsewhere saying so (``open3d`` fixture).
+The solver is Open3D, the optional extra ``ibmgpu[poisson]``, also in the test extra (so .ci/run installs it): a
+test that needs it fails under CI when it does not load, and skips elsewhere saying so (``open3d`` fixture).
 """
 
 from __future__ import annotations
@@ -271,3 +271,29 @@ def test_an_open3d_that_does_not_load_names_the_system_library(monkeypatch):
     monkeypatch.setattr(builtins, "__import__", failing_import)
     with pytest.raises(BackendUnavailableError, match="installed but does not load .*apt-get install libusb-1.0-0"):
         load_open3d()
+
+
+def test_stereo_fuse_poisson_meshes_the_fused_points_nearer_the_truth_than_the_hull(open3d, tmp_path, capsys):
+    """``ibmgpu stereo --fuse poisson`` on the dented box (12 views of 120 x 90, finely textured, masks given): the
+    fused points' Poisson mesh lies nearer the true surface than the hull's mesh (seen: median 0.33 / p90 0.96
+    voxels of the 32^3 grid against 1.09 / 3.91); its choices are printed."""
+    import trimesh
+
+    from ibmgpu.cli import main
+    from ibmgpu.synthetic import make_scene
+
+    scene = make_scene("dented_box", 12, width=120, height=90, texture_frequency=30.0)
+    folder = scene.write(tmp_path / "scene")
+    out = tmp_path / "poisson.ply"
+    assert main(["stereo", str(folder), "--fuse", "poisson", "--planes", "64", "--quiet", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "oriented points:" in printed and "poisson: octree depth" in printed and f"wrote {out}" in printed
+    assert main(["hull", str(folder), "--resolution", "32", "--quiet", "--out", str(tmp_path / "hull.ply")]) == 0
+    voxel = scene.grid(32).voxel_size
+    errors = {}
+    for name in ("poisson", "hull"):
+        mesh = trimesh.load(tmp_path / f"{name}.ply")
+        errors[name] = np.abs(scene.solid.sdf(np.asarray(mesh.vertices))) / voxel
+    print({name: (float(np.median(e)), float(np.quantile(e, 0.9))) for name, e in errors.items()})
+    assert np.median(errors["poisson"]) < 0.6 * np.median(errors["hull"])
+    assert np.quantile(errors["poisson"], 0.9) < np.quantile(errors["hull"], 0.9)
