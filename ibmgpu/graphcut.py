@@ -20,13 +20,14 @@ import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import ClassVar
 
 import numpy as np
 
 from . import backends
 from .camera import Camera
 from .errors import InputError
-from .grid import Volume, VoxelGrid, choices_entry, require_volume, stored_choices
+from .grid import ChoicesVolume, Volume, VoxelGrid, require_volume
 from .kernels.contract import GRAPHCUT_PATCH_RADIUS, neighbour_slices
 from .memory import check_allocation
 from .photo import projected_masks
@@ -546,21 +547,14 @@ def graph_cut_energy(
     )
 
 
-@dataclass
-class GraphCutVolume(Volume):
-    """A :class:`Volume` from the graph cut with the run's choices (offset and balloon, each with its source):
-    :meth:`save` writes them into the ``.npz`` too (key ``graphcut_choices``, a JSON string; :meth:`Volume.load`
-    ignores it, :func:`load_choices` reads it)."""
+class GraphCutVolume(ChoicesVolume):
+    """A :class:`ibmgpu.grid.ChoicesVolume` from the graph cut: the run's offset and balloon, each with its source
+    (key ``graphcut_choices``; :func:`load_choices` reads them)."""
 
-    choices: dict = field(default_factory=dict)
-
-    def _extra_arrays(self) -> dict[str, np.ndarray]:
-        return {"graphcut_choices": choices_entry(self.choices)} if self.choices else {}
+    CHOICES_KEY: ClassVar[str] = "graphcut_choices"
 
 
-def load_choices(path) -> dict:
-    """The graph cut's choices stored in a grid ``.npz`` by :meth:`GraphCutVolume.save` ({} when none)."""
-    return stored_choices(path, "graphcut_choices")
+load_choices = GraphCutVolume.load_choices
 
 
 def volumetric_graph_cut(

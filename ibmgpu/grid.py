@@ -10,8 +10,9 @@ import math
 import zipfile
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -467,6 +468,24 @@ def silhouette_box(cameras: Sequence[Camera], masks, *, margin: float = 0.0) -> 
         )
     lo, hi = _box_of_halfspaces(np.array(planes), "the intersection of the silhouette cones", hint)
     return grown_box(lo, hi, margin)
+
+
+@dataclass
+class ChoicesVolume(Volume):
+    """A :class:`Volume` with the automatic choices of the run that made it (each value with its source): :meth:`save`
+    writes them into the ``.npz`` too, under the subclass's ``CHOICES_KEY`` (a JSON string, :func:`choices_entry`;
+    :meth:`Volume.load` ignores it, :meth:`load_choices` reads it)."""
+
+    choices: dict = field(default_factory=dict)
+    CHOICES_KEY: ClassVar[str] = "choices"
+
+    def _extra_arrays(self) -> dict[str, np.ndarray]:
+        return {self.CHOICES_KEY: choices_entry(self.choices)} if self.choices else {}
+
+    @classmethod
+    def load_choices(cls, path: str | Path) -> dict:
+        """The choices a grid ``.npz`` written by this class holds ({} when none)."""
+        return stored_choices(path, cls.CHOICES_KEY)
 
 
 def choices_entry(choices: dict) -> np.ndarray:

@@ -21,6 +21,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -35,7 +36,7 @@ from .graphcut import (
     inside_distance,
     projection_agreement,
 )
-from .grid import Volume, VoxelGrid, choices_entry, require_volume, stored_choices
+from .grid import ChoicesVolume, Volume, VoxelGrid, require_volume
 from .memory import check_allocation
 from .photo import otsu_split, projected_masks
 from .views import check_callback, check_number
@@ -146,20 +147,14 @@ class LevelSetResult:
         return scalar_to_mesh(self.phi, self.grid, 0.0, inside="below")
 
 
-@dataclass
-class LevelSetVolume(Volume):
-    """A :class:`Volume` from the level set with the run's choices (:attr:`LevelSetResult.choices`): :meth:`save`
-    writes them into the ``.npz`` too (key ``levelset_choices``, a JSON string; :func:`load_choices` reads it)."""
+class LevelSetVolume(ChoicesVolume):
+    """A :class:`ibmgpu.grid.ChoicesVolume` from the level set: the run's choices (:attr:`LevelSetResult.choices`;
+    key ``levelset_choices``, :func:`load_choices` reads them)."""
 
-    choices: dict = field(default_factory=dict)
-
-    def _extra_arrays(self) -> dict[str, np.ndarray]:
-        return {"levelset_choices": choices_entry(self.choices)} if self.choices else {}
+    CHOICES_KEY: ClassVar[str] = "levelset_choices"
 
 
-def load_choices(path) -> dict:
-    """The level set's choices stored in a grid ``.npz`` by :meth:`LevelSetVolume.save` ({} when none)."""
-    return stored_choices(path, "levelset_choices")
+load_choices = LevelSetVolume.load_choices
 
 
 def signed_distance(occupancy: np.ndarray, *, backend: str = "auto", device: str = "cpu") -> np.ndarray:

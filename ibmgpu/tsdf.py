@@ -18,12 +18,13 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from . import backends
 from .errors import InputError
-from .grid import Volume, VoxelGrid, choices_entry, require_grid, require_volume, stored_choices
+from .grid import ChoicesVolume, Volume, VoxelGrid, require_grid, require_volume
 from .memory import check_allocation
 from .views import check_callback, check_number, index_projections
 
@@ -107,20 +108,14 @@ class TSDFResult:
         return signed_distance_mesh(self.tsdf, self.grid, self.measured, level=MESH_LEVEL)
 
 
-@dataclass
-class TSDFVolume(Volume):
-    """A :class:`Volume` from TSDF fusion with the run's choices; :meth:`save` writes them into the ``.npz`` (key
-    ``tsdf_choices``; :func:`load_choices` reads them)."""
+class TSDFVolume(ChoicesVolume):
+    """A :class:`ibmgpu.grid.ChoicesVolume` from TSDF fusion: the run's choices (key ``tsdf_choices``;
+    :func:`load_choices` reads them)."""
 
-    choices: dict = field(default_factory=dict)
-
-    def _extra_arrays(self) -> dict[str, np.ndarray]:
-        return {"tsdf_choices": choices_entry(self.choices)} if self.choices else {}
+    CHOICES_KEY: ClassVar[str] = "tsdf_choices"
 
 
-def load_choices(path) -> dict:
-    """The TSDF fusion's choices stored in a grid ``.npz`` by :meth:`TSDFVolume.save` ({} when none)."""
-    return stored_choices(path, "tsdf_choices")
+load_choices = TSDFVolume.load_choices
 
 
 def pixel_weights(depth_map) -> np.ndarray:
