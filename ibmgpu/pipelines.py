@@ -20,6 +20,7 @@ from .errors import InputError
 from .grid import Volume, VoxelGrid
 from .scene import Scene
 from .silhouettes import SilhouetteOptions
+from .views import check_number
 
 Log = Callable[[str], None]
 # A hull in a box drawn around the silhouettes fills a good share of it (the Middlebury rings: 25-40 %); one below
@@ -369,6 +370,13 @@ def scene_stereo(
         raise InputError(f"stereo needs at least 2 views, got {len(scene)}")
     if fuse is not None:
         FusionOptions(**fuse).validate(len(scene) if refs is None else len(refs))
+    if tsdf is not None:  # before the sweeps: a bad option is known now
+        from .tsdf import TSDFOptions
+
+        if not isinstance(tsdf, TSDFOptions):
+            raise InputError(f"tsdf must be an ibmgpu.TSDFOptions, got {type(tsdf).__name__}")
+        tsdf.validate()
+        check_number(resolution, "resolution", at_least=1, whole=True, unit="voxels")
     masks = None
     if silhouettes is not None or scene.masks is not None:
         masks = scene_silhouettes(scene, silhouettes or SilhouetteOptions(), progress=progress, log=log)[0]

@@ -185,3 +185,14 @@ def test_a_saturated_field_still_meshes_watertight():
     grid = VoxelGrid(np.zeros(3), 0.1, field.shape)
     mesh = TSDFResult(field, np.ones_like(field), grid, np.ones(field.shape, bool), inside).to_mesh()
     assert len(mesh.faces) > 0 and mesh.is_watertight
+
+
+def test_a_bad_tsdf_option_is_refused_before_the_sweeps(tmp_path, capsys):
+    from ibmgpu.cli import main
+    from ibmgpu.synthetic import make_scene
+
+    folder = make_scene("sphere", 4, width=40, height=30).write(tmp_path / "scene")
+    arguments = ["stereo", str(folder), "--fuse", "tsdf", "--truncation", "-1", "--out", str(tmp_path / "m.ply")]
+    assert main(arguments) != 0
+    error = capsys.readouterr()
+    assert "truncation" in error.err and "depth map(s)" not in error.out  # no sweep ran
