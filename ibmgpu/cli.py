@@ -380,6 +380,12 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         mesh = run.tsdf.to_mesh()
         if len(mesh.faces) == 0:
             raise InputError("the TSDF has no surface: no depth map measured the box (check the views and --bbox)")
+        specks = mesh.metadata["tsdf_specks"]
+        if specks["pieces"]:
+            print(
+                f"tsdf: dropped {specks['pieces']} specks ({specks['faces']} faces, each under 1 % of the largest "
+                "piece)"
+            )
         if args.texture:
             write_textured(args, mesh, out, run.scene.cameras, run.images)
             return 0

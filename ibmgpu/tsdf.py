@@ -7,10 +7,10 @@ around the surface they saw; a voxel keeps the weighted running average over the
 second best cost) times the cosine between its ray and the surface normal its depth map shows (grazing views and
 depth discontinuities count little), so no confidence threshold has to be tuned. The truncation comes from the
 data: the larger of ``TRUNCATION_VOXELS`` voxels and ``TRUNCATION_PLANES`` of the sweep's plane steps (the depth
-maps' own resolution). With a visual hull, the voxels no view measured take the hull's side and the mesh is
-closed; without one, the mesh covers the measured voxels only. Masks act through the depth maps (a sweep with
-masks has no depth off them).
-The mesh is marching cubes of the signed distance (sub-voxel), not of an occupancy.
+maps' own resolution). With a visual hull, the voxels no view measured are decided (:func:`closed_by_hull`) and
+the mesh is closed; without one, the mesh covers the measured voxels only. Masks act through the depth maps (a
+sweep with masks has no depth off them). The mesh is marching cubes of the signed distance (sub-voxel), not of an
+occupancy.
 """
 
 from __future__ import annotations
@@ -32,8 +32,9 @@ TRUNCATION_VOXELS = 3.0  # the band spans at least this many voxels each side (t
 TRUNCATION_PLANES = 3.0  # and at least this many plane steps of the sweep (a depth map is good to a step or two)
 MAX_WEIGHT = 64.0  # a voxel's weight stops growing here (Curless & Levoy's cap: later views still move it)
 MIN_WEIGHT_SHARE = 0.5  # a voxel with less weight than this share of the median pixel's is unmeasured
-# the host's arrays per voxel: the float32 distance and weight, the kernel's two outputs, a float64 meshing copy
-TSDF_BYTES_PER_VOXEL = 4 * 4 + 8
+# the host's arrays per voxel: the float32 distance and weight, the kernel's two outputs, a float64 meshing copy,
+# and the closing's nearest-measured indices (3 x int64)
+TSDF_BYTES_PER_VOXEL = 4 * 4 + 8 + 3 * 8
 # the depth and weight images one kernel call takes: every view at once when they fit (the volume then stays in the
 # kernel, on the GPU on the device, across all views), else this many bytes' worth per call
 LAUNCH_BYTES = 512 * 2**20
@@ -41,6 +42,9 @@ LAUNCH_BYTES = 512 * 2**20
 # hull's fill, the clamp) resolve as connected rather than tying (exact ties left edges shared by four faces:
 # 117 of 534k on the dino at 128^3; a random +-1 field 198 at level 0, none at 1e-3)
 MESH_LEVEL = 1e-3
+# a connected piece of the mesh with fewer faces than this share of the largest piece's is a speck, dropped: the
+# temple at 128^3 had 2795 pieces, the largest 108880 faces, the next 400 (a second object of a scene keeps its own)
+SPECK_SHARE = 0.01
 
 
 @dataclass(frozen=True)
@@ -100,12 +104,15 @@ class TSDFResult:
 
     def to_mesh(self):
         """Marching cubes of the zero level (sub-voxel), world units: closed with a hull; else only the cells whose
-        eight corners were measured (no surface is invented where no view looked)."""
+        eight corners were measured (no surface is invented where no view looked). Specks are dropped
+        (:func:`without_specks`; ``mesh.metadata["tsdf_specks"]`` says how many)."""
         from .mesh import scalar_to_mesh, signed_distance_mesh
 
         if self.hull is not None:
-            return scalar_to_mesh(self.tsdf, self.grid, MESH_LEVEL, inside="below")
-        return signed_distance_mesh(self.tsdf, self.grid, self.measured, level=MESH_LEVEL)
+            mesh = scalar_to_mesh(self.tsdf, self.grid, MESH_LEVEL, inside="below")
+        else:
+            mesh = signed_distance_mesh(self.tsdf, self.grid, self.measured, level=MESH_LEVEL)
+        return without_specks(mesh)
 
 
 class TSDFVolume(ChoicesVolume):
@@ -138,6 +145,40 @@ def pixel_weights(depth_map) -> np.ndarray:
         )
     confidence = np.nan_to_num(np.asarray(depth_map.confidence, np.float64), nan=0.0)
     return np.where(np.isfinite(cosine), np.clip(confidence, 0, 1) * cosine, 0.0).astype(np.float32)
+
+
+def closed_by_hull(tsdf: np.ndarray, measured: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """The distance (nx, ny, nz) float32 with every unmeasured voxel decided: outside the hull +1; inside it the side
+    of the nearest measured voxel (-1 or +1; -1 when none was measured), so the hull's excess that views saw empty
+    nearby stays empty (a -1 fill there left specks of solid around the temple) and its unseen interior solid.
+    Measured voxels keep what the views measured, also outside the hull (its voxel-centre test can cut half a voxel
+    into the object where a pixel spans more than a voxel)."""
+    from scipy.ndimage import distance_transform_edt
+
+    if not measured.any():
+        return np.where(inside, -1.0, 1.0).astype(np.float32)
+    nearest = distance_transform_edt(~measured, return_distances=False, return_indices=True)
+    side = np.where(tsdf[tuple(nearest)] < 0, -1.0, 1.0)
+    return np.where(measured, tsdf, np.where(inside, side, 1.0)).astype(np.float32)
+
+
+def without_specks(mesh):
+    """``mesh`` without its connected pieces of fewer than ``SPECK_SHARE`` of the largest piece's faces (the noise
+    of single depth maps that no other view contradicted); ``metadata["tsdf_specks"]`` counts what went."""
+    pieces = mesh.split(only_watertight=False) if len(mesh.faces) else []
+    if len(pieces) <= 1:
+        mesh.metadata["tsdf_specks"] = {"pieces": 0, "faces": 0}
+        return mesh
+    import trimesh
+
+    largest = max(len(piece.faces) for piece in pieces)
+    kept = [piece for piece in pieces if len(piece.faces) >= SPECK_SHARE * largest]
+    result = trimesh.util.concatenate(kept)
+    result.metadata["tsdf_specks"] = {
+        "pieces": len(pieces) - len(kept),
+        "faces": int(len(mesh.faces) - len(result.faces)),
+    }
+    return result
 
 
 def choose_truncation(depth_maps: Sequence, grid: VoxelGrid) -> tuple[float, str]:
@@ -240,9 +281,8 @@ def fuse_tsdf(
     tsdf, weight = np.asarray(tsdf, np.float32), np.asarray(weight, np.float32)
     measured = weight >= min_weight
     inside = None if hull is None else hull.occupancy
-    if inside is not None:  # unmeasured voxels on the hull's side (its voxel-centre test can cut half a voxel into
-        # the object where a pixel spans more than a voxel, so measured voxels keep what the views measured)
-        tsdf = np.where(measured, tsdf, np.where(inside, -1.0, 1.0)).astype(np.float32)
+    if inside is not None:
+        tsdf = closed_by_hull(tsdf, measured, inside)
     else:
         tsdf = np.where(measured, tsdf, 1.0).astype(np.float32)
     seconds = time.perf_counter() - started

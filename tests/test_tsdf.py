@@ -94,9 +94,11 @@ def test_the_hull_closes_what_no_view_measured(rendered, tmp_path):
     result = fuse_tsdf(maps, grid, hull=hull)
     mesh = result.to_mesh()
     assert mesh.is_watertight
-    # the measured voxels keep what the views measured; the rest take the hull's side
-    assert np.all(result.tsdf[~result.measured & hull.occupancy] == -1)
+    # the measured voxels keep what the views measured; the rest are outside beyond the hull, and inside it on the
+    # side of the nearest measured voxel: both sides occur (the unseen core solid, the hull's excess empty)
     assert np.all(result.tsdf[~result.measured & ~hull.occupancy] == 1)
+    filled = result.tsdf[~result.measured & hull.occupancy]
+    assert np.all(np.isin(filled, (-1, 1))) and np.any(filled == -1) and np.any(filled == 1)
     path = tmp_path / "tsdf.npz"
     result.volume.save(path)
     assert load_choices(path) == pytest.approx(result.choices)
@@ -196,3 +198,16 @@ def test_a_bad_tsdf_option_is_refused_before_the_sweeps(tmp_path, capsys):
     assert main(arguments) != 0
     error = capsys.readouterr()
     assert "truncation" in error.err and "depth map(s)" not in error.out  # no sweep ran
+
+
+def test_specks_are_dropped_and_a_second_object_kept():
+    import trimesh
+
+    from ibmgpu.tsdf import without_specks
+
+    big = trimesh.creation.icosphere(subdivisions=4)  # 5120 faces
+    speck = trimesh.creation.icosphere(subdivisions=0, radius=0.05).apply_translation([3, 0, 0])  # 20 faces
+    twin = trimesh.creation.icosphere(subdivisions=4).apply_translation([-3, 0, 0])
+    cleaned = without_specks(trimesh.util.concatenate([big, speck, twin]))
+    assert len(cleaned.faces) == 2 * len(big.faces)
+    assert cleaned.metadata["tsdf_specks"] == {"pieces": 1, "faces": len(speck.faces)}
