@@ -512,6 +512,28 @@ def two_ring_scene(solid: Solid, *, seed: int, noise: float = 2.0, texture_frequ
     return SyntheticScene(solid, cameras, views)
 
 
+def scene_depth_maps(scene: SyntheticScene, grid: VoxelGrid, **sweep) -> list:
+    """A plane sweep of every view of ``scene`` against its two nearest (the ``stereo --fuse`` defaults), the depth
+    range from ``grid``'s box, the renderer's masks given: one :class:`ibmgpu.stereo.DepthMap` per view.
+    ``sweep``: :func:`ibmgpu.plane_sweep`'s options (``backend``, ``device``, ``n_planes``, ...)."""
+    from .pipelines import nearest_views
+    from .stereo import depth_range_of_box, plane_sweep
+
+    images = list(scene.images)
+    return [
+        plane_sweep(
+            scene.cameras,
+            images,
+            ref=ref,
+            sources=nearest_views(scene.cameras, ref, 2),
+            depth_range=depth_range_of_box(scene.cameras[ref], *grid.bbox),
+            masks=scene.masks,
+            **sweep,
+        )
+        for ref in range(len(scene.cameras))
+    ]
+
+
 def floor_grid(scene: SyntheticScene, resolution: int) -> VoxelGrid:
     """The solid's box grown by 8 % of its size, but on the floor below: a ring above never sees the bottom, so
     silhouettes leave the hull open downwards to the grid's floor, and no photo method can correct what no view

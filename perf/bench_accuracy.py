@@ -35,8 +35,6 @@ from ibmgpu.errors import InputError  # noqa: E402
 from ibmgpu.graphcut import GraphCutOptions, volumetric_graph_cut  # noqa: E402
 from ibmgpu.grid import VoxelGrid  # noqa: E402
 from ibmgpu.photo import separating_direction  # noqa: E402
-from ibmgpu.pipelines import nearest_views  # noqa: E402
-from ibmgpu.stereo import depth_range_of_box  # noqa: E402
 from ibmgpu.synthetic import (  # noqa: E402
     DimpledDisc,
     PittedSphere,
@@ -47,6 +45,7 @@ from ibmgpu.synthetic import (  # noqa: E402
     accuracy_completeness,
     floor_grid,
     point_accuracy_completeness,
+    scene_depth_maps,
     scene_truth,
     textured_scene,
     two_ring_scene,
@@ -125,21 +124,8 @@ def depth_maps(scene: SyntheticScene, grid: VoxelGrid, backend: str, device: str
     key = (id(scene), grid.shape, backend, device)
     if key in _SWEPT:
         return _SWEPT[key]
-    images = list(scene.images)
     _SWEPT.clear()
-    _SWEPT[key] = maps = [
-        ibmgpu.plane_sweep(
-            scene.cameras,
-            images,
-            ref=ref,
-            sources=nearest_views(scene.cameras, ref, 2),
-            depth_range=depth_range_of_box(scene.cameras[ref], *grid.bbox),
-            masks=scene.masks,
-            backend=backend,
-            device=device,
-        )
-        for ref in range(len(scene.cameras))
-    ]
+    _SWEPT[key] = maps = scene_depth_maps(scene, grid, backend=backend, device=device)
     return maps
 
 

@@ -4,18 +4,15 @@ their confidences; measured against the analytic truth on a scene no default was
 import numpy as np
 import pytest
 
-import ibmgpu
 from ibmgpu.camera import Camera
-from ibmgpu.pipelines import nearest_views
 from ibmgpu.stereo import (
     DepthMap,
     choose_min_confidence,
     choose_tolerance,
-    depth_range_of_box,
     fuse_depth_maps,
     plane_depths,
 )
-from ibmgpu.synthetic import CrateredBlock, point_accuracy_completeness, scene_truth, textured_scene
+from ibmgpu.synthetic import CrateredBlock, point_accuracy_completeness, scene_depth_maps, scene_truth, textured_scene
 
 N_PLANES = 64
 
@@ -30,18 +27,7 @@ def cratered():
     )  # fmt: skip
     grid = scene.grid(48, 0.08)
     images = list(scene.images)
-    maps = [
-        ibmgpu.plane_sweep(
-            scene.cameras,
-            images,
-            ref=ref,
-            sources=nearest_views(scene.cameras, ref, 2),
-            depth_range=depth_range_of_box(scene.cameras[ref], *grid.bbox),
-            masks=scene.masks,
-            n_planes=N_PLANES,
-        )
-        for ref in range(len(scene.cameras))
-    ]
+    maps = scene_depth_maps(scene, grid, n_planes=N_PLANES)
     truth, seen = scene_truth(scene, grid)
     return scene, grid, images, maps, truth, seen
 
