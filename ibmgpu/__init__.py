@@ -23,7 +23,7 @@ from .raster import render_depth_and_faces, silhouette_iou_of_mesh, visible_vert
 from .scene import Scene, load_scene
 from .segment import SegmentOptions, segment_image, segment_views
 from .selfcalibration import SelfCalibration, focal_from_self_calibration, self_calibrate
-from .stereo import DepthMap, fuse_depth_maps, plane_sweep
+from .stereo import DepthMap, FusedPoints, fuse_depth_maps, plane_sweep
 from .structure_from_motion.factorization import Factorization, factorization
 from .structure_from_motion.pipeline import sfm
 from .structure_from_motion.reconstruction import Reconstruction
@@ -71,6 +71,7 @@ __all__ = [
     "voxel_coloring",
     "silhouettes",
     "DepthMap",
+    "FusedPoints",
     "fuse_depth_maps",
     "plane_sweep",
     "GraphCutOptions",

@@ -137,6 +137,9 @@ def load(args: argparse.Namespace):
     scene = load_scene(args.scene, allow_truncated=args.allow_truncated)
     for note in scene.notes:
         print(f"scene: {note}")
+    if getattr(args, "max_image_size", None) is not None:
+        scene, line = scene.downscaled(args.max_image_size)
+        print(f"scene: {line or f'no view is larger than --max-image-size {args.max_image_size}: used as they are'}")
     return scene
 
 
@@ -330,6 +333,8 @@ def cmd_photo(args: argparse.Namespace) -> int:
 
 def cmd_stereo(args: argparse.Namespace) -> int:
     """Plane sweep for one reference view (depth map or its points), or fused points over all views."""
+    import numpy as np
+
     from .mesh import save_mesh, save_points
     from .pipelines import scene_stereo
     from .render import save_png
@@ -389,10 +394,12 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         for note in run.fused.notes:  # the tolerance and min_confidence chosen from the maps, and why
             print(note)
         if args.fuse == "poisson":
-            from .poisson import oriented_points, poisson_mesh
+            from .poisson import poisson_mesh
 
-            oriented = oriented_points(points, run.maps, colors=colours, log=print)
-            mesh = poisson_mesh(oriented.points, oriented.normals, colors=oriented.colors, log=print)
+            normals = run.fused.normals
+            has = np.isfinite(normals).all(axis=1)  # the depth maps' normals, merged with the points
+            print(f"poisson: {int(has.sum())} of {len(points)} fused points have a normal from their depth maps")
+            mesh = poisson_mesh(points[has], normals[has], colors=colours[has], log=print)
             save_mesh(mesh, out)
             print(
                 f"wrote {out} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight})"
@@ -401,8 +408,8 @@ def cmd_stereo(args: argparse.Namespace) -> int:
                 write_render(args, render, {"poisson": mesh}, run.scene, run.images,
                              f"screened Poisson mesh of the fused points: {len(mesh.faces)} faces")  # fmt: skip
             return 0
-        save_points(points, out, colours)
-        print(f"wrote {out} ({len(points)} fused points, median reprojection {reprojection:.3f} px)")
+        save_points(points, out, colours, normals=run.fused.normals)
+        print(f"wrote {out} ({len(points)} fused points with normals, median reprojection {reprojection:.3f} px)")
         if render is not None:
             import trimesh
 
@@ -792,6 +799,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("--views", str, None, "views to use, e.g. 0,3,5 or 0-7 (default: all, or for silhouette-based passes "
              "the scene's list of views with good silhouettes)"),
             ("--allow-truncated", bool, False, "decode truncated image files (with a warning)"),
+            ("--max-image-size", positive, None, "work on the views downscaled to this longer side, px (cameras "
+             "scaled with them; default: full size)"),
             ("--quiet", bool, False, "no progress bars"),
         )  # fmt: skip
 
@@ -900,6 +909,8 @@ def build_parser() -> argparse.ArgumentParser:
          "depth resolution, printed)"),
         ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths (default: "
          "from the maps' confidences, printed)"),
+        ("--merge-spacing", _finite, fusion["merge_spacing"], "fusion: merge the points in cells of this side, world "
+         "units (default: a pixel's footprint on the surface, printed; 0: keep every point)"),
         ("--resolution", positive, None, f"--fuse tsdf: voxels along the longest side of the box (default "
          f"{TSDF_RESOLUTION})"),
         ("--truncation", _finite, None, "--fuse tsdf: the band's half-width, world units (default: the larger of 3 "

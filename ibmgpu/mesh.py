@@ -167,12 +167,14 @@ def save_mesh(mesh, path: str | Path) -> None:
     write_with(path, lambda name: mesh.export(name, file_type=suffix[1:]))
 
 
-def save_points(points, path: str | Path, colors=None) -> None:
-    """Write a point cloud as PLY (binary), with optional per-point colours.
+def save_points(points, path: str | Path, colors=None, normals=None) -> None:
+    """Write a point cloud as PLY (binary), with optional per-point colours and normals.
 
     Args:
         points: (N, 3) float world points.
         colors: (N, 3) uint8 RGB, or None.
+        normals: (N, 3) float unit normals (``nx ny nz``; a NaN row, a point without one, is written as 0 0 0), or
+            None.
     """
     import trimesh
 
@@ -189,8 +191,35 @@ def save_points(points, path: str | Path, colors=None) -> None:
         if colors.shape != points.shape or colors.dtype != np.uint8:
             raise InputError(f"colors must be uint8 of shape {points.shape}, got {colors.dtype} {colors.shape}")
         colors = np.hstack([colors, np.full((len(colors), 1), 255, np.uint8)])
+    if normals is not None:
+        normals = np.asarray(normals, np.float64)
+        if normals.shape != points.shape:
+            raise InputError(f"normals must be of shape {points.shape}, got {normals.shape}")
+        write_with(path, lambda name: _write_oriented_ply(name, points, normals, colors))
+        return
     cloud = trimesh.PointCloud(points, colors=colors)
     write_with(path, lambda name: cloud.export(name, file_type="ply"))
+
+
+def _write_oriented_ply(path: Path, points: np.ndarray, normals: np.ndarray, colors: np.ndarray | None) -> None:
+    """Binary little-endian PLY of vertices with double x y z, float nx ny nz and (with ``colors`` (N, 4) uint8)
+    red green blue alpha, as trimesh writes a coloured cloud plus the normals (which it leaves out)."""
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1"), ("alpha", "u1")]
+    rows = np.empty(len(points), dtype=fields)
+    for k, axis in enumerate("xyz"):
+        rows[axis] = points[:, k]
+        rows["n" + axis] = np.nan_to_num(normals[:, k], nan=0.0)
+    if colors is not None:
+        for k, channel in enumerate(("red", "green", "blue", "alpha")):
+            rows[channel] = colors[:, k]
+    kinds = {"<f8": "double", "<f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(points)}"]
+    header += [f"property {kinds[kind]} {name}" for name, kind in fields] + ["end_header", ""]
+    with open(path, "wb") as stream:
+        stream.write("\n".join(header).encode("ascii"))
+        stream.write(rows.tobytes())
 
 
 def render_mask(mesh, camera) -> np.ndarray:

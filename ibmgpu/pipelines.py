@@ -366,7 +366,14 @@ def scene_stereo(
             (None: here).
         sweep_options: fields of :class:`ibmgpu.stereo.PlaneSweepOptions`.
     """
-    from .stereo import FusionOptions, PlaneSweepOptions, depth_range_of_box, fuse_depth_maps, plane_sweep
+    from .stereo import (
+        FusionOptions,
+        PlaneSweepOptions,
+        depth_range_of_box,
+        fuse_depth_maps,
+        plane_sweep,
+        sweep_masks,
+    )
 
     backend, device, progress, log = execution.backend, execution.device, execution.progress, execution.log
     PlaneSweepOptions(**sweep_options).validate()
@@ -382,9 +389,12 @@ def scene_stereo(
             raise InputError(f"tsdf must be an ibmgpu.TSDFOptions, got {type(tsdf).__name__}")
         tsdf.validate()
         check_number(resolution, "resolution", at_least=1, whole=True, unit="voxels")
-    masks = None
+    masks = references = None
     if silhouettes is not None or scene.masks is not None:
-        masks = scene_silhouettes(scene, silhouettes or SilhouetteOptions(), progress=progress, log=log)[0]
+        silhouettes = silhouettes or SilhouetteOptions()
+        masks, method = scene_silhouettes(scene, silhouettes, progress=progress, log=log)
+        references, line = sweep_masks(masks, silhouettes.padding(method))
+        log(line)
     fusing = fuse is not None or tsdf is not None
     refs = list(range(len(scene))) if refs is None and fusing else [0] if refs is None else list(refs)
     for index in [*refs, *(sources or [])]:
@@ -441,19 +451,22 @@ def scene_stereo(
     if client is None:
         maps = []
         for ref in refs:
-            maps.append(plane_sweep(scene.cameras, images, masks=masks, **arguments[ref]))
+            maps.append(plane_sweep(scene.cameras, images, masks=references, **arguments[ref]))
             if sweeps is not None:
                 sweeps.update(1)
     else:  # the backend chosen here, not by each worker (a worker with a GPU would choose another)
         for keywords in arguments.values():
             keywords["backend"] = backends.choose_backend(backend, device, "plane sweep")
-        maps = _sweeps_on_cluster(client, scene, masks, arguments, sweeps)
+        maps = _sweeps_on_cluster(client, scene, references, arguments, sweeps)
         log(f"plane sweeps: {len(refs)} references on {len(client.scheduler_info()['workers'])} Dask workers")
     if sweeps is not None:
         sweeps.close()
     run = StereoRun(scene, maps, images, time.perf_counter() - started)
     if fuse is not None:
-        run.fused = fuse_depth_maps(maps, images, **fuse)
+        fusing_bar = bar(progress, "fusion", "map", len(maps))
+        run.fused = fuse_depth_maps(maps, images, progress=fusing_bar.update if fusing_bar else None, **fuse)
+        if fusing_bar is not None:
+            fusing_bar.close()
     if tsdf is not None:
         from .tsdf import fuse_tsdf
         from .visual_hull import visual_hull

@@ -27,6 +27,7 @@ import numpy as np
 
 from .errors import BackendUnavailableError, InputError
 from .memory import check_allocation
+from .stereo import depth_map_normals
 from .views import check_callback, check_number
 
 POISSON_EXTRA = 'pip install "ibmgpu[poisson]"'
@@ -39,7 +40,6 @@ MIN_POINTS = 10
 # the solver's peak memory per input point: measured 2.4-3.4 KB (Open3D 0.20; spheres of 20k-300k points at the chosen
 # depth and up to 2 deeper: its octree adapts to the points, so the depth adds little)
 POISSON_BYTES_PER_POINT = 4096
-SMOOTH_JUMPS = 2.0  # a depth map's normal: central differences unless one neighbour's jump exceeds the other's x this
 
 
 def load_open3d():
@@ -254,51 +254,6 @@ class OrientedPoints:
     colors: np.ndarray | None
     views: np.ndarray
     notes: list[str] = field(default_factory=list)
-
-
-def depth_map_normals(depth_map) -> np.ndarray:
-    """(H, W, 3) float64 unit world normals of the surface a :class:`ibmgpu.stereo.DepthMap` shows, each turned
-    towards its camera; NaN where the depth or both neighbours along a pixel axis are missing.
-
-    Along each image axis the tangent is the central difference where the depth changes alike on both sides (the
-    larger jump at most ``SMOOTH_JUMPS`` times the smaller plus a pixel's footprint), else the difference to the
-    neighbour whose depth is nearer this pixel's (one-sided): a pixel at a depth discontinuity takes the tangent of
-    its own side, not the jump.
-    """
-    camera = depth_map.camera
-    depth = np.asarray(depth_map.depth, np.float64)
-    height, width = depth.shape
-    v, u = np.mgrid[0:height, 0:width]
-    world = camera.backproject(np.stack([u.ravel(), v.ravel()], 1), depth.ravel()).reshape(height, width, 3)
-    footprint = depth / float(min(camera.K[0, 0], camera.K[1, 1]))  # a pixel's width on the surface, world units
-    tangents = []
-    for axis in (1, 0):  # along u, then along v
-        forward = np.full_like(world, np.nan)
-        backward = np.full_like(world, np.nan)
-        jump_forward = np.full(depth.shape, np.inf)
-        jump_backward = np.full(depth.shape, np.inf)
-        ahead, behind = [slice(None)] * 2, [slice(None)] * 2
-        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
-        ahead, behind = tuple(ahead), tuple(behind)
-        forward[behind] = world[ahead] - world[behind]
-        backward[ahead] = world[ahead] - world[behind]
-        with np.errstate(invalid="ignore"):
-            jump_forward[behind] = np.abs(depth[ahead] - depth[behind])
-            jump_backward[ahead] = np.abs(depth[ahead] - depth[behind])
-        jump_forward = np.where(np.isnan(jump_forward), np.inf, jump_forward)
-        jump_backward = np.where(np.isnan(jump_backward), np.inf, jump_backward)
-        near, far = np.minimum(jump_forward, jump_backward), np.maximum(jump_forward, jump_backward)
-        smooth = far <= SMOOTH_JUMPS * near + footprint  # no discontinuity either side: the central difference
-        one_sided = np.where((jump_forward <= jump_backward)[..., None], forward, backward)
-        tangents.append(np.where(smooth[..., None], forward + backward, one_sided))
-    normals = np.cross(tangents[0], tangents[1])
-    towards_camera = camera.center - world
-    flip = np.sum(normals * towards_camera, axis=-1) < 0
-    normals[flip] *= -1
-    with np.errstate(invalid="ignore", divide="ignore"):
-        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
-    normals[~np.isfinite(normals).all(axis=-1)] = np.nan
-    return normals
 
 
 def oriented_points(

@@ -83,6 +83,47 @@ class Scene:
             silhouette_views,
         )
 
+    def downscaled(self, max_side: int) -> tuple[Scene, str | None]:
+        """The scene with every view whose longer side exceeds ``max_side`` pixels resized so that it is
+        ``max_side`` (colours area-averaged, masks nearest; still decoded on access), each camera scaled with its
+        image (pixel centres kept at integers, :func:`ibmgpu.render.scaled_camera`); and a line saying what was
+        done (None: no view was larger)."""
+        from .io.images import Resized
+        from .render import scaled_camera
+        from .views import check_number
+
+        max_side = check_number(max_side, "max_image_size", at_least=16, whole=True, unit="pixels")
+        cameras, transforms, scales = [], [], []
+        for camera in self.cameras:
+            width, height = camera.image_size
+            if max(width, height) <= max_side:
+                cameras.append(camera)
+                transforms.append(None)
+                continue
+            scale = max_side / max(width, height)
+            cameras.append(scaled_camera(camera, scale))
+            transforms.append(Resized(cameras[-1].image_size))
+            scales.append(scale)
+        if not scales:
+            return self, None
+        scene = Scene(
+            cameras,
+            self.images.then(transforms),
+            None if self.masks is None else self.masks.then(transforms),
+            list(self.names),
+            self.root,
+            self.format,
+            list(self.notes),
+            self.silhouette_views,
+        )
+        first = next(c for c, t in zip(cameras, transforms, strict=True) if t is not None).image_size
+        line = (
+            f"{len(scales)} of {len(self)} views downscaled to a longer side of {max_side} px (x{min(scales):.3g}"
+            + (f" to x{max(scales):.3g}" if max(scales) > min(scales) else "")
+            + f", e.g. {first[0]}x{first[1]}), their cameras with them"
+        )
+        return scene, line
+
     def __repr__(self) -> str:
         size = self.cameras[0].image_size if self.cameras else None
         masks = "with masks" if self.masks is not None else "no masks"

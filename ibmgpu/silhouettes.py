@@ -434,6 +434,11 @@ class SilhouetteOptions:
         if self.method == "background" and self.background is None:
             raise InputError("silhouettes by 'background' need a folder of empty-scene frames (--background DIR)")
 
+    def padding(self, method: str) -> int:
+        """Pixels by which ``method``'s silhouettes reach beyond the object's outline: the threshold method's
+        dilation less its erosion (a conservative mask, for the hull); 0 for the others."""
+        return max(self.dilate - self.erode, 0) if method == "threshold" else 0
+
     def method_arguments(self, method: str) -> dict:
         """Keyword arguments of :func:`compute_silhouettes` for ``method`` ("threshold" or "chroma")."""
         if method == "threshold":

@@ -35,6 +35,7 @@ from .memory import check_allocation, memory_budget
 from .views import (
     as_array,
     box_corners,
+    check_callback,
     check_cameras,
     check_choice,
     check_flag,
@@ -292,11 +293,17 @@ class FusionOptions:
             resolution (:func:`choose_tolerance`).
         min_confidence: drop depths of lower confidence (0..1) before fusing. Default None: from the maps'
             confidences (:func:`choose_min_confidence`).
+        merge_spacing: the side (world units) of the cells in which the kept points are merged into one (their
+            mean position, colour and normal): the maps of neighbouring views measure the same surface again and
+            again. Default None: the larger of the kept points' median pixel footprint (depth / focal length) and
+            the median depth difference between agreeing maps (no finer than a pixel, and points that close are
+            one surface point measured twice); 0: every point kept.
     """
 
     min_agree: int = 2
     tolerance: float | None = None
     min_confidence: float | None = None
+    merge_spacing: float | None = None
 
     def validate(self, n_maps: int) -> None:
         """Raise InputError for a bad field, or for too few depth maps (``n_maps``) for ``min_agree``."""
@@ -314,6 +321,8 @@ class FusionOptions:
             check_number(self.tolerance, "tolerance (a relative depth)", above=0, below=1)
         if self.min_confidence is not None:
             check_number(self.min_confidence, "min_confidence", at_least=0, at_most=1)
+        if self.merge_spacing is not None:
+            check_number(self.merge_spacing, "merge_spacing (world units; 0: no merging)", at_least=0)
 
 
 MIN_CONFIDENCE_SAMPLES = 100  # confidences the min_confidence rule needs (fewer: no confidence filter)
@@ -390,19 +399,52 @@ def choose_min_confidence(depth_maps: Sequence[DepthMap]) -> tuple[float, str]:
 
 
 class FusedPoints(tuple):
-    """What :func:`fuse_depth_maps` returns: the 3-tuple ``(points, colours, reprojection)``, plus ``choices``
-    (dict: ``tolerance``, ``min_confidence``, ``min_agree`` used, and ``chosen``: which came from the data) and
-    ``notes`` (one line per automatic choice with its evidence), so a run can be repeated with explicit options."""
+    """What :func:`fuse_depth_maps` returns: the 3-tuple ``(points, colours, reprojection)``, plus ``normals``
+    ((N, 3) float64 unit normals from the depth maps, turned towards the cameras that saw the points; NaN where no
+    map gave one), ``choices`` (dict: ``tolerance``, ``min_confidence``, ``min_agree``, ``merge_spacing`` used, and
+    ``chosen``: which came from the data) and ``notes`` (one line per automatic choice with its evidence, and the
+    merge's counts), so a run can be repeated with explicit options."""
 
+    normals: np.ndarray
     choices: dict
     notes: list[str]
 
-    def __new__(cls, points, colours, reprojection, choices: dict, notes: list[str]):
+    def __new__(cls, points, colours, reprojection, choices: dict, notes: list[str], normals=None):
         fused = super().__new__(cls, (points, colours, reprojection))
         fused.choices, fused.notes = choices, notes
+        fused.normals = np.full(np.shape(points), np.nan) if normals is None else normals
         return fused
 
 
+def merge_points(
+    points: np.ndarray, colours: np.ndarray, normals: np.ndarray, spacing: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points (N, 3) merged per cell of a grid of side ``spacing`` (world units, > 0): each occupied cell gives
+    the mean of its points, of their colours (N, 3) uint8 (rounded) and of their finite normals (N, 3), normalised
+    (NaN where none of its points has one). Cells in the order of their first point."""
+    low = points.min(axis=0)
+    keys = np.floor((points - low) / spacing).astype(np.int64)
+    _, first, cell = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    cell = cell.ravel()
+    rank = np.empty(len(first), np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(first))  # cells numbered by their first point
+    cell = rank[cell]
+    count = np.bincount(cell, minlength=len(first)).astype(np.float64)[:, None]
+
+    def total(values: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(cell, values[:, k], minlength=len(first)) for k in range(3)], axis=1)
+
+    merged = total(points) / count
+    colour = np.clip(np.rint(total(colours.astype(np.float64)) / count), 0, 255).astype(np.uint8)
+    has = np.isfinite(normals).all(axis=1)
+    summed = total(np.where(has[:, None], normals, 0.0))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normal = summed / np.linalg.norm(summed, axis=1, keepdims=True)
+    normal[~np.isfinite(normal).all(axis=1)] = np.nan
+    return merged, colour, normal
+
+
+SMOOTH_JUMPS = 2.0  # a depth map's normal: central differences unless one neighbour's jump exceeds the other's x this
 PLANES_PER_PIXEL = 16  # planes 1/16 px apart along the epipolar lines: finer than any window match can resolve
 
 
@@ -571,6 +613,34 @@ def _check_sources(sources, ref: int, n_views: int) -> list[int]:
     return [int(source) for source in sources]
 
 
+def sweep_masks(masks, padding: int) -> tuple[list[np.ndarray], str]:
+    """The masks a plane sweep's references should keep, and a line saying how they were made: the silhouettes
+    (V of (H, W), non-zero = object) eroded by ``padding`` pixels, how far they reach beyond the object's outline
+    (:meth:`ibmgpu.silhouettes.SilhouetteOptions.padding`: a conservative mask, right for the hull). The sweep's
+    window still matches the object's edge from a background pixel beside the outline, so such pixels would take the
+    edge's depth (and the backdrop's colour): consistent in neighbouring views, that rim passes fusion. Masks that
+    follow the outline (padding 0) are kept as they are; a mask the erosion would empty is kept whole (said)."""
+    import cv2
+
+    inside = [np.asarray(m) != 0 for m in masks]
+    if padding <= 0:
+        return inside, "stereo: the reference masks are the silhouettes (they follow the outline)"
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * padding + 1, 2 * padding + 1))
+    eroded, kept = [], []
+    for view, mask in enumerate(inside):
+        smaller = cv2.erode(mask.astype(np.uint8), disc, borderType=cv2.BORDER_REPLICATE) > 0
+        eroded.append(smaller if smaller.any() else mask)
+        if not smaller.any():
+            kept.append(view)
+    line = (
+        f"stereo: reference masks eroded by {padding} px, the silhouettes' reach beyond the outline (a background "
+        "pixel there would take the object's depth by the window's match)"
+    )
+    if kept:
+        line += f"; the masks of views {kept} kept whole (the erosion would empty them)"
+    return eroded, line
+
+
 def _reference_mask(masks, ref: int, n_views: int, width: int, height: int) -> np.ndarray:
     """(H, W) bool: the reference view's mask (non-zero = object), checked against its image."""
     check_per_view(masks, "masks", n_views)
@@ -641,25 +711,30 @@ def disparity_sweep(left, right, disparities: Sequence[float], **options) -> np.
     return (focal * baseline / result.depth).astype(np.float32)
 
 
-def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, **options) -> FusedPoints:
+def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, progress=None, **options) -> FusedPoints:
     """Fuse several reference views' depth maps into one coloured point cloud (geometric consistency).
 
     A point of one map (with confidence at least ``min_confidence``) is kept when at least ``min_agree`` other maps
-    see it at a depth within ``tolerance`` (relative) of their own depth at the pixel it projects to. A
-    ``tolerance`` or ``min_confidence`` not given is chosen from the maps (:func:`choose_tolerance`,
-    :func:`choose_min_confidence`); an explicit value always wins.
+    see it at a depth within ``tolerance`` (relative) of their own depth at the pixel it projects to; its colour is
+    the median of what its own view and those agreeing views see there (an outline pixel's window can match the
+    object's edge while the pixel shows the background). A ``tolerance`` or ``min_confidence`` not given is chosen
+    from the maps (:func:`choose_tolerance`, :func:`choose_min_confidence`); an explicit value always wins.
 
     Args:
         depth_maps: maps of different reference views. images: all scene images (indexed by ``DepthMap.ref``).
         log: called with one line per automatic choice (its value and evidence); None: silent.
+        progress: called as ``progress(1)`` after each map is checked against the others (a bar's ``update``).
         options: fields of :class:`FusionOptions` (``min_agree``, ``tolerance``, ``min_confidence``).
 
     Returns:
         :class:`FusedPoints`: points (N, 3) float64, colours (N, 3) uint8, and the median reprojection distance
         (pixels): each kept point is moved to the depth an agreeing map gives at its projection there and
-        projected back into its own view; with ``.choices`` and ``.notes``.
+        projected back into its own view; with ``.normals``, ``.choices`` and ``.notes``. The kept points are merged
+        per cell of ``merge_spacing`` (:func:`merge_points`; by default from the data, see :class:`FusionOptions`).
     """
     depth_maps = _check_depth_maps(depth_maps)
+    check_callback(log, "log")
+    check_callback(progress, "progress")
     fusion = make_options(FusionOptions, options, "fuse_depth_maps")
     fusion.validate(len(depth_maps))
     _check_fusion_images(images, depth_maps)
@@ -676,7 +751,8 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, **optio
     for note in notes:
         if log is not None:
             log(note)
-    kept_points, kept_colours, reprojection = [], [], []
+    kept_points, kept_colours, kept_normals, footprints, reprojection = [], [], [], [], []
+    disagreement = []  # |depth difference| of every agreeing (point, other map), world units
     if min_confidence > 0:
         depth_maps = [_confident(m, min_confidence) for m in depth_maps]
     for index, source in enumerate(depth_maps):
@@ -684,8 +760,11 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, **optio
         if len(X) == 0:
             continue
         v, u = np.nonzero(np.isfinite(source.depth))
+        focal = float(min(source.camera.K[0, 0], source.camera.K[1, 1]))
         agree = np.zeros(len(X), np.int64)
         distances = np.full((len(X), len(depth_maps)), np.nan)
+        seen_colours = np.full((len(X), len(depth_maps), 3), np.nan, np.float32)  # in the maps that agree
+        seen_colours[:, index] = colours
         for other_index, other in enumerate(depth_maps):
             if other_index == index:
                 continue
@@ -698,23 +777,99 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, **optio
             with np.errstate(invalid="ignore"):
                 match = inside & (np.abs(theirs - depth) <= tolerance * depth)
             agree += match
+            disagreement.append(np.abs(theirs - depth)[match])
             if match.any():
+                seen_colours[match, other_index] = np.asarray(images[other.ref])[row[match], col[match]]
                 back = other.camera.backproject(pixels[match], theirs[match])  # their depth along our point's ray
                 seen, _ = source.camera.project(back)
                 distances[match, other_index] = np.linalg.norm(seen - np.stack([u[match], v[match]], 1), axis=1)
         keep = agree >= min_agree
         kept_points.append(X[keep])
-        kept_colours.append(colours[keep])
+        # the median of the colours the agreeing views see there, not the reference pixel's alone: a pixel on the
+        # outline whose window matched the object's edge has the edge's depth but the background's colour
+        kept_colours.append(np.rint(np.nanmedian(seen_colours[keep], axis=1)).astype(np.uint8))
+        kept_normals.append(depth_map_normals(source)[v[keep], u[keep]])
+        footprints.append(source.depth[v[keep], u[keep]] / focal)
         reprojection.append(np.nanmedian(distances[keep], axis=1) if keep.any() else np.zeros(0))
+        if progress is not None:
+            progress(1)
     if not kept_points or sum(len(p) for p in kept_points) == 0:
         raise InputError(
             f"no point is consistent across the depth maps (tolerance {tolerance:.4g}, min_confidence "
             f"{min_confidence:.3g}, min_agree {min_agree}): check the depth range and the views"
         )
     distances = np.concatenate(reprojection)
-    choices = {"tolerance": tolerance, "min_confidence": min_confidence, "min_agree": int(min_agree), "chosen": chosen}
-    points, colours = np.concatenate(kept_points), np.concatenate(kept_colours)
-    return FusedPoints(points, colours, float(np.median(distances)), choices, notes)
+    points, colours, normals = (np.concatenate(kept) for kept in (kept_points, kept_colours, kept_normals))
+    spacing = fusion.merge_spacing
+    if spacing is None:
+        footprint, apart = float(np.median(np.concatenate(footprints))), float(np.median(np.concatenate(disagreement)))
+        spacing = max(footprint, apart)
+        chosen.append("merge_spacing")
+        why = (
+            f"the larger of the points' median pixel footprint {footprint:.3g} (depth / focal length) and the maps' "
+            f"median depth disagreement {apart:.3g}: points nearer than that are one surface point measured again"
+        )
+    else:
+        why = "given"
+    if spacing > 0:
+        found = len(points)
+        points, colours, normals = merge_points(points, colours, normals, spacing)
+        notes.append(f"fusion merged {found} consistent points into {len(points)} in cells of {spacing:.4g} ({why})")
+        if log is not None:
+            log(notes[-1])
+    choices = {
+        "tolerance": tolerance,
+        "min_confidence": min_confidence,
+        "min_agree": int(min_agree),
+        "merge_spacing": spacing,
+        "chosen": chosen,
+    }
+    return FusedPoints(points, colours, float(np.median(distances)), choices, notes, normals)
+
+
+def depth_map_normals(depth_map) -> np.ndarray:
+    """(H, W, 3) float64 unit world normals of the surface a :class:`ibmgpu.stereo.DepthMap` shows, each turned
+    towards its camera; NaN where the depth or both neighbours along a pixel axis are missing.
+
+    Along each image axis the tangent is the central difference where the depth changes alike on both sides (the
+    larger jump at most ``SMOOTH_JUMPS`` times the smaller plus a pixel's footprint), else the difference to the
+    neighbour whose depth is nearer this pixel's (one-sided): a pixel at a depth discontinuity takes the tangent of
+    its own side, not the jump.
+    """
+    camera = depth_map.camera
+    depth = np.asarray(depth_map.depth, np.float64)
+    height, width = depth.shape
+    v, u = np.mgrid[0:height, 0:width]
+    world = camera.backproject(np.stack([u.ravel(), v.ravel()], 1), depth.ravel()).reshape(height, width, 3)
+    footprint = depth / float(min(camera.K[0, 0], camera.K[1, 1]))  # a pixel's width on the surface, world units
+    tangents = []
+    for axis in (1, 0):  # along u, then along v
+        forward = np.full_like(world, np.nan)
+        backward = np.full_like(world, np.nan)
+        jump_forward = np.full(depth.shape, np.inf)
+        jump_backward = np.full(depth.shape, np.inf)
+        ahead, behind = [slice(None)] * 2, [slice(None)] * 2
+        ahead[axis], behind[axis] = slice(1, None), slice(None, -1)
+        ahead, behind = tuple(ahead), tuple(behind)
+        forward[behind] = world[ahead] - world[behind]
+        backward[ahead] = world[ahead] - world[behind]
+        with np.errstate(invalid="ignore"):
+            jump_forward[behind] = np.abs(depth[ahead] - depth[behind])
+            jump_backward[ahead] = np.abs(depth[ahead] - depth[behind])
+        jump_forward = np.where(np.isnan(jump_forward), np.inf, jump_forward)
+        jump_backward = np.where(np.isnan(jump_backward), np.inf, jump_backward)
+        near, far = np.minimum(jump_forward, jump_backward), np.maximum(jump_forward, jump_backward)
+        smooth = far <= SMOOTH_JUMPS * near + footprint  # no discontinuity either side: the central difference
+        one_sided = np.where((jump_forward <= jump_backward)[..., None], forward, backward)
+        tangents.append(np.where(smooth[..., None], forward + backward, one_sided))
+    normals = np.cross(tangents[0], tangents[1])
+    towards_camera = camera.center - world
+    flip = np.sum(normals * towards_camera, axis=-1) < 0
+    normals[flip] *= -1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    normals[~np.isfinite(normals).all(axis=-1)] = np.nan
+    return normals
 
 
 def _check_depth_maps(depth_maps) -> list[DepthMap]:

@@ -3,7 +3,7 @@ hull), textured from every view but one, rendered into the held-out view beside 
 the photograph's silhouette against the same mesh with visibility-aware per-vertex colours (issue 16's real-data
 check). Writes ``docs/results/NAME_tsdf_textured.png`` (photo | textured | per-vertex) and prints the figures.
 Usage: ``python perf/real_textured.py [NAME ...] [--resolution 128] [--held-out 5]`` (NAME in ../shared/data;
-default the two rings).
+default the two rings; the README also shows oxford_dinosaur).
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Shared fixtures: the (backend, device) parametrisation every parity test reuses, and the real data.
+"""Shared fixtures: the (backend, device) parametrisation every parity test reuses, the real data, and a torus's
+exact depth maps (stereo output without matching errors).
 
 ``pytest --device cuda`` (repeatable: ``--device cpu --device cuda``) picks the devices of the accelerated
 backends; ``--backends warp`` narrows the backends. A requested backend or device that cannot start *fails* the
@@ -67,3 +68,22 @@ def shared_data() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def torus_maps():
+    """A torus seen by two rings of 12 views (above and below), its exact rendered depth maps as stereo output."""
+    from ibmgpu.stereo import DepthMap
+    from ibmgpu.synthetic import Torus, render, ring_cameras
+
+    torus = Torus(major_radius=0.34, minor_radius=0.13)
+    cameras = ring_cameras(12, elevation_deg=40, width=96, height=72) + ring_cameras(
+        12, elevation_deg=-40, width=96, height=72, start_deg=15
+    )
+    views = render(torus, cameras)
+    maps = []
+    for view, camera in enumerate(cameras):
+        depth = np.where(views.masks[view], views.depths[view], np.nan).astype(np.float32)
+        planes = np.linspace(np.nanmin(depth), np.nanmax(depth), 64)
+        maps.append(DepthMap(depth, np.zeros_like(depth), np.ones_like(depth), planes, view, camera))
+    return torus, maps, views.images

@@ -35,7 +35,7 @@ def cratered():
 def test_defaults_fuse_most_of_the_seen_surface(cratered):
     """With no option given, the fused points cover most of the surface the views see and lie near it; the old
     fixed values (tolerance 0.002, min_confidence 0.2, tuned on the 640x480 Middlebury rings) keep almost
-    nothing here (measured: completeness 0.81 with the defaults, 0.02 with the old values)."""
+    nothing here (measured: completeness 0.78 with the defaults and their merge, 0.02 with the old values)."""
     scene, grid, images, maps, truth, seen = cratered
     notes = []
     fused = fuse_depth_maps(maps, images, log=notes.append)
@@ -48,7 +48,8 @@ def test_defaults_fuse_most_of_the_seen_surface(cratered):
     assert completeness >= 0.6 and old_completeness < 0.2
     assert accuracy <= 6.0  # 90 % of the points within 6 voxels (a ~1 px disparity error over 128 planes' range)
     assert colours.shape == points.shape and reprojection < 1.0
-    assert fused.choices["chosen"] == ["tolerance", "min_confidence"] and notes == fused.notes and len(notes) == 2
+    assert fused.choices["chosen"] == ["tolerance", "min_confidence", "merge_spacing"]
+    assert notes == fused.notes and len(notes) == 3  # tolerance, min_confidence, the merge (spacing and counts)
 
 
 def test_the_tolerance_is_never_finer_than_the_planes(cratered):
@@ -84,7 +85,7 @@ def test_random_depths_do_not_survive(cratered):
         corrupted.append(DepthMap(depth, depth_map.cost, depth_map.confidence, depth_map.depths, depth_map.ref,
                                   depth_map.camera))  # fmt: skip
         marked.append(noise)
-    points = fuse_depth_maps(corrupted, images, min_confidence=0.0)[0]
+    points = fuse_depth_maps(corrupted, images, min_confidence=0.0, merge_spacing=0)[0]  # the pixels themselves
     # which fused points came from corrupted pixels: their back-projections, recomputed
     from scipy.spatial import cKDTree
 
@@ -93,7 +94,7 @@ def test_random_depths_do_not_survive(cratered):
     kept_bad = np.mean(cKDTree(points).query(bad)[0] < 1e-9)
     n_clean = sum(int(np.isfinite(m.depth).sum() - n.sum()) for m, n in zip(corrupted, marked, strict=True))
     kept_clean = (len(points) - kept_bad * len(bad)) / n_clean
-    loose = fuse_depth_maps(corrupted, images, tolerance=0.5, min_confidence=0.0)[0]
+    loose = fuse_depth_maps(corrupted, images, tolerance=0.5, min_confidence=0.0, merge_spacing=0)[0]
     loose_bad = np.mean(cKDTree(loose).query(bad)[0] < 1e-9)
     print(f"random depths kept: {kept_bad:.3f} (tolerance 0.5: {loose_bad:.3f}); clean depths kept {kept_clean:.3f}")
     assert kept_bad < 0.5 * loose_bad and kept_clean > 0.5
@@ -102,11 +103,19 @@ def test_random_depths_do_not_survive(cratered):
 def test_an_explicit_value_wins(cratered):
     """Given values are used as given (no note for them); the chosen ones, passed back explicitly, repeat the run."""
     _, _, images, maps, _, _ = cratered
-    fused = fuse_depth_maps(maps, images, tolerance=0.004)
+    fused = fuse_depth_maps(maps, images, tolerance=0.004, merge_spacing=0)
     assert fused.choices["tolerance"] == 0.004 and fused.choices["chosen"] == ["min_confidence"]
     assert len(fused.notes) == 1 and "min_confidence" in fused.notes[0]
-    again = fuse_depth_maps(maps, images, tolerance=0.004, min_confidence=fused.choices["min_confidence"])
+    again = fuse_depth_maps(
+        maps, images, tolerance=0.004, min_confidence=fused.choices["min_confidence"], merge_spacing=0
+    )
     assert again.notes == [] and np.array_equal(again[0], fused[0])
+    merged = fuse_depth_maps(maps, images, tolerance=0.004)
+    repeated = fuse_depth_maps(
+        maps, images, **{k: merged.choices[k] for k in ("tolerance", "min_confidence", "merge_spacing")}
+    )
+    assert repeated.notes[0].startswith("fusion merged") and len(repeated.notes) == 1  # the counts only
+    assert np.array_equal(repeated[0], merged[0]) and np.array_equal(repeated[1], merged[1])
 
 
 def _flat_map(depth: np.ndarray, confidence: np.ndarray, depths: np.ndarray, ref: int = 0) -> DepthMap:

@@ -133,25 +133,6 @@ def test_a_plane_depth_map_has_the_plane_normal_towards_the_camera():
     assert np.max(np.abs(normals[defined] - towards)) < 1e-9
 
 
-@pytest.fixture(scope="module")
-def torus_maps():
-    """A torus seen by two rings of 12 views (above and below), its exact rendered depth maps as stereo output."""
-    from ibmgpu.stereo import DepthMap
-    from ibmgpu.synthetic import Torus, render, ring_cameras
-
-    torus = Torus(major_radius=0.34, minor_radius=0.13)
-    cameras = ring_cameras(12, elevation_deg=40, width=96, height=72) + ring_cameras(
-        12, elevation_deg=-40, width=96, height=72, start_deg=15
-    )
-    views = render(torus, cameras)
-    maps = []
-    for view, camera in enumerate(cameras):
-        depth = np.where(views.masks[view], views.depths[view], np.nan).astype(np.float32)
-        planes = np.linspace(np.nanmin(depth), np.nanmax(depth), 64)
-        maps.append(DepthMap(depth, np.zeros_like(depth), np.ones_like(depth), planes, view, camera))
-    return torus, maps, views.images
-
-
 def test_fused_points_get_their_maps_normals(torus_maps):
     """fuse_depth_maps's points, each with the normal of the map it came from: all found, the median angle to the
     analytic normal under 2 degrees (seen 1.1; a pixel's one-sided tangent at the silhouette costs ~5 degrees on a
@@ -160,7 +141,7 @@ def test_fused_points_get_their_maps_normals(torus_maps):
     from ibmgpu.stereo import fuse_depth_maps
 
     torus, maps, images = torus_maps
-    points, colours, _ = fuse_depth_maps(maps, images, tolerance=0.01, min_confidence=0)
+    points, colours, _ = fuse_depth_maps(maps, images, tolerance=0.01, min_confidence=0, merge_spacing=0)
     lines = []
     oriented = oriented_points(points, maps, colors=colours, log=lines.append)
     cosine = np.sum(oriented.normals * torus.normal(oriented.points), axis=1)
@@ -176,16 +157,18 @@ def test_fused_points_get_their_maps_normals(torus_maps):
 
 
 def test_fused_stereo_points_mesh_to_the_torus(open3d, torus_maps):
-    """The user's path: fused points -> oriented_points -> poisson_mesh: a closed genus-1 mesh whose vertices lie
+    """The user's path (stereo --fuse poisson): fused points, merged, with their maps' normals -> poisson_mesh: a
+    closed genus-1 mesh whose vertices lie
     within a tenth of a finest cell of the torus at the 90th percentile (seen 0.04) and half a cell at worst (seen
     0.13)."""
-    from ibmgpu.poisson import oriented_points, poisson_mesh
+    from ibmgpu.poisson import poisson_mesh
     from ibmgpu.stereo import fuse_depth_maps
 
     torus, maps, images = torus_maps
-    points, colours, _ = fuse_depth_maps(maps, images, tolerance=0.01, min_confidence=0)
-    oriented = oriented_points(points, maps, colors=colours)
-    mesh = poisson_mesh(oriented.points, oriented.normals, colors=oriented.colors)
+    fused = fuse_depth_maps(maps, images, tolerance=0.01, min_confidence=0)  # merged, with the maps' normals
+    points, colours, _ = fused
+    has = np.isfinite(fused.normals).all(axis=1)
+    mesh = poisson_mesh(points[has], fused.normals[has], colors=colours[has])
     cell = mesh.metadata["poisson"]["finest_cell"]
     error = np.abs(torus.sdf(np.asarray(mesh.vertices))) / cell
     print(mesh.metadata["poisson_notes"], f"|sdf| p90 {np.quantile(error, 0.9):.3f}, max {error.max():.3f} cells")
@@ -275,7 +258,7 @@ def test_an_open3d_that_does_not_load_names_the_system_library(monkeypatch):
 
 def test_stereo_fuse_poisson_meshes_the_fused_points_nearer_the_truth_than_the_hull(open3d, tmp_path, capsys):
     """``ibmgpu stereo --fuse poisson`` on the dented box (12 views of 120 x 90, finely textured, masks given): the
-    fused points' Poisson mesh lies nearer the true surface than the hull's mesh (seen: median 0.33 / p90 0.96
+    fused points' Poisson mesh lies nearer the true surface than the hull's mesh (seen: median 0.43 / p90 1.00
     voxels of the 32^3 grid against 1.09 / 3.91); its choices are printed."""
     import trimesh
 
@@ -287,7 +270,8 @@ def test_stereo_fuse_poisson_meshes_the_fused_points_nearer_the_truth_than_the_h
     out = tmp_path / "poisson.ply"
     assert main(["stereo", str(folder), "--fuse", "poisson", "--planes", "64", "--quiet", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "oriented points:" in printed and "poisson: octree depth" in printed and f"wrote {out}" in printed
+    assert "fused points have a normal from their depth maps" in printed and "poisson: octree depth" in printed
+    assert "fusion merged" in printed and f"wrote {out}" in printed
     assert main(["hull", str(folder), "--resolution", "32", "--quiet", "--out", str(tmp_path / "hull.ply")]) == 0
     voxel = scene.grid(32).voxel_size
     errors = {}

@@ -17,6 +17,7 @@ import struct
 import warnings
 import zlib
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -279,6 +280,29 @@ def read_mask(path: str | Path, *, allow_truncated: bool = False) -> np.ndarray:
     return image.any(axis=2)
 
 
+@dataclass(frozen=True)
+class _Composed:
+    """``then(first(image))``: a picklable composition (Dask workers decode the views themselves)."""
+
+    first: Callable[[np.ndarray], np.ndarray]
+    then: Callable[[np.ndarray], np.ndarray]
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        return self.then(self.first(image))
+
+
+@dataclass(frozen=True)
+class Resized:
+    """An image (or a mask) resized to ``size`` (width, height): area-averaged colours, nearest-neighbour masks."""
+
+    size: tuple[int, int]
+
+    def __call__(self, image: np.ndarray) -> np.ndarray:
+        if image.dtype == bool:
+            return cv2.resize(image.astype(np.uint8), self.size, interpolation=cv2.INTER_NEAREST) > 0
+        return cv2.resize(image, self.size, interpolation=cv2.INTER_AREA)
+
+
 class LazyImages(Sequence):
     """A read-only sequence of images decoded on access.
 
@@ -337,6 +361,14 @@ class LazyImages(Sequence):
             sizes=[self._sizes[i] for i in indices],
             allow_truncated=self.allow_truncated,
         )
+
+    def then(self, transforms: Sequence[Callable[[np.ndarray], np.ndarray] | None]) -> LazyImages:
+        """The same files, each view's own transform followed by ``transforms[i]`` (None: nothing more)."""
+        composed = [
+            first if then is None else then if first is None else _Composed(first, then)
+            for first, then in zip(self._transforms, transforms, strict=True)
+        ]
+        return LazyImages(self.paths, self._reader, composed, sizes=self._sizes, allow_truncated=self.allow_truncated)
 
     def stack(self) -> np.ndarray:
         """All views decoded into one (V, H, W[, 3]) array (they must share one size)."""

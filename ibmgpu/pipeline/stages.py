@@ -316,7 +316,10 @@ def silhouettes_stage(run, folder: Path) -> Outcome:
         save_mask_png(mask, folder / f"{view:03d}.png")
     share = float(np.mean([np.count_nonzero(m) / m.size for m in masks]))
     summary = f"{len(masks)} masks by {method}, {share:.0%} of each image on average"
-    return Outcome(summary, {"method": f"{method}: {reason}"})
+    from ..silhouettes import SilhouetteOptions
+
+    padding = SilhouetteOptions().padding(method)  # the depth stage erodes its reference masks by it
+    return Outcome(summary, {"method": f"{method}: {reason}", "padding_px": padding})
 
 
 # ---- hull -------------------------------------------------------------------------------------------------------
@@ -412,19 +415,23 @@ def depth_stage(run, folder: Path) -> Outcome:
     from ..outputs import write_with
     from ..pipelines import nearest_views
     from ..render import save_png, scaled_camera
-    from ..stereo import depth_range_of_box, epipolar_travel, plane_sweep
+    from ..stereo import depth_range_of_box, epipolar_travel, plane_sweep, sweep_masks
     from .report import depth_colours  # the report's colouring of the maps: one scale for the PNGs and the page
 
     scene, masks = run.reader.scene(), run.reader.masks()
     lo, hi, _ = run.reader.box()
     scale, planes, _ = sweep_plan(run)
     cameras = [scaled_camera(camera, scale) for camera in scene.cameras]
-    images, small_masks = [], None if masks is None else []
+    images, small_masks, notes = [], None if masks is None else [], []
     for view, image in enumerate(run.reader.images()):
         size = cameras[view].image_size
         images.append(cv2.resize(image, size, interpolation=cv2.INTER_AREA) if scale != 1 else image)
         if masks is not None:
             small_masks.append(cv2.resize(masks[view].astype(np.uint8), size, interpolation=cv2.INTER_NEAREST) > 0)
+    if small_masks is not None:
+        padding = int(run.records["silhouettes"].choices.get("padding_px", 0))
+        small_masks, line = sweep_masks(small_masks, int(round(padding * scale)))
+        notes.append(line)
     maps = []
     bar = run.bar("depth maps", "view", len(cameras))
     for ref in range(len(cameras)):
@@ -461,6 +468,8 @@ def depth_stage(run, folder: Path) -> Outcome:
     return Outcome(
         f"{len(maps)} depth maps of {width}x{height}, {planes} planes at most, window {run.tier.window}; "
         f"{valid:.0%} of pixels with a depth; colour scale {near:.4g} - {far:.4g}",
+        {},
+        notes,
     )
 
 
