@@ -52,7 +52,10 @@ MIN_PAIR_INLIERS = 15  # verified matches a pair needs to enter the view graph (
 # 0.4-2 % in their first iterations, then creep at 1e-6 to 1e-5 of the cost per iteration for up to 40 more (the
 # focal length's valley): 0.005-0.03 % of the cost that the next adjustments would take anyway
 GROWTH_COST_TOLERANCE = 1e-5
-FINAL_COST_TOLERANCE = 1e-10  # bundle_adjust's default: convergence, for the model's last adjustments
+# the model's last adjustments: at 1e-6 the temple's and the dino's cameras, aligned to their calibrations, are those
+# of 1e-10 (bundle_adjust's default) to 1e-4 degree and 1e-5 of the radius, in 0.5-0.7 s less (the final global
+# adjustment ran its 50 iterations at 1e-10, creeping)
+FINAL_COST_TOLERANCE = 1e-6
 
 
 def mask_files(folder: str | Path, names: Sequence[str]) -> list[Path]:
