@@ -116,6 +116,34 @@ def test_an_image_without_features_is_named(rng):
     assert len(result.registered) == len(cameras) - 1
 
 
+def test_a_copied_image_is_left_out_and_the_rest_reconstructed_as_without_it(shared_data):
+    """A photo in the folder twice (temple views 4-11 and a copy of the fourth of them): the copy is named (the same
+    pixels as its original) and takes no part; the other images give the cameras the folder without the copy gives
+    (computed here; the copy still counts in the choice of SIFT's contrast threshold, so within 0.1 degree)."""
+    from ibmgpu.io.images import read_rgb
+
+    images = [read_rgb(path) for path in sorted((shared_data / "templeSparseRing").glob("*.png"))[4:12]]
+    lines = []
+    alone = ibmgpu.sfm(images, focal=1520.0)
+    doubled = ibmgpu.sfm([*images, images[3].copy()], focal=1520.0, execution=Execution(log=lines.append))
+    assert doubled.unregistered["image0008.png"] == "the same pixels as image0003.png (a copy: no parallax)"
+    assert any("image0008.png is left out" in line for line in lines) and doubled.cameras[8] is None
+    assert [c is None for c in doubled.cameras[:8]] == [c is None for c in alone.cameras]
+    both = [v for v in range(8) if alone.cameras[v] is not None]
+    assert len(both) >= 4
+    agreement = align_cameras([doubled.cameras[v] for v in both], [alone.cameras[v] for v in both]).summary()
+    print(agreement)
+    assert agreement["max_rotation_error_deg"] < 0.1 and agreement["max_center_error"] < 0.005
+
+
+def test_images_without_features_are_named_in_the_error():
+    """Flat images (no corner for SIFT): the error says how many images can take part and names each with its
+    feature count, not "no overlap"."""
+    flat = [np.full((120, 160, 3), level, np.uint8) for level in (30, 90, 160)]
+    with pytest.raises(InputError, match=r"0 of 3 images can take part .* image0000.png \(0\), image0001.png \(0\)"):
+        ibmgpu.sfm(flat)
+
+
 def test_no_overlap_at_all_is_an_error(rng):
     _, _, keypoints, _ = synthetic_matches(rng, n_views=3)
     with pytest.raises(InputError, match="no two images overlap"):

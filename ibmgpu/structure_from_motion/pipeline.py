@@ -11,6 +11,7 @@ fixed), else from the EXIF of its photos (a prior, refined by bundle adjustment)
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Sequence
 from glob import escape as glob_escape
@@ -120,6 +121,21 @@ def _load(
                     f"the image {array.shape[1]}x{array.shape[0]}"
                 )
     return names, arrays, paths, mask_arrays
+
+
+def _copies(arrays: Sequence[np.ndarray], names: Sequence[str]) -> dict[int, str]:
+    """Images that are pixel for pixel another, earlier one (a photo copied twice into the folder): index -> reason.
+    Two photos from one spot have no parallax, and a copy registers at its original's pose while pulling the focal
+    length (seen: 384-931 px over passes)."""
+    first: dict[tuple, int] = {}
+    copies = {}
+    for view, array in enumerate(arrays):
+        key = (array.shape, hashlib.sha1(np.ascontiguousarray(array).data).hexdigest())
+        if key in first:
+            copies[view] = f"the same pixels as {names[first[key]]} (a copy: no parallax)"
+        else:
+            first[key] = view
+    return copies
 
 
 def _bundle_adjuster(tracks, pixels, options: IncrementalOptions, fixed_focal: bool, execution: Execution):
@@ -253,6 +269,7 @@ def sfm(
     names, arrays, paths, mask_arrays = _load(images, masks, allow_truncated)
     sizes = [(a.shape[1], a.shape[0]) for a in arrays]
     exif = [None if p is None else exif_focal_pixels(p, *size) for p, size in zip(paths, sizes, strict=True)]
+    copies = _copies(arrays, names)
 
     started = time.perf_counter()
     if client is not None:
@@ -277,7 +294,7 @@ def sfm(
             progress.close()
         counts = [len(f) for f in features]
         plan = plan_pairs([f.descriptors for f in features], order=order)
-        usable = np.array([c >= MIN_FEATURES for c in counts])
+        usable = np.array([c >= MIN_FEATURES and v not in copies for v, c in enumerate(counts)])
         pairs = [(i, j) for i, j in plan.pairs if usable[i] and usable[j]]
         matches = {}
         progress = bar(execution.progress, "matching", "pair", len(pairs))
@@ -311,6 +328,7 @@ def sfm(
         options=options,
         execution=execution,
         choices={"order": order, "contrast_threshold": contrast, "pairs": plan.scheme},
+        left_out=copies,
     )
     if densify:
         from .densify import densify as add_quasi_dense_points
@@ -341,6 +359,7 @@ def reconstruct_from_matches(
     options: IncrementalOptions | None = None,
     execution: Execution = DEFAULT_EXECUTION,
     choices: dict | None = None,
+    left_out: dict[int, str] | None = None,
 ) -> Reconstruction:
     """Structure from motion from matched keypoints on: verification, tracks, incremental reconstruction.
 
@@ -351,6 +370,7 @@ def reconstruct_from_matches(
         names, colors: image names (default image0000.png, ...) and V (K_i, 3) uint8 keypoint colours (default grey).
         focal, exif_focals, options, execution: as for :func:`sfm`.
         choices: automatic choices made before (stored with the result).
+        left_out: image index -> why it takes no part (e.g. a copy of another image): unregistered with that reason.
     """
     log = execution.log
     options = options or IncrementalOptions()
@@ -375,6 +395,20 @@ def reconstruct_from_matches(
     for v in np.flatnonzero(~usable):
         unregistered[names[v]] = f"only {counts[v]} features (at least {MIN_FEATURES} needed)"
         log(f"warning: {names[v]} has only {counts[v]} features; it is left out")
+    for v, reason in (left_out or {}).items():
+        if usable[v]:
+            usable[v] = False
+            unregistered[names[v]] = reason
+            log(f"warning: {names[v]} is left out: {reason}")
+    if usable.sum() < 2:
+        few = [f"{names[v]} ({counts[v]})" for v in np.flatnonzero(np.array(counts) < MIN_FEATURES)]
+        raise InputError(
+            f"{int(usable.sum())} of {n_views} images can take part (at least 2 needed): "
+            + (f"too few features (at least {MIN_FEATURES}) in {', '.join(few[:8])}{' ...' if len(few) > 8 else ''}; "
+               "SIFT finds no corners in flat, blurred or overexposed images" if few else "")
+            + ("; " if few and left_out else "")
+            + ("; ".join(f"{names[v]}: {reason}" for v, reason in (left_out or {}).items()) if left_out else "")
+        )  # fmt: skip
 
     diagonal = max(float(np.hypot(w, h)) for w, h in sizes)
     threshold = max(VERIFY_THRESHOLD, VERIFY_THRESHOLD * diagonal / 1000)
