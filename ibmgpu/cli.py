@@ -27,7 +27,7 @@ import numpy as np
 
 from . import backends
 from .errors import BackendUnavailableError, InputError, MemoryBudgetError
-from .mesh import MAX_SMOOTH_ITERATIONS, MESH_SUFFIXES
+from .mesh import DEFAULT_SMOOTH_ITERATIONS, MAX_SMOOTH_ITERATIONS, MESH_SUFFIXES, volume_surface
 from .outputs import WriteError, check_output, check_outputs, install_signal_handlers, report_write_error
 from .pipelines import Execution
 
@@ -261,9 +261,7 @@ def cmd_hull(args: argparse.Namespace) -> int:
     run = scene_hull(scene, octree=args.octree, **hull_arguments(args, scene), **hull_options(args))
     print_hull(run)
     if args.texture:
-        write_textured(
-            args, run.volume.to_mesh(smooth_iterations=args.smooth), out, run.scene.cameras, run.scene.images
-        )
+        write_textured(args, volume_surface(run.volume, args.smooth), out, run.scene.cameras, run.scene.images)
     else:
         write_hull(run, [out], args)
     if render is not None:
@@ -318,9 +316,7 @@ def cmd_photo(args: argparse.Namespace) -> int:
             print(f"  round {round_index} sweep {direction}: tested {tested}, carved {carved}")
     print(run.summary)
     if args.texture:
-        write_textured(
-            args, run.volume.to_mesh(smooth_iterations=args.smooth), out, run.scene.cameras, run.scene.images
-        )
+        write_textured(args, volume_surface(run.volume, args.smooth), out, run.scene.cameras, run.scene.images)
     else:
         print(f"wrote {out} ({write_volume(run.volume, out, smooth=args.smooth, points=args.points)})")
     if render is not None:
@@ -427,7 +423,7 @@ def cmd_stereo(args: argparse.Namespace) -> int:
         mesh = run.tsdf.to_mesh()
         if len(mesh.faces) == 0:
             raise InputError("the TSDF has no surface: no depth map measured the box (check the views and --bbox)")
-        specks = mesh.metadata["tsdf_specks"]
+        specks = mesh.metadata["specks"]
         if specks["pieces"]:
             print(
                 f"tsdf: dropped {specks['pieces']} specks ({specks['faces']} faces, each under 1 % of the largest "
@@ -488,7 +484,7 @@ def cmd_graphcut(args: argparse.Namespace) -> int:
         [hull_run.scene.images[v] for v in range(len(hull_run.scene))] if colour or render or args.texture else None
     )
     if args.texture:
-        write_textured(args, result.volume.to_mesh(smooth_iterations=args.smooth), out, hull_run.scene.cameras, images)
+        write_textured(args, volume_surface(result.volume, args.smooth), out, hull_run.scene.cameras, images)
     else:
         summary = write_volume(
             result.volume, out, cameras=hull_run.scene.cameras, images=images if colour else None, smooth=args.smooth
@@ -827,7 +823,8 @@ def build_parser() -> argparse.ArgumentParser:
             ("--outside", ("keep", "carve"), hull["outside"], "a voxel outside an image: that view says nothing "
              "(keep) or carves it"),
             ("--min-views", positive, hull["min_views"], "keep voxels seen by at least K views"),
-            ("--smooth", _int_in(0, MAX_SMOOTH_ITERATIONS), 0, "Taubin smoothing iterations of the mesh"),
+            ("--smooth", _int_in(0, MAX_SMOOTH_ITERATIONS), DEFAULT_SMOOTH_ITERATIONS, "Taubin smoothing steps of "
+             "the mesh (the voxel staircase gone; 0: none)"),
             ("--no-color", bool, False, "mesh without vertex colours"),
         )  # fmt: skip
         silhouette_options(sub)
@@ -881,7 +878,12 @@ def build_parser() -> argparse.ArgumentParser:
             ("--min-views", positive, photo["min_views"], "judge a voxel only when this many views see it"),
             ("--max-rounds", positive, max_rounds, "carving: rounds of six sweeps at most"),
             ("--points", bool, False, "write the coloured voxels as PLY points"),
-            ("--smooth", _int_in(0, MAX_SMOOTH_ITERATIONS), 0, "Taubin smoothing iterations of a mesh"),
+            (
+                "--smooth",
+                _int_in(0, MAX_SMOOTH_ITERATIONS),
+                DEFAULT_SMOOTH_ITERATIONS,
+                "Taubin smoothing steps of a mesh (the voxel staircase gone; 0: none)",
+            ),
             ("--render", str, None, render_help, None, "PNG"),
             ("--out", str, None, "output: .npz grid with colours, .ply / .obj / .glb mesh, or .ply points"),
         )

@@ -318,6 +318,11 @@ class Volume:
         except InputError as error:
             raise SceneFormatError(str(error), path) from None
 
+    def enclosed(self) -> np.ndarray:
+        """(nx, ny, nz) bool: what the result's surface encloses; the occupancy itself (a voxel colouring's result
+        adds the inside behind its shell)."""
+        return self.occupancy
+
     def to_mesh(self, **options):
         """Marching-cubes surface of the occupancy (see :func:`ibmgpu.mesh.occupancy_to_mesh`)."""
         from .mesh import occupancy_to_mesh

@@ -28,6 +28,15 @@ SMOOTHING_BYTES_PER_FACE = 300
 # Taubin steps: on a 64^3 sphere 10 take the voxel staircase (radial spread) from 0.8 % to 0.5 %, 50 to 0.3 %, 1000
 # to 0.14 % (0.2 s); a hostile-input probe's millions ran for hours and shrank a hull's mesh by 94 %
 MAX_SMOOTH_ITERATIONS = 1000
+# the verbs' occupancy meshes (hull, carve, color, graphcut) are smoothed by this many Taubin steps unless --smooth
+# says otherwise: the voxel staircase is a voxel high whatever the scene, and 10 steps lower the vertices' median
+# distance to the true surface on a 64^3 hull of 24 views: sphere 0.24 -> 0.20 voxels, torus 0.72 -> 0.66, dented
+# box 1.334 -> 1.327 (its error is the hull's, not the staircase's)
+DEFAULT_SMOOTH_ITERATIONS = 10
+# a connected piece of the mesh with fewer faces than this share of the largest piece's is a speck, dropped: the
+# temple's TSDF at 128^3 had 2795 pieces, the largest 108880 faces, the next 400; the dino carved at 64^3 23, the
+# largest 25668 faces, the next 328 (a second object of a scene keeps its own)
+SPECK_SHARE = 0.01
 
 
 def exposed_faces(solid: np.ndarray) -> int:
@@ -151,6 +160,37 @@ def occupancy_to_mesh(volume: Volume, *, smooth_iterations: int = 0):
     mesh = _surface(volume.occupancy.astype(np.float32), volume.grid, 0.5 - 1e-3)
     if smooth_iterations and len(mesh.faces):
         trimesh.smoothing.filter_taubin(mesh, iterations=smooth_iterations)
+    return mesh
+
+
+def without_specks(mesh):
+    """``mesh`` without its connected pieces of fewer than ``SPECK_SHARE`` of the largest piece's faces (the noise
+    of single depth maps that no other view contradicted, voxels carving left floating); ``metadata["specks"]``
+    counts what went."""
+    pieces = mesh.split(only_watertight=False) if len(mesh.faces) else []
+    if len(pieces) <= 1:
+        mesh.metadata["specks"] = {"pieces": 0, "faces": 0}
+        return mesh
+    import trimesh
+
+    largest = max(len(piece.faces) for piece in pieces)
+    kept = [piece for piece in pieces if len(piece.faces) >= SPECK_SHARE * largest]
+    result = trimesh.util.concatenate(kept)
+    result.metadata["specks"] = {
+        "pieces": len(pieces) - len(kept),
+        "faces": int(len(mesh.faces) - len(result.faces)),
+    }
+    return result
+
+
+def volume_surface(volume: Volume, smooth: int | None = None):
+    """The mesh the verbs write of a volume: the surface of what it encloses (:meth:`Volume.enclosed`: voxel
+    colouring's shell with the inside no view sees behind it, one surface rather than a double wall), ``smooth``
+    Taubin steps (None: :data:`DEFAULT_SMOOTH_ITERATIONS`), pieces under :data:`SPECK_SHARE` of the largest dropped
+    (:func:`without_specks`: ``metadata["specks"]``); ``metadata["smooth_iterations"]`` says how many steps ran."""
+    smooth = DEFAULT_SMOOTH_ITERATIONS if smooth is None else smooth
+    mesh = without_specks(occupancy_to_mesh(Volume(volume.grid, volume.enclosed()), smooth_iterations=smooth))
+    mesh.metadata["smooth_iterations"] = smooth
     return mesh
 
 

@@ -279,7 +279,7 @@ def voxel_coloring(
         return volume, _collapse(volume.occupancy, candidates, start_iou, cameras, mask_stack, grid, False, given)
 
     volume, _ = _guarded(colour, options, given, report, "voxel colouring", _advice(options))
-    return PhotoVolume(grid, volume.occupancy, volume.colors, volume.score, report=report)
+    return PhotoVolume(grid, volume.occupancy, volume.colors, volume.score, report=report, hidden=volume.hidden)
 
 
 def _bound_report(options: ConsistencyOptions, sweeper: _Sweeper, start: np.ndarray, grid: VoxelGrid):
@@ -301,6 +301,7 @@ def _colour_sweep(sweeper: _Sweeper, flat, layers, grid: VoxelGrid, n_views: int
     """Voxel colouring's one sweep over the candidates' layers (:func:`sweep_layers`) with ``sweeper.options``."""
     sweeper.reset()
     occupancy = np.zeros(grid.shape, bool)
+    hidden = np.zeros(grid.shape, bool)
     colors = np.zeros((*grid.shape, 3), np.uint8)
     score = np.full(grid.shape, np.nan, np.float32)
     all_views = np.ones(n_views, np.uint8)
@@ -315,8 +316,11 @@ def _colour_sweep(sweeper: _Sweeper, flat, layers, grid: VoxelGrid, n_views: int
         occupancy.reshape(-1)[kept] = True
         colors.reshape(-1, 3)[kept] = layer_colors[coloured]
         score.reshape(-1)[kept] = spread[coloured]
+        hidden.reshape(-1)[layer[n_views_seen == 0]] = True
         sweeper.occlude(voxels[coloured], all_views)
-    return Volume(grid, occupancy, colors, score)
+    volume = Volume(grid, occupancy, colors, score)
+    volume.hidden = hidden
+    return volume
 
 
 def sweep_layers(candidates: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, list[slice]]:
@@ -538,6 +542,12 @@ class PhotoVolume(Volume):
     ``photo_choices``: a JSON string; :meth:`Volume.load` ignores it), in its one atomic write."""
 
     report: CarvingReport | None = None
+    hidden: np.ndarray | None = None  # voxel colouring: candidates no view saw past the coloured ones (the inside)
+
+    def enclosed(self) -> np.ndarray:
+        """The occupancy plus, for voxel colouring, the start volume's voxels that no view sees past the coloured
+        ones (the inside behind the coloured shell: its surface, not the shell's two walls)."""
+        return self.occupancy if self.hidden is None else self.occupancy | self.hidden
 
     def _extra_arrays(self) -> dict[str, np.ndarray]:
         return {} if self.report is None else {"photo_choices": choices_entry(self.report.choices)}

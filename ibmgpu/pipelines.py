@@ -562,14 +562,19 @@ def scene_files(scene: Scene) -> list:
     return files
 
 
-def write_volume(volume: Volume, path, *, cameras=None, images=None, smooth: int = 0, points: bool = False) -> str:
+def write_volume(
+    volume: Volume, path, *, cameras=None, images=None, smooth: int | None = None, points: bool = False
+) -> str:
     """Write ``volume`` as ``.npz``, as coloured points (``points``: the voxel centres, PLY), or as a mesh whose
     vertex colours come from the volume's own colours when it has them, else from the views when images are given.
+
+    The mesh is :func:`ibmgpu.mesh.volume_surface` (what the volume encloses, ``smooth`` Taubin steps, None: the
+    default; specks dropped).
 
     Returns:
         a one-line summary of what was written.
     """
-    from .mesh import save_mesh, save_points
+    from .mesh import save_mesh, save_points, volume_surface
     from .raster import visible_vertex_colours
 
     path = Path(path)
@@ -581,7 +586,8 @@ def write_volume(volume: Volume, path, *, cameras=None, images=None, smooth: int
         colours = None if volume.colors is None else volume.colors[tuple(index.T)]
         save_points(volume.grid.index_to_world(index), path, colours)
         return f"{len(index)} coloured points"
-    mesh = volume.to_mesh(smooth_iterations=smooth)
+    mesh = volume_surface(volume, smooth)
+    specks = mesh.metadata["specks"]
     colours = None
     if volume.colors is not None:
         colours = volume_colors_at(volume, np.asarray(mesh.vertices))
@@ -590,7 +596,11 @@ def write_volume(volume: Volume, path, *, cameras=None, images=None, smooth: int
     if colours is not None and len(colours):
         mesh.visual.vertex_colors = np.hstack([colours, np.full((len(colours), 1), 255, np.uint8)])
     save_mesh(mesh, path)
-    return f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}"
+    dropped = f", {specks['pieces']} specks dropped ({specks['faces']} faces)" if specks["pieces"] else ""
+    return (
+        f"{len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}, "
+        f"{mesh.metadata['smooth_iterations']} Taubin steps{dropped}"
+    )
 
 
 def volume_colors_at(volume: Volume, points: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ from . import backends
 from .errors import InputError
 from .grid import ChoicesVolume, Volume, VoxelGrid, require_grid, require_volume
 from .memory import check_allocation
+from .mesh import without_specks
 from .views import check_callback, check_number, index_projections
 
 TRUNCATION_VOXELS = 3.0  # the band spans at least this many voxels each side (the sub-voxel zero level needs two)
@@ -42,9 +43,6 @@ LAUNCH_BYTES = 512 * 2**20
 # hull's fill, the clamp) resolve as connected rather than tying (exact ties left edges shared by four faces:
 # 117 of 534k on the dino at 128^3; a random +-1 field 198 at level 0, none at 1e-3)
 MESH_LEVEL = 1e-3
-# a connected piece of the mesh with fewer faces than this share of the largest piece's is a speck, dropped: the
-# temple at 128^3 had 2795 pieces, the largest 108880 faces, the next 400 (a second object of a scene keeps its own)
-SPECK_SHARE = 0.01
 
 
 @dataclass(frozen=True)
@@ -105,7 +103,7 @@ class TSDFResult:
     def to_mesh(self):
         """Marching cubes of the zero level (sub-voxel), world units: closed with a hull; else only the cells whose
         eight corners were measured (no surface is invented where no view looked). Specks are dropped
-        (:func:`without_specks`; ``mesh.metadata["tsdf_specks"]`` says how many)."""
+        (:func:`ibmgpu.mesh.without_specks`; ``mesh.metadata["specks"]`` says how many)."""
         from .mesh import scalar_to_mesh, signed_distance_mesh
 
         if self.hull is not None:
@@ -160,25 +158,6 @@ def closed_by_hull(tsdf: np.ndarray, measured: np.ndarray, inside: np.ndarray) -
     nearest = distance_transform_edt(~measured, return_distances=False, return_indices=True)
     side = np.where(tsdf[tuple(nearest)] < 0, -1.0, 1.0)
     return np.where(measured, tsdf, np.where(inside, side, 1.0)).astype(np.float32)
-
-
-def without_specks(mesh):
-    """``mesh`` without its connected pieces of fewer than ``SPECK_SHARE`` of the largest piece's faces (the noise
-    of single depth maps that no other view contradicted); ``metadata["tsdf_specks"]`` counts what went."""
-    pieces = mesh.split(only_watertight=False) if len(mesh.faces) else []
-    if len(pieces) <= 1:
-        mesh.metadata["tsdf_specks"] = {"pieces": 0, "faces": 0}
-        return mesh
-    import trimesh
-
-    largest = max(len(piece.faces) for piece in pieces)
-    kept = [piece for piece in pieces if len(piece.faces) >= SPECK_SHARE * largest]
-    result = trimesh.util.concatenate(kept)
-    result.metadata["tsdf_specks"] = {
-        "pieces": len(pieces) - len(kept),
-        "faces": int(len(mesh.faces) - len(result.faces)),
-    }
-    return result
 
 
 def choose_truncation(depth_maps: Sequence, grid: VoxelGrid) -> tuple[float, str]:

@@ -134,3 +134,55 @@ def test_points_file_keeps_the_normals(tmp_path):
     body = data[data.index(b"end_header\n") + len(b"end_header\n") :]
     rows = np.frombuffer(body, dtype=[("p", "<f8", 3), ("n", "<f4", 3), ("c", "u1", 4)])
     np.testing.assert_allclose(rows["n"], np.nan_to_num(normals), atol=1e-6)
+
+
+# ---- the verbs' meshes of volumes: one surface, smoothed, no specks (issue 16, point 5) ---------------------------
+
+
+def test_a_colouring_is_written_as_one_surface_not_a_shell(tmp_path):
+    """Voxel colouring keeps a shell of coloured voxels; its mesh is the surface of the shell with the inside no view
+    sees behind it: one watertight piece enclosing that inside (its volume the enclosed voxels'), where the shell's own
+    marching-cubes mesh (computed here) encloses only the shell between its two walls."""
+    import trimesh
+
+    from ibmgpu.photo import voxel_coloring
+    from ibmgpu.pipelines import write_volume
+    from ibmgpu.synthetic import make_scene
+
+    scene = make_scene("dented_box", 8, width=128, height=96, elevation_deg=40, shading=False)
+    grid = scene.grid(32)
+    coloured = voxel_coloring(scene.cameras, list(scene.views.images), grid, masks=list(scene.views.masks))
+    summary = write_volume(coloured, tmp_path / "c.ply")
+    mesh = trimesh.load(tmp_path / "c.ply")
+    shell = coloured.to_mesh()
+    voxel = grid.voxel_size
+    enclosed = coloured.enclosed().sum() * voxel**3
+    print(
+        summary, f"mesh volume {mesh.volume:.4f} (enclosed voxels {enclosed:.4f}; the shell's mesh {shell.volume:.4f})"
+    )
+    assert coloured.enclosed().sum() > 2 * coloured.n_occupied  # the inside behind the shell
+    assert mesh.is_watertight and len(mesh.split(only_watertight=False)) == 1
+    assert abs(mesh.volume - enclosed) < 0.15 * enclosed and mesh.volume > 2 * abs(shell.volume)
+
+
+def test_volume_meshes_lose_their_specks_and_their_staircase(tmp_path):
+    """A sphere's hull plus a 2-voxel speck beside it: the written mesh is one piece (the speck dropped and said),
+    smoothed by the default Taubin steps, nearer the true sphere than unsmoothed (computed here)."""
+    from ibmgpu.grid import Volume
+    from ibmgpu.mesh import volume_surface
+    from ibmgpu.pipelines import write_volume
+    from ibmgpu.synthetic import make_scene
+    from ibmgpu.visual_hull import visual_hull
+
+    scene = make_scene("sphere", 24, width=160, height=120)
+    grid = scene.grid(48)
+    hull = visual_hull(scene.cameras, list(scene.views.masks), grid)
+    occupancy = hull.occupancy.copy()
+    occupancy[1:3, 1, 1] = True  # in a corner of the grid, away from the sphere
+    summary = write_volume(Volume(grid, occupancy), tmp_path / "h.ply")
+    smooth, raw = volume_surface(hull), volume_surface(hull, 0)
+    error = {name: np.median(np.abs(scene.solid.sdf(np.asarray(m.vertices)))) / grid.voxel_size
+             for name, m in (("smoothed", smooth), ("raw", raw))}  # fmt: skip
+    print(summary, error)
+    assert "1 specks dropped" in summary and "10 Taubin steps" in summary
+    assert error["smoothed"] < error["raw"]

@@ -221,11 +221,11 @@ def test_a_bad_tsdf_option_is_refused_before_the_sweeps(tmp_path, capsys):
 def test_specks_are_dropped_and_a_second_object_kept():
     import trimesh
 
-    from ibmgpu.tsdf import without_specks
+    from ibmgpu.mesh import without_specks
 
     big = trimesh.creation.icosphere(subdivisions=4)  # 5120 faces
     speck = trimesh.creation.icosphere(subdivisions=0, radius=0.05).apply_translation([3, 0, 0])  # 20 faces
     twin = trimesh.creation.icosphere(subdivisions=4).apply_translation([-3, 0, 0])
     cleaned = without_specks(trimesh.util.concatenate([big, speck, twin]))
     assert len(cleaned.faces) == 2 * len(big.faces)
-    assert cleaned.metadata["tsdf_specks"] == {"pieces": 1, "faces": len(speck.faces)}
+    assert cleaned.metadata["specks"] == {"pieces": 1, "faces": len(speck.faces)}

@@ -554,15 +554,16 @@ def surface_stage(run, folder: Path) -> Outcome:
 
 
 def surface_mesh(run):
-    """The surface stage's mesh: marching cubes of its field's zero level (level set, TSDF), else of the
-    occupancy."""
+    """The surface stage's mesh: marching cubes of its field's zero level (level set, TSDF), else the occupancy's
+    cleaned surface (:func:`ibmgpu.mesh.volume_surface`: smoothed, specks dropped)."""
     from ..grid import Volume
+    from ..mesh import volume_surface
 
     surface = run.out / "surface"
     volume = Volume.load(surface / "surface.npz")
     field_file = surface / "field.npz"
     if not field_file.is_file():
-        return volume, volume.to_mesh()
+        return volume, volume_surface(volume)
     with np.load(field_file, allow_pickle=False) as data:
         kind = str(data["kind"])
         if kind == "levelset":
