@@ -4,10 +4,11 @@ The steps, each one call in :func:`texture_mesh`:
 
 1. **View selection** (after Lempitsky & Ivanov 2007, Waechter et al. 2014): the mesh is rendered into every view
    with the z-buffer (:func:`ibmgpu.raster.render_depth_and_faces`); a face is visible in a view when it owns
-   pixels there (the unoccluded part of it, at the image's resolution). Its quality in the view is
-   ``pixels * |cos| * sharpness`` (the pixels it owns, the cosine between its normal and the direction to the
-   camera, and optionally the image gradient over those pixels against the views' typical one: large, frontal,
-   unoccluded, sharp; :func:`face_view_quality`), the data cost ``1 - quality / best quality of the face`` (0 in
+   pixels there (the unoccluded part of it, at the image's resolution) or, a face under a pixel, when the z-buffer
+   at its centroid shows it or a face sharing a vertex with it. Its quality in the view is ``area * |cos| *
+   sharpness`` (its projected area in pixels, the cosine between its normal and the direction to the camera, and
+   optionally the image gradient over its pixels against the views' typical one: large, frontal, unoccluded, sharp;
+   :func:`face_view_quality`), the data cost ``1 - quality / best quality of the face`` (0 in
    its best view), infinite where it is not visible. Adjacent faces with different views pay ``smoothness`` times
    the shared edge's length over the median edge length (Potts). The labelling is solved by alpha-expansion
    (Boykov, Veksler & Zabih 2001; every move one PyMaxflow max-flow), from the best view of every face. Faces no
@@ -19,6 +20,9 @@ The steps, each one call in :func:`texture_mesh`:
    shared by faces of different views, between the two views' samples of that vertex (where both see it); the view
    that textures the most faces is fixed (gain 1), a weak prior pulls every other view's gain to 1 (so views with
    no seam stay as they are). (The kernel takes an offset too; the fit leaves it 0: see :func:`level_seams`.)
+   Then what is left at the seams (lighting that differs between views, which no exposure gain removes) is closed
+   locally: an additive offset per (vertex, view), least squares at the seams and smooth along each view's patches
+   (:func:`local_offsets`, after Waechter, Moehrle & Goesele 2014), interpolated over each face when baking.
 4. **Baking**: every atlas texel whose centre lies in (or within ``TEXEL_REACH`` of) a face's UV triangle takes the
    face's world point at the texel's barycentric position (rasterised on the host, :func:`texel_faces`), coloured
    by the ``texel_colours`` kernel (bilinear sample in the face's view, levelled); the atlas is then dilated
@@ -55,6 +59,11 @@ CHUNK_CANDIDATES = 1 << 21  # (face, texel) pairs tested at once by the UV raste
 LEVELLING_PRIOR = 0.05  # weight of the prior log gain 0 against one seam sample's squared log difference
 LEVELLING_DARKEST = 8.0  # seam samples darker than this (levels) in either view carry no gain evidence
 LEVELLING_OUTLIER = 0.5  # a seam sample whose log ratio the first fit misses by more than this is left out
+# local seam levelling (after the per-view gains): the weight of a (vertex, view) offset's difference along an edge of a
+# face of that view, against one seam sample's colour difference; and the weight pulling every offset to 0
+LOCAL_SMOOTHNESS = 1.0
+LOCAL_PRIOR = 1.0e-3
+LOCAL_OUTLIER = 60.0  # levels: a seam whose two views differ by more than this is a misregistration, not exposure
 DEGENERATE_AREA = 1.0e-12  # a face of less area than this times the squared bounding-box diagonal is degenerate
 SEAM_EXTENSIONS = (".glb", ".obj")
 
@@ -65,12 +74,16 @@ class TextureOptions:
 
     Attributes:
         smoothness: Potts weight (unitless, data costs are in [0, 1]) of two adjacent faces textured from different
-            views, per median edge length of their shared edge.
+            views, per median edge length of their shared edge. Default 2: on the dino ring's TSDF mesh at 64^3
+            (38.6k faces) 0.5 left 13 % of the adjacent faces on a seam and 1967 speckle pixels in a held-out view,
+            2 6.2 % and 1320 (PSNR 13.56 -> 13.89 dB); the synthetic sphere's held-out view 43.2 -> 43.5 dB.
         sharpness: weigh each view's quality by its image gradient over the face (:func:`face_view_quality`).
             Off by default: on the synthetic sphere test it lowered the held-out view's PSNR from 43.2 to 41.8 dB,
             since a gradient grows with foreshortening and so rewards oblique views; it does steer faces away from a
             blurred view.
         level_seams: fit and apply the per-view gain and offset before baking.
+        level_locally: then also offsets per (vertex, view) that close what is left at each seam, smooth inside each
+            view's patches (:func:`local_offsets`; with ``level_seams``).
         texels_per_pixel: texels per image pixel the faces own in their chosen views, when choosing the size.
         max_atlas_size: the chosen side's cap (texels).
         padding: texels between xatlas' charts.
@@ -78,9 +91,10 @@ class TextureOptions:
         drop_degenerate: remove zero-area faces first (else they are an error).
     """
 
-    smoothness: float = 0.5
+    smoothness: float = 2.0
     sharpness: bool = False
     level_seams: bool = True
+    level_locally: bool = True
     texels_per_pixel: float = 1.0
     max_atlas_size: int = 4096
     padding: int = 2
@@ -90,6 +104,7 @@ class TextureOptions:
     def validate(self) -> TextureOptions:
         check_number(self.smoothness, "smoothness", at_least=0)
         check_flag(self.level_seams, "level_seams")
+        check_flag(self.level_locally, "level_locally")
         check_flag(self.sharpness, "sharpness")
         check_flag(self.drop_degenerate, "drop_degenerate")
         check_number(self.texels_per_pixel, "texels_per_pixel", above=0)
@@ -197,12 +212,34 @@ def face_view_quality(
         sharpness = (mean_gradient + typical) / (2 * typical)
     normals = np.asarray(mesh.face_normals, np.float64)
     centroids = np.asarray(mesh.triangles_center, np.float64)
+    vertices = np.asarray(mesh.vertices, np.float64)
     quality = np.zeros(pixels.shape)
     for view, camera in enumerate(cameras):
         to_camera = camera.center - centroids
         cosine = np.abs(np.sum(to_camera * normals, axis=1)) / np.linalg.norm(to_camera, axis=1)
-        quality[view] = pixels[view] * cosine * sharpness[view]
+        corners = camera.project(vertices)[0][faces]  # (F, 3, 2) pixels
+        edge_1, edge_2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+        area = 0.5 * np.abs(edge_1[:, 0] * edge_2[:, 1] - edge_1[:, 1] * edge_2[:, 0])
+        visible = (pixels[view] > 0) | _shown_at_centre(raster.face[view], camera, centroids, faces)
+        quality[view] = visible * area * cosine * sharpness[view]
     return pixels, quality
+
+
+def _shown_at_centre(face_buffer: np.ndarray, camera: Camera, centroids: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) bool: the z-buffer's face at each face's centroid pixel is the face or shares a vertex with it: the view
+    shows that bit of surface, though a face under a pixel may own no pixel centre (an occluded face's pixel shows
+    another part of the mesh)."""
+    height, width = face_buffer.shape
+    pixel, depth = camera.project(centroids)
+    col, row = np.floor(pixel[:, 0] + 0.5).astype(np.int64), np.floor(pixel[:, 1] + 0.5).astype(np.int64)
+    inside = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+    shown = np.full(len(faces), NO_FACE, np.int64)
+    shown[inside] = face_buffer[row[inside], col[inside]]
+    covered = shown != NO_FACE
+    neighbour = np.zeros(len(faces), bool)
+    there = faces[shown[covered]]  # (C, 3) the vertices of the face shown
+    neighbour[covered] = (faces[covered][:, :, None] == there[:, None, :]).any(axis=(1, 2))
+    return neighbour
 
 
 def face_adjacency(mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -280,7 +317,7 @@ def _spread_to_unseen(labels: np.ndarray, seen: np.ndarray, pairs: np.ndarray) -
 
 
 def select_views(
-    mesh, cameras: Sequence[Camera], raster: Raster, images: np.ndarray | None = None, *, smoothness: float = 0.5
+    mesh, cameras: Sequence[Camera], raster: Raster, images: np.ndarray | None = None, *, smoothness: float
 ) -> dict:
     """Choose the view every face is textured from (module docstring, step 1).
 
@@ -392,6 +429,47 @@ def seam_samples(faces: np.ndarray, labels: np.ndarray) -> np.ndarray:
                 )
             )
     return np.concatenate(rows) if rows else np.zeros((0, 3), np.int64)
+
+
+def local_offsets(
+    faces: np.ndarray, labels: np.ndarray, seams: np.ndarray, colours_a: np.ndarray, colours_b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Local seam levelling (after Waechter, Moehrle & Goesele 2014): an additive colour offset per (vertex, view) of
+    every face corner, so that the two views meet at each seam vertex while the offsets vary smoothly inside each
+    view's patches; least squares over ``sum (c_a + g_a - c_b - g_b)^2`` at the seams (``colours_a``, ``colours_b``
+    (S, 3) the levelled views' samples at ``seams`` (S, 3) (vertex, view a, view b); pairs differing by more than
+    :data:`LOCAL_OUTLIER` left out) plus :data:`LOCAL_SMOOTHNESS` times ``sum (g_i - g_j)^2`` along the edges of
+    each face for its view, plus :data:`LOCAL_PRIOR` ``sum g^2``.
+
+    Returns:
+        ``corner_offset`` (F, 3, 3) float64, the offset (levels, RGB) of each face's corners for its view, and the
+        (P, 3) offsets of the P (vertex, view) pairs.
+    """
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    n_faces = len(faces)
+    corners = np.stack([faces.ravel(), np.repeat(labels, 3)], axis=1)  # (3F, 2) (vertex, view)
+    pairs, corner_pair = np.unique(corners, axis=0, return_inverse=True)
+    corner_pair = corner_pair.reshape(n_faces, 3)
+    key = {(int(v), int(label)): index for index, (v, label) in enumerate(pairs)}
+    difference = colours_b - colours_a
+    keep = np.abs(difference).max(axis=1) <= LOCAL_OUTLIER
+    seam_a = np.array([key[(int(v), int(a))] for v, a in seams[keep, :2]], np.int64)
+    seam_b = np.array([key[(int(v), int(b))] for v, b in seams[keep][:, [0, 2]]], np.int64)
+    edges = np.concatenate([corner_pair[:, [0, 1]], corner_pair[:, [1, 2]], corner_pair[:, [2, 0]]])
+    rows_seam, rows_edge = len(seam_a), len(edges)
+    row = np.concatenate([np.repeat(np.arange(rows_seam), 2), rows_seam + np.repeat(np.arange(rows_edge), 2)])
+    col = np.concatenate([np.stack([seam_a, seam_b], 1).ravel(), edges.ravel()])
+    weight = np.sqrt(LOCAL_SMOOTHNESS)
+    value = np.concatenate([np.tile([1.0, -1.0], rows_seam), np.tile([weight, -weight], rows_edge)])
+    matrix = scipy.sparse.csr_matrix((value, (row, col)), shape=(rows_seam + rows_edge, len(pairs)))
+    normal = (matrix.T @ matrix + LOCAL_PRIOR * scipy.sparse.identity(len(pairs))).tocsc()
+    target = np.zeros((rows_seam + rows_edge, 3))
+    target[:rows_seam] = difference[keep]
+    solve = scipy.sparse.linalg.factorized(normal)
+    offsets = np.stack([solve(matrix.T @ target[:, channel]) for channel in range(3)], axis=1)
+    return offsets[corner_pair], offsets
 
 
 def level_seams(colours_a: np.ndarray, colours_b: np.ndarray, views_a, views_b, n_views: int, anchor: int):
@@ -577,9 +655,18 @@ def texture_mesh(
         colours_a = np.asarray(texel_colours(P, stacked, points, seams[:, 1].astype(np.int32), identity), np.float64)
         colours_b = np.asarray(texel_colours(P, stacked, points, seams[:, 2].astype(np.int32), identity), np.float64)
         gains = level_seams(colours_a, colours_b, seams[:, 1], seams[:, 2], len(cameras), anchor)
+        corner_offset = None
+        if options.level_locally:
+            apply = gains[:, :, TEXTURE_GAIN]  # the per-view gains first, then what is left at each seam
+            corner_offset, _ = local_offsets(
+                faces, labels, seams, np.clip(colours_a * apply[seams[:, 1]], 0, 255),
+                np.clip(colours_b * apply[seams[:, 2]], 0, 255),
+            )  # fmt: skip
     texels, face, bary = texel_faces(uv, atlas_faces, height, width)
     points = np.einsum("tk,tkd->td", bary, vertices[faces[face]])
     colours = np.asarray(texel_colours(P, stacked, points, labels[face], gains), np.float64)
+    if options.level_seams and len(seams) and corner_offset is not None:
+        colours = np.clip(colours + np.einsum("tk,tkc->tc", bary, corner_offset[face]), 0, 255)
     atlas = np.zeros((height * width, 3))
     atlas[texels] = colours
     filled = np.zeros(height * width, bool)

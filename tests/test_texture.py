@@ -135,16 +135,28 @@ def test_held_out_view_textured_beats_vertex_colours(sphere_scene):
 
 
 def test_every_face_gets_a_view_that_sees_it(sphere_scene):
+    """Each face some view sees is textured from a view that sees it: one where it owns a pixel, or (a face under a
+    pixel) where the z-buffer at its centroid shows it or a face sharing a vertex with it (checked here)."""
     scene, mesh = sphere_scene
     from ibmgpu.raster import render_depth_and_faces
     from ibmgpu.texture import face_view_quality
 
     textured, views = texture_from_others(scene, mesh)
     cameras = [scene.cameras[v] for v in views]
-    pixels, _ = face_view_quality(mesh, cameras, render_depth_and_faces(cameras, mesh, backend="numpy"))
-    seen = pixels.max(axis=0) > 0
-    assert seen.mean() > 0.5
-    assert np.all(pixels[textured.labels[seen], np.flatnonzero(seen)] > 0)
+    raster = render_depth_and_faces(cameras, mesh, backend="numpy")
+    pixels, quality = face_view_quality(mesh, cameras, raster)
+    faces = np.asarray(mesh.faces)
+    sees = pixels > 0
+    for view, camera in enumerate(cameras):
+        at = np.floor(camera.project(np.asarray(mesh.triangles_center))[0] + 0.5).astype(int)
+        shown = raster.face[view][
+            at[:, 1].clip(0, camera.image_size[1] - 1), at[:, 0].clip(0, camera.image_size[0] - 1)
+        ]
+        near = [shown[f] >= 0 and bool(set(faces[shown[f]]) & set(faces[f])) for f in range(len(faces))]
+        sees[view] |= np.array(near)
+    seen = sees.any(axis=0)
+    assert seen.mean() > 0.5 and np.array_equal(seen, quality.max(axis=0) > 0)
+    assert np.all(sees[textured.labels[seen], np.flatnonzero(seen)])
     start, end = textured.report["energy_start_end"]
     assert end < start  # the smoothness term merged labels
 
@@ -171,6 +183,37 @@ def test_seam_levelling_undoes_a_darkened_view(sphere_scene):
             np.testing.assert_allclose(mid_grey, 128, atol=128 * 0.12)
     print(f"held-out PSNR with a darkened view: levelled {scores[True]:.2f} dB, not levelled {scores[False]:.2f} dB")
     assert scores[True] > scores[False] + 0.5
+
+
+def test_local_offsets_close_a_seam_and_fade_away_from_it():
+    """A strip of 2 x 20 squares (80 triangles), the left half from view 0, the right from view 1, which sees every
+    seam vertex 24 levels brighter: the offsets close the seam (the two sides within 1 level there, each moving
+    about half way), and each patch, with one seam, moves as a whole (its far end by the same offset)."""
+    from ibmgpu.texture import local_offsets, seam_samples
+
+    columns = 21
+    vertex = lambda row, col: row * columns + col  # noqa: E731
+    faces, labels = [], []
+    for col in range(columns - 1):
+        faces += [[vertex(0, col), vertex(0, col + 1), vertex(1, col)], [vertex(0, col + 1), vertex(1, col + 1),
+                                                                          vertex(1, col)]]  # fmt: skip
+        labels += [int(col >= 10)] * 2  # the squares from column 10 on: view 1
+    faces, labels = np.array(faces), np.array(labels, np.int32)
+    seams = seam_samples(faces, labels)
+    colours_a = np.full((len(seams), 3), 100.0)
+    colours_b = colours_a + 24.0  # view 1 (b > a in seam_samples) brighter
+    corner, offsets = local_offsets(faces, labels, seams, colours_a, colours_b)
+    assert len(seams) == 2 and set(seams[:, 0]) == {vertex(0, 10), vertex(1, 10)}
+    at = {}
+    for f, label in enumerate(labels):
+        for k in range(3):
+            at[(int(faces[f, k]), int(label))] = corner[f, k]
+    left, right = at[(vertex(0, 10), 0)], at[(vertex(0, 10), 1)]
+    np.testing.assert_allclose(100 + left - (124 + right), 0, atol=1.0)
+    assert np.all(left > 8) and np.all(right < -8)
+    # with one seam each, a patch moves as a whole (no gradient, no new seam inside it): its far end within 10 %
+    np.testing.assert_allclose(at[(vertex(0, 0), 0)], left, rtol=0.1)
+    np.testing.assert_allclose(at[(vertex(1, 20), 1)], right, rtol=0.1)
 
 
 def small_textured(rng):
