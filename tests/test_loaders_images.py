@@ -93,7 +93,9 @@ def test_truncated_jpeg_is_refused_at_load_and_at_decode(tmp_path):
     folder, names = middlebury_folder(tmp_path, ".jpg")
     path = folder / names[1]
     truncate(path, -200)
-    with pytest.raises(SceneFormatError, match=r"b\.jpg: truncated JPEG.*FF D9.*allow_truncated=True"):
+    with pytest.raises(
+        SceneFormatError, match=r"b\.jpg: truncated JPEG.*FF D9.*--allow-truncated.*allow_truncated=True"
+    ):
         ibmgpu.load_scene(folder)
     with pytest.raises(SceneFormatError, match=r"b\.jpg: truncated JPEG"):
         read_rgb(path)  # libjpeg alone would decode it with a warning on stderr
@@ -127,11 +129,18 @@ def test_truncated_png_is_refused_and_used_only_when_it_can_be(tmp_path):
     with pytest.warns(UserWarning, match="truncated PNG"):
         scene = ibmgpu.load_scene(folder, allow_truncated=True)
         assert np.array_equal(scene.images[0], textured(30, 40)[:, :, ::-1])
-    truncate(folder / names[2], 200)  # cut in the pixel data: nothing a decoder can finish
+    size = len((folder / names[2]).read_bytes())
+    truncate(folder / names[2], int(0.6 * size))  # cut in the pixel data: the rows before the cut are kept
     with pytest.warns(UserWarning, match=r"c\.png: truncated PNG"):  # a.png warned once already
         scene = ibmgpu.load_scene(folder, allow_truncated=True)
-        with pytest.raises(SceneFormatError, match=r"c\.png: not a readable image \(truncated PNG"):
-            scene.images[2]
+        decoded, truth = scene.images[2], textured(30, 40)[:, :, ::-1]
+        whole_rows = np.all(decoded == truth, axis=(1, 2))
+        assert decoded.shape == (30, 40, 3) and whole_rows[:5].all() and not whole_rows.all()
+    truncate(folder / names[1], 40)  # cut inside the header: nothing to decode
+    with pytest.warns(UserWarning, match=r"b\.png: truncated PNG"):
+        scene = ibmgpu.load_scene(folder, allow_truncated=True)
+        with pytest.raises(SceneFormatError, match=r"b\.png: not a readable image \(truncated PNG"):
+            scene.images[1]
     folder, names = middlebury_folder(tmp_path / "masked", ".png", masks=True)
     truncate(folder / "masks" / names[1], -12)
     with pytest.raises(SceneFormatError, match=r"masks/b\.png: truncated PNG"):

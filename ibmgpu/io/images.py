@@ -26,7 +26,9 @@ import numpy as np
 from ..errors import SceneFormatError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".pnm", ".bmp", ".tif", ".tiff")
-TRUNCATED_FIX = "copy the file again, or load the scene with allow_truncated=True to use what it holds"
+TRUNCATED_FIX = (
+    "copy the file again, or use what it holds: --allow-truncated on the command line, allow_truncated=True in Python"
+)
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_END = struct.pack(">I4sI", 0, b"IEND", zlib.crc32(b"IEND"))
@@ -232,10 +234,13 @@ def _decode(path: Path, *, allow_truncated: bool, what: str) -> np.ndarray:
     if found is not None:
         _refuse_or_warn(path, found[0], allow_truncated)
         data += found[1]  # lets the decoder finish instead of failing on the missing end
-    try:
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    except cv2.error:
-        image = None
+    # a PNG cut inside its pixel data: libpng gives up on it (and says so on stderr), Pillow keeps the rows it has
+    image = _decode_what_is_there(data) if found is not None and data[:8] == _PNG_SIGNATURE else None
+    if image is None:
+        try:
+            image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+        except cv2.error:
+            image = None
     if image is None or image.size == 0:
         detail = f" ({found[0]})" if found else ""
         raise SceneFormatError(f"not a readable {what}{detail}", path)
@@ -245,6 +250,30 @@ def _decode(path: Path, *, allow_truncated: bool, what: str) -> np.ndarray:
             f"the header says {size[0]}x{size[1]} but the {what} decodes to {image.shape[1]}x{image.shape[0]}", path
         )
     return image
+
+
+def _decode_what_is_there(data: bytes) -> np.ndarray | None:
+    """A truncated file decoded by Pillow, which keeps the rows it could read (the rest black), in OpenCV's channel
+    order (BGR, BGRA) and depth; None when Pillow cannot either."""
+    import io
+
+    from PIL import Image, ImageFile
+
+    previous = ImageFile.LOAD_TRUNCATED_IMAGES
+    ImageFile.LOAD_TRUNCATED_IMAGES = True
+    try:
+        with Image.open(io.BytesIO(data)) as opened:
+            opened.load()
+            array = np.asarray(opened)
+    except (OSError, ValueError, SyntaxError):
+        return None
+    finally:
+        ImageFile.LOAD_TRUNCATED_IMAGES = previous
+    if array.dtype == np.int32:  # Pillow's 16-bit grey
+        array = array.astype(np.uint16)
+    if array.ndim == 3 and array.shape[2] in (3, 4):
+        array = np.concatenate([array[:, :, 2::-1], array[:, :, 3:]], axis=2)
+    return np.ascontiguousarray(array)
 
 
 def read_rgb(path: str | Path, *, allow_truncated: bool = False) -> np.ndarray:
