@@ -4,11 +4,10 @@ The steps, each one call in :func:`texture_mesh`:
 
 1. **View selection** (after Lempitsky & Ivanov 2007, Waechter et al. 2014): the mesh is rendered into every view
    with the z-buffer (:func:`ibmgpu.raster.render_depth_and_faces`); a face is visible in a view when it owns
-   pixels there (the unoccluded part of it, at the image's resolution) or, a face under a pixel, when the z-buffer
-   at its centroid shows it or a face sharing a vertex with it. Its quality in the view is ``area * |cos| *
-   sharpness`` (its projected area in pixels, the cosine between its normal and the direction to the camera, and
-   optionally the image gradient over its pixels against the views' typical one: large, frontal, unoccluded, sharp;
-   :func:`face_view_quality`), the data cost ``1 - quality / best quality of the face`` (0 in
+   pixels there (the unoccluded part of it, at the image's resolution). Its quality in the view is
+   ``pixels * |cos| * sharpness`` (the pixels it owns, the cosine between its normal and the direction to the
+   camera, and optionally the image gradient over those pixels against the views' typical one: large, frontal,
+   unoccluded, sharp; :func:`face_view_quality`), the data cost ``1 - quality / best quality of the face`` (0 in
    its best view), infinite where it is not visible. Adjacent faces with different views pay ``smoothness`` times
    the shared edge's length over the median edge length (Potts). The labelling is solved by alpha-expansion
    (Boykov, Veksler & Zabih 2001; every move one PyMaxflow max-flow), from the best view of every face. Faces no
@@ -74,9 +73,7 @@ class TextureOptions:
 
     Attributes:
         smoothness: Potts weight (unitless, data costs are in [0, 1]) of two adjacent faces textured from different
-            views, per median edge length of their shared edge. Default 2: on the dino ring's TSDF mesh at 64^3
-            (38.6k faces) 0.5 left 13 % of the adjacent faces on a seam and 1967 speckle pixels in a held-out view,
-            2 6.2 % and 1320 (PSNR 13.56 -> 13.89 dB); the synthetic sphere's held-out view 43.2 -> 43.5 dB.
+            views, per median edge length of their shared edge.
         sharpness: weigh each view's quality by its image gradient over the face (:func:`face_view_quality`).
             Off by default: on the synthetic sphere test it lowered the held-out view's PSNR from 43.2 to 41.8 dB,
             since a gradient grows with foreshortening and so rewards oblique views; it does steer faces away from a
@@ -91,7 +88,7 @@ class TextureOptions:
         drop_degenerate: remove zero-area faces first (else they are an error).
     """
 
-    smoothness: float = 2.0
+    smoothness: float = 0.5
     sharpness: bool = False
     level_seams: bool = True
     level_locally: bool = True
@@ -212,34 +209,12 @@ def face_view_quality(
         sharpness = (mean_gradient + typical) / (2 * typical)
     normals = np.asarray(mesh.face_normals, np.float64)
     centroids = np.asarray(mesh.triangles_center, np.float64)
-    vertices = np.asarray(mesh.vertices, np.float64)
     quality = np.zeros(pixels.shape)
     for view, camera in enumerate(cameras):
         to_camera = camera.center - centroids
         cosine = np.abs(np.sum(to_camera * normals, axis=1)) / np.linalg.norm(to_camera, axis=1)
-        corners = camera.project(vertices)[0][faces]  # (F, 3, 2) pixels
-        edge_1, edge_2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
-        area = 0.5 * np.abs(edge_1[:, 0] * edge_2[:, 1] - edge_1[:, 1] * edge_2[:, 0])
-        visible = (pixels[view] > 0) | _shown_at_centre(raster.face[view], camera, centroids, faces)
-        quality[view] = visible * area * cosine * sharpness[view]
+        quality[view] = pixels[view] * cosine * sharpness[view]
     return pixels, quality
-
-
-def _shown_at_centre(face_buffer: np.ndarray, camera: Camera, centroids: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F,) bool: the z-buffer's face at each face's centroid pixel is the face or shares a vertex with it: the view
-    shows that bit of surface, though a face under a pixel may own no pixel centre (an occluded face's pixel shows
-    another part of the mesh)."""
-    height, width = face_buffer.shape
-    pixel, depth = camera.project(centroids)
-    col, row = np.floor(pixel[:, 0] + 0.5).astype(np.int64), np.floor(pixel[:, 1] + 0.5).astype(np.int64)
-    inside = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    shown = np.full(len(faces), NO_FACE, np.int64)
-    shown[inside] = face_buffer[row[inside], col[inside]]
-    covered = shown != NO_FACE
-    neighbour = np.zeros(len(faces), bool)
-    there = faces[shown[covered]]  # (C, 3) the vertices of the face shown
-    neighbour[covered] = (faces[covered][:, :, None] == there[:, None, :]).any(axis=(1, 2))
-    return neighbour
 
 
 def face_adjacency(mesh) -> tuple[np.ndarray, np.ndarray]:
@@ -317,7 +292,7 @@ def _spread_to_unseen(labels: np.ndarray, seen: np.ndarray, pairs: np.ndarray) -
 
 
 def select_views(
-    mesh, cameras: Sequence[Camera], raster: Raster, images: np.ndarray | None = None, *, smoothness: float
+    mesh, cameras: Sequence[Camera], raster: Raster, images: np.ndarray | None = None, *, smoothness: float = 0.5
 ) -> dict:
     """Choose the view every face is textured from (module docstring, step 1).
 

@@ -135,28 +135,16 @@ def test_held_out_view_textured_beats_vertex_colours(sphere_scene):
 
 
 def test_every_face_gets_a_view_that_sees_it(sphere_scene):
-    """Each face some view sees is textured from a view that sees it: one where it owns a pixel, or (a face under a
-    pixel) where the z-buffer at its centroid shows it or a face sharing a vertex with it (checked here)."""
     scene, mesh = sphere_scene
     from ibmgpu.raster import render_depth_and_faces
     from ibmgpu.texture import face_view_quality
 
     textured, views = texture_from_others(scene, mesh)
     cameras = [scene.cameras[v] for v in views]
-    raster = render_depth_and_faces(cameras, mesh, backend="numpy")
-    pixels, quality = face_view_quality(mesh, cameras, raster)
-    faces = np.asarray(mesh.faces)
-    sees = pixels > 0
-    for view, camera in enumerate(cameras):
-        at = np.floor(camera.project(np.asarray(mesh.triangles_center))[0] + 0.5).astype(int)
-        shown = raster.face[view][
-            at[:, 1].clip(0, camera.image_size[1] - 1), at[:, 0].clip(0, camera.image_size[0] - 1)
-        ]
-        near = [shown[f] >= 0 and bool(set(faces[shown[f]]) & set(faces[f])) for f in range(len(faces))]
-        sees[view] |= np.array(near)
-    seen = sees.any(axis=0)
-    assert seen.mean() > 0.5 and np.array_equal(seen, quality.max(axis=0) > 0)
-    assert np.all(sees[textured.labels[seen], np.flatnonzero(seen)])
+    pixels, _ = face_view_quality(mesh, cameras, render_depth_and_faces(cameras, mesh, backend="numpy"))
+    seen = pixels.max(axis=0) > 0
+    assert seen.mean() > 0.5
+    assert np.all(pixels[textured.labels[seen], np.flatnonzero(seen)] > 0)
     start, end = textured.report["energy_start_end"]
     assert end < start  # the smoothness term merged labels
 
