@@ -646,7 +646,10 @@ def _reference_mask(masks, ref: int, n_views: int, width: int, height: int) -> n
     check_per_view(masks, "masks", n_views)
     mask = as_array(masks[ref], f"mask {ref}")
     if mask.shape != (height, width):
-        raise InputError(f"mask {ref} has shape {mask.shape}, but its image has ({height}, {width})")
+        raise InputError(
+            f"mask {ref} has shape {mask.shape} (rows, columns), but its image has ({height}, {width}): "
+            f"{width}x{height} pixels"
+        )
     if mask.dtype.kind not in "biuf":
         raise InputError(f"mask {ref} is {mask.dtype}: masks are bool or numbers (non-zero = object)")
     inside = mask != 0

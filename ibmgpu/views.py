@@ -215,7 +215,10 @@ def stack_silhouettes(cameras, masks, *, what: str = "the visual hull") -> np.nd
     for view in range(len(cameras)):
         mask = as_array(masks[view], f"mask {view}")
         if mask.shape != (height, width):
-            raise InputError(f"mask {view} has shape {mask.shape}, but its camera's image is {height}x{width}")
+            raise InputError(
+                f"mask {view} has shape {mask.shape} (rows, columns), but its camera's image has ({height}, {width}): "
+                f"{width}x{height} pixels"
+            )
         if mask.dtype.kind not in "biuf":
             raise InputError(f"mask {view} is {mask.dtype}: masks are bool or numbers (non-zero = object)")
         stack[view] = mask != 0

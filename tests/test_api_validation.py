@@ -182,8 +182,8 @@ class TestPlaneSweep:
 
     def test_masks(self, textured):
         refused(r"6 cameras but 1 masks", self.sweep, textured, masks=[np.ones((36, 48))])
-        refused(r"mask 0 has shape \(3, 3\), but its image has \(36, 48\)", self.sweep, textured,
-                masks=[np.ones((3, 3))] * 6)  # fmt: skip
+        refused(r"mask 0 has shape \(3, 3\) \(rows, columns\), but its image has \(36, 48\): 48x36 pixels",
+                self.sweep, textured, masks=[np.ones((3, 3))] * 6)  # fmt: skip
         refused(r"mask 0 is <U1: masks are bool or numbers", self.sweep, textured, masks=[np.full((36, 48), "x")] * 6)
         refused(r"masks must be a sequence of one array per camera", self.sweep, textured, masks=5)
 

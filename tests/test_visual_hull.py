@@ -180,7 +180,8 @@ class TestBadInput:
         grid = scene.grid(8)
         masks = list(scene.masks)
         masks[1] = masks[1][:-1]
-        with pytest.raises(ValueError, match=r"mask 1 has shape \(23, 32\), but its camera's image is 24x32"):
+        expected = r"mask 1 has shape \(23, 32\) \(rows, columns\), but its camera's image has \(24, 32\): 32x24 pixels"
+        with pytest.raises(ValueError, match=expected):
             ibmgpu.visual_hull(scene.cameras, masks, grid)
         with pytest.raises(ValueError, match="4 cameras but 3 masks"):
             ibmgpu.visual_hull(scene.cameras, scene.masks[:3], grid)
