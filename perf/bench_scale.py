@@ -5,8 +5,9 @@ Scene: bench_visual_hull.py's synthetic 48-view ring (640x480) of the dented box
 of single-threaded worker processes, started once before its timings (start-up reported apart as
 ``cluster_start_s``; the warm-up call also compiles the kernels on every worker). Reported per run: time (median),
 peak resident memory per worker (ru_maxrss, MiB; the process's lifetime peak, so it includes the warm-up) and the
-payload moved: bytes of the masks scattered to the workers plus the packed tile results gathered (counted here,
-not Dask's transport metrics). Work = voxels x views.
+payload moved: bytes of the masks scattered to the workers plus the packed tile results gathered (counted here),
+and Dask's own count of the bytes the workers sent to each other and to the client in the timed call
+(``dask_worker_bytes_sent``, ``Worker.transfer_outgoing_bytes_total``). Work = voxels x views.
 
 Sweeps: a synthetic 16-view ring of the textured sphere written as a scene folder (the workers read its PNGs), every
 view a reference with its two nearest sources, fused into points; work = pixels x planes x sources. On the Warp
@@ -37,6 +38,12 @@ def _peak_rss_mib() -> float:
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _worker_bytes_sent(client) -> int:
+    """Dask's own count of the bytes the workers have sent (to each other and to the client: ``get_data``
+    transfers, ``Worker.transfer_outgoing_bytes_total``), summed over the workers."""
+    return int(sum(client.run(lambda dask_worker: dask_worker.transfer_outgoing_bytes_total).values()))
 
 
 def run(cases, tile: int | None, repeats: int) -> list[harness.Timing]:
@@ -74,7 +81,9 @@ def run(cases, tile: int | None, repeats: int) -> list[harness.Timing]:
                 cluster_start = time.perf_counter() - started
                 call = partial(tiled_visual_hull, cameras, masks, grid, tile=side, backend=name, client=client)
                 stats = harness.time_call(call, repeats=repeats)
+                before = _worker_bytes_sent(client)
                 result = call()
+                sent = _worker_bytes_sent(client) - before
                 peaks = sorted(client.run(_peak_rss_mib).values())
             tiles = len(Tiling(grid.shape, (side,) * 3))
             moved = workers * np.asarray(masks).size + sum(
@@ -87,10 +96,12 @@ def run(cases, tile: int | None, repeats: int) -> list[harness.Timing]:
                 "tiles": tiles,
                 "peak_rss_mib_per_worker": peaks,
                 "payload_bytes": int(moved),
+                "dask_worker_bytes_sent": sent,
                 "cluster_start_s": cluster_start,
             }
             timings.append(harness.Timing("scale", case, label, "cpu", work, "voxel·view", **stats, extra=extra))
-            print(f"{case:60s} {label:18s} {stats['median_s']:.3f} s  peak {peaks} MiB", flush=True)
+            print(f"{case:60s} {label:18s} {stats['median_s']:.3f} s  peak {peaks} MiB, workers sent {sent} B",
+                  flush=True)  # fmt: skip
     return timings
 
 
@@ -121,7 +132,9 @@ def run_sweeps(width: int, height: int, backend: str, repeats: int, folder: Path
             cluster_start = time.perf_counter() - started
         call = partial(scene_stereo, scene, fuse={}, client=client if workers else None, execution=execution)
         stats = harness.time_call(call, repeats=repeats)
+        before = _worker_bytes_sent(client) if workers else 0
         result = call()
+        sent = _worker_bytes_sent(client) - before if workers else 0
         extra = {
             "identical": all(
                 np.array_equal(a.depth, b.depth, equal_nan=True)
@@ -130,7 +143,7 @@ def run_sweeps(width: int, height: int, backend: str, repeats: int, folder: Path
             "fused_points": len(result.fused[0]),
         }
         if workers:
-            extra |= {"workers": workers, "cluster_start_s": cluster_start}
+            extra |= {"workers": workers, "cluster_start_s": cluster_start, "dask_worker_bytes_sent": sent}
             extra["peak_rss_mib_per_worker"] = sorted(client.run(_peak_rss_mib).values())
             client.close()
             cluster.close()
