@@ -416,6 +416,20 @@ class FusedPoints(tuple):
         return fused
 
 
+def grouped_median(group: np.ndarray, values: np.ndarray, n_groups: int) -> np.ndarray:
+    """(n_groups, C) uint8 per-channel medians (the mean of the two middle values for an even count, rounded) of the
+    rows of ``values`` (R, C) uint8 that ``group`` (R,) assigns to each group; every group needs a row. Memory: the
+    rows, not groups x views."""
+    counts = np.bincount(group, minlength=n_groups)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    low, high = starts + (counts - 1) // 2, starts + counts // 2
+    medians = np.empty((n_groups, values.shape[1]), np.uint8)
+    for channel in range(values.shape[1]):
+        ordered = values[np.lexsort((values[:, channel], group)), channel].astype(np.float64)
+        medians[:, channel] = np.rint((ordered[low] + ordered[high]) / 2)
+    return medians
+
+
 def merge_points(
     points: np.ndarray, colours: np.ndarray, normals: np.ndarray, spacing: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -766,8 +780,7 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, progres
         focal = float(min(source.camera.K[0, 0], source.camera.K[1, 1]))
         agree = np.zeros(len(X), np.int64)
         distances = np.full((len(X), len(depth_maps)), np.nan)
-        seen_colours = np.full((len(X), len(depth_maps), 3), np.nan, np.float32)  # in the maps that agree
-        seen_colours[:, index] = colours
+        seen_point, seen_colour = [np.arange(len(X))], [colours]  # (point, colour) of its own and agreeing views
         for other_index, other in enumerate(depth_maps):
             if other_index == index:
                 continue
@@ -782,7 +795,8 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, progres
             agree += match
             disagreement.append(np.abs(theirs - depth)[match])
             if match.any():
-                seen_colours[match, other_index] = np.asarray(images[other.ref])[row[match], col[match]]
+                seen_point.append(np.flatnonzero(match))
+                seen_colour.append(np.asarray(images[other.ref])[row[match], col[match]])
                 back = other.camera.backproject(pixels[match], theirs[match])  # their depth along our point's ray
                 seen, _ = source.camera.project(back)
                 distances[match, other_index] = np.linalg.norm(seen - np.stack([u[match], v[match]], 1), axis=1)
@@ -790,7 +804,7 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, progres
         kept_points.append(X[keep])
         # the median of the colours the agreeing views see there, not the reference pixel's alone: a pixel on the
         # outline whose window matched the object's edge has the edge's depth but the background's colour
-        kept_colours.append(np.rint(np.nanmedian(seen_colours[keep], axis=1)).astype(np.uint8))
+        kept_colours.append(grouped_median(np.concatenate(seen_point), np.concatenate(seen_colour), len(X))[keep])
         kept_normals.append(depth_map_normals(source)[v[keep], u[keep]])
         footprints.append(source.depth[v[keep], u[keep]] / focal)
         reprojection.append(np.nanmedian(distances[keep], axis=1) if keep.any() else np.zeros(0))

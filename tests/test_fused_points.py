@@ -10,7 +10,7 @@ import pytest
 import ibmgpu
 from ibmgpu.errors import InputError
 from ibmgpu.mesh import save_points
-from ibmgpu.stereo import fuse_depth_maps, merge_points, plane_sweep, sweep_masks
+from ibmgpu.stereo import fuse_depth_maps, grouped_median, merge_points, plane_sweep, sweep_masks
 
 
 def test_merge_points_averages_each_cell():
@@ -27,6 +27,17 @@ def test_merge_points_averages_each_cell():
     np.testing.assert_allclose(normal[0], [0, 0, 1])
     np.testing.assert_allclose(normal[1], [1, 0, 0])
     assert np.isnan(normal[2]).all()
+
+
+def test_grouped_median_is_numpys_median_per_group(rng):
+    """The fused colours' median of each point's own and agreeing views (rows in any order, groups of 1 to ~25
+    rows, even and odd counts) equals NumPy's median of each group, rounded."""
+    group = np.concatenate([np.arange(40), rng.integers(0, 40, 500)])
+    values = rng.integers(0, 256, (len(group), 3)).astype(np.uint8)
+    order = rng.permutation(len(group))
+    medians = grouped_median(group[order], values[order], 40)
+    truth = np.array([np.rint(np.median(values[group == k].astype(np.float64), axis=0)) for k in range(40)])
+    assert medians.dtype == np.uint8 and np.array_equal(medians, truth)
 
 
 def test_fused_normals_are_the_surface_normals_and_repeats_merge(torus_maps):
