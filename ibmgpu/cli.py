@@ -642,8 +642,8 @@ def cmd_sfm(args: argparse.Namespace) -> int:
             raise InputError(f"--out {out} holds {what} ({folder}), and is written anew: choose another --out")
     if args.masks and not Path(args.masks).is_dir():
         raise InputError(f"--masks {args.masks}: the folder does not exist")
-    if args.focal is not None and not 1 <= args.focal <= 1e6:
-        raise InputError(f"--focal must be a focal length in pixels in 1..1e6, got {args.focal:g}")
+    if args.focal not in (None, "self") and not 1 <= args.focal <= 1e6:
+        raise InputError(f"--focal must be a focal length in pixels in 1..1e6 (or self), got {args.focal:g}")
     for path in paths:  # names the scene folder cannot hold: refused before the work, not after it
         check_image_name(path.name, "sfm")
     options = IncrementalOptions(**options_from(args, IncrementalOptions))
@@ -723,6 +723,11 @@ def _finite(text: str) -> float:
     if not np.isfinite(value):
         raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
     return value
+
+
+def _focal(text: str) -> float | str:
+    """--focal: a number of pixels, or ``self``."""
+    return "self" if text.strip().lower() == "self" else _finite(text)
 
 
 class _DefaultsShown(argparse.ArgumentDefaultsHelpFormatter):
@@ -992,8 +997,9 @@ def build_parser() -> argparse.ArgumentParser:
     mapper = _defaults(IncrementalOptions)
     add_options(
         sub,
-        ("--focal", _finite, None, "focal length in pixels of every image, held fixed (default: EXIF, else a prior; "
-         "refined by bundle adjustment)"),
+        ("--focal", _focal, None, "focal length in pixels of every image, held fixed; or 'self': from "
+         "self-calibration of image triplets where they agree on one (default: EXIF, else a prior; either refined "
+         "by bundle adjustment)"),
         ("--masks", str, None, "folder of masks (same file names): features on the object only"),
         ("--order", ("ring", "video", "unordered"), "unordered", "how the photos were taken (picks the pairs to "
          "match when there are many)"),

@@ -383,10 +383,11 @@ def self_calibrate(
 def focal_from_self_calibration(cameras, image_size, *, principal_point=None, same_focal: bool = True) -> float:
     """One focal length in pixels (the median of :func:`self_calibrate`'s per-view focals) from V >= 3 projective
     cameras (V, 3, 4): an initial focal for structure from motion when no EXIF focal exists (one camera, so
-    ``same_focal`` by default). Raises InputError
-    as :func:`self_calibrate` does (the caller then falls back to its prior). Not used by :func:`ibmgpu.sfm` yet:
-    from one real triplet's projective cameras (templeSparseRing 6-8, dinoSparseRing 6-8, ~22 degree steps, not
-    bundle adjusted) it gave 766 and 746 px against calibrated 1520 and 3310; a synthetic replica (3 ring views 22
-    degrees apart, 1520 px, 0.3 px noise) gives a median 410 px, 1472 px at 45 degree steps: too weak a triplet."""
+    ``same_focal`` by default). Raises InputError as :func:`self_calibrate` does (the caller then falls back to its
+    prior). :func:`ibmgpu.sfm` with ``focal="self"`` calls it on image triplets
+    (:mod:`ibmgpu.structure_from_motion.self_calibrated_focal`) and uses the median only where they agree: from one
+    real triplet's projective cameras (templeSparseRing 6-8, dinoSparseRing 6-8, ~22 degree steps, not bundle
+    adjusted) it gave 766 and 746 px against calibrated 1520 and 3310; a synthetic replica (3 ring views 22 degrees
+    apart, 1520 px, 0.3 px noise) gives a median 410 px, 1472 px at 45 degree steps: too weak a triplet."""
     result = self_calibrate(cameras, image_size, principal_point=principal_point, same_focal=same_focal)
     return float(np.median(result.focals))

@@ -85,6 +85,46 @@ def test_a_pass_from_a_focal_prior_far_off_stops_once_its_focal_settles(rng):
     assert alignment.max_rotation_error_deg < 0.1
 
 
+def test_a_self_calibrated_focal_starts_the_one_pass_that_is_needed(rng):
+    """``focal="self"`` on views up to 90 degrees apart (a 1600 px lens, 0.5 px noise): the triplets' self-calibrated
+    focal is within 1 % of the truth, so one pass registers every view, where the 768 px prior needs two (the peer,
+    computed here); the final cameras as good."""
+    cameras, _, keypoints, matches = synthetic_matches(rng, noise=0.5, focal=1600.0)
+    sizes = [(WIDTH, HEIGHT)] * len(cameras)
+    lines: list[str] = []
+    result = reconstruct_from_matches(keypoints, matches, sizes, focal="self", execution=Execution(log=lines.append))
+    assert result.focal_source.startswith("self-calibration of image triplets")
+    assert abs(result.choices["focal_prior_px"][0] / 1600.0 - 1) < 0.01
+    assert sum(line.startswith("pass ") for line in lines) == 1
+    prior_lines: list[str] = []
+    from_prior = reconstruct_from_matches(keypoints, matches, sizes, execution=Execution(log=prior_lines.append))
+    assert sum(line.startswith("pass ") for line in prior_lines) == 2
+    for found in (result, from_prior):
+        assert len(found.registered) == len(cameras)
+        assert align_cameras(found.cameras, cameras).median_focal_error < 0.005
+    exif_lines: list[str] = []  # an EXIF focal wins over self-calibration
+    with_exif = reconstruct_from_matches(
+        keypoints, matches, sizes, focal="self", exif_focals=[1590.0] * len(cameras),
+        execution=Execution(log=exif_lines.append),
+    )  # fmt: skip
+    assert with_exif.focal_source.startswith("exif")
+    assert any("EXIF focal kept" in line for line in exif_lines)
+
+
+def test_self_calibration_of_narrow_triplets_keeps_the_prior_and_says_why(rng):
+    """36 views 10 degrees apart, pairs up to 20 degrees: the triplets' focals disagree (measured: quartiles
+    404-1151 px for a true 1600), so the prior stays and bundle adjustment finds the focal as without ``self``."""
+    cameras, _, keypoints, matches = synthetic_matches(rng, n_views=36, n_points=400, noise=1.0, focal=1600.0, reach=2)
+    lines: list[str] = []
+    result = reconstruct_from_matches(
+        keypoints, matches, [(WIDTH, HEIGHT)] * len(cameras), focal="self", execution=Execution(log=lines.append)
+    )
+    said = [line for line in lines if "self-calibration" in line]
+    assert len(said) == 1 and "the triplets disagree" in said[0] and "is kept" in said[0], said
+    assert result.focal_source.startswith("prior")
+    assert align_cameras(result.cameras, cameras).median_focal_error < 0.01
+
+
 def test_noise_and_thirty_percent_outlier_matches_degrade_gracefully(rng):
     cameras, _, keypoints, matches = synthetic_matches(rng, noise=0.5, outliers=0.3)
     result = reconstruct_from_matches(keypoints, matches, [(WIDTH, HEIGHT)] * len(cameras))
@@ -260,6 +300,9 @@ def test_the_sfm_verb_refuses_bad_input_before_any_work(tmp_path, capsys):
     assert main(["sfm", str(photos), "--out", str(tmp_path / "new"), "--max-error", "-1"]) == 2
     assert "max_error" in capsys.readouterr().err
     assert main(["sfm", str(photos), "--out", str(tmp_path / "new"), "--focal", "1e30"]) == 2
+    assert "--focal" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse: neither a number nor "self"
+        main(["sfm", str(photos), "--out", str(tmp_path / "new"), "--focal", "selfish"])
     assert "--focal" in capsys.readouterr().err
     assert not (tmp_path / "new").exists()
 

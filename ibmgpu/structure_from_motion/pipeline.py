@@ -6,7 +6,8 @@ images -> features (SIFT, RootSIFT) -> pairs to match -> descriptor matching (ke
 Camera groups: the images of one size share one camera (focal, principal point, k1, k2), as photos from one
 camera do; images of another size get their own. The focal length of a group comes from ``focal`` (given: held
 fixed), else from the EXIF of its photos (a prior, refined by bundle adjustment), else from a prior of
-:data:`FOCAL_PRIOR` times the longer side (refined); which one is said in ``Reconstruction.focal_source``.
+:data:`FOCAL_PRIOR` times the longer side (refined), or with ``focal="self"`` from self-calibration of image
+triplets where they agree (refined); which one is said in ``Reconstruction.focal_source``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from .features import exif_focal_pixels, extract_features
 from .incremental import MIN_VIEWS_FOR_INTRINSICS, Incremental, IncrementalOptions, Model, project, rotation_matrix
 from .matching import match_pair, plan_pairs
 from .reconstruction import Observations, Reconstruction
+from .self_calibrated_focal import self_calibrated_focal
 from .tracks import build_tracks, verify_pair
 
 Order = Literal["ring", "video", "unordered"]
@@ -212,6 +214,29 @@ def _camera_prior(sizes, focal, exif_focals, log) -> tuple[np.ndarray, np.ndarra
     return np.array(intrinsics), group, sources, focal is not None
 
 
+def _self_calibrate_focals(intrinsics, group, sources, exif_focals, sizes, tracks, keypoints, verified, log):
+    """``focal="self"``: each camera without EXIF focals gets the focal of :func:`self_calibrated_focal` in
+    ``intrinsics`` (in place) where the triplets agree on one, else keeps its prior (said). The new sources."""
+    pixels = np.array([keypoints[v][f] for v, f in zip(tracks.image, tracks.feature, strict=True)]).reshape(-1, 2)
+    sources = list(sources)
+    for index in range(len(intrinsics)):
+        members = np.flatnonzero(group == index)
+        if exif_focals is not None and any(exif_focals[m] for m in members):
+            log(f"camera {index}: EXIF focal kept (self-calibration is for images without one)")
+            continue
+        started = time.perf_counter()
+        found = self_calibrated_focal(tracks, pixels, verified, members, sizes[members[0]])
+        took = f"{time.perf_counter() - started:.1f} s"
+        if found.focal is None:
+            kept = f"the {sources[index]}) is kept"
+            log(f"camera {index}: no focal from self-calibration ({found.reason}; {took}); {kept}")
+            continue
+        intrinsics[index, 0] = found.focal
+        sources[index] = f"self-calibration of image triplets ({found.reason}"
+        log(f"camera {index}: focal {found.focal:.1f} px from self-calibration ({found.reason}; {took})")
+    return sources
+
+
 def _focal_outcome(sources: list[str], fixed_focal: bool, model: Model) -> str:
     """Each camera's focal source (from :func:`_camera_prior`) closed with what became of it: held fixed, refined
     by bundle adjustment, or kept at the prior because too few of the camera's images were registered."""
@@ -231,7 +256,7 @@ def _focal_outcome(sources: list[str], fixed_focal: bool, model: Model) -> str:
 def sfm(
     images,
     *,
-    focal: float | None = None,
+    focal: float | Literal["self"] | None = None,
     masks=None,
     order: Order = "unordered",
     options: IncrementalOptions | None = None,
@@ -244,7 +269,9 @@ def sfm(
 
     Args:
         images: a folder of images, a list of image paths, or a list of (H, W, 3) uint8 RGB arrays.
-        focal: the focal length in pixels of every image (held fixed); None: EXIF, else a prior, refined.
+        focal: the focal length in pixels of every image (held fixed); None: EXIF, else a prior, refined; "self":
+            for images without EXIF, the focal of a self-calibration of their image triplets where the triplets
+            agree on one (:mod:`ibmgpu.structure_from_motion.self_calibrated_focal`), else the prior (said), refined.
         masks: a folder of masks (same names) or a list of (H, W) bool; features are taken on the object only.
         order: how the images were taken: "ring" (a closed loop in order), "video" (a sequence), "unordered".
         options: :class:`IncrementalOptions`.
@@ -354,7 +381,7 @@ def reconstruct_from_matches(
     *,
     names: Sequence[str] | None = None,
     colors: Sequence[np.ndarray] | None = None,
-    focal: float | None = None,
+    focal: float | Literal["self"] | None = None,
     exif_focals: Sequence[float | None] | None = None,
     options: IncrementalOptions | None = None,
     execution: Execution = DEFAULT_EXECUTION,
@@ -374,8 +401,11 @@ def reconstruct_from_matches(
     """
     log = execution.log
     options = options or IncrementalOptions()
-    if focal is not None:
-        focal = check_number(focal, "focal", at_least=1, at_most=1e6, unit="(pixels)")
+    self_calibrating = isinstance(focal, str) and focal == "self"
+    if self_calibrating:
+        focal = None
+    elif focal is not None:
+        focal = check_number(focal, "focal", at_least=1, at_most=1e6, unit='(pixels, or "self")')
     n_views = len(keypoints)
     if n_views < 2:
         raise InputError(f"structure from motion needs at least 2 images, got {n_views}")
@@ -457,6 +487,11 @@ def reconstruct_from_matches(
 
     tracks = build_tracks(verified, counts)
     log(f"tracks: {tracks.count} (seen in 2 or more images)")
+    if self_calibrating:
+        focal_sources = _self_calibrate_focals(
+            intrinsics, group, focal_sources, exif_focals, sizes, tracks, keypoints, verified, log
+        )
+        choices["focal_prior_px"] = [round(float(f), 3) for f in intrinsics[:, 0]]
     mapper = Incremental(
         keypoints,
         tracks,

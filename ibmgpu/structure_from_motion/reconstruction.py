@@ -49,7 +49,8 @@ class Reconstruction:
         reprojection_error: (N,) float64 mean reprojection error (pixels) of each image's observations, NaN when
             it has none.
         unregistered: name -> why an image has no camera.
-        focal_source: how the focal length was chosen ("exif", "given", "prior ..." refined by bundle adjustment).
+        focal_source: how the focal length was chosen ("exif", "given", "prior ...", "self-calibration ...") and
+            what became of it (held fixed, refined by bundle adjustment).
         choices: every automatic choice of the run (name -> value), printed and stored with the result.
     """
 
