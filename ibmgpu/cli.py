@@ -358,7 +358,7 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     for flag, value in (("--resolution", args.resolution), ("--truncation", args.truncation)):
         if value is not None and args.fuse != "tsdf":
             raise InputError(f"{flag} applies only with --fuse tsdf (the grid the depth maps are fused on)")
-    tsdf = TSDFOptions(truncation=args.truncation) if args.fuse == "tsdf" else None
+    tsdf = TSDFOptions(truncation=args.truncation, min_agree=args.min_agree) if args.fuse == "tsdf" else None
     if args.workers is not None and args.scheduler is not None:
         raise InputError("give --workers N (a local cluster) or --scheduler tcp://HOST:PORT, not both")
     from .tiles import close, connect
@@ -908,10 +908,12 @@ def build_parser() -> argparse.ArgumentParser:
         ("--planes=n_planes", _int_in(2), sweep["n_planes"], "planes, uniform in inverse depth"),
         ("--cost", ("sssd", "ssad", "sncc"), sweep["cost"], "matching cost"),
         ("--window", positive, sweep["window"], "odd window side, pixels"),
+        ("--occlusion", ("sides", "mean"), sweep["occlusion"], "sides: a pixel's cost is the lower of the mean "
+         "costs of the sources left and right of the reference (occluding contours); mean: of every source"),
         ("--sgm=smoothness", _finite, None, "semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 "
          "for sncc)",
          2, ("P1", "P2")),
-        ("--min-agree", positive, fusion["min_agree"], "fusion: other depth maps that must agree"),
+        ("--min-agree", positive, fusion["min_agree"], "fusion (points or tsdf): other depth maps that must agree"),
         ("--tolerance", _finite, fusion["tolerance"], "fusion: relative depth agreement (default: the maps' "
          "depth resolution, printed)"),
         ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths (default: "

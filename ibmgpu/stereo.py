@@ -11,7 +11,7 @@ confidence compares the best cost with the best one off its neighbourhood. Kerne
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -244,7 +244,8 @@ class PlaneSweepOptions:
 
     Attributes:
         n_planes: planes between near and far, uniform in inverse depth (when no explicit depths are given).
-        cost: "sssd", "ssad" or "sncc" (sum of 1 - NCC), averaged over the views that see a pixel's window.
+        cost: "sssd", "ssad" or "sncc" (sum of 1 - NCC), averaged over the views that see a pixel's window (see
+            ``occlusion``).
         window: odd window side w, pixels (at most the reference image's smaller side). Default 9: on the
             untextured Middlebury dino 5 leaves speckle over most of the object, 9 a coherent map.
         smoothness: (p1, p2) in cost units to take the winner of the semi-global aggregation of the volume
@@ -254,6 +255,12 @@ class PlaneSweepOptions:
             costs either way (``ibmgpu.kernels.numpy.sweep``).
         keep_volume: return the (D, H, W) cost volume too (otherwise planes are reduced as they are computed:
             memory is a few (H, W) images whatever the number of planes).
+        occlusion: "sides" (default): the sources split by the side of the reference they lie on (left or right
+            of its optical axis) and a pixel's cost is the lower of the two sides' means (Kang, Szeliski & Chai
+            2001): near an occluding contour one side sees what the reference sees and the other does not, and
+            its mean no longer pulls the depth away (on a sphere of 128x96 views with its two ring neighbours as
+            sources, the median depth error fell from 2.5 to 0.7 voxels too far, the 90th percentile of |error|
+            from 11.3 to 6.5); "mean": the mean over every source that sees the window.
     """
 
     n_planes: int = 128
@@ -262,6 +269,7 @@ class PlaneSweepOptions:
     smoothness: tuple[float, float] | None = None
     windows: str = "auto"
     keep_volume: bool = False
+    occlusion: str = "sides"
 
     def validate(self) -> None:
         check_number(self.n_planes, "n_planes", at_least=2, whole=True)
@@ -281,6 +289,17 @@ class PlaneSweepOptions:
             if not 0 <= p1 <= p2 <= MAX_SMOOTHNESS:
                 raise InputError(f"smoothness must be {meaning}, got {self.smoothness!r}")
         check_flag(self.keep_volume, "keep_volume")
+        check_choice(self.occlusion, "occlusion", OCCLUSION_RULES)
+
+
+OCCLUSION_RULES = ("sides", "mean")
+
+
+def source_sides(reference: Camera, sources: Sequence[Camera]) -> np.ndarray:
+    """(S,) int32: 1 for a source whose centre lies right of the reference's optical axis (positive x in the
+    reference's camera frame), else 0."""
+    centres = np.stack([camera.center for camera in sources])
+    return (((centres @ reference.R.T) + reference.t)[:, 0] > 0).astype(np.int32)
 
 
 @dataclass(frozen=True)
@@ -505,7 +524,10 @@ def plane_sweep(
             both; ``0 < near < far``, ``far / near`` at most :data:`MAX_DEPTH_RATIO`).
             More planes than ``PLANES_PER_PIXEL`` per pixel of :func:`epipolar_travel` are refused (they cost time
             and add nothing).
-        masks: optional, one per view (non-zero = object); pixels outside the reference's mask are NaN.
+        masks: optional, one per view (non-zero = object); pixels outside the reference's mask are NaN, and a
+            window is the reference's masked pixels only (the background beside the outline would otherwise pull
+            the depth of pixels near it towards the depth at which the outlines align: on a sphere of 128x96 views,
+            a median 4.6 voxels too far, 2.5 with masked windows).
         options: fields of :class:`PlaneSweepOptions` (``n_planes``, ``cost``, ``window``, ``smoothness``,
             ``windows``, ``keep_volume``).
 
@@ -580,6 +602,8 @@ def plane_sweep(
         window,
         chunk,
         keep_volume or smoothness is not None,
+        ref_mask=None if inside is None else inside.astype(np.float32),
+        source_sides=source_sides(reference, source_cameras) if options.occlusion == "sides" else None,
         windows=windows,
     )
     if smoothness is None:
@@ -781,17 +805,8 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, progres
         agree = np.zeros(len(X), np.int64)
         distances = np.full((len(X), len(depth_maps)), np.nan)
         seen_point, seen_colour = [np.arange(len(X))], [colours]  # (point, colour) of its own and agreeing views
-        for other_index, other in enumerate(depth_maps):
-            if other_index == index:
-                continue
-            pixels, depth = other.camera.project(X)
-            width, height = other.camera.image_size
-            col, row = np.floor(pixels[:, 0] + 0.5).astype(np.int64), np.floor(pixels[:, 1] + 0.5).astype(np.int64)
-            inside = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-            theirs = np.full(len(X), np.nan)
-            theirs[inside] = other.depth[row[inside], col[inside]]
-            with np.errstate(invalid="ignore"):
-                match = inside & (np.abs(theirs - depth) <= tolerance * depth)
+        for other_index, match, pixels, depth, theirs, (row, col) in _agreements(X, index, depth_maps, tolerance):
+            other = depth_maps[other_index]
             agree += match
             disagreement.append(np.abs(theirs - depth)[match])
             if match.any():
@@ -842,6 +857,41 @@ def fuse_depth_maps(depth_maps: Sequence[DepthMap], images, *, log=None, progres
         "chosen": chosen,
     }
     return FusedPoints(points, colours, float(np.median(distances)), choices, notes, normals)
+
+
+def _agreements(X: np.ndarray, index: int, depth_maps: Sequence[DepthMap], tolerance: float):
+    """For each map but ``depth_maps[index]``, what it says of the points ``X`` (N, 3) (those of map ``index``):
+    (its index, match (N,) bool: its depth at the nearest pixel to X's projection within ``tolerance`` (relative)
+    of X's depth there, pixels (N, 2), X's depths (N,), its depths there (N,) NaN off its image, (rows, cols))."""
+    for other_index, other in enumerate(depth_maps):
+        if other_index == index:
+            continue
+        pixels, depth = other.camera.project(X)
+        width, height = other.camera.image_size
+        col, row = np.floor(pixels[:, 0] + 0.5).astype(np.int64), np.floor(pixels[:, 1] + 0.5).astype(np.int64)
+        inside = (depth > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
+        theirs = np.full(len(X), np.nan)
+        theirs[inside] = other.depth[row[inside], col[inside]]
+        with np.errstate(invalid="ignore"):
+            match = inside & (np.abs(theirs - depth) <= tolerance * depth)
+        yield other_index, match, pixels, depth, theirs, (row, col)
+
+
+def consistent_depth_maps(depth_maps: Sequence[DepthMap], tolerance: float, min_agree: int) -> list[DepthMap]:
+    """The maps with every depth that fewer than ``min_agree`` other maps confirm (within ``tolerance``, relative:
+    :func:`fuse_depth_maps`'s test) set to NaN."""
+    kept = []
+    for index, source in enumerate(depth_maps):
+        X, _ = source.points()
+        v, u = np.nonzero(np.isfinite(source.depth))
+        agree = np.zeros(len(X), np.int64)
+        for _, match, *_ in _agreements(X, index, depth_maps, tolerance):
+            agree += match
+        confirmed = agree >= min_agree
+        depth = np.full_like(source.depth, np.nan)
+        depth[v[confirmed], u[confirmed]] = source.depth[v[confirmed], u[confirmed]]
+        kept.append(replace(source, depth=depth))
+    return kept
 
 
 def depth_map_normals(depth_map) -> np.ndarray:

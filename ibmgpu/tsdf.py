@@ -33,6 +33,12 @@ TRUNCATION_VOXELS = 3.0  # the band spans at least this many voxels each side (t
 TRUNCATION_PLANES = 3.0  # and at least this many plane steps of the sweep (a depth map is good to a step or two)
 MAX_WEIGHT = 64.0  # a voxel's weight stops growing here (Curless & Levoy's cap: later views still move it)
 MIN_WEIGHT_SHARE = 0.5  # a voxel with less weight than this share of the median pixel's is unmeasured
+# other maps that must confirm a depth before it is integrated (fuse_depth_maps' default): a depth too deep by more
+# than the truncation writes "in front" into the object's inside, where no right depth writes (it lies beyond their
+# band behind the surface), so one wrong depth carves a pit there; the accuracy table's scenes at 64^3 (90th
+# percentile of the solid's surface voxels' distance, sphere / pocketed cylinder): 7.72 / 5.03 voxels without the
+# test, 4.42 / 3.45 with 1, 2.92 / 3.66 with 2
+MIN_AGREE = 2
 # the host's arrays per voxel: the float32 distance and weight, the kernel's two outputs, a float64 meshing copy,
 # and the closing's nearest-measured indices (3 x int64)
 TSDF_BYTES_PER_VOXEL = 4 * 4 + 8 + 3 * 8
@@ -56,16 +62,23 @@ class TSDFOptions:
         min_weight: a voxel counts as measured (for the mesh and the occupancy) from this accumulated weight on;
             None: ``MIN_WEIGHT_SHARE`` of the median weight of the maps' pixels with a depth (half of what one
             typical pixel gives: a sweep's confidences are often ~0.05, rendered truth's 1).
+        min_agree: a depth is integrated only when this many other maps see its point at their depth there
+            (:func:`ibmgpu.stereo.consistent_depth_maps`, the tolerance the maps' resolution,
+            :func:`ibmgpu.stereo.choose_tolerance`); 0: every depth (the maps are trusted, e.g. rendered truth).
+            None: :data:`MIN_AGREE`, or every other map where there are fewer (one map: none).
     """
 
     truncation: float | None = None
     max_weight: float = MAX_WEIGHT
     min_weight: float | None = None
+    min_agree: int | None = None
 
     def validate(self) -> None:
         if self.truncation is not None:
             check_number(self.truncation, "truncation (world units, or None)", above=0)
         check_number(self.max_weight, "max_weight", above=0)
+        if self.min_agree is not None:
+            check_number(self.min_agree, "min_agree (other maps; 0: none; or None)", at_least=0, whole=True)
         if self.min_weight is None:
             return
         check_number(self.min_weight, "min_weight (or None)", above=0)
@@ -121,6 +134,42 @@ class TSDFVolume(ChoicesVolume):
 
 
 load_choices = TSDFVolume.load_choices
+
+
+def confirmed_depths(depth_maps: list, min_agree: int | None) -> tuple[list, str | None, int]:
+    """The maps with the depths fewer than ``min_agree`` other maps confirm dropped (None: :data:`MIN_AGREE`, or
+    all the other maps where there are fewer), the line that says so (None when nothing is tested) and the
+    ``min_agree`` used."""
+    from .stereo import choose_tolerance, consistent_depth_maps
+
+    lowered = min_agree is None and len(depth_maps) - 1 < MIN_AGREE
+    if min_agree is None:
+        min_agree = min(MIN_AGREE, len(depth_maps) - 1)
+    if min_agree == 0:
+        return depth_maps, None, 0
+    if min_agree > len(depth_maps) - 1:
+        raise InputError(
+            f"min_agree={min_agree} asks more other maps to confirm a depth than {len(depth_maps)} depth maps have: "
+            f"pass min_agree at most {len(depth_maps) - 1} (0: integrate every depth)"
+        )
+    tolerance, evidence = choose_tolerance(depth_maps)
+    kept = consistent_depth_maps(depth_maps, tolerance, min_agree)
+    before = sum(int(np.isfinite(m.depth).sum()) for m in depth_maps)
+    after = sum(int(np.isfinite(m.depth).sum()) for m in kept)
+    if after == 0:
+        raise InputError(
+            f"no depth is confirmed by {min_agree} other maps (tolerance {tolerance:.4g}): check the depth range and "
+            "the views, or pass min_agree=0"
+        )
+    fewer = f" (every other map: only {len(depth_maps)} maps)" if lowered else ""
+    return (
+        kept,
+        (
+            f"tsdf: {after} of {before} depths confirmed by {min_agree}+ other maps{fewer} within {tolerance:.4g} "
+            f"(relative; {evidence})"
+        ),
+        min_agree,
+    )
 
 
 def pixel_weights(depth_map) -> np.ndarray:
@@ -301,15 +350,17 @@ def fuse_tsdf(
     )
     notes: list[str] = []
     started = time.perf_counter()
-    choices = fusion_choices(depth_maps, grid, options, hull is not None)
-    line = (
+    depth_maps, confirmation, min_agree = confirmed_depths(depth_maps, options.min_agree)
+    choices = fusion_choices(depth_maps, grid, options, hull is not None) | {"min_agree": min_agree}
+    notes.append(
         f"tsdf: truncation {choices['truncation']:.4g} ({choices['truncation_voxels']:.1f} voxels; "
         f"{choices['truncation_source']}); weights: confidence x |cos| of the viewing angle, cap "
         f"{options.max_weight:g}; measured from weight {choices['min_weight']:.3g} ({choices['min_weight_source']})"
     )
-    notes.append(line)
-    if log is not None:
-        log(line)
+    notes.extend([confirmation] if confirmation else [])
+    for line in notes:
+        if log is not None:
+            log(line)
     tsdf, weight = integrate_depth_maps(depth_maps, grid, choices, backend=backend, device=device, progress=progress)
     inside = None if hull is None else hull.occupancy
     tsdf, measured = decided(tsdf, weight, choices["min_weight"], inside)

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
+
 # ---- operation signatures -------------------------------------------------------------------------------------
 
 
@@ -56,7 +58,9 @@ OPERATIONS: dict[str, Operation] = {
     "layer_ncc": Operation("photo", _LAYER),
     "mark_occlusion": Operation("photo", _LAYER),
     "sweep_winner": Operation(
-        "sweep", ("ref", "sources", "homographies", "cost", "window", "chunk", "keep_volume"), ("windows",)
+        "sweep",
+        ("ref", "sources", "homographies", "cost", "window", "chunk", "keep_volume"),
+        ("ref_mask", "source_sides", "windows"),
     ),
     "distance_pass": Operation("graphcut", ("f", "axis")),
     "photo_consistency": Operation(
@@ -166,6 +170,24 @@ def sweep_plan(ref, homographies, cost: int, window: int, chunk: int, windows: s
         uses_direct_windows(windows, device),
         max(1, min(int(chunk), n_planes)),
     )
+
+
+def reference_images(ref, ref_mask=None) -> np.ndarray:
+    """(3, H, W) float32 ``[m x, m x^2, m]`` of the reference ``ref`` (H, W) and its mask (None: m = 1): their
+    window sums are the reference's ``[sum m x, sum m x^2, sum m]`` every backend's costs read."""
+    ref = np.asarray(ref, np.float32)
+    weight = np.ones_like(ref) if ref_mask is None else (np.asarray(ref_mask) > 0).astype(np.float32)
+    return np.stack([weight * ref, weight * ref * ref, weight])
+
+
+def checked_sides(source_sides, n_sources: int) -> np.ndarray:
+    """``sweep_winner``'s ``source_sides`` as (S,) int32 of 0 / 1 (None: every source on side 0, the plain mean)."""
+    if source_sides is None:
+        return np.zeros(n_sources, np.int32)
+    sides = np.asarray(source_sides).astype(np.int32).reshape(-1)
+    if sides.shape != (n_sources,) or not np.all((sides == 0) | (sides == 1)):
+        raise ValueError(f"source_sides must be {n_sources} values of 0 or 1, got {source_sides!r}")
+    return sides
 
 
 # ---- graphcut -------------------------------------------------------------------------------------------------

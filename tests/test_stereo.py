@@ -65,6 +65,70 @@ def test_kernels_match_the_reference(backend_device, textured, cost, windows):
     print(f"{backend} on {device}: worst volume difference {np.abs(volume[finite] - ref_volume[finite]).max():.2e}")
 
 
+@pytest.mark.parametrize("windows", ["running", "direct"])
+@pytest.mark.parametrize("cost", ["sssd", "sncc"])
+def test_masked_windows_and_two_sides_match_the_reference(backend_device, textured, cost, windows):
+    """The reference's mask (windows of its masked pixels only) and the sources on two sides (the lower side's
+    mean): the fused sweep against the NumPy reference, as above."""
+    backend, device = backend_device
+    cameras, images = textured.cameras, textured.images
+    ref_grey = cv2.cvtColor(images[0], cv2.COLOR_RGB2GRAY).astype(np.float32)
+    views = (1, 2, 23)
+    sources = np.stack([cv2.cvtColor(images[i], cv2.COLOR_RGB2GRAY).astype(np.float32) for i in views])
+    depths = plane_depths(2.4, 3.1, 8)
+    homographies = np.array([[plane_homography(cameras[0], cameras[i], d) for i in views] for d in depths])
+    mask = textured.masks[0].astype(np.float32)
+    sides = ibmgpu.stereo.source_sides(cameras[0], [cameras[i] for i in views])
+    assert sides[0] == sides[1] != sides[2]  # views 1, 2 one way round the ring, 23 the other
+    extra = {"ref_mask": mask, "source_sides": sides}
+    reference_sweep = backends.resolve("sweep_winner", "numpy", "cpu")
+    _, ref_index, ref_volume = reference_sweep(ref_grey, sources, homographies, COST_CODES[cost], 5, 3, True, **extra)
+    sweep = backends.resolve("sweep_winner", backend, device)
+    state, index, volume = sweep(
+        ref_grey, sources, homographies, COST_CODES[cost], 5, 3, True, windows=windows, **extra
+    )
+    finite = np.isfinite(ref_volume)
+    assert np.array_equal(finite, np.isfinite(volume))
+    masked = cv2.boxFilter(mask, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    assert (masked == 0).any() and not finite[:, masked == 0].any()  # a window without a masked pixel has no cost
+    # the values where they are used: the masked pixels (the rest get no depth), whose windows hold at least 9 of
+    # the 25 (a correlation over fewer is as ill-conditioned in float32 as it is meaningless)
+    used = finite & ((mask > 0) & (masked >= 9))[None]
+    np.testing.assert_allclose(volume[used], ref_volume[used], **tolerance("sweep_cost", "float32"))
+    assert_reduction_of(volume, state, index)
+
+
+def test_masked_windows_and_two_sides_take_the_bias_off_the_outline():
+    """A sphere of 128x96 views with its two ring neighbours as sources: against the rendered depths, the plain
+    mean over windows across the outline puts the depths near it too far (the depth at which the outlines align;
+    measured median 4.6 voxels of a 64^3 box), the defaults (masked windows, the lower side) nearly unbiased
+    (0.7) and tighter (median |error| 1.9 against 4.8 voxels)."""
+    from ibmgpu.pipelines import nearest_views
+    from ibmgpu.synthetic import Sphere, textured_scene
+
+    scene = textured_scene(
+        Sphere(radius=0.45), elevation=30, contrast=1.0, noise=2.0, shading=True, frequency=9.0, seed=11
+    )
+    grid = scene.grid(64, 0.08)
+    errors = {}
+    for rule, masked in (("sides", True), ("mean", False)):
+        found = []
+        for ref in range(0, 24, 4):
+            depth_map = plane_sweep(
+                scene.cameras, list(scene.images), ref=ref, sources=nearest_views(scene.cameras, ref, 2),
+                depth_range=depth_range_of_box(scene.cameras[ref], *grid.bbox), occlusion=rule,
+                masks=scene.masks if masked else None,
+            )  # fmt: skip
+            truth = scene.views.depths[ref]
+            seen = np.isfinite(depth_map.depth) & scene.masks[ref]
+            found.append((depth_map.depth[seen] - truth[seen]) / grid.voxel_size)
+        errors[rule] = np.concatenate(found)
+    print({rule: (round(float(np.median(e)), 2), round(float(np.median(np.abs(e))), 2)) for rule, e in errors.items()})
+    assert np.median(errors["mean"]) > 3.0  # the bias the defaults remove (a peer computed here)
+    assert abs(np.median(errors["sides"])) < 1.2
+    assert np.median(np.abs(errors["sides"])) < 0.6 * np.median(np.abs(errors["mean"]))
+
+
 @pytest.mark.parametrize("true_plane", [3.3, 2.8])
 def test_sub_plane_refinement_follows_uneven_planes(true_plane):
     """A parabola of costs in plane units peaks between planes: the depth is that fraction of the step to the

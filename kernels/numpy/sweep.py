@@ -8,16 +8,23 @@ The computation is defined by the reference's three steps below; the operation a
 - ``plane_terms`` samples each source bilinearly at the mapped position (valid when it falls within
   ``[0, W - 1] x [0, H - 1]`` and in front) and writes per-pixel terms for the cost: "ssd" ``[(x - y)^2, valid]``,
   "sad" ``[|x - y|, valid]``, "ncc" ``[y, y^2, x y, valid]``, x the reference, y the warped source; invalid pixels
-  hold zeros. Shape (S, T, H, W).
+  hold zeros, and so do the pixels off the reference's mask ``ref_mask`` (H, W) float32 0 / 1 when one is given:
+  a window is then the masked pixels in it only (the reference's own window sums below are of ``[m x, m x^2, m]``),
+  so the background beside an outline does not vote for the depth that aligns the outlines. Shape (S, T, H, W).
 - ``box_sums`` adds each (H, W) image over the w x w window around every pixel, clipped at the image border, with
   running sums: the cost per pixel does not depend on w.
 - ``plane_cost`` turns the window sums into one cost per pixel: a source counts at a pixel only when its whole
-  (clipped) window is valid; the cost is the mean over counting sources of the per-window mean squared or absolute
-  difference ("ssd", "sad") or of ``1 - NCC`` with zero-mean normalised cross-correlation ("ncc"; pixels whose
-  reference window is flat, variance < ``SWEEP_FLAT`` grey levels^2, get no NCC). No counting source: +inf.
+  (clipped, masked) window is valid and holds a pixel; a source's cost is the per-window mean squared or absolute
+  difference ("ssd", "sad") or ``1 - NCC`` with zero-mean normalised cross-correlation ("ncc"; pixels whose
+  reference window is flat, variance < ``SWEEP_FLAT`` grey levels^2, get no NCC). The sources fall in two sides
+  of the reference (``source_sides`` (S,) 0 / 1; None: all on side 0); the pixel's cost is the lower of the two
+  sides' mean costs over their counting sources (Kang, Szeliski & Chai 2001's temporal selection: what one side
+  cannot see near an occluding contour, the other can). No counting source: +inf.
 - ``sweep_winner`` is the operation the backends provide: the three steps above for every plane of ``homographies``
   (D, S, 3, 3), in order, each plane's cost (H, W) folded at once into a winner-take-all reduction by
-  ``winner_update``, so the (D, H, W) volume is only stored when ``keep_volume``. Returns the reduction ``state``
+  ``winner_update``, so the (D, H, W) volume is only stored when ``keep_volume``; keyword ``ref_mask`` (H, W) float32
+  0 / 1 or None (every pixel), as in ``plane_terms`` (``contract.reference_images`` forms the reference's images
+  whose window sums every backend reads). Returns the reduction ``state``
   (``N_STATE``, H, W) float32 (rows ``BEST, LOWER, UPPER, LEFT, RIGHT``: the best cost, the costs of the planes
   before and after the best, the best cost left and right off the best's neighbourhood; then two running minima),
   ``index``
@@ -48,12 +55,15 @@ from ..contract import (
     SWEEP_FLAT,
     TERMS,
     UPPER,
+    checked_sides,
+    reference_images,
     uses_direct_windows,
 )
 
 
-def plane_terms(ref, sources, homographies, cost, *, device="cpu"):
-    """Per-pixel cost terms (S, T, H, W) float32 of each source warped onto the reference for one plane."""
+def plane_terms(ref, sources, homographies, cost, ref_mask=None, *, device="cpu"):
+    """Per-pixel cost terms (S, T, H, W) float32 of each source warped onto the reference for one plane, zero off
+    the reference's mask ``ref_mask`` (H, W) float32 0 / 1 (None: every pixel)."""
     height, width = ref.shape
     n_sources, source_height, source_width = sources.shape
     v, u = np.mgrid[0:height, 0:width].astype(np.float64)
@@ -66,6 +76,8 @@ def plane_terms(ref, sources, homographies, cost, *, device="cpu"):
         safe = np.where(in_front, h[2], 1.0)
         su, sv = h[0] / safe, h[1] / safe
         valid = in_front & (su >= 0) & (su <= source_width - 1) & (sv >= 0) & (sv <= source_height - 1)
+        if ref_mask is not None:
+            valid &= np.asarray(ref_mask).ravel() > 0
         su, sv = np.where(valid, su, 0.0), np.where(valid, sv, 0.0)
         u0 = np.minimum(np.floor(su).astype(np.int64), source_width - 2)
         v0 = np.minimum(np.floor(sv).astype(np.int64), source_height - 2)
@@ -99,12 +111,14 @@ def box_sums(images, window, *, device="cpu"):
     return total.astype(np.float32)
 
 
-def plane_cost(boxed_terms, ref_sums, cost, *, device="cpu"):
+def plane_cost(boxed_terms, ref_sums, cost, source_sides=None, *, device="cpu"):
     """One plane's cost (H, W) float32 from the window sums of its terms (S, T, H, W) and the reference's window
-    sums ``ref_sums`` (3, H, W) = [sum x, sum x^2, window pixel count]."""
+    sums ``ref_sums`` (3, H, W) = [sum m x, sum m x^2, sum m], m the mask (1 without one: the window's pixel
+    count); ``source_sides`` (S,) 0 / 1 (None: all 0) says which side of the reference each source lies on."""
     boxed = boxed_terms.astype(np.float64)
     sum_x, sum_xx, count = (ref_sums[i].astype(np.float64) for i in range(3))
-    full = boxed[:, -1] >= count - 0.5  # the whole (clipped) window is valid in that source
+    full = (boxed[:, -1] >= count - 0.5) & (count > 0.5)  # the whole (clipped, masked) window is valid there
+    count = np.where(count > 0.5, count, 1.0)  # a window with no masked pixel: no cost (``full`` is False)
     if cost != NCC:
         per_source = boxed[:, 0] / count
     else:
@@ -116,9 +130,14 @@ def plane_cost(boxed_terms, ref_sums, cost, *, device="cpu"):
         ncc = covariance / np.sqrt(np.where(textured, var_x * var_y, 1.0))
         per_source = 1.0 - ncc
         full &= textured
-    counting = full.sum(axis=0)
-    total = np.where(full, per_source, 0.0).sum(axis=0)
-    return np.where(counting > 0, total / np.maximum(counting, 1), np.inf).astype(np.float32)
+    sides = checked_sides(source_sides, len(boxed))
+    best = np.full(count.shape, np.inf)
+    for side in (0, 1):  # the mean over each side's counting sources; the lower side wins
+        mine = full & (sides == side)[:, None, None]
+        counting = mine.sum(axis=0)
+        total = np.where(mine, per_source, 0.0).sum(axis=0)
+        best = np.minimum(best, np.where(counting > 0, total / np.maximum(counting, 1), np.inf))
+    return best.astype(np.float32)
 
 
 def new_winner_state(height, width):
@@ -145,8 +164,22 @@ def winner_update(state, index, cost, plane):
     state[PREVIOUS] = cost
 
 
-def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
-    """Winner-take-all over the planes of ``homographies`` (D, S, 3, 3): (state, index, volume or None).
+def sweep_winner(
+    ref,
+    sources,
+    homographies,
+    cost,
+    window,
+    chunk=1,
+    keep_volume=False,
+    *,
+    ref_mask=None,
+    source_sides=None,
+    windows="auto",
+    device="cpu",
+):
+    """Winner-take-all over the planes of ``homographies`` (D, S, 3, 3): (state, index, volume or None); windows
+    of the masked pixels only when ``ref_mask`` (H, W) float32 0 / 1 is given.
 
     ``chunk`` planes are processed together by the compiled backends (their scratch memory is about
     ``contract.sweep_scratch_bytes``); the reference takes one plane at a time whatever it is, and has one way of
@@ -156,13 +189,13 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
     height, width = ref.shape
     n_planes = homographies.shape[0]
     ref = ref.astype(np.float32)
-    ref_sums = box_sums(np.stack([ref, ref * ref, np.ones_like(ref)]), window)
+    ref_sums = box_sums(reference_images(ref, ref_mask), window)
     state, index = new_winner_state(height, width)
     volume = np.empty((n_planes, height, width), np.float32) if keep_volume else None
     for plane in range(n_planes):
-        terms = plane_terms(ref, sources, homographies[plane], cost)
+        terms = plane_terms(ref, sources, homographies[plane], cost, ref_mask)
         boxed = box_sums(terms.reshape(-1, height, width), window).reshape(terms.shape)
-        costs = plane_cost(boxed, ref_sums, cost)
+        costs = plane_cost(boxed, ref_sums, cost, source_sides)
         winner_update(state, index, costs, plane)
         if volume is not None:
             volume[plane] = costs

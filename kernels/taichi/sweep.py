@@ -12,7 +12,23 @@ the device.
 import numpy as np
 import taichi as ti
 
-from ..contract import BEST, LEFT, LOWER, N_STATE, NCC, PREFIX, PREVIOUS, RIGHT, SAD, SSD, SWEEP_FLAT, UPPER, sweep_plan
+from ..contract import (
+    BEST,
+    LEFT,
+    LOWER,
+    N_STATE,
+    NCC,
+    PREFIX,
+    PREVIOUS,
+    RIGHT,
+    SAD,
+    SSD,
+    SWEEP_FLAT,
+    UPPER,
+    checked_sides,
+    reference_images,
+    sweep_plan,
+)
 from ._common import bilinear, to_device
 
 vec2d = ti.types.vector(2, ti.f64)
@@ -21,16 +37,24 @@ vec4d = ti.types.vector(4, ti.f64)
 
 @ti.func
 def pixel_terms(
-    ref: ti.template(), sources: ti.template(), homographies: ti.template(), plane, s, v, u, cost
+    ref: ti.template(),
+    ref_mask: ti.template(),
+    sources: ti.template(),
+    homographies: ti.template(),
+    plane,
+    s,
+    v,
+    u,
+    cost,
 ) -> ti.math.vec4:
     """Terms of source ``s`` warped through ``plane`` at reference pixel (v, u), validity last: "ssd"/"sad"
-    [e, valid, 0, 0], "ncc" [y, y^2, x y, valid]; zeros where the sample is invalid."""
+    [e, valid, 0, 0], "ncc" [y, y^2, x y, valid]; zeros where the sample is invalid or off the reference's mask."""
     source_height, source_width = sources.shape[1], sources.shape[2]
     x_h = homographies[plane, s, 0, 0] * u + homographies[plane, s, 0, 1] * v + homographies[plane, s, 0, 2]
     y_h = homographies[plane, s, 1, 0] * u + homographies[plane, s, 1, 1] * v + homographies[plane, s, 1, 2]
     w_h = homographies[plane, s, 2, 0] * u + homographies[plane, s, 2, 1] * v + homographies[plane, s, 2, 2]
     terms = ti.math.vec4(0.0)
-    if w_h > 0.0:
+    if w_h > 0.0 and ref_mask[v, u] > 0.0:
         su, sv = x_h / w_h, y_h / w_h
         if su >= 0.0 and su <= source_width - 1 and sv >= 0.0 and sv <= source_height - 1:
             y = bilinear(sources, s, su, sv)
@@ -47,6 +71,7 @@ def pixel_terms(
 @ti.kernel
 def column_terms_kernel(
     ref: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    ref_mask: ti.types.ndarray(dtype=ti.f32, ndim=2),
     sources: ti.types.ndarray(dtype=ti.f32, ndim=3),
     homographies: ti.types.ndarray(dtype=ti.f32, ndim=4),
     count: ti.i32,
@@ -63,12 +88,16 @@ def column_terms_kernel(
         plane = first + d
         running = vec4d(0.0)
         for v in range(ti.min(radius, height)):
-            running += ti.cast(pixel_terms(ref, sources, homographies, plane, s, v, u, cost), ti.f64)
+            running += ti.cast(pixel_terms(ref, ref_mask, sources, homographies, plane, s, v, u, cost), ti.f64)
         for v in range(height):
             if v + radius < height:
-                running += ti.cast(pixel_terms(ref, sources, homographies, plane, s, v + radius, u, cost), ti.f64)
+                running += ti.cast(
+                    pixel_terms(ref, ref_mask, sources, homographies, plane, s, v + radius, u, cost), ti.f64
+                )
             if v - radius - 1 >= 0:
-                running -= ti.cast(pixel_terms(ref, sources, homographies, plane, s, v - radius - 1, u, cost), ti.f64)
+                running -= ti.cast(
+                    pixel_terms(ref, ref_mask, sources, homographies, plane, s, v - radius - 1, u, cost), ti.f64
+                )
             for t in ti.static(range(4)):
                 if t < n_terms:
                     out[base + t, v, u] = ti.cast(running[t], ti.f32)
@@ -110,11 +139,11 @@ def window_pass_kernel(
 @ti.func
 def source_cost(terms, n_terms, sums, cost) -> ti.math.vec2:
     """(1, cost) of one source from the window sums of its terms (validity last of ``n_terms``, float64) and the
-    reference's ``sums`` = [sum x, sum x^2, count]; (0, 0) where the source does not count (float64 arithmetic,
-    as the reference: the variances cancel)."""
+    reference's ``sums`` = [sum m x, sum m x^2, sum m] (m the mask); (0, 0) where the source does not count
+    (float64 arithmetic, as the reference: the variances cancel)."""
     count = sums[2]
     result = vec2d(0.0)
-    if terms[n_terms - 1] >= count - 0.5:
+    if count > 0.5 and terms[n_terms - 1] >= count - 0.5:
         if cost != NCC:
             result = vec2d(1.0, terms[0] / count)
         else:
@@ -127,12 +156,28 @@ def source_cost(terms, n_terms, sums, cost) -> ti.math.vec2:
 
 
 @ti.func
-def mean_cost(total) -> ti.f32:
-    """The mean over the counting sources of ``total`` = sum of ``source_cost``; +inf when none counts."""
-    result = ti.math.inf
-    if total[0] > 0.0:
-        result = ti.cast(total[1] / total[0], ti.f32)
+def with_source(total, counted, side):
+    """``total`` = [count, sum] of side 0 then of side 1 (float64), one source's ``source_cost`` added to its side."""
+    result = total
+    if side == 0:
+        result[0] += counted[0]
+        result[1] += counted[1]
+    else:
+        result[2] += counted[0]
+        result[3] += counted[1]
     return result
+
+
+@ti.func
+def side_cost(total) -> ti.f32:
+    """The lower of the two sides' mean costs over their counting sources (``with_source``); +inf when none
+    counts."""
+    best = ti.f64(ti.math.inf)
+    if total[0] > 0.0:
+        best = total[1] / total[0]
+    if total[2] > 0.0:
+        best = ti.min(best, total[3] / total[2])
+    return ti.cast(best, ti.f32)
 
 
 @ti.func
@@ -144,6 +189,7 @@ def reference_sums(ref_sums: ti.template(), v, u):
 def boxed_cost_kernel(
     boxed: ti.types.ndarray(dtype=ti.f32, ndim=3),
     ref_sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    source_sides: ti.types.ndarray(dtype=ti.i32, ndim=1),
     count: ti.i32,
     n_sources: ti.i32,
     n_terms: ti.i32,
@@ -155,23 +201,25 @@ def boxed_cost_kernel(
     ``costs[offset + d]``."""
     for d, v, u in ti.ndrange(count, costs.shape[1], costs.shape[2]):
         sums = reference_sums(ref_sums, v, u)
-        total = vec2d(0.0)
+        total = vec4d(0.0)
         for s in range(n_sources):
             row = (d * n_sources + s) * n_terms
             terms = vec4d(0.0)
             for t in ti.static(range(4)):
                 if t < n_terms:
                     terms[t] = ti.cast(boxed[row + t, v, u], ti.f64)
-            total += source_cost(terms, n_terms, sums, cost)
-        costs[offset + d, v, u] = mean_cost(total)
+            total = with_source(total, source_cost(terms, n_terms, sums, cost), source_sides[s])
+        costs[offset + d, v, u] = side_cost(total)
 
 
 @ti.kernel
 def direct_cost_kernel(
     ref: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    ref_mask: ti.types.ndarray(dtype=ti.f32, ndim=2),
     sources: ti.types.ndarray(dtype=ti.f32, ndim=3),
     homographies: ti.types.ndarray(dtype=ti.f32, ndim=4),
     ref_sums: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    source_sides: ti.types.ndarray(dtype=ti.i32, ndim=1),
     count: ti.i32,
     first: ti.i32,
     cost: ti.i32,
@@ -185,14 +233,16 @@ def direct_cost_kernel(
     height, width = ref.shape[0], ref.shape[1]
     for d, v, u in ti.ndrange(count, height, width):
         sums = reference_sums(ref_sums, v, u)
-        total = vec2d(0.0)
+        total = vec4d(0.0)
         for s in range(sources.shape[0]):
             terms = vec4d(0.0)
             for row in range(ti.max(v - radius, 0), ti.min(v + radius + 1, height)):
                 for column in range(ti.max(u - radius, 0), ti.min(u + radius + 1, width)):
-                    terms += ti.cast(pixel_terms(ref, sources, homographies, first + d, s, row, column, cost), ti.f64)
-            total += source_cost(terms, n_terms, sums, cost)
-        costs[offset + d, v, u] = mean_cost(total)
+                    terms += ti.cast(
+                        pixel_terms(ref, ref_mask, sources, homographies, first + d, s, row, column, cost), ti.f64
+                    )
+            total = with_source(total, source_cost(terms, n_terms, sums, cost), source_sides[s])
+        costs[offset + d, v, u] = side_cost(total)
 
 
 @ti.kernel
@@ -230,18 +280,33 @@ def winner_fold_kernel(
         index[v, u] = winner
 
 
-def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
+def sweep_winner(
+    ref,
+    sources,
+    homographies,
+    cost,
+    window,
+    chunk=1,
+    keep_volume=False,
+    *,
+    ref_mask=None,
+    source_sides=None,
+    windows="auto",
+    device="cpu",
+):
     height, width, n_planes, n_sources, n_terms, radius, direct, chunk = sweep_plan(
         ref, homographies, cost, window, chunk, windows, device
     )
     ref = np.ascontiguousarray(ref, np.float32)
+    images = reference_images(ref, ref_mask)
     ref_device = to_device(ref, ti.f32)
+    mask_device = to_device(np.ascontiguousarray(images[2]), ti.f32)
     sources_device = to_device(sources, ti.f32)
     homographies_device = to_device(np.asarray(homographies, np.float32), ti.f32)
-    reference_images = to_device(np.stack([ref, ref * ref, np.ones_like(ref)]), ti.f32)
+    sides_device = to_device(checked_sides(source_sides, n_sources), ti.i32)
     rows = ti.ndarray(ti.f32, (3, height, width))
     ref_sums = ti.ndarray(ti.f32, (3, height, width))
-    window_pass_kernel(reference_images, 3, radius, 0, rows)
+    window_pass_kernel(to_device(images, ti.f32), 3, radius, 0, rows)
     window_pass_kernel(rows, 3, radius, 1, ref_sums)
     if not direct:
         columns = ti.ndarray(ti.f32, (chunk * n_sources * n_terms, height, width))
@@ -257,9 +322,11 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
         if direct:
             direct_cost_kernel(
                 ref_device,
+                mask_device,
                 sources_device,
                 homographies_device,
                 ref_sums,
+                sides_device,
                 count,
                 first,
                 int(cost),
@@ -270,9 +337,18 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
             )
         else:
             column_terms_kernel(
-                ref_device, sources_device, homographies_device, count, first, int(cost), radius, n_terms, columns
+                ref_device,
+                mask_device,
+                sources_device,
+                homographies_device,
+                count,
+                first,
+                int(cost),
+                radius,
+                n_terms,
+                columns,
             )
             window_pass_kernel(columns, count * n_sources * n_terms, radius, 0, boxed)
-            boxed_cost_kernel(boxed, ref_sums, count, n_sources, n_terms, int(cost), offset, costs)
+            boxed_cost_kernel(boxed, ref_sums, sides_device, count, n_sources, n_terms, int(cost), offset, costs)
         winner_fold_kernel(costs, offset, count, first, state, index)
     return state.to_numpy(), index.to_numpy(), costs.to_numpy() if keep_volume else None

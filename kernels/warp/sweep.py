@@ -13,7 +13,22 @@ import numpy as np
 import warp as wp
 
 from .. import contract
-from ..contract import BEST, LEFT, LOWER, N_STATE, NCC, PREFIX, PREVIOUS, RIGHT, SAD, SSD, UPPER, sweep_plan
+from ..contract import (
+    BEST,
+    LEFT,
+    LOWER,
+    N_STATE,
+    NCC,
+    PREFIX,
+    PREVIOUS,
+    RIGHT,
+    SAD,
+    SSD,
+    UPPER,
+    checked_sides,
+    reference_images,
+    sweep_plan,
+)
 from ._common import bilinear, to_device
 
 SWEEP_FLAT = wp.constant(wp.float64(contract.SWEEP_FLAT))  # compared in float64
@@ -22,6 +37,7 @@ SWEEP_FLAT = wp.constant(wp.float64(contract.SWEEP_FLAT))  # compared in float64
 @wp.func
 def pixel_terms(
     ref: wp.array2d(dtype=wp.float32),
+    ref_mask: wp.array2d(dtype=wp.float32),
     sources: wp.array3d(dtype=wp.float32),
     homographies: wp.array4d(dtype=wp.float32),
     plane: int,
@@ -31,7 +47,9 @@ def pixel_terms(
     cost: int,
 ) -> wp.vec4:
     """Terms of source ``s`` warped through ``plane`` at reference pixel (v, u), validity last: "ssd"/"sad"
-    [e, valid, 0, 0], "ncc" [y, y^2, x y, valid]; zeros where the sample is invalid."""
+    [e, valid, 0, 0], "ncc" [y, y^2, x y, valid]; zeros where the sample is invalid or off the reference's mask."""
+    if ref_mask[v, u] <= 0.0:
+        return wp.vec4(0.0)
     H = homographies
     x_h = H[plane, s, 0, 0] * float(u) + H[plane, s, 0, 1] * float(v) + H[plane, s, 0, 2]
     y_h = H[plane, s, 1, 0] * float(u) + H[plane, s, 1, 1] * float(v) + H[plane, s, 1, 2]
@@ -56,6 +74,7 @@ def pixel_terms(
 @wp.kernel
 def column_terms_kernel(
     ref: wp.array2d(dtype=wp.float32),
+    ref_mask: wp.array2d(dtype=wp.float32),
     sources: wp.array3d(dtype=wp.float32),
     homographies: wp.array4d(dtype=wp.float32),
     first: int,
@@ -71,12 +90,12 @@ def column_terms_kernel(
     plane = first + d
     running = wp.vec4d()
     for v in range(wp.min(radius, height)):
-        running += wp.vec4d(pixel_terms(ref, sources, homographies, plane, s, v, u, cost))
+        running += wp.vec4d(pixel_terms(ref, ref_mask, sources, homographies, plane, s, v, u, cost))
     for v in range(height):
         if v + radius < height:
-            running += wp.vec4d(pixel_terms(ref, sources, homographies, plane, s, v + radius, u, cost))
+            running += wp.vec4d(pixel_terms(ref, ref_mask, sources, homographies, plane, s, v + radius, u, cost))
         if v - radius - 1 >= 0:
-            running -= wp.vec4d(pixel_terms(ref, sources, homographies, plane, s, v - radius - 1, u, cost))
+            running -= wp.vec4d(pixel_terms(ref, ref_mask, sources, homographies, plane, s, v - radius - 1, u, cost))
         for t in range(n_terms):
             out[base + t, v, u] = wp.float32(running[t])
 
@@ -115,10 +134,10 @@ def window_pass_kernel(
 @wp.func
 def source_cost(terms: wp.vec4d, n_terms: int, sums: wp.vec3d, cost: int) -> wp.vec2d:
     """(1, cost) of one source from the window sums of its terms (validity last of ``n_terms``) and the
-    reference's ``sums`` = [sum x, sum x^2, count]; (0, 0) where the source does not count (float64 arithmetic,
-    as the reference: the variances cancel)."""
+    reference's ``sums`` = [sum m x, sum m x^2, sum m] (m the mask); (0, 0) where the source does not count
+    (float64 arithmetic, as the reference: the variances cancel)."""
     count = sums[2]
-    if terms[n_terms - 1] < count - wp.float64(0.5):
+    if count < wp.float64(0.5) or terms[n_terms - 1] < count - wp.float64(0.5):
         return wp.vec2d()
     if cost != NCC:
         return wp.vec2d(wp.float64(1.0), terms[0] / count)
@@ -131,11 +150,23 @@ def source_cost(terms: wp.vec4d, n_terms: int, sums: wp.vec3d, cost: int) -> wp.
 
 
 @wp.func
-def mean_cost(total: wp.vec2d) -> float:
-    """The mean over the counting sources of ``total`` = sum of ``source_cost``; +inf when none counts."""
+def with_source(total: wp.vec4d, counted: wp.vec2d, side: int) -> wp.vec4d:
+    """``total`` = [count, sum] of side 0 then of side 1, with one source's ``source_cost`` added to its side."""
+    if side == 0:
+        return wp.vec4d(total[0] + counted[0], total[1] + counted[1], total[2], total[3])
+    return wp.vec4d(total[0], total[1], total[2] + counted[0], total[3] + counted[1])
+
+
+@wp.func
+def side_cost(total: wp.vec4d) -> float:
+    """The lower of the two sides' mean costs over their counting sources (``with_source``); +inf when none
+    counts."""
+    best = wp.float64(wp.inf)
     if total[0] > wp.float64(0.0):
-        return wp.float32(total[1] / total[0])
-    return wp.inf
+        best = total[1] / total[0]
+    if total[2] > wp.float64(0.0):
+        best = wp.min(best, total[3] / total[2])
+    return wp.float32(best)
 
 
 @wp.func
@@ -154,6 +185,7 @@ def boxed_term(boxed: wp.array3d(dtype=wp.float32), row: int, t: int, n_terms: i
 def boxed_cost_kernel(
     boxed: wp.array3d(dtype=wp.float32),
     ref_sums: wp.array3d(dtype=wp.float32),
+    source_sides: wp.array(dtype=wp.int32),
     n_sources: int,
     n_terms: int,
     cost: int,
@@ -163,7 +195,7 @@ def boxed_cost_kernel(
     """Cost of plane ``d`` of the chunk at (v, u) from the window sums of its terms, to ``costs[offset + d]``."""
     d, v, u = wp.tid()
     sums = reference_sums(ref_sums, v, u)
-    total = wp.vec2d()
+    total = wp.vec4d()
     for s in range(n_sources):
         row = (d * n_sources + s) * n_terms
         terms = wp.vec4d(
@@ -172,16 +204,18 @@ def boxed_cost_kernel(
             boxed_term(boxed, row, 2, n_terms, v, u),
             boxed_term(boxed, row, 3, n_terms, v, u),
         )
-        total += source_cost(terms, n_terms, sums, cost)
-    costs[offset + d, v, u] = mean_cost(total)
+        total = with_source(total, source_cost(terms, n_terms, sums, cost), source_sides[s])
+    costs[offset + d, v, u] = side_cost(total)
 
 
 @wp.kernel
 def direct_cost_kernel(
     ref: wp.array2d(dtype=wp.float32),
+    ref_mask: wp.array2d(dtype=wp.float32),
     sources: wp.array3d(dtype=wp.float32),
     homographies: wp.array4d(dtype=wp.float32),
     ref_sums: wp.array3d(dtype=wp.float32),
+    source_sides: wp.array(dtype=wp.int32),
     first: int,
     cost: int,
     radius: int,
@@ -195,14 +229,14 @@ def direct_cost_kernel(
     height = ref.shape[0]
     width = ref.shape[1]
     sums = reference_sums(ref_sums, v, u)
-    total = wp.vec2d()
+    total = wp.vec4d()
     for s in range(sources.shape[0]):
         terms = wp.vec4d()
         for row in range(wp.max(v - radius, 0), wp.min(v + radius + 1, height)):
             for column in range(wp.max(u - radius, 0), wp.min(u + radius + 1, width)):
-                terms += wp.vec4d(pixel_terms(ref, sources, homographies, first + d, s, row, column, cost))
-        total += source_cost(terms, n_terms, sums, cost)
-    costs[offset + d, v, u] = mean_cost(total)
+                terms += wp.vec4d(pixel_terms(ref, ref_mask, sources, homographies, first + d, s, row, column, cost))
+        total = with_source(total, source_cost(terms, n_terms, sums, cost), source_sides[s])
+    costs[offset + d, v, u] = side_cost(total)
 
 
 @wp.kernel
@@ -262,15 +296,31 @@ def window_sums(images, radius, device):
     return out
 
 
-def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=False, *, windows="auto", device="cpu"):
+def sweep_winner(
+    ref,
+    sources,
+    homographies,
+    cost,
+    window,
+    chunk=1,
+    keep_volume=False,
+    *,
+    ref_mask=None,
+    source_sides=None,
+    windows="auto",
+    device="cpu",
+):
     height, width, n_planes, n_sources, n_terms, radius, direct, chunk = sweep_plan(
         ref, homographies, cost, window, chunk, windows, device
     )
     ref = np.ascontiguousarray(ref, np.float32)
+    images = reference_images(ref, ref_mask)
     ref_device = to_device(ref, wp.float32, device)
+    mask_device = to_device(images[2], wp.float32, device)
     sources_device = to_device(sources, wp.float32, device)
     homographies_device = to_device(homographies, wp.float32, device)
-    ref_sums = window_sums(to_device(np.stack([ref, ref * ref, np.ones_like(ref)]), wp.float32, device), radius, device)
+    sides_device = to_device(checked_sides(source_sides, n_sources), wp.int32, device)
+    ref_sums = window_sums(to_device(images, wp.float32, device), radius, device)
     if not direct:
         columns = wp.empty((chunk * n_sources * n_terms, height, width), dtype=wp.float32, device=device)
         boxed = wp.empty_like(columns)
@@ -286,9 +336,11 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
                 dim=(count, height, width),
                 inputs=[
                     ref_device,
+                    mask_device,
                     sources_device,
                     homographies_device,
                     ref_sums,
+                    sides_device,
                     first,
                     int(cost),
                     radius,
@@ -302,7 +354,16 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
             wp.launch(
                 column_terms_kernel,
                 dim=(count, n_sources, width),
-                inputs=[ref_device, sources_device, homographies_device, first, int(cost), radius, n_terms],
+                inputs=[
+                    ref_device,
+                    mask_device,
+                    sources_device,
+                    homographies_device,
+                    first,
+                    int(cost),
+                    radius,
+                    n_terms,
+                ],
                 outputs=[columns],
                 device=device,
             )
@@ -316,7 +377,7 @@ def sweep_winner(ref, sources, homographies, cost, window, chunk=1, keep_volume=
             wp.launch(
                 boxed_cost_kernel,
                 dim=(count, height, width),
-                inputs=[boxed, ref_sums, n_sources, n_terms, int(cost), offset],
+                inputs=[boxed, ref_sums, sides_device, n_sources, n_terms, int(cost), offset],
                 outputs=[costs],
                 device=device,
             )
