@@ -355,10 +355,16 @@ def cmd_stereo(args: argparse.Namespace) -> int:
     if not 0 <= ref < n_used:
         raise InputError(f"--ref {ref} does not exist: {of} views 0..{n_used - 1} (indices into the views used)")
     fuse = options_from(args, FusionOptions) if args.fuse in ("points", "poisson") else None
+    if fuse is not None and fuse["min_agree"] is None:  # not given: the fusion's default
+        del fuse["min_agree"]
     for flag, value in (("--resolution", args.resolution), ("--truncation", args.truncation)):
         if value is not None and args.fuse != "tsdf":
             raise InputError(f"{flag} applies only with --fuse tsdf (the grid the depth maps are fused on)")
-    tsdf = TSDFOptions(truncation=args.truncation, min_agree=args.min_agree) if args.fuse == "tsdf" else None
+    tsdf = (
+        TSDFOptions(truncation=args.truncation, min_agree=args.min_agree, tolerance=args.tolerance)
+        if args.fuse == "tsdf"
+        else None
+    )
     if args.workers is not None and args.scheduler is not None:
         raise InputError("give --workers N (a local cluster) or --scheduler tcp://HOST:PORT, not both")
     from .tiles import close, connect
@@ -765,6 +771,7 @@ def build_parser() -> argparse.ArgumentParser:
     from .silhouettes import SilhouetteOptions
     from .stereo import FusionOptions, PlaneSweepOptions
     from .structure_from_motion.incremental import IncrementalOptions
+    from .tsdf import MIN_AGREE
     from .visual_hull import HullOptions
 
     formatter = _DefaultsShown
@@ -913,9 +920,11 @@ def build_parser() -> argparse.ArgumentParser:
         ("--sgm=smoothness", _finite, None, "semi-global smoothness over the cost volume (cost units; e.g. 0.2 2.0 "
          "for sncc)",
          2, ("P1", "P2")),
-        ("--min-agree", positive, fusion["min_agree"], "fusion (points or tsdf): other depth maps that must agree"),
-        ("--tolerance", _finite, fusion["tolerance"], "fusion: relative depth agreement (default: the maps' "
-         "depth resolution, printed)"),
+        ("--min-agree", _int_in(0), None, f"fusion: other depth maps that must confirm a depth (default: points "
+         f"{fusion['min_agree']}; tsdf {MIN_AGREE}, or every other map where there are fewer; 0: tsdf integrates "
+         "every depth)"),
+        ("--tolerance", _finite, fusion["tolerance"], "fusion (points or tsdf): relative depth agreement (default: "
+         "the maps' depth resolution, printed)"),
         ("--min-confidence", _finite, fusion["min_confidence"], "fusion: drop less confident depths (default: "
          "from the maps' confidences, printed)"),
         ("--merge-spacing", _finite, fusion["merge_spacing"], "fusion: merge the points in cells of this side, world "

@@ -388,6 +388,12 @@ def scene_stereo(
         if not isinstance(tsdf, TSDFOptions):
             raise InputError(f"tsdf must be an ibmgpu.TSDFOptions, got {type(tsdf).__name__}")
         tsdf.validate()
+        n_maps = len(scene) if refs is None else len(refs)
+        if tsdf.min_agree is not None and tsdf.min_agree > n_maps - 1:
+            raise InputError(
+                f"min_agree={tsdf.min_agree} asks more other maps to confirm a depth than the {n_maps} depth maps "
+                f"will have: at most {n_maps - 1} (0: integrate every depth)"
+            )
         check_number(resolution, "resolution", at_least=1, whole=True, unit="voxels")
     masks = references = None
     if silhouettes is not None or scene.masks is not None:

@@ -11,7 +11,7 @@ confidence compares the best cost with the best one off its neighbourhood. Kerne
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -269,7 +269,7 @@ class PlaneSweepOptions:
     smoothness: tuple[float, float] | None = None
     windows: str = "auto"
     keep_volume: bool = False
-    occlusion: str = "sides"
+    occlusion: Literal["sides", "mean"] = "sides"
 
     def validate(self) -> None:
         check_number(self.n_planes, "n_planes", at_least=2, whole=True)
@@ -297,7 +297,9 @@ OCCLUSION_RULES = ("sides", "mean")
 
 def source_sides(reference: Camera, sources: Sequence[Camera]) -> np.ndarray:
     """(S,) int32: 1 for a source whose centre lies right of the reference's optical axis (positive x in the
-    reference's camera frame), else 0."""
+    reference's camera frame), else 0. The split is the one a ring or a row of views makes (neighbours left and
+    right); sources all above or below the reference, or all on one side, fall on one or two sides by that sign
+    alone, and with every source on one side the cost is their plain mean."""
     centres = np.stack([camera.center for camera in sources])
     return (((centres @ reference.R.T) + reference.t)[:, 0] > 0).astype(np.int32)
 
@@ -529,7 +531,7 @@ def plane_sweep(
             the depth of pixels near it towards the depth at which the outlines align: on a sphere of 128x96 views,
             a median 4.6 voxels too far, 2.5 with masked windows).
         options: fields of :class:`PlaneSweepOptions` (``n_planes``, ``cost``, ``window``, ``smoothness``,
-            ``windows``, ``keep_volume``).
+            ``windows``, ``keep_volume``, ``occlusion``).
 
     Raises:
         InputError: a bad index, depth range, window, cost, plane count, mask or image; a sweep in which no pixel
@@ -877,21 +879,20 @@ def _agreements(X: np.ndarray, index: int, depth_maps: Sequence[DepthMap], toler
         yield other_index, match, pixels, depth, theirs, (row, col)
 
 
-def consistent_depth_maps(depth_maps: Sequence[DepthMap], tolerance: float, min_agree: int) -> list[DepthMap]:
-    """The maps with every depth that fewer than ``min_agree`` other maps confirm (within ``tolerance``, relative:
-    :func:`fuse_depth_maps`'s test) set to NaN."""
-    kept = []
+def confirmed_pixels(depth_maps: Sequence[DepthMap], tolerance: float, min_agree: int) -> list[np.ndarray]:
+    """Per map an (H, W) bool: the pixels whose depth at least ``min_agree`` other maps confirm (within
+    ``tolerance``, relative: :func:`fuse_depth_maps`'s test)."""
+    confirmed = []
     for index, source in enumerate(depth_maps):
         X, _ = source.points()
         v, u = np.nonzero(np.isfinite(source.depth))
         agree = np.zeros(len(X), np.int64)
         for _, match, *_ in _agreements(X, index, depth_maps, tolerance):
             agree += match
-        confirmed = agree >= min_agree
-        depth = np.full_like(source.depth, np.nan)
-        depth[v[confirmed], u[confirmed]] = source.depth[v[confirmed], u[confirmed]]
-        kept.append(replace(source, depth=depth))
-    return kept
+        kept = np.zeros(np.shape(source.depth), bool)
+        kept[v[agree >= min_agree], u[agree >= min_agree]] = True
+        confirmed.append(kept)
+    return confirmed
 
 
 def depth_map_normals(depth_map) -> np.ndarray:

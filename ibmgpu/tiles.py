@@ -599,7 +599,7 @@ def tiled_tsdf(
     depth_maps, hull = checked_inputs(depth_maps, grid, hull, "tiled_tsdf")
     budget = int(memory_budget) if memory_budget is not None else _default_budget()
     say = log or (lambda message: None)
-    depth_maps, confirmation, min_agree = confirmed_depths(depth_maps, options.min_agree)
+    depth_maps, confirmation_choices, confirmation = confirmed_depths(depth_maps, options)
     side = None
     if tile is None:
         maps_bytes = sum(3 * np.asarray(m.depth).nbytes for m in depth_maps)  # depth, weights, one launch's copy
@@ -613,7 +613,7 @@ def tiled_tsdf(
         side = max(MIN_TILE, min(int(round(voxels ** (1 / 3))), max(grid.shape)))
     tiling = _tiling(grid, tile, side, client, budget, say, "tsdf tiles")
     check_allocation(grid.n_voxels * TSDF_BYTES_PER_VOXEL, f"the stitched TSDF of {grid.shape} voxels", budget)
-    choices = fusion_choices(depth_maps, grid, options, hull is not None) | {"min_agree": min_agree}
+    choices = fusion_choices(depth_maps, grid, options, hull is not None) | confirmation_choices
     notes = [
         f"tsdf: truncation {choices['truncation']:.4g} ({choices['truncation_source']}); measured from weight "
         f"{choices['min_weight']:.3g} ({choices['min_weight_source']}); {len(tiling)} tiles",

@@ -9,15 +9,17 @@ depth discontinuities count little), so no confidence threshold has to be tuned.
 data: the larger of ``TRUNCATION_VOXELS`` voxels and ``TRUNCATION_PLANES`` of the sweep's plane steps (the depth
 maps' own resolution). With a visual hull, the voxels no view measured are decided (:func:`closed_by_hull`) and
 the mesh is closed; without one, the mesh covers the measured voxels only. Masks act through the depth maps (a
-sweep with masks has no depth off them). The mesh is marching cubes of the signed distance (sub-voxel), not of an
-occupancy.
+sweep with masks has no depth off them). A depth counts only when ``min_agree`` other maps confirm it (the point
+fusion's test, :func:`ibmgpu.stereo.confirmed_pixels`); the others weigh nothing (a depth too deep would write "in
+front" inside the object, where no right depth writes). The mesh is marching cubes of the signed distance
+(sub-voxel), not of an occupancy.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
 import numpy as np
@@ -37,7 +39,7 @@ MIN_WEIGHT_SHARE = 0.5  # a voxel with less weight than this share of the median
 # than the truncation writes "in front" into the object's inside, where no right depth writes (it lies beyond their
 # band behind the surface), so one wrong depth carves a pit there; the accuracy table's scenes at 64^3 (90th
 # percentile of the solid's surface voxels' distance, sphere / pocketed cylinder): 7.72 / 5.03 voxels without the
-# test, 4.42 / 3.45 with 1, 2.92 / 3.66 with 2
+# test, 4.42 / 3.45 with 1, 2.92 / 3.66 with 2 (measured with the depths dropped; now they weigh nothing instead)
 MIN_AGREE = 2
 # the host's arrays per voxel: the float32 distance and weight, the kernel's two outputs, a float64 meshing copy,
 # and the closing's nearest-measured indices (3 x int64)
@@ -63,15 +65,17 @@ class TSDFOptions:
             None: ``MIN_WEIGHT_SHARE`` of the median weight of the maps' pixels with a depth (half of what one
             typical pixel gives: a sweep's confidences are often ~0.05, rendered truth's 1).
         min_agree: a depth is integrated only when this many other maps see its point at their depth there
-            (:func:`ibmgpu.stereo.consistent_depth_maps`, the tolerance the maps' resolution,
+            (:func:`ibmgpu.stereo.confirmed_pixels`, the tolerance the maps' resolution,
             :func:`ibmgpu.stereo.choose_tolerance`); 0: every depth (the maps are trusted, e.g. rendered truth).
             None: :data:`MIN_AGREE`, or every other map where there are fewer (one map: none).
+        tolerance: the relative depth agreement of that test; None: the maps' depth resolution.
     """
 
     truncation: float | None = None
     max_weight: float = MAX_WEIGHT
     min_weight: float | None = None
     min_agree: int | None = None
+    tolerance: float | None = None
 
     def validate(self) -> None:
         if self.truncation is not None:
@@ -79,6 +83,8 @@ class TSDFOptions:
         check_number(self.max_weight, "max_weight", above=0)
         if self.min_agree is not None:
             check_number(self.min_agree, "min_agree (other maps; 0: none; or None)", at_least=0, whole=True)
+        if self.tolerance is not None:
+            check_number(self.tolerance, "tolerance (a relative depth, or None)", above=0, below=1)
         if self.min_weight is None:
             return
         check_number(self.min_weight, "min_weight (or None)", above=0)
@@ -136,40 +142,46 @@ class TSDFVolume(ChoicesVolume):
 load_choices = TSDFVolume.load_choices
 
 
-def confirmed_depths(depth_maps: list, min_agree: int | None) -> tuple[list, str | None, int]:
-    """The maps with the depths fewer than ``min_agree`` other maps confirm dropped (None: :data:`MIN_AGREE`, or
-    all the other maps where there are fewer), the line that says so (None when nothing is tested) and the
-    ``min_agree`` used."""
-    from .stereo import choose_tolerance, consistent_depth_maps
+def confirmed_depths(depth_maps: list, options: TSDFOptions) -> tuple[list, dict, str | None]:
+    """The maps with the confidence of every depth that fewer than ``options.min_agree`` other maps confirm set to
+    0 (None: :data:`MIN_AGREE`, or all the other maps where there are fewer), so that it weighs nothing while the
+    normals still see it; the choices (``min_agree``, ``tolerance`` and where it came from) and the line that says
+    what was kept (None when nothing was tested: min_agree 0, no depth, or no plane step to take a tolerance from)."""
+    from .stereo import choose_tolerance, confirmed_pixels
 
-    lowered = min_agree is None and len(depth_maps) - 1 < MIN_AGREE
-    if min_agree is None:
-        min_agree = min(MIN_AGREE, len(depth_maps) - 1)
-    if min_agree == 0:
-        return depth_maps, None, 0
-    if min_agree > len(depth_maps) - 1:
+    n_maps = len(depth_maps)
+    min_agree = min(MIN_AGREE, n_maps - 1) if options.min_agree is None else int(options.min_agree)
+    if min_agree > n_maps - 1:
         raise InputError(
-            f"min_agree={min_agree} asks more other maps to confirm a depth than {len(depth_maps)} depth maps have: "
-            f"pass min_agree at most {len(depth_maps) - 1} (0: integrate every depth)"
+            f"min_agree={min_agree} asks more other maps to confirm a depth than {n_maps} depth maps have: pass "
+            f"min_agree at most {n_maps - 1} (0: integrate every depth)"
         )
-    tolerance, evidence = choose_tolerance(depth_maps)
-    kept = consistent_depth_maps(depth_maps, tolerance, min_agree)
     before = sum(int(np.isfinite(m.depth).sum()) for m in depth_maps)
-    after = sum(int(np.isfinite(m.depth).sum()) for m in kept)
+    has_planes = any(len(m.depths) > 1 for m in depth_maps)
+    if min_agree == 0 or before == 0 or (options.tolerance is None and not has_planes):
+        why = "asked" if min_agree == 0 else "no depth" if before == 0 else "no plane steps to take a tolerance from"
+        return depth_maps, {"min_agree": 0, "tolerance": None, "tolerance_source": why}, None
+    if options.tolerance is None:
+        tolerance, evidence = choose_tolerance(depth_maps)
+    else:
+        tolerance, evidence = float(options.tolerance), "given"
+    confirmed = confirmed_pixels(depth_maps, tolerance, min_agree)
+    after = sum(int(kept.sum()) for kept in confirmed)
     if after == 0:
         raise InputError(
             f"no depth is confirmed by {min_agree} other maps (tolerance {tolerance:.4g}): check the depth range and "
             "the views, or pass min_agree=0"
         )
-    fewer = f" (every other map: only {len(depth_maps)} maps)" if lowered else ""
-    return (
-        kept,
-        (
-            f"tsdf: {after} of {before} depths confirmed by {min_agree}+ other maps{fewer} within {tolerance:.4g} "
-            f"(relative; {evidence})"
-        ),
-        min_agree,
+    kept = [
+        replace(m, confidence=np.where(mask, np.asarray(m.confidence), 0).astype(np.float32))
+        for m, mask in zip(depth_maps, confirmed, strict=True)
+    ]
+    fewer = f" (every other map: only {n_maps} maps)" if options.min_agree is None and n_maps - 1 < MIN_AGREE else ""
+    line = (
+        f"tsdf: {after} of {before} depths confirmed by {min_agree}+ other maps{fewer} within {tolerance:.4g} "
+        f"(relative; {evidence}); the rest weigh nothing"
     )
+    return kept, {"min_agree": min_agree, "tolerance": tolerance, "tolerance_source": evidence}, line
 
 
 def pixel_weights(depth_map) -> np.ndarray:
@@ -331,7 +343,8 @@ def fuse_tsdf(
         progress: called with (views integrated, views) after each launch. log: receives the choices.
 
     Raises:
-        InputError: no depth maps, a bad map or option, a hull on another grid; MemoryBudgetError.
+        InputError: no depth maps, a bad map or option, a hull on another grid, ``min_agree`` above the other maps'
+            count, or no depth confirmed; MemoryBudgetError.
     """
 
     grid = require_grid(grid)
@@ -350,8 +363,8 @@ def fuse_tsdf(
     )
     notes: list[str] = []
     started = time.perf_counter()
-    depth_maps, confirmation, min_agree = confirmed_depths(depth_maps, options.min_agree)
-    choices = fusion_choices(depth_maps, grid, options, hull is not None) | {"min_agree": min_agree}
+    depth_maps, confirmation_choices, confirmation = confirmed_depths(depth_maps, options)
+    choices = fusion_choices(depth_maps, grid, options, hull is not None) | confirmation_choices
     notes.append(
         f"tsdf: truncation {choices['truncation']:.4g} ({choices['truncation_voxels']:.1f} voxels; "
         f"{choices['truncation_source']}); weights: confidence x |cos| of the viewing angle, cap "

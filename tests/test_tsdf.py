@@ -123,6 +123,57 @@ def test_the_hull_closes_what_no_view_measured(rendered, tmp_path):
     assert np.array_equal(Volume.load(path).occupancy, result.tsdf < 0)
 
 
+def test_depths_other_maps_do_not_confirm_weigh_nothing(rendered):
+    """Exact maps with one in ten depths pushed 10 voxels too deep: most wrong ones are not confirmed by 2 other
+    maps and weigh nothing, while ``min_agree=0`` integrates them and pits the solid (measured: of the 9676 solid
+    voxels the clean maps less those pixels give, 1646 lost with the test, 2999 without; some pushed depths land on
+    the torus' far side, which other maps confirm); the choices say what was used."""
+    from dataclasses import replace
+
+    from ibmgpu.tsdf import TSDFOptions, fuse_tsdf
+
+    _, grid, maps, hull, _ = rendered
+    rng = np.random.default_rng(3)
+    spoilt = []
+    for depth_map in maps:
+        depth = depth_map.depth.copy()
+        wrong = np.isfinite(depth) & (rng.random(depth.shape) < 0.1)
+        depth[wrong] += 10 * grid.voxel_size
+        spoilt.append(replace(depth_map, depth=depth))
+    holes = [  # the clean maps less the spoilt pixels: the most the test can give back
+        replace(m, confidence=np.isclose(m.depth, w.depth).astype(np.float32))
+        for m, w in zip(maps, spoilt, strict=True)
+    ]
+    clean = fuse_tsdf(holes, grid, TSDFOptions(min_agree=0), hull=hull)
+    checked = fuse_tsdf(spoilt, grid, hull=hull)
+    trusting = fuse_tsdf(spoilt, grid, TSDFOptions(min_agree=0), hull=hull)
+    assert checked.choices["min_agree"] == 2 and 0 < checked.choices["tolerance"] < 0.05
+    assert trusting.choices["min_agree"] == 0
+    assert any("depths confirmed by 2+ other maps" in line for line in checked.notes)
+    inside = clean.tsdf < 0
+    # the solid the clean maps give: kept by the checked fusion, pitted by the trusting one
+    lost_checked = np.count_nonzero(inside & (checked.tsdf >= 0))
+    lost_trusting = np.count_nonzero(inside & (trusting.tsdf >= 0))
+    print(f"solid voxels lost: checked {lost_checked}, trusting {lost_trusting} of {np.count_nonzero(inside)}")
+    assert lost_checked * 1.5 < lost_trusting
+
+
+def test_maps_without_a_depth_or_a_plane_step_fuse_without_the_test(rendered):
+    """Nothing to test (no finite depth; or a single plane, no resolution to take a tolerance from): the fusion
+    runs as without it and says so in its choices."""
+    from dataclasses import replace
+
+    from ibmgpu.tsdf import fuse_tsdf
+
+    _, grid, maps, hull, _ = rendered
+    empty = [replace(m, depth=np.full_like(m.depth, np.nan)) for m in maps[:4]]
+    result = fuse_tsdf(empty, grid, hull=hull)
+    assert not result.measured.any() and result.choices["tolerance_source"] == "no depth"
+    flat = [replace(m, depths=np.array([1.0])) for m in maps[:4]]
+    result = fuse_tsdf(flat, grid, hull=hull)
+    assert result.choices["min_agree"] == 0 and "no plane steps" in result.choices["tolerance_source"]
+
+
 def test_a_given_truncation_wins_and_bad_input_is_refused(rendered):
     from ibmgpu.grid import Volume, VoxelGrid
     from ibmgpu.tsdf import TSDFOptions, fuse_tsdf

@@ -216,17 +216,30 @@ def _camera_prior(sizes, focal, exif_focals, log) -> tuple[np.ndarray, np.ndarra
 
 def _self_calibrate_focals(intrinsics, group, sources, exif_focals, sizes, tracks, keypoints, verified, log):
     """``focal="self"``: each camera without EXIF focals gets the focal of :func:`self_calibrated_focal` in
-    ``intrinsics`` (in place) where the triplets agree on one, else keeps its prior (said). The new sources."""
+    ``intrinsics`` (in place) where the triplets agree on one, else keeps its prior (said). The new sources, and per
+    camera what self-calibration found (for ``choices``: the outcome, the reason, each triplet's estimate)."""
     pixels = np.array([keypoints[v][f] for v, f in zip(tracks.image, tracks.feature, strict=True)]).reshape(-1, 2)
-    sources = list(sources)
+    sources, found_by_camera = list(sources), []
     for index in range(len(intrinsics)):
         members = np.flatnonzero(group == index)
         if exif_focals is not None and any(exif_focals[m] for m in members):
             log(f"camera {index}: EXIF focal kept (self-calibration is for images without one)")
+            found_by_camera.append({"camera": index, "used": False, "reason": "EXIF focal kept"})
             continue
         started = time.perf_counter()
         found = self_calibrated_focal(tracks, pixels, verified, members, sizes[members[0]])
         took = f"{time.perf_counter() - started:.1f} s"
+        found_by_camera.append(
+            {
+                "camera": index,
+                "used": found.focal is not None,
+                "reason": found.reason,
+                "estimates_px": {
+                    "-".join(map(str, triplet)): round(value, 1) if isinstance(value, float) else value
+                    for triplet, value in found.estimates.items()
+                },
+            }
+        )
         if found.focal is None:
             kept = f"the {sources[index]}) is kept"
             log(f"camera {index}: no focal from self-calibration ({found.reason}; {took}); {kept}")
@@ -234,7 +247,7 @@ def _self_calibrate_focals(intrinsics, group, sources, exif_focals, sizes, track
         intrinsics[index, 0] = found.focal
         sources[index] = f"self-calibration of image triplets ({found.reason}"
         log(f"camera {index}: focal {found.focal:.1f} px from self-calibration ({found.reason}; {took})")
-    return sources
+    return sources, found_by_camera
 
 
 def _focal_outcome(sources: list[str], fixed_focal: bool, model: Model) -> str:
@@ -488,10 +501,10 @@ def reconstruct_from_matches(
     tracks = build_tracks(verified, counts)
     log(f"tracks: {tracks.count} (seen in 2 or more images)")
     if self_calibrating:
-        focal_sources = _self_calibrate_focals(
+        focal_sources, choices["focal_self_calibration"] = _self_calibrate_focals(
             intrinsics, group, focal_sources, exif_focals, sizes, tracks, keypoints, verified, log
         )
-        choices["focal_prior_px"] = [round(float(f), 3) for f in intrinsics[:, 0]]
+    choices["focal_prior_px"] = [round(float(f), 3) for f in intrinsics[:, 0]]
     mapper = Incremental(
         keypoints,
         tracks,
