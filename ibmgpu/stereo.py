@@ -613,6 +613,12 @@ def plane_sweep(
     else:
         depth_map, best_cost, confidence = refine_winner(semi_global_aggregation(volume, *smoothness), depths)
         volume = volume if keep_volume else None
+    if not np.isfinite(depth_map).any() and inside is not None:  # masked windows: nothing beyond the mask counts
+        raise InputError(
+            f"no pixel inside view {ref}'s mask matched views {sources} at any plane of depths {depths.min():g} - "
+            f"{depths.max():g}: check the masks, the depth range and the sources, and the window ({window} px of "
+            f"the masked pixels; {cost} needs texture inside it)"
+        )
     if not np.isfinite(depth_map).any():
         raise InputError(
             f"no pixel of view {ref} matched views {sources} at any plane of depths {depths.min():g} - "
